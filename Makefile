@@ -9,11 +9,14 @@ VENV ?= .venv
 PYTHON := $(VENV)/bin/python
 PACKAGES := docker/packages.txt
 
-# OpenMPI refuses to run as root (CI, containers, chroots) unless told twice;
-# oversubscribe lets tests start more ranks than the 2 cores.
+# OpenMPI refuses to run as root (CI, containers, chroots) unless told twice.
 export OMPI_ALLOW_RUN_AS_ROOT := 1
 export OMPI_ALLOW_RUN_AS_ROOT_CONFIRM := 1
+# Let tests start more ranks than there are cores (OpenMPI 4, then 5).
 export OMPI_MCA_rmaps_base_oversubscribe := 1
+export PRTE_MCA_rmaps_default_mapping_policy := :oversubscribe
+# Tests run on one machine: OpenMPI 5 warns about every interface it cannot pair.
+export OMPI_MCA_btl_tcp_if_include := lo
 
 .PHONY: venv system-packages test demo test-other-release clean
 
