@@ -1,0 +1,24 @@
+"""liverreg: elastic registration of an organ model onto a point cloud, and force estimation.
+
+The pipeline, one module per stage: `mesh` and `zones` (the body), `materials`,
+`forward` (the direct model and its adjoint), `control`, `misfit`, `reduced`
+(the reduced functional) and `optimize` (L-BFGS-B).
+"""
+
+from .control import Control, Regularisation
+from .forward import ConvergenceError, ForwardModel
+from .materials import LinearElastic, Material, NeoHookean, SaintVenantKirchhoff, material
+from .mesh import Body, MeshError, create_body, load_mesh
+from .misfit import Misfit, load_points
+from .optimize import Iteration, RegistrationResult, control_bounds, minimize
+from .reduced import ReducedFunctional
+from .zones import Ball, Box, NormalCone, ZoneError
+
+__all__ = [
+    "Ball", "Body", "Box", "Control", "ConvergenceError", "ForwardModel", "Iteration",
+    "LinearElastic", "Material", "MeshError", "Misfit", "NeoHookean", "NormalCone",
+    "ReducedFunctional", "RegistrationResult", "Regularisation", "SaintVenantKirchhoff",
+    "ZoneError", "control_bounds", "create_body", "load_mesh", "load_points", "material",
+    "minimize",
+]
+__version__ = "0.1.0"

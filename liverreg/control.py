@@ -1,0 +1,182 @@
+"""The control: the load allowed on the loaded zone, and its regularisation.
+
+The control vector ``c`` holds 3 values per control node, in the order of
+`Control.nodes` (input node indices) then x, y, z. Two parametrisations:
+
+* ``l2``: ``c`` is a P1 traction (Pa) on the loaded facets; the nodal load is
+  ``B c`` with B the boundary mass matrix, and the control nodes are the nodes of
+  the loaded triangles. Its inner product is the L2(loaded surface) one.
+* ``nodal`` (the paper's): ``c`` is the nodal forces (N) themselves on the nodes
+  of the loaded zone, with the Euclidean inner product.
+
+Both span the same loads on the loaded triangles' nodes, so they share the optimum.
+L-BFGS-B only knows the Euclidean inner product: it is given the variable
+``z = sqrt(w) * c`` with ``w`` the lumped boundary mass (``l2``) or ones
+(``nodal``), which makes its steps those of the (lumped) L2 inner product, so
+that the iteration count does not grow with mesh refinement, and keeps bounds
+on ``c`` simple bounds on ``z``.
+
+Every array here is the same on all ranks except the owned-load arrays.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+import ufl
+from dolfinx.fem import petsc as fem_petsc
+from mpi4py import MPI
+
+from . import _compat
+from .mesh import Body
+
+INNER_PRODUCTS = ("l2", "nodal")
+
+
+@dataclass(frozen=True)
+class Regularisation:
+    """R(c) = alpha/2 ||b||^2 + beta/2 |b|_{H1(loaded surface)}^2, zero by default.
+
+    ``||b||`` is the norm of the control's inner product (L2 of the traction, or
+    Euclidean of the nodal forces); the seminorm is that of the P1 field whose
+    nodal values are ``c``, with the tangential (surface) gradient.
+    """
+
+    alpha: float = 0.0
+    beta: float = 0.0
+
+    def __post_init__(self):
+        for k in ("alpha", "beta"):
+            v = getattr(self, k)
+            if not (np.isfinite(v) and v >= 0):
+                raise ValueError(f"regularisation weight {k} must be finite and >= 0, got {v}")
+
+
+class Control:
+    """The admissible load on the loaded zone of a body.
+
+    Args:
+        body: the body; needs a ``loaded`` zone.
+        inner_product: ``"l2"`` (traction) or ``"nodal"`` (nodal forces).
+    """
+
+    def __init__(self, body: Body, inner_product: str = "l2"):
+        if inner_product not in INNER_PRODUCTS:
+            raise ValueError(f"inner_product must be one of {INNER_PRODUCTS}, got {inner_product!r}")
+        if "loaded" not in body.zones:
+            raise ValueError("the body has no loaded zone: there is nothing to control")
+        zone = body.zones["loaded"]
+        if inner_product == "l2" and len(zone.triangles) == 0:
+            raise ValueError("the loaded zone has no boundary triangle to carry a traction; "
+                             "use inner_product='nodal' for a set of isolated nodes")
+        self.body, self.inner_product = body, inner_product
+        self.nodes = np.unique(zone.triangles) if inner_product == "l2" else zone.nodes
+        self.size = 3 * len(self.nodes)
+        self._pos = np.full(body.n_input, -1, dtype=np.int64)  # input node -> control node
+        self._pos[self.nodes] = np.arange(len(self.nodes))
+
+        V = body.V
+        du, v = ufl.TrialFunction(V), ufl.TestFunction(V)
+        ds = body.ds("loaded")
+        mass, mass_rows = self._control_matrix(ufl.inner(du, v) * ds)
+        n = ufl.FacetNormal(body.mesh)
+        P = ufl.Identity(3) - ufl.outer(n, n)
+        self.surface_stiffness, _ = self._control_matrix(
+            ufl.inner(ufl.grad(du) * P, ufl.grad(v) * P) * ds)
+        no = 3 * body.n_owned
+        if inner_product == "l2":
+            self.mass = mass
+            self.B = mass_rows  # boundary mass: control -> owned nodal load
+        else:
+            self.mass = sp.identity(self.size, format="csr")
+            pos, dofs = body.owned_dofs(self.nodes)
+            rows = (3 * dofs[:, None] + np.arange(3)).ravel()
+            cols = (3 * pos[:, None] + np.arange(3)).ravel()
+            self.B = sp.csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(no, self.size))
+        self.BT = self.B.T.tocsr()
+        #: lumped mass weights w: L-BFGS-B works on z = sqrt(w) c
+        self.weights = np.asarray(self.mass.sum(axis=1)).ravel()
+        self.scale = np.sqrt(self.weights)
+        self._owned_nodes_x = body.input_points[body.dof_input[np.arange(body.n_owned)]]
+
+    def _control_matrix(self, a) -> tuple[sp.csr_matrix, sp.csr_matrix]:
+        """Assemble a bilinear form on the loaded zone as matrices over control dofs.
+
+        Returns:
+            (control x control, identical on all ranks), (owned dofs x control).
+        """
+        body = self.body
+        A = fem_petsc.assemble_matrix(_compat.form(a))
+        A.assemble()
+        indptr, cols, vals = A.getValuesCSR()
+        A.destroy()
+        # columns are global dofs, possibly of nodes this rank does not hold
+        ccol = 3 * self._pos[body.global_input()[cols // 3]] + cols % 3
+        rows = np.repeat(np.arange(len(indptr) - 1), np.diff(indptr))
+        keep = (ccol >= 0) & (vals != 0)
+        owned_rows = sp.csr_matrix((vals[keep], (rows[keep], ccol[keep])),
+                                   shape=(3 * body.n_owned, self.size))
+        crow = 3 * self._pos[body.dof_input[rows // 3]] + rows % 3
+        keep &= crow >= 0
+        parts = body.comm.allgather((crow[keep], ccol[keep], vals[keep]))
+        r, c, x = (np.concatenate(p) for p in zip(*parts))
+        return sp.csr_matrix((x, (r, c)), shape=(self.size, self.size)), owned_rows
+
+    # -- maps ---------------------------------------------------------------------
+    def check(self, c: np.ndarray) -> np.ndarray:
+        """The control as a float vector of the right size, or a clear error."""
+        c = np.asarray(c, dtype=float).ravel()
+        if c.shape != (self.size,):
+            raise ValueError(f"control has {c.size} values, expected {self.size} "
+                             f"(3 per control node, {len(self.nodes)} nodes)")
+        if not np.all(np.isfinite(c)):
+            raise ValueError("control has non-finite values")
+        return c
+
+    def load(self, c: np.ndarray) -> np.ndarray:
+        """Owned nodal load (3 n_owned,) of a control."""
+        return self.B @ self.check(c)
+
+    def gradient(self, p_owned: np.ndarray) -> np.ndarray:
+        """B^T p: the derivative of a functional of the load, as a control vector."""
+        return self.body.comm.allreduce(self.BT @ p_owned, op=MPI.SUM)
+
+    def riesz(self, g: np.ndarray) -> np.ndarray:
+        """The gradient in the control's (lumped) inner product, from the derivative g."""
+        return g / self.weights
+
+    def uniform(self, value) -> np.ndarray:
+        """A control with the same 3-vector on every control node."""
+        return np.tile(np.asarray(value, dtype=float).reshape(3), len(self.nodes))
+
+    # -- what a user reads ----------------------------------------------------------
+    def nodal_forces(self, c: np.ndarray) -> np.ndarray:
+        """Nodal forces (n_input, 3) in input order, zero away from the control."""
+        return self.body.to_input_order(self.load(c).reshape(-1, 3), fill=0.0)
+
+    def resultant(self, c: np.ndarray) -> np.ndarray:
+        """Resultant force (N) of a control."""
+        return self.body.comm.allreduce(self.load(c).reshape(-1, 3).sum(axis=0), op=MPI.SUM)
+
+    def moment(self, c: np.ndarray, point=(0.0, 0.0, 0.0)) -> np.ndarray:
+        """Resultant moment (N m) of a control about a point, in the reference configuration."""
+        f = self.load(c).reshape(-1, 3)
+        arm = self._owned_nodes_x - np.asarray(point, dtype=float)
+        return self.body.comm.allreduce(np.cross(arm, f).sum(axis=0), op=MPI.SUM)
+
+    # -- regularisation -----------------------------------------------------------
+    def regularisation(self, reg: Regularisation | None, c: np.ndarray) -> tuple[float, np.ndarray]:
+        """Value and derivative of R at c (zero when ``reg`` is None)."""
+        if reg is None or (reg.alpha == 0 and reg.beta == 0):
+            return 0.0, np.zeros(self.size)
+        Qc = reg.alpha * (self.mass @ c) + reg.beta * (self.surface_stiffness @ c)
+        return 0.5 * float(c @ Qc), Qc
+
+    def to_optimizer(self, c: np.ndarray) -> np.ndarray:
+        """The variable L-BFGS-B sees."""
+        return self.scale * c
+
+    def from_optimizer(self, z: np.ndarray) -> np.ndarray:
+        return z / self.scale

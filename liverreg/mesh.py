@@ -1,0 +1,292 @@
+"""The body: a distributed tetrahedral mesh, its zones and the map to the input nodes.
+
+Meshes are read on rank 0 with meshio (gmsh 2.2 and 4.x, XDMF, VTK/VTU, Medit and
+every tetrahedral format meshio reads), zones are resolved there in the node
+numbering of the file, and dolfinx distributes the mesh. Every array a user gets
+back (displacements, nodal forces) and every node index a user gives refers to the
+order of the file they gave, whatever the partition and dolfinx's reordering.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+
+import numpy as np
+import ufl
+from dolfinx import fem
+from dolfinx import mesh as dmesh
+from mpi4py import MPI
+
+from . import _compat
+from .zones import ZONE_NAMES, Zone, ZoneError, resolve_zone, triangle_keys
+
+#: Bit of each zone in the facet tag values (a facet may be in several zones).
+ZONE_BITS = {"fixed": 1, "loaded": 2, "matching": 4}
+
+
+class MeshError(ValueError):
+    """A mesh file or array that cannot be used."""
+
+
+@dataclass
+class Body:
+    """A tetrahedral body with its zones, distributed over an MPI communicator.
+
+    Attributes:
+        mesh: the dolfinx mesh (reference configuration).
+        V: the P1 vector space of displacements (block size 3).
+        facet_tags: boundary facets of the zones; the value is a bit mask of
+            `ZONE_BITS`, so a facet can be both loaded and matched.
+        zones: name -> `Zone` in input numbering (identical on every rank).
+        n_input: number of nodes of the input file.
+        input_points: (n_input, 3) coordinates of the input nodes (every rank).
+        dof_input: input node index of each local block dof (owned, then ghosts).
+    """
+
+    mesh: dmesh.Mesh
+    V: fem.FunctionSpace
+    facet_tags: dmesh.MeshTags
+    zones: dict[str, Zone]
+    n_input: int
+    input_points: np.ndarray
+    dof_input: np.ndarray
+    _input_dof: np.ndarray = field(repr=False, default=None)
+    _global_input: np.ndarray = field(repr=False, default=None)
+
+    def __post_init__(self):
+        self._input_dof = np.full(self.n_input, -1, dtype=np.int32)
+        self._input_dof[self.dof_input] = np.arange(len(self.dof_input), dtype=np.int32)
+
+    @property
+    def comm(self) -> MPI.Comm:
+        return self.mesh.comm
+
+    @property
+    def n_owned(self) -> int:
+        """Number of block dofs (nodes) this rank owns."""
+        return self.V.dofmap.index_map.size_local
+
+    def global_input(self) -> np.ndarray:
+        """Input node index of every global block dof (identical on all ranks)."""
+        if self._global_input is None:
+            imap = self.V.dofmap.index_map
+            own = np.arange(self.n_owned, dtype=np.int32)
+            glob = np.asarray(imap.local_to_global(own), dtype=np.int64)
+            parts = self.comm.allgather((glob, self.dof_input[: self.n_owned]))
+            self._global_input = np.empty(imap.size_global, dtype=np.int64)
+            for g, i in parts:
+                self._global_input[g] = i
+        return self._global_input
+
+    def ds(self, zone: str) -> ufl.Measure:
+        """The surface measure over the facets of a zone."""
+        bit = ZONE_BITS[zone]
+        ids = tuple(v for v in range(1, 8) if v & bit)
+        return ufl.Measure("ds", domain=self.mesh, subdomain_data=self.facet_tags,
+                           subdomain_id=ids)
+
+    def local_dofs(self, input_nodes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Local block dofs of input nodes present on this rank.
+
+        Returns:
+            (positions, dofs): indices into ``input_nodes`` found on this rank, and
+            their local block dofs (owned or ghost).
+        """
+        d = self._input_dof[np.asarray(input_nodes, dtype=np.int64)]
+        pos = np.flatnonzero(d >= 0)
+        return pos, d[pos]
+
+    def owned_dofs(self, input_nodes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Like `local_dofs`, restricted to the dofs this rank owns."""
+        pos, d = self.local_dofs(input_nodes)
+        keep = d < self.n_owned
+        return pos[keep], d[keep]
+
+    def to_input_order(self, values: np.ndarray, fill: float = np.nan) -> np.ndarray:
+        """Gather a nodal field to an (n_input, k) array in input order, on every rank.
+
+        Args:
+            values: local block values (n_local_or_owned, k), e.g.
+                ``u.x.array.reshape(-1, 3)``.
+            fill: value of input nodes that no tetrahedron uses.
+        """
+        values = np.asarray(values).reshape(len(values), -1)
+        own = slice(0, self.n_owned)
+        parts = self.comm.allgather((self.dof_input[own], values[own]))
+        out = np.full((self.n_input, values.shape[1]), fill, dtype=values.dtype)
+        for idx, val in parts:
+            out[idx] = val
+        return out
+
+    def from_input_order(self, values: np.ndarray) -> np.ndarray:
+        """Local block values (owned and ghost) of an input-ordered nodal field."""
+        values = np.asarray(values)
+        if values.shape[0] != self.n_input:
+            raise ValueError(f"expected {self.n_input} rows (one per input node), "
+                             f"got {values.shape[0]}")
+        return values[self.dof_input]
+
+    def function(self, values: np.ndarray | None = None, name: str = "u") -> fem.Function:
+        """A displacement-space Function, optionally set from an input-ordered field."""
+        u = fem.Function(self.V, name=name)
+        if values is not None:
+            u.x.array[:] = self.from_input_order(np.asarray(values).reshape(self.n_input, 3)).ravel()
+        return u
+
+
+def read_mesh_file(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray, dict, dict]:
+    """Read a tetrahedral mesh with meshio.
+
+    Returns:
+        points (n, 3), tets (c, 4), surface groups (name -> triangles) and
+        physical tag -> name.
+
+    Raises:
+        MeshError: when the file is missing, unreadable or has no tetrahedra.
+    """
+    import meshio
+
+    path = os.fspath(path)
+    if not os.path.isfile(path):
+        raise MeshError(f"mesh file not found: {path}")
+    try:
+        m = meshio.read(path)
+    except Exception as e:  # meshio raises many kinds; say which file failed
+        raise MeshError(f"cannot read mesh {path}: {e}") from e
+    tets = [c.data for c in m.cells if c.type == "tetra"]
+    if not tets:
+        kinds = sorted({c.type for c in m.cells})
+        raise MeshError(f"{path} has no linear tetrahedra (cell types: {kinds})")
+    tets = np.concatenate(tets).astype(np.int64)
+    points = np.asarray(m.points, dtype=np.float64)
+    if points.shape[1] == 2:
+        raise MeshError(f"{path} is a 2-D mesh; liverreg needs 3-D tetrahedra")
+    tag_names = {int(v[0]): k for k, v in m.field_data.items() if len(v) > 1 and int(v[1]) == 2}
+    groups: dict[str, list] = {}
+    phys = m.cell_data.get("gmsh:physical")
+    if phys is not None:
+        for block, tags in zip(m.cells, phys):
+            if block.type != "triangle":
+                continue
+            for t in np.unique(tags):
+                name = tag_names.get(int(t), str(int(t)))
+                tag_names.setdefault(int(t), name)
+                groups.setdefault(name, []).append(block.data[tags == t])
+    groups = {k: np.concatenate(v).astype(np.int64) for k, v in groups.items()}
+    return points, tets, groups, tag_names
+
+
+def load_mesh(
+    path: str | os.PathLike,
+    fixed=None,
+    loaded=None,
+    matching=None,
+    comm: MPI.Comm = MPI.COMM_WORLD,
+) -> Body:
+    """Read a tetrahedral mesh file and its zones (see `liverreg.zones`)."""
+    data = None
+    if comm.rank == 0:
+        try:
+            data = read_mesh_file(path)
+        except MeshError as e:
+            data = e
+    error = comm.bcast(data if isinstance(data, Exception) else None, root=0)
+    if error is not None:
+        raise error
+    points, tets, groups, tag_names = data if comm.rank == 0 else (None, None, None, None)
+    return create_body(points, tets, fixed=fixed, loaded=loaded, matching=matching,
+                       groups=groups, group_tags=tag_names, comm=comm)
+
+
+def create_body(
+    points: np.ndarray,
+    tets: np.ndarray,
+    fixed=None,
+    loaded=None,
+    matching=None,
+    groups: dict[str, np.ndarray] | None = None,
+    group_tags: dict[int, str] | None = None,
+    comm: MPI.Comm = MPI.COMM_WORLD,
+) -> Body:
+    """Build a distributed body from node coordinates and tetrahedra in input numbering.
+
+    Args:
+        points: (n, 3) node coordinates (metres); rank 0's are used.
+        tets: (c, 4) node indices of the tetrahedra; rank 0's are used.
+        fixed, loaded, matching: zone specifications (see `liverreg.zones`); a zone
+            left as None defaults to the physical group of that name when the mesh
+            has one, and is otherwise absent.
+        groups: physical surface groups, name -> (k, 3) triangles.
+        group_tags: physical tag -> group name.
+
+    Raises:
+        MeshError: on malformed arrays. ZoneError: on bad zones.
+    """
+    # every rank resolves the (small, surface) zones identically from rank 0's data,
+    # so that a bad input raises the same error everywhere
+    points, tets, groups, group_tags = comm.bcast(
+        (points, tets, groups, group_tags) if comm.rank == 0 else None, root=0)
+    groups = dict(groups or {})
+    group_tags = dict(group_tags or {})
+    points = np.asarray(points, dtype=np.float64)
+    tets = np.asarray(tets)
+    if points.ndim != 2 or points.shape[1] != 3 or not np.all(np.isfinite(points)):
+        raise MeshError(f"points must be a finite (n, 3) array, got shape {points.shape}")
+    if tets.ndim != 2 or tets.shape[1] != 4 or len(tets) == 0:
+        raise MeshError(f"tetrahedra must be a non-empty (c, 4) array, got shape {tets.shape}")
+    if tets.min() < 0 or tets.max() >= len(points):
+        raise MeshError(f"tetrahedra refer to nodes outside [0, {len(points)})")
+    tets = tets.astype(np.int64)
+    n_input = len(points)
+
+    specs = {"fixed": fixed, "loaded": loaded, "matching": matching}
+    zones: dict[str, Zone] = {}
+    for name in ZONE_NAMES:
+        spec = specs[name]
+        if spec is None and name in groups:
+            spec = name
+        if spec is not None:
+            zones[name] = resolve_zone(name, spec, points, tets, groups, group_tags)
+
+    vol = _signed_volumes(points, tets)
+    if np.any(np.abs(vol) <= 1e-14 * np.abs(vol).max()):
+        raise MeshError(f"{np.count_nonzero(np.abs(vol) <= 1e-14 * np.abs(vol).max())} "
+                        "tetrahedra have zero volume")
+
+    msh = _compat.create_mesh(comm, tets if comm.rank == 0 else np.empty((0, 4), np.int64),
+                              points if comm.rank == 0 else np.empty((0, 3)))
+    V = _compat.vector_space(msh)
+    tdim = msh.topology.dim
+
+    # input index of every local geometry node, and of every local block dof
+    node_input = np.asarray(msh.geometry.input_global_indices, dtype=np.int64)
+    geo = _compat.geometry_dofmap(msh)
+    dofs = _compat.dofmap_list(V)
+    nloc = V.dofmap.index_map.size_local + V.dofmap.index_map.num_ghosts
+    dof_input = np.full(nloc, -1, dtype=np.int64)
+    dof_input[dofs.ravel()] = node_input[geo.ravel()]
+
+    # tag local boundary facets by the zones whose triangles they are
+    msh.topology.create_connectivity(tdim - 1, tdim)
+    facets = dmesh.exterior_facet_indices(msh.topology)
+    fnodes = node_input[_compat.entities_to_geometry(msh, tdim - 1, facets)]
+    keys = triangle_keys(fnodes, n_input)
+    values = np.zeros(len(facets), dtype=np.int32)
+    for name, z in zones.items():
+        values[np.isin(keys, triangle_keys(z.triangles, n_input))] |= ZONE_BITS[name]
+    keep = values > 0
+    order = np.argsort(facets[keep])
+    tags = dmesh.meshtags(msh, tdim - 1, facets[keep][order].astype(np.int32), values[keep][order])
+    return Body(mesh=msh, V=V, facet_tags=tags, zones=zones, n_input=n_input,
+                input_points=points,
+                dof_input=dof_input)
+
+
+def _signed_volumes(points: np.ndarray, tets: np.ndarray) -> np.ndarray:
+    p = points[tets]
+    return np.einsum("ij,ij->i", np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]),
+                     p[:, 3] - p[:, 0]) / 6.0
+
+
+__all__ = ["Body", "MeshError", "ZoneError", "create_body", "load_mesh", "read_mesh_file"]

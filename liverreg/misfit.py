@@ -1,0 +1,159 @@
+"""The data misfit: distance of the observed points to the deformed matching surface.
+
+J(u) = 1/m sum_j w_j rho(|p_u(y_j) - y_j|), rho(r) = r^2/2 by default, with p_u(y)
+the exact closest point of the deformed matching surface (point-triangle
+projection by libigl's AABB tree, in C++). Its derivative with respect to the
+surface nodes is, by Danskin's theorem, (p_j - y_j) w_j rho'(r_j)/r_j / m spread
+onto the nodes of the triangle hit with the barycentric weights of p_j: a
+projection on an edge or a vertex has zero weight on the other nodes, so the
+triangle libigl picks there does not matter.
+
+In parallel every rank holds the whole deformed matching surface (gathered, it
+is small) and returns the derivative on the dofs it owns.
+"""
+
+from __future__ import annotations
+
+import os
+
+import igl
+import numpy as np
+from .mesh import Body
+
+LOSSES = ("l2", "huber", "trimmed")
+
+
+def _barycentric(p: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """Barycentric coordinates (k, 3) of points p in triangles (a, b, c)."""
+    v0, v1, v2 = b - a, c - a, p - a
+    d00 = np.einsum("ij,ij->i", v0, v0)
+    d01 = np.einsum("ij,ij->i", v0, v1)
+    d11 = np.einsum("ij,ij->i", v1, v1)
+    d20 = np.einsum("ij,ij->i", v2, v0)
+    d21 = np.einsum("ij,ij->i", v2, v1)
+    den = d00 * d11 - d01 * d01
+    l1 = (d11 * d20 - d01 * d21) / den
+    l2 = (d00 * d21 - d01 * d20) / den
+    return np.column_stack([1 - l1 - l2, l1, l2])
+
+
+def load_points(points) -> np.ndarray:
+    """An (m, 3) float array from an array or a text/.npy file of x y z rows."""
+    if isinstance(points, (str, os.PathLike)):
+        path = os.fspath(points)
+        if not os.path.isfile(path):
+            raise FileNotFoundError(f"point cloud file not found: {path}")
+        points = np.load(path) if path.endswith(".npy") else np.loadtxt(path, ndmin=2)
+    points = np.asarray(points, dtype=float)
+    if points.ndim != 2 or points.shape[1] != 3 or len(points) == 0:
+        raise ValueError(f"a point cloud must be a non-empty (m, 3) array, got shape {points.shape}")
+    if not np.all(np.isfinite(points)):
+        raise ValueError("the point cloud has non-finite coordinates")
+    return points
+
+
+class Misfit:
+    """Closest-point misfit of a point cloud to the deformed matching zone.
+
+    Args:
+        body: the body; needs a ``matching`` zone with triangles.
+        points: (m, 3) observed points (metres), or a file of them.
+        weights: optional per-point weights (m,), >= 0, not all zero.
+        loss: ``"l2"`` (default), ``"huber"`` (quadratic up to ``delta``, then
+            linear: outliers pull with a bounded force) or ``"trimmed"`` (the
+            fraction ``trim`` of points farthest from the surface is ignored at
+            each evaluation).
+        delta: Huber threshold (metres), required for ``"huber"``.
+        trim: fraction in [0, 1) of points dropped by ``"trimmed"``.
+    """
+
+    def __init__(self, body: Body, points, weights=None, loss: str = "l2",
+                 delta: float | None = None, trim: float = 0.1):
+        if "matching" not in body.zones or len(body.zones["matching"].triangles) == 0:
+            raise ValueError("the body has no matching zone with triangles")
+        if loss not in LOSSES:
+            raise ValueError(f"loss must be one of {LOSSES}, got {loss!r}")
+        if loss == "huber" and not (delta is not None and delta > 0):
+            raise ValueError("the huber loss needs a threshold delta > 0 (metres)")
+        if loss == "trimmed" and not 0 <= trim < 1:
+            raise ValueError(f"trim must be in [0, 1), got {trim}")
+        self.body, self.loss, self.delta, self.trim = body, loss, delta, trim
+        self.points = load_points(points)
+        m = len(self.points)
+        if weights is None:
+            self.weights = np.ones(m)
+        else:
+            self.weights = np.asarray(weights, dtype=float).ravel()
+            if self.weights.shape != (m,) or np.any(self.weights < 0) or not self.weights.any() \
+                    or not np.all(np.isfinite(self.weights)):
+                raise ValueError(f"weights must be {m} finite values >= 0, not all zero")
+        zone = body.zones["matching"]
+        self.nodes = zone.nodes
+        self.triangles = np.searchsorted(self.nodes, zone.triangles).astype(np.int64)
+        self.reference = body.input_points[self.nodes]
+        self._pos, self._dofs = body.owned_dofs(self.nodes)
+        self._serial = body.comm.size == 1
+        self.last = None  # details of the last evaluation, for diagnostics
+
+    def surface_displacement(self, u_local: np.ndarray) -> np.ndarray:
+        """Displacement (n_match, 3) of the matching nodes, on every rank.
+
+        Args:
+            u_local: local block values of the displacement, (n_local, 3).
+        """
+        if self._serial:
+            return u_local[self._dofs]
+        out = np.empty((len(self.nodes), 3))
+        for pos, val in self.body.comm.allgather((self._pos, u_local[self._dofs])):
+            out[pos] = val
+        return out
+
+    def surface_value_and_gradient(self, u_match: np.ndarray) -> tuple[float, np.ndarray]:
+        """J and dJ/du on the matching nodes (n_match, 3), given their displacement."""
+        X = np.ascontiguousarray(self.reference + u_match)
+        y = self.points
+        _, tri, proj = igl.point_mesh_squared_distance(y, X, self.triangles)
+        res = proj - y
+        r = np.linalg.norm(res, axis=1)
+        w = self.weights.copy()
+        m = len(y)
+        if self.loss == "trimmed":
+            keep = int(np.ceil((1 - self.trim) * m))
+            drop = np.argsort(r, kind="stable")[keep:]
+            w[drop] = 0.0
+            m = keep
+        if self.loss == "huber":
+            far = r > self.delta
+            rho = np.where(far, self.delta * r - self.delta**2 / 2, r**2 / 2)
+            scale = np.where(far, self.delta / np.maximum(r, 1e-300), 1.0)
+        else:
+            rho, scale = r**2 / 2, np.ones_like(r)
+        value = float(w @ rho) / m
+        f = self.triangles[tri]
+        lam = _barycentric(proj, X[f[:, 0]], X[f[:, 1]], X[f[:, 2]])
+        coef = (w * scale / m)[:, None] * res
+        grad = np.zeros_like(X)
+        for k in range(3):
+            np.add.at(grad, f[:, k], lam[:, k:k + 1] * coef)
+        self.last = {"distances": r, "projections": proj, "triangles": tri, "weights": w}
+        return value, grad
+
+    def value_and_gradient(self, u_local: np.ndarray) -> tuple[float, np.ndarray]:
+        """J(u) and its derivative on the owned dofs (3 n_owned,).
+
+        Args:
+            u_local: local block values of the displacement, (n_local, 3).
+        """
+        value, g = self.surface_value_and_gradient(self.surface_displacement(u_local))
+        out = np.zeros((self.body.n_owned, 3))
+        out[self._dofs] = g[self._pos]
+        return value, out.ravel()
+
+    def rms(self) -> float:
+        """Root mean square distance of the points at the last evaluation (metres)."""
+        if self.last is None:
+            raise RuntimeError("no evaluation yet")
+        return float(np.sqrt(np.mean(self.last["distances"] ** 2)))
+
+
+__all__ = ["LOSSES", "Misfit", "load_points"]

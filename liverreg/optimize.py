@@ -1,0 +1,184 @@
+"""The outer loop: L-BFGS-B on the reduced functional, with bounds and warm starts."""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.optimize
+
+from .reduced import ReducedFunctional
+
+log = logging.getLogger("liverreg")
+
+
+@dataclass
+class Iteration:
+    """One row of the optimisation history."""
+
+    iteration: int
+    objective: float
+    gradient_norm: float  # of the projected gradient in the optimiser's variable
+    evaluations: int
+    time: float  # seconds since the start of the run
+
+
+@dataclass
+class RegistrationResult:
+    """What a registration found.
+
+    Attributes:
+        control: the optimal control (traction or nodal forces, see `Control`).
+        force: resultant force (N) of the control.
+        displacement: (n_input, 3) displacement in the node order of the input file.
+        nodal_forces: (n_input, 3) nodal loads in input order.
+        objective, misfit: Phi and J at the control.
+        reason: why it stopped; ``success`` is True when on the gradient criterion.
+        iterations, evaluations: L-BFGS-B iterations and evaluations of Phi.
+        history: one `Iteration` per iteration (the first is the starting point).
+        time: wall-clock seconds of the run.
+    """
+
+    control: np.ndarray
+    force: np.ndarray
+    displacement: np.ndarray
+    nodal_forces: np.ndarray
+    objective: float
+    misfit: float
+    reason: str
+    success: bool
+    iterations: int
+    evaluations: int
+    time: float
+    history: list[Iteration] = field(default_factory=list)
+
+
+class _Converged(Exception):
+    pass
+
+
+def control_bounds(control, bounds) -> tuple[np.ndarray, np.ndarray]:
+    """Lower and upper bounds on the control from a user's specification.
+
+    Args:
+        bounds: None (unbounded), a number M (every component in [-M, M]), a pair
+            (lower, upper) of numbers, of 3-vectors (per component) or of arrays
+            of the control's size or shape (n_nodes, 3).
+    """
+    n = control.size
+    if bounds is None:
+        return np.full(n, -np.inf), np.full(n, np.inf)
+    if np.isscalar(bounds):
+        M = float(bounds)
+        if not M >= 0:
+            raise ValueError(f"a maximal intensity must be >= 0, got {bounds}")
+        return np.full(n, -M), np.full(n, M)
+    if len(bounds) != 2:
+        raise ValueError("bounds must be a number or a pair (lower, upper)")
+
+    def expand(b):
+        b = np.asarray(b, dtype=float)
+        if b.size == 1:
+            return np.full(n, float(b))
+        if b.size == 3:
+            return np.tile(b.ravel(), n // 3)
+        if b.size == n:
+            return b.ravel().copy()
+        raise ValueError(f"a bound has {b.size} values; give 1, 3 or {n}")
+
+    lo, hi = expand(bounds[0]), expand(bounds[1])
+    if np.any(lo > hi) or np.any(np.isnan(lo)) or np.any(np.isnan(hi)):
+        raise ValueError("lower bounds must not exceed upper bounds")
+    return lo, hi
+
+
+def _projected(z, g, lo, hi):
+    pg = g.copy()
+    pg[(z <= lo) & (g > 0)] = 0.0
+    pg[(z >= hi) & (g < 0)] = 0.0
+    return pg
+
+
+def minimize(rf: ReducedFunctional, c0: np.ndarray | None = None, bounds=None,
+             gtol: float = 5e-4, maxiter: int = 200, maxfun: int | None = None,
+             callback=None, verbose: bool = False) -> RegistrationResult:
+    """Minimise Phi with L-BFGS-B.
+
+    Args:
+        rf: the reduced functional.
+        c0: starting control (warm start), zero by default.
+        bounds: see `control_bounds`; c0 is clipped into them.
+        gtol: stop when the projected gradient's norm falls below ``gtol`` times
+            that at the start (the paper's criterion, 5e-4).
+        maxiter, maxfun: limits on iterations and evaluations.
+        callback: called with each `Iteration` as it is recorded.
+        verbose: log each iteration at INFO level on the ``liverreg`` logger.
+
+    Returns:
+        A `RegistrationResult`.
+    """
+    if not gtol > 0:
+        raise ValueError(f"gtol must be > 0, got {gtol}")
+    if int(maxiter) < 1:
+        raise ValueError(f"maxiter must be >= 1, got {maxiter}")
+    ctl = rf.control
+    clo, chi = control_bounds(ctl, bounds)
+    c0 = np.zeros(ctl.size) if c0 is None else ctl.check(c0)
+    c0 = np.clip(c0, clo, chi)
+    lo, hi = ctl.to_optimizer(clo), ctl.to_optimizer(chi)
+    z0 = ctl.to_optimizer(c0)
+    start_evals, t0 = rf.evaluations, time.perf_counter()
+    history: list[Iteration] = []
+    state = {"z": z0}
+
+    def record(z):
+        value, g = rf(z)
+        gn = float(np.linalg.norm(_projected(z, g, lo, hi)))
+        it = Iteration(len(history), value, gn, rf.evaluations - start_evals,
+                       time.perf_counter() - t0)
+        history.append(it)
+        state["z"] = np.array(z)
+        if verbose:
+            log.info("it %3d  Phi %.6e  |g| %.3e  evals %d", it.iteration, value, gn,
+                     it.evaluations)
+        if callback is not None:
+            callback(it)
+        return gn
+
+    g0 = record(z0)
+    reason, success = "", False
+    if g0 == 0.0:
+        reason, success = "the starting point is stationary", True
+    else:
+        def cb(zk):
+            if record(zk) <= gtol * g0:
+                raise _Converged
+
+        options = {"maxiter": int(maxiter), "gtol": 0.0, "ftol": 1e-15}
+        if maxfun is not None:
+            options["maxfun"] = int(maxfun)
+        try:
+            res = scipy.optimize.minimize(rf, z0, jac=True, method="L-BFGS-B",
+                                          bounds=scipy.optimize.Bounds(lo, hi), callback=cb,
+                                          options=options)
+            reason = res.message if isinstance(res.message, str) else res.message.decode()
+            # the last iterate is recorded if L-BFGS-B stopped between callbacks
+            if not np.array_equal(res.x, state["z"]):
+                record(res.x)
+        except _Converged:
+            reason, success = f"relative projected gradient below {gtol:g}", True
+
+    z = state["z"]
+    c = ctl.from_optimizer(z)
+    c = np.clip(c, clo, chi)  # undo rounding of z / scale at an active bound
+    value, _ = rf.evaluate(c)
+    u = rf.displacement(c)
+    return RegistrationResult(
+        control=c, force=ctl.resultant(c),
+        displacement=rf.model.body.to_input_order(u.x.array.reshape(-1, 3)),
+        nodal_forces=ctl.nodal_forces(c), objective=value, misfit=rf.misfit_value(c),
+        reason=reason, success=success, iterations=len(history) - 1,
+        evaluations=rf.evaluations - start_evals, time=time.perf_counter() - t0,
+        history=history)

@@ -1,0 +1,131 @@
+"""The reduced functional Phi(c) = J(u(c)) + R(c) and its adjoint gradient.
+
+One evaluation solves the direct model for the load of the control, evaluates
+the misfit, and solves the adjoint system grad F(u)^T p = dJ/du; the derivative
+is B^T p + dR/dc (B the control-to-load map). For a linear model with a small
+control (tens of nodes, as on a tool's contact zone) the factorised model's
+response to every control dof is computed once, so an evaluation is a dense
+product and a closest-point query: exact, and far faster than two solves.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import OrderedDict
+
+import numpy as np
+
+from .control import Control, Regularisation
+from .forward import ForwardModel
+from .misfit import Misfit
+
+#: "auto" uses the reduced operator for linear models up to this many control dofs
+DENSE_LIMIT = 600
+
+
+class ReducedFunctional:
+    """Phi(c) -> (value, derivative), the central object of a registration.
+
+    Args:
+        model: the direct model.
+        control: the control parametrisation.
+        misfit: the data term.
+        regularisation: optional Tikhonov / surface-gradient penalty.
+        reduced_operator: ``"auto"``, True or False: whether to precompute the
+            exact linear response of the matching surface to each control dof.
+        cache_size: how many recent evaluations are kept; a repeated control
+            returns without solving.
+
+    Attributes:
+        evaluations: number of evaluations actually computed (not from the cache).
+        timings: seconds spent in "forward", "misfit", "adjoint" and "setup".
+    """
+
+    def __init__(self, model: ForwardModel, control: Control, misfit: Misfit,
+                 regularisation: Regularisation | None = None, reduced_operator="auto",
+                 cache_size: int = 8):
+        if not (model.body is control.body is misfit.body):
+            raise ValueError("model, control and misfit must be built on the same body")
+        if reduced_operator not in ("auto", True, False):
+            raise ValueError(f"reduced_operator must be 'auto', True or False, got {reduced_operator!r}")
+        if reduced_operator is True and not model.material.is_linear:
+            raise ValueError("the reduced operator is exact only for a linear material")
+        self.model, self.control, self.misfit = model, control, misfit
+        self.regularisation = regularisation
+        self.evaluations = 0
+        self.timings = {"setup": 0.0, "forward": 0.0, "misfit": 0.0, "adjoint": 0.0}
+        self._cache: OrderedDict[bytes, tuple[float, np.ndarray]] = OrderedDict()
+        self._cache_size = cache_size
+        self._state = None  # the control the model's state was last solved for
+        self.dense = reduced_operator is True or (
+            reduced_operator == "auto" and model.material.is_linear and control.size <= DENSE_LIMIT)
+        if self.dense:
+            t = time.perf_counter()
+            self._build_operator()
+            self.timings["setup"] += time.perf_counter() - t
+
+    def _build_operator(self) -> None:
+        u0 = self.model.solve(None).x.array.reshape(-1, 3)
+        self._state = None
+        self._u0 = self.misfit.surface_displacement(u0)
+        X = self.model.sensitivity(self.control.B.toarray())  # (3 n_owned, n_c)
+        body, mf = self.model.body, self.misfit
+        S = np.empty((len(mf.nodes), 3, self.control.size))
+        local = X.reshape(body.n_owned, 3, -1)[mf._dofs]
+        for pos, val in body.comm.allgather((mf._pos, local)) if body.comm.size > 1 else [(mf._pos, local)]:
+            S[pos] = val
+        self._S = S.reshape(-1, self.control.size)
+        self._ST = np.ascontiguousarray(self._S.T)
+
+    def evaluate(self, c: np.ndarray) -> tuple[float, np.ndarray]:
+        """Phi(c) and its derivative dPhi/dc (Euclidean, control vector)."""
+        c = self.control.check(c)
+        key = c.tobytes()
+        if key in self._cache:
+            self._cache.move_to_end(key)
+            value, grad = self._cache[key]
+            return value, grad.copy()
+        t0 = time.perf_counter()
+        if self.dense:
+            u_match = self._u0 + (self._S @ c).reshape(-1, 3)
+            t1 = time.perf_counter()
+            value, g_match = self.misfit.surface_value_and_gradient(u_match)
+            t2 = time.perf_counter()
+            grad = self._ST @ g_match.ravel()
+        else:
+            u = self.model.solve(self.control.load(c))
+            self._state = c.copy()
+            t1 = time.perf_counter()
+            value, dJ = self.misfit.value_and_gradient(u.x.array.reshape(-1, 3))
+            t2 = time.perf_counter()
+            grad = self.control.gradient(self.model.adjoint(dJ))
+        t3 = time.perf_counter()
+        r, dr = self.control.regularisation(self.regularisation, c)
+        value, grad = value + r, grad + dr
+        self.timings["forward"] += t1 - t0
+        self.timings["misfit"] += t2 - t1
+        self.timings["adjoint"] += t3 - t2
+        self.evaluations += 1
+        self._cache[key] = (value, grad.copy())
+        if len(self._cache) > self._cache_size:
+            self._cache.popitem(last=False)
+        return value, grad
+
+    def __call__(self, z: np.ndarray) -> tuple[float, np.ndarray]:
+        """Phi and its gradient in the variable z = sqrt(w) c that L-BFGS-B sees."""
+        value, grad = self.evaluate(self.control.from_optimizer(np.asarray(z, dtype=float)))
+        return value, grad / self.control.scale
+
+    def misfit_value(self, c: np.ndarray) -> float:
+        """J alone at c (without the regularisation)."""
+        value, _ = self.evaluate(c)
+        r, _ = self.control.regularisation(self.regularisation, self.control.check(c))
+        return value - r
+
+    def displacement(self, c: np.ndarray):
+        """The model's displacement Function at control c (solved if not the current state)."""
+        c = self.control.check(c)
+        if self._state is None or not np.array_equal(self._state, c):
+            self.model.solve(self.control.load(c))
+            self._state = c.copy()
+        return self.model.u
