@@ -8,7 +8,7 @@ The pipeline, one module per stage: `mesh` and `zones` (the body), `materials`,
 from .control import Control, Regularisation
 from .forward import ConvergenceError, ForwardModel
 from .materials import LinearElastic, Material, NeoHookean, SaintVenantKirchhoff, material
-from .mesh import Body, MeshError, create_body, load_mesh
+from .mesh import Body, MeshError, create_body, load_mesh, read_mesh_file
 from .misfit import Misfit, load_points
 from .optimize import Iteration, RegistrationResult, control_bounds, minimize
 from .reduced import ReducedFunctional
@@ -19,6 +19,6 @@ __all__ = [
     "LinearElastic", "Material", "MeshError", "Misfit", "NeoHookean", "NormalCone",
     "ReducedFunctional", "RegistrationResult", "Regularisation", "SaintVenantKirchhoff",
     "ZoneError", "control_bounds", "create_body", "load_mesh", "load_points", "material",
-    "minimize",
+    "minimize", "read_mesh_file",
 ]
 __version__ = "0.1.0"

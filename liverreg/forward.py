@@ -59,6 +59,8 @@ class ForwardModel:
             "superlu_dist"}``.
         quadrature_degree: of the internal energy; P1 strains are cell-wise
             constant, so 1 is exact for every material here.
+        load_quadrature_degree: of the dead loads (UFL would otherwise estimate
+            a huge degree for non-polynomial expressions).
         max_load_steps: how many load increments a failed Newton solve may be
             split into before `ConvergenceError` is raised.
     """
@@ -66,7 +68,7 @@ class ForwardModel:
     def __init__(self, body: Body, material: Material, body_force=None, traction=None,
                  dirichlet: Callable | fem.Function | None = None,
                  petsc_options: dict | None = None, quadrature_degree: int = 1,
-                 max_load_steps: int = 64):
+                 load_quadrature_degree: int = 4, max_load_steps: int = 64):
         if "fixed" not in body.zones:
             raise ValueError("the body has no fixed zone: equilibrium would not be unique")
         self.body, self.material = body, material
@@ -99,13 +101,13 @@ class ForwardModel:
         self.free = ~mask[:no]
 
         # dead loads, assembled once: they do not follow the deformation
-        terms = []
+        terms, md = [], {"quadrature_degree": load_quadrature_degree}
         if body_force is not None:
-            terms.append(ufl.inner(body_force, v) * ufl.dx(domain=body.mesh))
+            terms.append(ufl.inner(body_force, v) * ufl.dx(domain=body.mesh, metadata=md))
         if traction is not None:
             if "loaded" not in body.zones:
                 raise ValueError("a traction needs a loaded zone on the body")
-            terms.append(ufl.inner(traction, v) * body.ds("loaded"))
+            terms.append(ufl.inner(traction, v) * body.ds("loaded")(metadata=md))
         self.dead_load = np.zeros(no)
         if terms:
             vec = fem_petsc.assemble_vector(_compat.form(sum(terms[1:], terms[0])))

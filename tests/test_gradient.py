@@ -1,0 +1,69 @@
+"""Taylor remainder tests: the adjoint gradient of Phi is exact (rate 2)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from mpi4py import MPI
+from scenes import BOX, MATERIALS, make_body, observed_cloud, true_traction
+
+import liverreg as lr
+
+
+def taylor_rates(fun, c, dc, h0, n=5):
+    """Rates of |Phi(c + h dc) - Phi(c) - h g.dc| over ``n - 1`` halvings of h.
+
+    The closest-point misfit is C^1 but only piecewise C^2: its Hessian jumps when a
+    point's closest triangle changes. h0 is kept small enough (0.4 % of the load) that
+    the perturbations stay within one such piece, where the rate is exactly 2.
+    """
+    f0, g0 = fun(c)
+    hs = h0 * 0.5 ** np.arange(n)
+    rem = np.array([abs(fun(c + h * dc)[0] - f0 - h * (g0 @ dc)) for h in hs])
+    return np.log(rem[:-1] / rem[1:]) / np.log(2), rem
+
+
+def scene(box_mesh, material, inner_product, regularisation=None, reduced_operator="auto"):
+    body = make_body(box_mesh(*BOX, 0.0125))
+    model = lr.ForwardModel(body, MATERIALS[material])
+    control = lr.Control(body, inner_product)
+    c_true = true_traction(control, (0.0, 100.0, 400.0))
+    cloud = observed_cloud(body, model, control, c_true)
+    misfit = lr.Misfit(body, cloud)
+    rf = lr.ReducedFunctional(model, control, misfit, regularisation, reduced_operator)
+    return rf, c_true
+
+
+@pytest.mark.parametrize("material", sorted(MATERIALS))
+@pytest.mark.parametrize("inner_product", ["l2", "nodal"])
+@pytest.mark.parametrize("reg", [None, lr.Regularisation(alpha=1e-6), lr.Regularisation(beta=1e-7)],
+                         ids=["noreg", "tikhonov", "gradient"])
+def test_taylor(box_mesh, material, inner_product, reg):
+    rf, c_true = scene(box_mesh, material, inner_product, reg)
+    rng = np.random.default_rng(1)  # the same directions on every rank
+    c = 0.5 * c_true + 0.2 * np.abs(c_true).max() * rng.standard_normal(c_true.size)
+    dc = np.abs(c_true).max() * rng.standard_normal(c_true.size)
+    rates, rem = taylor_rates(rf.evaluate, c, dc, 4e-3)
+    assert rates.min() >= 1.9, f"rates {rates}, remainders {rem}"
+    # and in the variable L-BFGS-B sees
+    z, dz = rf.control.to_optimizer(c), rf.control.to_optimizer(dc)
+    rates, rem = taylor_rates(rf, z, dz, 4e-3)
+    assert rates.min() >= 1.9, f"optimizer-variable rates {rates}, remainders {rem}"
+
+
+def test_dense_operator_matches_solves(box_mesh):
+    rf_dense, c_true = scene(box_mesh, "linear", "l2", reduced_operator=True)
+    rf_solve, _ = scene(box_mesh, "linear", "l2", reduced_operator=False)
+    c = 0.7 * c_true
+    v1, g1 = rf_dense.evaluate(c)
+    v2, g2 = rf_solve.evaluate(c)
+    assert np.isclose(v1, v2, rtol=1e-9)
+    assert np.allclose(g1, g2, rtol=1e-7, atol=1e-9 * np.abs(g2).max())
+
+
+def test_cache_returns_without_solving(box_mesh):
+    rf, c_true = scene(box_mesh, "neohookean", "l2")
+    v1, g1 = rf.evaluate(c_true * 0.5)
+    n = rf.evaluations
+    v2, g2 = rf.evaluate(c_true * 0.5)
+    assert rf.evaluations == n and v1 == v2 and np.array_equal(g1, g2)

@@ -1,0 +1,60 @@
+"""Recovery of a known force from a noise-free cloud, and the admissible set."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scenes import BOX, MATERIALS, make_body, observed_cloud, true_traction
+
+import liverreg as lr
+
+
+def registration(box_mesh, material, inner_product, fraction=0.8):
+    body = make_body(box_mesh(*BOX, 0.0125), matching=lr.Box((-1, -1, BOX[2] - 1e-9),
+                                                             (1, 1, BOX[2] + 1e-9)))
+    model = lr.ForwardModel(body, MATERIALS[material])
+    control = lr.Control(body, inner_product)
+    c_true = true_traction(control, (0.0, 150.0, 300.0))
+    cloud = observed_cloud(body, model, control, c_true, n_per_triangle=2, fraction=fraction)
+    model.solve(control.load(np.zeros(control.size)))  # forget the true state
+    rf = lr.ReducedFunctional(model, control, lr.Misfit(body, cloud))
+    return rf, control.resultant(c_true)
+
+
+@pytest.mark.parametrize("material,inner_product",
+                         [("linear", "l2"), ("linear", "nodal"), ("neohookean", "l2")])
+def test_recovers_known_force(box_mesh, material, inner_product):
+    rf, f_true = registration(box_mesh, material, inner_product)
+    j0 = rf.evaluate(np.zeros(rf.control.size))[0]
+    res = lr.minimize(rf, gtol=1e-7, maxiter=500)
+    assert res.misfit < 1e-3 * j0, (res.misfit, j0, res.reason)
+    err = np.linalg.norm(res.force - f_true) / np.linalg.norm(f_true)
+    assert err < 0.02, f"force {res.force} vs {f_true}: {err:.1%} ({res.reason})"
+    assert res.displacement.shape == (rf.model.body.n_input, 3)
+    assert np.allclose(res.nodal_forces.sum(axis=0), res.force)
+
+
+def test_bounds_hold_at_every_iterate(box_mesh):
+    rf, f_true = registration(box_mesh, "linear", "l2")
+    seen = []
+    evaluate = rf.evaluate
+
+    def spy(c):
+        seen.append(np.array(c))
+        return evaluate(c)
+
+    rf.evaluate = spy
+    cap = 100.0  # Pa: below the true 300 Pa, so the bound is active
+    res = lr.minimize(rf, bounds=cap, maxiter=50)
+    seen = np.array(seen)
+    assert len(seen) > 3
+    assert np.all(np.abs(seen) <= cap * (1 + 1e-12)), np.abs(seen).max()
+    assert np.isclose(np.abs(res.control).max(), cap)
+
+
+def test_warm_start_from_solution_stops_at_once(box_mesh):
+    rf, _ = registration(box_mesh, "linear", "l2")
+    first = lr.minimize(rf, gtol=1e-6)
+    again = lr.minimize(rf, c0=first.control, gtol=1e-6)
+    assert again.evaluations <= first.evaluations // 3
+    assert np.allclose(again.force, first.force, rtol=1e-3)
