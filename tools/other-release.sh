@@ -60,7 +60,8 @@ cp -L /etc/resolv.conf "$rootfs/etc/resolv.conf"
 mounts=()
 unmount_all() {
     for m in "${mounts[@]}"; do
-        umount "$m" || umount -l "$m"
+        # a process still exiting may hold it a moment; lazy detaches it from view anyway
+        umount "$m" 2>/dev/null || { sleep 1; umount -l "$m"; }
     done
 }
 trap unmount_all EXIT
@@ -100,6 +101,7 @@ in_chroot() {
 }
 
 in_chroot tools/install-packages.sh docker/packages.txt
+in_chroot apt-get clean  # the downloaded .debs: half a GB
 # pip in there trusts what the host trusts (e.g. the CA of a TLS-inspecting proxy).
 if [ -f /etc/ssl/certs/ca-certificates.crt ]; then
     cp /etc/ssl/certs/ca-certificates.crt "$rootfs/etc/ssl/certs/ca-certificates.crt"
