@@ -1,0 +1,105 @@
+"""The direct model: Newton's quadratic convergence, load stepping, small-strain limits."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from mpi4py import MPI
+from scenes import BOX, MATERIALS, PATCH
+
+import liverreg as lr
+
+
+@pytest.fixture(scope="module")
+def beam(box_mesh):
+    return lr.load_mesh(box_mesh(*BOX, 0.0125), fixed="left", loaded=PATCH)
+
+
+def _patch_load(body, traction):
+    control = lr.Control(body, "l2")
+    return control.load(control.uniform(traction))
+
+
+def _norm(comm, a):
+    return np.sqrt(comm.allreduce(float(a @ a), MPI.SUM))
+
+
+@pytest.mark.parametrize("name", ["neohookean", "svk"])
+def test_newton_converges_quadratically(beam, name):
+    model = lr.ForwardModel(beam, MATERIALS[name])
+    model.solve(_patch_load(beam, (0, 0, 1500.0)))
+    r = np.array(model.residual_history)
+    assert r[-1] < 1e-9 * r[0]
+    # orders of convergence of the last steps before the tolerance
+    orders = np.log(r[2:] / r[1:-1]) / np.log(r[1:-1] / r[:-2])
+    assert orders[-2:].max() > 1.8, (r, orders)
+
+
+@pytest.mark.parametrize("name", ["neohookean", "svk"])
+def test_small_loads_match_linear_to_second_order(beam, name):
+    lin = lr.ForwardModel(beam, MATERIALS["linear"])
+    nl = lr.ForwardModel(beam, MATERIALS[name])
+    diffs = []
+    for t in (200.0, 100.0, 50.0):
+        load = _patch_load(beam, (0, t / 4, t))
+        ul = lin.solve(load).x.array.copy()
+        un = nl.solve(load).x.array.copy()
+        own = slice(0, 3 * beam.n_owned)
+        diffs.append(_norm(beam.comm, un[own] - ul[own]) / _norm(beam.comm, ul[own]))
+    # the relative difference is first order in the load: it halves with the load
+    ratios = np.array(diffs[:-1]) / np.array(diffs[1:])
+    assert np.all((ratios > 1.8) & (ratios < 2.2)), (diffs, ratios)
+    assert diffs[-1] < 0.05
+
+
+def test_load_stepping_rescues_a_large_load(beam):
+    big = _patch_load(beam, (0, 0, 12000.0))
+    model = lr.ForwardModel(beam, MATERIALS["neohookean"], petsc_options={"snes_max_it": 6})
+    model.solve(big)
+    assert model.residual_history[-1] < 1e-8 * np.abs(big).max() * 10
+    ref = lr.ForwardModel(beam, MATERIALS["neohookean"], petsc_options={"snes_max_it": 100})
+    ref.solve(big)
+    assert np.allclose(model.u.x.array, ref.u.x.array, atol=1e-9)
+
+
+def test_non_convergence_raises_and_keeps_last_state(beam):
+    model = lr.ForwardModel(beam, MATERIALS["neohookean"], max_load_steps=2,
+                            petsc_options={"snes_max_it": 3})
+    model.solve(_patch_load(beam, (0, 0, 1.0)))  # three Newton steps are enough here
+    before = model.u.x.array.copy()
+    with pytest.raises(lr.ConvergenceError, match="did not converge"):
+        model.solve(_patch_load(beam, (0, 0, 20000.0)))
+    assert np.array_equal(model.u.x.array, before)
+
+
+def test_adjoint_is_the_transposed_tangent(beam):
+    # <K du, p> = <du, K^T p> with the tangent at a deformed state
+    model = lr.ForwardModel(beam, MATERIALS["neohookean"])
+    load = _patch_load(beam, (0, 0, 1000.0))
+    model.solve(load)
+    rng = np.random.default_rng(0)
+    rhs = rng.standard_normal(3 * beam.n_owned)
+    p = model.adjoint(rhs)
+    # finite-difference directional derivative of the state: du = K^{-1} dload
+    dload = rng.standard_normal(3 * beam.n_owned) * np.abs(load).max() * 1e-4
+    dload[~model.free] = 0
+    u0 = model.u.x.array[: 3 * beam.n_owned].copy()
+    model.solve(load + dload)
+    du = model.u.x.array[: 3 * beam.n_owned] - u0
+    lhs = beam.comm.allreduce(float(np.where(model.free, rhs, 0) @ du), MPI.SUM)
+    rhs_ = beam.comm.allreduce(float(p @ dload), MPI.SUM)
+    assert np.isclose(lhs, rhs_, rtol=1e-3)
+
+
+@pytest.mark.parametrize("E,nu", [(-1.0, 0.3), (0.0, 0.3), (1.0, 0.5), (1.0, 0.0), (1.0, -0.1),
+                                  ("1", 0.3)])
+def test_material_parameters_are_checked(E, nu):
+    with pytest.raises(ValueError):
+        lr.NeoHookean(E, nu)
+    with pytest.raises(ValueError):
+        lr.material("linear", E, nu)
+
+
+def test_unknown_material_name():
+    with pytest.raises(ValueError, match="unknown material"):
+        lr.material("rubber", 1.0, 0.3)

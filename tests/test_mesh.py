@@ -1,0 +1,147 @@
+"""Mesh loading in every format, zones in every form, and the input node order."""
+
+from __future__ import annotations
+
+import meshio
+import numpy as np
+import pytest
+from mpi4py import MPI
+
+import liverreg as lr
+from liverreg.zones import boundary_triangles
+
+serial = pytest.mark.skipif(MPI.COMM_WORLD.size > 1, reason="writes files from one rank")
+
+
+def _shuffled_copy(path, tmp_path, fmt, ext):
+    """The same mesh with its nodes in a random order, written in another format."""
+    m = meshio.read(path)
+    rng = np.random.default_rng(3)
+    perm = rng.permutation(len(m.points))  # new node i is old node perm[i]
+    inv = np.argsort(perm)
+    cells = [meshio.CellBlock(c.type, inv[c.data]) for c in m.cells]
+    out = meshio.Mesh(m.points[perm], cells, cell_data=m.cell_data, field_data=m.field_data)
+    dest = tmp_path / f"shuffled.{ext}"
+    meshio.write(dest, out, file_format=fmt)
+    return dest, perm
+
+
+def _identity_field_roundtrip(body):
+    """u = X set node by node in input order comes back in input order."""
+    u = body.function(body.input_points)
+    x = body.mesh.geometry.x
+    # dolfinx's own node coordinates agree with the input node of each dof
+    dofs = np.arange(len(body.dof_input))
+    assert np.allclose(u.x.array.reshape(-1, 3)[dofs], body.input_points[body.dof_input])
+    assert len(x) >= body.n_owned
+    back = body.to_input_order(u.x.array.reshape(-1, 3))
+    return back
+
+
+@serial
+@pytest.mark.parametrize("fmt,ext", [("gmsh22", "msh"), ("xdmf", "xdmf"), ("vtu", "vtu")])
+def test_formats_keep_input_order(box_mesh, tmp_path, fmt, ext):
+    src = box_mesh(1.0, 0.5, 0.5, 0.25)
+    dest, perm = _shuffled_copy(src, tmp_path, fmt, ext)
+    points = meshio.read(dest).points
+    fixed = np.flatnonzero(points[:, 0] < 1e-9)
+    body = lr.load_mesh(dest, fixed=fixed)
+    assert np.array_equal(body.input_points, points)
+    assert np.allclose(_identity_field_roundtrip(body), points)
+    assert np.array_equal(body.zones["fixed"].nodes, fixed)
+
+
+def test_physical_groups_and_identity_roundtrip(box_mesh):
+    # the box is gmsh's own MSH 4.1 output
+    body = lr.load_mesh(box_mesh(1.0, 0.5, 0.5, 0.25), fixed="left", loaded="top",
+                        matching="right")
+    x = body.input_points
+    assert np.allclose(x[body.zones["fixed"].nodes, 0], 0.0)
+    assert np.allclose(x[body.zones["loaded"].nodes, 2], 0.5)
+    assert np.allclose(_identity_field_roundtrip(body), x)
+    # the tagged facets integrate to the face areas
+    import ufl
+    from dolfinx import fem
+
+    from liverreg import _compat
+    one = fem.Constant(body.mesh, _compat.scalar_type(1.0))
+    for zone, area in [("fixed", 0.25), ("loaded", 0.5), ("matching", 0.25)]:
+        a = body.comm.allreduce(fem.assemble_scalar(_compat.form(one * body.ds(zone))), MPI.SUM)
+        assert np.isclose(a, area), (zone, a)
+
+
+def test_zone_specifications_agree(box_mesh, tmp_path):
+    path = box_mesh(1.0, 0.5, 0.5, 0.25)
+    ref = lr.load_mesh(path, loaded="top").zones["loaded"]
+    d = tmp_path / f"r{MPI.COMM_WORLD.rank}"
+    d.mkdir()
+    np.save(d / "nodes.npy", ref.nodes)
+    np.savetxt(d / "nodes.txt", ref.nodes, fmt="%d")
+    np.save(d / "tris.npy", ref.triangles[:, ::-1])  # orientation does not matter
+    specs = [d / "nodes.npy", str(d / "nodes.txt"), str(d / "tris.npy"), ref.nodes,
+             lr.Box((-1, -1, 0.5 - 1e-9), (2, 2, 1)), lr.NormalCone((0, 0, 1), 10.0),
+             lr.Box((-1, -1, 0.4), (2, 2, 1)) & lr.NormalCone((0, 0, 1), 45.0)]
+    for spec in specs:
+        z = lr.load_mesh(path, loaded=spec).zones["loaded"]
+        assert np.array_equal(z.nodes, ref.nodes), spec
+        assert np.array_equal(np.sort(np.sort(z.triangles, 1), 0),
+                              np.sort(np.sort(ref.triangles, 1), 0))
+
+
+def test_ball_and_integer_tag(box_mesh):
+    path = box_mesh(1.0, 0.5, 0.5, 0.25)
+    m = meshio.read(path)
+    tag = int(m.field_data["top"][0])
+    z = lr.load_mesh(path, loaded=tag).zones["loaded"]
+    assert np.allclose(m.points[z.nodes, 2], 0.5)
+    b = lr.load_mesh(path, loaded=lr.Ball((1.0, 0.25, 0.25), 0.3)).zones["loaded"]
+    assert np.all(np.linalg.norm(m.points[b.nodes] - [1.0, 0.25, 0.25], axis=1) <= 0.3)
+
+
+@pytest.mark.parametrize("spec,message", [
+    ("nowhere", "neither a physical group"),
+    (99, "no physical group with tag"),
+    (np.array([0, 10**7]), "must be in"),
+    (np.array([[0, 1, 2, 3]]), "expected node indices"),
+    (np.array([0.5]), "integers"),
+    (lr.Box((5, 5, 5), (6, 6, 6)), "is empty"),
+    (lr.Ball((0, 0, 0), -1.0), "radius"),
+    (lr.NormalCone((0, 0, 0), 10), "non-zero"),
+])
+def test_bad_zones_raise_clear_errors(box_mesh, spec, message):
+    with pytest.raises(lr.ZoneError, match=message):
+        lr.load_mesh(box_mesh(1.0, 0.5, 0.5, 0.25), loaded=spec)
+
+
+def test_interior_triangle_is_rejected(box_mesh):
+    m = meshio.read(box_mesh(1.0, 0.5, 0.5, 0.25))
+    tets = m.cells_dict["tetra"]
+    bnd = {tuple(sorted(t)) for t in boundary_triangles(tets)[0]}
+    inner = next(t for t in (tets[:, [0, 1, 2]]) if tuple(sorted(t)) not in bnd)
+    with pytest.raises(lr.ZoneError, match="not boundary faces"):
+        lr.load_mesh(box_mesh(1.0, 0.5, 0.5, 0.25), matching=np.array([inner]))
+
+
+def test_bad_files_and_arrays(tmp_path, box_mesh):
+    with pytest.raises(lr.MeshError, match="not found"):
+        lr.load_mesh(tmp_path / "missing.msh")
+    with pytest.raises(lr.MeshError, match="points must be"):
+        lr.create_body(np.zeros((4, 2)), np.array([[0, 1, 2, 3]]))
+    with pytest.raises(lr.MeshError, match="outside"):
+        lr.create_body(np.eye(3, 3).tolist() + [[0, 0, 0]], np.array([[0, 1, 2, 7]]))
+    with pytest.raises(lr.MeshError, match="zero volume"):
+        lr.create_body(np.array([[0, 0, 0], [1, 0, 0], [2, 0, 0], [3, 0, 0.]]),
+                       np.array([[0, 1, 2, 3]]))
+    if MPI.COMM_WORLD.rank == 0:
+        bad = tmp_path / "tri.vtu"
+        meshio.write(bad, meshio.Mesh(np.eye(3), [("triangle", np.array([[0, 1, 2]]))]))
+    MPI.COMM_WORLD.barrier()
+    bad = MPI.COMM_WORLD.bcast(str(tmp_path / "tri.vtu"), root=0)
+    with pytest.raises(lr.MeshError, match="no linear tetrahedra"):
+        lr.load_mesh(bad)
+
+
+def test_forward_model_needs_fixed_zone(box_mesh):
+    body = lr.load_mesh(box_mesh(1.0, 0.5, 0.5, 0.25), fixed=None, loaded="top")
+    with pytest.raises(ValueError, match="no fixed zone"):
+        lr.ForwardModel(body, lr.LinearElastic(1.0, 0.3))

@@ -1,0 +1,113 @@
+"""The closest-point misfit: exact projections and a gradient that follows the surface."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import liverreg as lr
+
+
+@pytest.fixture(scope="module")
+def cap(cap_mesh):
+    return lr.load_mesh(cap_mesh(), fixed="flat", matching="cap")
+
+
+def _brute_force_distance(points, X, tris):
+    """Distance to a triangle mesh by dense sampling of every triangle (reference)."""
+    n = 40
+    i, j = np.meshgrid(np.arange(n + 1), np.arange(n + 1))
+    keep = i + j <= n
+    w = np.column_stack([i[keep], j[keep], n - i[keep] - j[keep]]) / n
+    samples = np.einsum("sk,tkd->tsd", w, X[tris]).reshape(-1, 3)
+    return np.array([np.min(np.linalg.norm(samples - p, axis=1)) for p in points])
+
+
+def _cloud(body, rng, m=60, offset=3e-3):
+    X = body.input_points
+    tris = body.zones["matching"].triangles
+    pick = tris[rng.choice(len(tris), m)]
+    w = rng.dirichlet(np.ones(3), m)
+    p = np.einsum("ij,ijk->ik", w, X[pick])
+    return p + offset * rng.standard_normal((m, 3))
+
+
+def test_projection_is_exact(cap):
+    rng = np.random.default_rng(0)
+    y = _cloud(cap, rng, m=15)
+    mf = lr.Misfit(cap, y)
+    value, _ = mf.surface_value_and_gradient(np.zeros((len(mf.nodes), 3)))
+    ref = _brute_force_distance(y, mf.reference, mf.triangles)
+    # dense sampling overestimates by at most its spacing; the exact one is never larger
+    assert np.all(mf.last["distances"] <= ref + 1e-12)
+    assert np.allclose(mf.last["distances"], ref, atol=5e-4)
+    assert np.isclose(value, np.mean(mf.last["distances"] ** 2) / 2)
+
+
+@pytest.mark.parametrize("loss,kw", [("l2", {}), ("huber", {"delta": 2e-3}),
+                                     ("trimmed", {"trim": 0.2})])
+def test_gradient_matches_finite_differences_with_moving_surface(cap, loss, kw):
+    rng = np.random.default_rng(1)
+    y = _cloud(cap, rng)
+    w = rng.uniform(0.5, 2.0, len(y))
+    mf = lr.Misfit(cap, y, weights=w, loss=loss, **kw)
+    n = len(mf.nodes)
+    u = 2e-3 * rng.standard_normal((n, 3))  # a deformed surface
+    du = 1e-3 * rng.standard_normal((n, 3))
+    _, g = mf.surface_value_and_gradient(u)
+    # points off a convex edge project onto it: libigl may name either triangle
+    # there, which must not matter
+    eps = 1e-6
+    jp, _ = mf.surface_value_and_gradient(u + eps * du)
+    jm, _ = mf.surface_value_and_gradient(u - eps * du)
+    fd = (jp - jm) / (2 * eps)
+    assert np.isclose(fd, np.sum(g * du), rtol=1e-6, atol=1e-14), (fd, np.sum(g * du))
+
+
+def test_robust_losses_limit_outliers(cap):
+    rng = np.random.default_rng(2)
+    y = _cloud(cap, rng, offset=1e-4)
+    y[:5] += 0.05  # five gross outliers, 5 cm off
+    l2 = lr.Misfit(cap, y)
+    hub = lr.Misfit(cap, y, loss="huber", delta=1e-3)
+    trim = lr.Misfit(cap, y, loss="trimmed", trim=0.1)
+    zero = np.zeros((len(l2.nodes), 3))
+    gl = np.abs(l2.surface_value_and_gradient(zero)[1]).max()
+    gh = np.abs(hub.surface_value_and_gradient(zero)[1]).max()
+    trim.surface_value_and_gradient(zero)
+    assert gh < 0.1 * gl
+    assert np.all(trim.last["weights"][:5] == 0)
+
+
+def test_owned_gradient_is_the_surface_gradient(cap):
+    rng = np.random.default_rng(3)
+    mf = lr.Misfit(cap, _cloud(cap, rng))
+    u = 1e-3 * rng.standard_normal((len(cap.dof_input), 3))
+    value, g = mf.value_and_gradient(u)
+    v2, gs = mf.surface_value_and_gradient(mf.surface_displacement(u))
+    full = cap.to_input_order(g.reshape(-1, 3), fill=0.0)
+    assert value == v2
+    assert np.allclose(full[mf.nodes], gs)
+    mask = np.ones(cap.n_input, bool)
+    mask[mf.nodes] = False
+    assert not full[mask].any()
+
+
+@pytest.mark.parametrize("kwargs,message", [
+    ({"points": np.zeros((0, 3))}, "non-empty"),
+    ({"points": np.zeros((3, 2))}, "non-empty"),
+    ({"points": np.full((2, 3), np.nan)}, "non-finite"),
+    ({"points": np.zeros((2, 3)), "weights": [1.0]}, "weights"),
+    ({"points": np.zeros((2, 3)), "weights": [-1.0, 1.0]}, "weights"),
+    ({"points": np.zeros((2, 3)), "loss": "l1"}, "loss"),
+    ({"points": np.zeros((2, 3)), "loss": "huber"}, "delta"),
+    ({"points": np.zeros((2, 3)), "loss": "trimmed", "trim": 1.0}, "trim"),
+])
+def test_bad_inputs(cap, kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        lr.Misfit(cap, **kwargs)
+
+
+def test_missing_cloud_file(cap, tmp_path):
+    with pytest.raises(FileNotFoundError):
+        lr.Misfit(cap, tmp_path / "none.txt")
