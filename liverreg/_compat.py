@@ -15,8 +15,8 @@ try:  # petsc4py is always there with python3-dolfinx, but keep the import local
 except ImportError:  # pragma: no cover
     PETSc = None
 
-#: The scalar type of the PETSc build dolfinx runs on.
-scalar_type = np.dtype(PETSc.ScalarType) if PETSc is not None else np.dtype(np.float64)
+#: The scalar type (numpy scalar class) of the PETSc build dolfinx runs on.
+scalar_type = PETSc.ScalarType if PETSc is not None else np.float64
 
 
 def coordinate_element(cell: str = "tetrahedron", gdim: int = 3):
