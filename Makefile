@@ -27,6 +27,7 @@ system-packages:
 	@tools/install-packages.sh $(PACKAGES)
 
 # numpy stays the Debian one: dolfinx, petsc4py, scipy and h5py are built against it.
+# The '*' .gitignore keeps any venv dir out of git (.gitignore only knows .venv/).
 $(VENV)/.installed: pyproject.toml $(PACKAGES) | system-packages
 	/usr/bin/python3 -m venv --system-site-packages $(VENV)
 	echo '*' > $(VENV)/.gitignore
