@@ -164,10 +164,11 @@ class ForwardModel:
         with F.localForm() as f:
             f.set(0.0)
         fem_petsc.assemble_vector(F, self._residual)
-        fem_petsc.apply_lifting(F, [self._tangent], [self.bcs], x0=[x], scale=-1.0)
+        # self._x, not x: lifting reads ghost entries, which SNES's copy lacks
+        fem_petsc.apply_lifting(F, [self._tangent], [self.bcs], x0=[self._x], scale=-1.0)
         _compat.ghost_update_reverse(F)
         F.axpy(-1.0, self._load)
-        fem_petsc.set_bc(F, self.bcs, x, -1.0)
+        fem_petsc.set_bc(F, self.bcs, self._x, -1.0)
 
     def _eval_tangent(self, snes, x, A, P) -> None:
         self._assemble_tangent()
@@ -224,7 +225,7 @@ class ForwardModel:
         while done < 1.0:
             theta = min(1.0, done + step)
             if self._newton(start + theta * (target - start)):
-                done, step = theta, 2 * step
+                done, step = theta, 1.5 * step  # grow gently after a success
                 last[:] = self.u.x.array
                 continue
             self.u.x.array[:] = last

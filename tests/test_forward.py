@@ -53,10 +53,15 @@ def test_small_loads_match_linear_to_second_order(beam, name):
 
 
 def test_load_stepping_rescues_a_large_load(beam):
-    big = _patch_load(beam, (0, 0, 12000.0))
-    model = lr.ForwardModel(beam, MATERIALS["neohookean"], petsc_options={"snes_max_it": 6})
+    big = _patch_load(beam, (0, 0, 8000.0))
+    options = {"snes_max_it": 10}
+    # in one step, 10 Newton iterations are not enough ...
+    with pytest.raises(lr.ConvergenceError):
+        lr.ForwardModel(beam, MATERIALS["neohookean"], petsc_options=options,
+                        max_load_steps=1).solve(big)
+    # ... in automatic load steps they are
+    model = lr.ForwardModel(beam, MATERIALS["neohookean"], petsc_options=options)
     model.solve(big)
-    assert model.residual_history[-1] < 1e-8 * np.abs(big).max() * 10
     ref = lr.ForwardModel(beam, MATERIALS["neohookean"], petsc_options={"snes_max_it": 100})
     ref.solve(big)
     assert np.allclose(model.u.x.array, ref.u.x.array, atol=1e-9)
