@@ -17,19 +17,25 @@ DATA = Path(os.environ.get("LIVERREG_DATA", ROOT.parent / "shared" / "data" / "m
 
 
 def _build(kind: str, tmp_dir: Path, *args) -> Path:
-    """Build a gmsh mesh on rank 0 (gmsh is serial) and share its path."""
+    """Build a gmsh mesh on rank 0 (gmsh is serial) and share its path, or its error."""
     comm = MPI.COMM_WORLD
     path = tmp_dir / f"{kind}-{'-'.join(map(str, args))}.msh"
+    error = None
     if comm.rank == 0 and not path.exists():
-        if kind == "box":
-            from box import build_box
+        try:
+            if kind == "box":
+                from box import build_box
 
-            build_box(*args, output=str(path))
-        else:
-            from sphere_cap import build_sphere_cap
+                build_box(*args, output=str(path))
+            else:
+                from sphere_cap import build_sphere_cap
 
-            build_sphere_cap(*args, output=str(path))
-    comm.barrier()
+                build_sphere_cap(*args, output=str(path))
+        except Exception as e:  # every rank must raise, or the others wait forever
+            error = RuntimeError(f"building the {kind} mesh {args} failed: {e!r}")
+    error = comm.bcast(error, root=0)
+    if error is not None:
+        raise error
     return path
 
 
