@@ -1,0 +1,67 @@
+# %% [markdown]
+# # Forward demo: a tool presses on the phantom liver
+#
+# The phantom (`meshes/phantom.msh`, made by `meshes/phantom.py`) is held on its
+# "fixed" zone. A traction pushes on a small patch of the anterior surface, the
+# way a laparoscopic tool would, and we solve the static equilibrium with a
+# compressible neo-Hookean law and with linear elasticity, then write the results
+# for ParaView. Run: `make demo` (or `python demos/forward_phantom.py [outdir]`).
+
+# %%
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+import liverreg as lr
+from liverreg.io import write_deformed_mesh, write_xdmf
+
+ROOT = Path(__file__).resolve().parents[1]
+out = Path(sys.argv[1]) if len(sys.argv) > 1 else ROOT / "output"
+
+# %% [markdown]
+# The patch: anterior boundary triangles (outward normal within 60 degrees of
+# +y) within 1.5 cm of a point on the right lobe.
+
+# %%
+mesh_file = ROOT / "meshes" / "phantom.msh"
+points, tets, _, _ = lr.read_mesh_file(mesh_file)
+anterior = points[:, 1] > np.quantile(points[:, 1], 0.9)
+centre = points[anterior][np.argmin(points[anterior, 0])] * [0.5, 1, 1]  # towards the right lobe
+centre = points[np.argmin(np.linalg.norm(points - centre, axis=1) + 1e3 * ~anterior)]
+patch = lr.Ball(tuple(centre), 0.015) & lr.NormalCone((0, 1, 0), 60.0)
+body = lr.load_mesh(mesh_file, fixed="fixed", loaded=patch, matching="matching")
+print(f"phantom: {body.n_input} nodes, patch of {len(body.zones['loaded'].nodes)} nodes "
+      f"around {np.round(centre, 3)} m")
+
+# %% [markdown]
+# A traction of 300 Pa, pressing inwards (-y) and pulling down (-z) a little.
+
+# %%
+traction = np.array([0.0, -300.0, -100.0])
+fields = {}
+for name, material in [("neohookean", lr.NeoHookean(4500.0, 0.45)),
+                       ("linear", lr.LinearElastic(4500.0, 0.45))]:
+    model = lr.ForwardModel(body, material)
+    control = lr.Control(body, "l2")
+    c = control.uniform(traction)
+    t0 = time.perf_counter()
+    u = model.solve(control.load(c))
+    elapsed = time.perf_counter() - t0
+    disp = body.to_input_order(u.x.array.reshape(-1, 3))
+    fields[name] = disp
+    print(f"{name:>10}: resultant force {np.round(control.resultant(c), 3)} N, "
+          f"max displacement {1e3 * np.nanmax(np.linalg.norm(disp, axis=1)):.2f} mm, "
+          f"solved in {elapsed:.2f} s")
+    u.name = f"displacement_{name}"
+    write_xdmf(out / f"phantom_{name}.xdmf", body, u)
+
+# %%
+write_deformed_mesh(out / "phantom_deformed.vtu", body, fields["neohookean"], tets,
+                    point_data={"displacement_linear": np.nan_to_num(fields["linear"])})
+np.save(out / "phantom_displacement.npy", fields["neohookean"])
+gap = np.nanmax(np.linalg.norm(fields["neohookean"] - fields["linear"], axis=1))
+print(f"largest neo-Hookean vs linear difference: {1e3 * gap:.2f} mm")
+print(f"wrote {out}/phantom_*.xdmf (ParaView: Warp By Vector), phantom_deformed.vtu, "
+      "phantom_displacement.npy (input node order)")
