@@ -1,0 +1,62 @@
+"""The same tests, and the same answers, under ``mpirun -n 2``."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from conftest import ROOT
+from mpi4py import MPI
+from scenes import BOX
+
+pytestmark = [
+    pytest.mark.mpi,
+    pytest.mark.skipif(MPI.COMM_WORLD.size > 1, reason="launches mpirun itself"),
+    pytest.mark.skipif(shutil.which("mpirun") is None, reason="no mpirun on PATH"),
+]
+
+#: the files whose tests also run on two ranks
+PARALLEL_FILES = ["test_gradient.py", "test_forward.py", "test_misfit.py", "test_mesh.py",
+                  "test_recovery.py"]
+
+
+def _run(args, timeout=900):
+    # os.environ is the environment from before MPI_Init, which a child mpirun needs
+    env = dict(os.environ)
+    if os.geteuid() == 0:  # OpenMPI refuses root unless told twice (CI, containers)
+        env.setdefault("OMPI_ALLOW_RUN_AS_ROOT", "1")
+        env.setdefault("OMPI_ALLOW_RUN_AS_ROOT_CONFIRM", "1")
+    env.setdefault("OMPI_MCA_rmaps_base_oversubscribe", "1")  # 2 ranks may exceed cores
+    env.setdefault("PRTE_MCA_rmaps_default_mapping_policy", ":oversubscribe")
+    env["PYTHONPATH"] = os.pathsep.join([str(ROOT), str(ROOT / "tests"),
+                                         env.get("PYTHONPATH", "")])
+    return subprocess.run(args, capture_output=True, text=True, env=env, timeout=timeout,
+                          cwd=ROOT)
+
+
+def test_suite_on_two_ranks():
+    proc = _run(["mpirun", "-n", "2", sys.executable, "-m", "pytest", "-q", "-x",
+                 "-p", "no:cacheprovider", *[f"tests/{f}" for f in PARALLEL_FILES]])
+    assert proc.returncode == 0, proc.stdout[-5000:] + proc.stderr[-3000:]
+    assert " passed" in proc.stdout
+
+
+def test_same_answer_on_two_ranks(box_mesh, tmp_path):
+    mesh = str(box_mesh(*BOX, 0.0125))
+    script = str(ROOT / "tests" / "mpi_registration.py")
+    serial = _run([sys.executable, script, mesh, str(tmp_path / "serial.npz")])
+    assert serial.returncode == 0, serial.stderr[-3000:]
+    par = _run(["mpirun", "-n", "2", sys.executable, script, mesh, str(tmp_path / "par.npz")])
+    assert par.returncode == 0, par.stdout[-3000:] + par.stderr[-3000:]
+    for name in ("linear", "neohookean"):
+        a = np.load(tmp_path / f"serial-{name}.npz")
+        b = np.load(tmp_path / f"par-{name}.npz")
+        scale = np.abs(a["control"]).max()
+        assert np.allclose(a["control"], b["control"], atol=1e-6 * scale), name
+        assert np.allclose(a["force"], b["force"], rtol=1e-6), name
+        assert np.allclose(a["displacement"], b["displacement"],
+                           atol=1e-6 * np.abs(a["displacement"]).max()), name
