@@ -171,7 +171,10 @@ class ForwardModel:
         fem_petsc.set_bc(F, self.bcs, self._x, -1.0)
 
     def _eval_tangent(self, snes, x, A, P) -> None:
-        self._assemble_tangent()
+        # Newton's first tangent, at a warm start, is often the adjoint's last one:
+        # leaving the matrix untouched keeps its factorisation too
+        if not np.array_equal(self._A_at, self.u.x.array):
+            self._assemble_tangent()
 
     def _assemble_tangent(self) -> None:
         self._A.zeroEntries()
