@@ -22,12 +22,16 @@ def u_exact(x, m):
 
 
 def errors(path, material):
-    # clamped (with u = u_exact) at x = 0; the exact traction everywhere else
+    # u = u_exact on four faces, the exact traction on the faces x = l and z = l.
+    # (With more Neumann faces the rates creep up to 2 only slowly on meshes this
+    # size: the dual problem loses regularity where Dirichlet and Neumann faces
+    # meet, and bending of P1 tetrahedra is pre-asymptotic.)
     points, tets, groups, tags = lr.read_mesh_file(path) if MPI.COMM_WORLD.rank == 0 else [None] * 4
-    others = None
+    fixed = others = None
     if MPI.COMM_WORLD.rank == 0:
-        others = np.concatenate([groups[k] for k in ("right", "top", "bottom", "front", "back")])
-    body = lr.create_body(points, tets, fixed="left", loaded=others, groups=groups,
+        fixed = np.concatenate([groups[k] for k in ("left", "front", "bottom", "back")])
+        others = np.concatenate([groups[k] for k in ("right", "top")])
+    body = lr.create_body(points, tets, fixed=fixed, loaded=others, groups=groups,
                           group_tags=tags)
     x = ufl.SpatialCoordinate(body.mesh)
     ue = ufl.as_vector(u_exact(x, ufl))
@@ -49,8 +53,9 @@ def errors(path, material):
                                       lr.SaintVenantKirchhoff(1.0, 0.3)],
                          ids=["linear", "neohookean", "svk"])
 def test_convergence_rates(box_mesh, material):
-    hs = [0.25, 0.125, 0.0625]
-    errs = np.array([errors(box_mesh(1.0, 0.5, 0.5, h), material) for h in hs])
+    hs = [0.125, 0.0625, 0.03125]
+    errs = np.array([errors(box_mesh(0.5, 0.5, 0.5, h), material) for h in hs])
     rates = np.log(errs[:-1] / errs[1:]) / np.log(2)
+    print(f"{type(material).__name__}: errors {errs.tolist()}, rates {rates.tolist()}")
     assert np.all(rates[:, 0] > 1.8), f"L2 rates {rates[:, 0]} (errors {errs[:, 0]})"
     assert np.all(rates[:, 1] > 0.85), f"H1 rates {rates[:, 1]} (errors {errs[:, 1]})"
