@@ -164,8 +164,9 @@ class ForwardModel:
         with F.localForm() as f:
             f.set(0.0)
         fem_petsc.assemble_vector(F, self._residual)
-        # self._x, not x: lifting reads ghost entries, which SNES's copy lacks
-        fem_petsc.apply_lifting(F, [self._tangent], [self.bcs], x0=[self._x], scale=-1.0)
+        # self._x, not x: lifting reads ghost entries, which SNES's copy lacks. The
+        # scale is positional: its keyword is `scale` in dolfinx 0.5, `alpha` in 0.9.
+        fem_petsc.apply_lifting(F, [self._tangent], [self.bcs], [self._x], -1.0)
         _compat.ghost_update_reverse(F)
         F.axpy(-1.0, self._load)
         fem_petsc.set_bc(F, self.bcs, self._x, -1.0)
