@@ -59,14 +59,33 @@ class _Converged(Exception):
     pass
 
 
-def control_bounds(control, bounds) -> tuple[np.ndarray, np.ndarray]:
+def control_bounds(control, bounds, zone_weights=None) -> tuple[np.ndarray, np.ndarray]:
     """Lower and upper bounds on the control from a user's specification.
 
     Args:
         bounds: None (unbounded), a number M (every component in [-M, M]), a pair
             (lower, upper) of numbers, of 3-vectors (per component) or of arrays
             of the control's size or shape (n_nodes, 3).
+        zone_weights: optional weights >= 0 per control node (n_nodes,), or per
+            input node (n_input,), multiplying both bounds: a node of weight 0
+            carries no load, one of weight 0.5 half the maximal intensity.
     """
+    lo, hi = _bounds(control, bounds)
+    if zone_weights is not None:
+        w = np.asarray(zone_weights, dtype=float).ravel()
+        if w.shape == (control.body.n_input,):
+            w = w[control.nodes]
+        if w.shape != (len(control.nodes),) or np.any(~np.isfinite(w)) or np.any(w < 0):
+            raise ValueError(f"zone_weights must be {len(control.nodes)} (control nodes) or "
+                             f"{control.body.n_input} (input nodes) finite values >= 0")
+        w3 = np.repeat(w, 3)
+        # 0 * inf is nan: an unbounded side stays unbounded unless the weight is 0
+        lo = np.where(w3 == 0, 0.0, lo * np.where(w3 == 0, 1.0, w3))
+        hi = np.where(w3 == 0, 0.0, hi * np.where(w3 == 0, 1.0, w3))
+    return lo, hi
+
+
+def _bounds(control, bounds) -> tuple[np.ndarray, np.ndarray]:
     n = control.size
     if bounds is None:
         return np.full(n, -np.inf), np.full(n, np.inf)
@@ -102,14 +121,15 @@ def _projected(z, g, lo, hi):
 
 
 def minimize(rf: ReducedFunctional, c0: np.ndarray | None = None, bounds=None,
-             gtol: float = 5e-4, maxiter: int = 200, maxfun: int | None = None,
+             zone_weights=None, gtol: float = 5e-4, maxiter: int = 200, maxfun: int | None = None,
              callback=None, verbose: bool = False) -> RegistrationResult:
     """Minimise Phi with L-BFGS-B.
 
     Args:
         rf: the reduced functional.
         c0: starting control (warm start), zero by default.
-        bounds: see `control_bounds`; c0 is clipped into them.
+        bounds, zone_weights: the admissible set, see `control_bounds`; c0 is
+            clipped into it.
         gtol: stop when the projected gradient's norm falls below ``gtol`` times
             that at the start (the paper's criterion, 5e-4).
         maxiter, maxfun: limits on iterations and evaluations.
@@ -124,7 +144,7 @@ def minimize(rf: ReducedFunctional, c0: np.ndarray | None = None, bounds=None,
     if int(maxiter) < 1:
         raise ValueError(f"maxiter must be >= 1, got {maxiter}")
     ctl = rf.control
-    clo, chi = control_bounds(ctl, bounds)
+    clo, chi = control_bounds(ctl, bounds, zone_weights)
     c0 = np.zeros(ctl.size) if c0 is None else ctl.check(c0)
     c0 = np.clip(c0, clo, chi)
     lo, hi = ctl.to_optimizer(clo), ctl.to_optimizer(chi)

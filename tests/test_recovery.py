@@ -58,3 +58,21 @@ def test_warm_start_from_solution_stops_at_once(box_mesh):
     again = lr.minimize(rf, c0=first.control, gtol=1e-6)
     assert again.evaluations <= first.evaluations // 3
     assert np.allclose(again.force, first.force, rtol=1e-3)
+
+
+def test_zone_weights_scale_and_exclude(box_mesh):
+    rf, _ = registration(box_mesh, "linear", "nodal")
+    n = len(rf.control.nodes)
+    w = np.linspace(0.0, 1.0, n)
+    res = lr.minimize(rf, bounds=1e-3, zone_weights=w, maxiter=30)
+    c = res.control.reshape(n, 3)
+    assert np.all(c[0] == 0.0)  # weight 0: no load at all
+    assert np.all(np.abs(c) <= 1e-3 * w[:, None] * (1 + 1e-12))
+    lo, hi = lr.control_bounds(rf.control, None, zone_weights=w)
+    assert lo[0] == hi[0] == 0.0 and np.isinf(hi[-1])
+    with pytest.raises(ValueError, match="zone_weights"):
+        lr.control_bounds(rf.control, 1.0, zone_weights=-np.ones(n))
+    with pytest.raises(ValueError, match="lower bounds"):
+        lr.control_bounds(rf.control, (1.0, -1.0))
+    with pytest.raises(ValueError, match="maximal intensity"):
+        lr.control_bounds(rf.control, -1.0)
