@@ -64,7 +64,8 @@ class Control:
 
     def __init__(self, body: Body, inner_product: str = "l2"):
         if inner_product not in INNER_PRODUCTS:
-            raise ValueError(f"inner_product must be one of {INNER_PRODUCTS}, got {inner_product!r}")
+            raise ValueError(f"inner_product must be one of {INNER_PRODUCTS}, "
+                             f"got {inner_product!r}")
         if "loaded" not in body.zones:
             raise ValueError("the body has no loaded zone: there is nothing to control")
         zone = body.zones["loaded"]
@@ -121,7 +122,7 @@ class Control:
         crow = 3 * self._pos[body.dof_input[rows // 3]] + rows % 3
         keep &= crow >= 0
         parts = body.comm.allgather((crow[keep], ccol[keep], vals[keep]))
-        r, c, x = (np.concatenate(p) for p in zip(*parts))
+        r, c, x = (np.concatenate(p) for p in zip(*parts, strict=True))
         return sp.csr_matrix((x, (r, c)), shape=(self.size, self.size)), owned_rows
 
     # -- maps ---------------------------------------------------------------------

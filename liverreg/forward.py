@@ -87,7 +87,8 @@ class ForwardModel:
         # Dirichlet condition on every local dof of the fixed nodes
         _, fixed = body.local_dofs(body.zones["fixed"].nodes)
         if dirichlet is None:
-            self.bc = fem.dirichletbc(np.zeros(3, dtype=_compat.scalar_type), fixed.astype(np.int32), V)
+            zero = np.zeros(3, dtype=_compat.scalar_type)
+            self.bc = fem.dirichletbc(zero, fixed.astype(np.int32), V)
         else:
             g = dirichlet if isinstance(dirichlet, fem.Function) else fem.Function(V)
             if not isinstance(dirichlet, fem.Function):

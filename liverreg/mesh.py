@@ -131,7 +131,8 @@ class Body:
         """A displacement-space Function, optionally set from an input-ordered field."""
         u = fem.Function(self.V, name=name)
         if values is not None:
-            u.x.array[:] = self.from_input_order(np.asarray(values).reshape(self.n_input, 3)).ravel()
+            values = np.asarray(values).reshape(self.n_input, 3)
+            u.x.array[:] = self.from_input_order(values).ravel()
         return u
 
 
@@ -166,7 +167,7 @@ def read_mesh_file(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray, dic
     groups: dict[str, list] = {}
     phys = m.cell_data.get("gmsh:physical")
     if phys is not None:
-        for block, tags in zip(m.cells, phys):
+        for block, tags in zip(m.cells, phys, strict=True):
             if block.type != "triangle":
                 continue
             for t in np.unique(tags):

@@ -18,6 +18,7 @@ import os
 
 import igl
 import numpy as np
+
 from .mesh import Body
 
 LOSSES = ("l2", "huber", "trimmed")
@@ -46,7 +47,8 @@ def load_points(points) -> np.ndarray:
         points = np.load(path) if path.endswith(".npy") else np.loadtxt(path, ndmin=2)
     points = np.asarray(points, dtype=float)
     if points.ndim != 2 or points.shape[1] != 3 or len(points) == 0:
-        raise ValueError(f"a point cloud must be a non-empty (m, 3) array, got shape {points.shape}")
+        raise ValueError("a point cloud must be a non-empty (m, 3) array, "
+                         f"got shape {points.shape}")
     if not np.all(np.isfinite(points)):
         raise ValueError("the point cloud has non-finite coordinates")
     return points

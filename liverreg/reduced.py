@@ -47,7 +47,8 @@ class ReducedFunctional:
         if not (model.body is control.body is misfit.body):
             raise ValueError("model, control and misfit must be built on the same body")
         if reduced_operator not in ("auto", True, False):
-            raise ValueError(f"reduced_operator must be 'auto', True or False, got {reduced_operator!r}")
+            raise ValueError("reduced_operator must be 'auto', True or False, "
+                             f"got {reduced_operator!r}")
         if reduced_operator is True and not model.material.is_linear:
             raise ValueError("the reduced operator is exact only for a linear material")
         self.model, self.control, self.misfit = model, control, misfit
@@ -72,7 +73,8 @@ class ReducedFunctional:
         body, mf = self.model.body, self.misfit
         S = np.empty((len(mf.nodes), 3, self.control.size))
         local = X.reshape(body.n_owned, 3, -1)[mf._dofs]
-        for pos, val in body.comm.allgather((mf._pos, local)) if body.comm.size > 1 else [(mf._pos, local)]:
+        parts = body.comm.allgather((mf._pos, local)) if body.comm.size > 1 else [(mf._pos, local)]
+        for pos, val in parts:
             S[pos] = val
         self._S = S.reshape(-1, self.control.size)
         self._ST = np.ascontiguousarray(self._S.T)

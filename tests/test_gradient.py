@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from mpi4py import MPI
 from scenes import BOX, MATERIALS, make_body, observed_cloud, true_traction
 
 import liverreg as lr

@@ -60,7 +60,6 @@ def test_physical_groups_and_identity_roundtrip(box_mesh):
     assert np.allclose(x[body.zones["loaded"].nodes, 2], 0.5)
     assert np.allclose(_identity_field_roundtrip(body), x)
     # the tagged facets integrate to the face areas
-    import ufl
     from dolfinx import fem
 
     from liverreg import _compat

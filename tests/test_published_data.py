@@ -41,7 +41,8 @@ def test_stiffness_matrix_matches_the_authors(data_dir):
     fd = (3 * fixed[:, None] + np.arange(3)).ravel()
     free = np.setdiff1d(np.arange(theirs.shape[0]), fd)
     assert abs((ours_bc - theirs)[free][:, free]).max() <= 1e-12 * scale
-    assert np.allclose(ours_bc[fd].toarray(), sp.identity(len(theirs.indptr) - 1).tocsr()[fd].toarray())
+    identity = sp.identity(theirs.shape[0], format="csr")
+    assert np.allclose(ours_bc[fd].toarray(), identity[fd].toarray())
 
 
 def test_register_pc10_linear_s1(data_dir):
