@@ -22,24 +22,25 @@ out = Path(sys.argv[1]) if len(sys.argv) > 1 else ROOT / "output"
 
 # %% [markdown]
 # The patch: anterior boundary triangles (outward normal within 60 degrees of
-# +y) within 1.5 cm of a point on the right lobe.
+# +y) within 2 cm of the point of the anterior surface that faces a tool held
+# in front of the right lobe.
 
 # %%
 mesh_file = ROOT / "meshes" / "phantom.msh"
-points, tets, _, _ = lr.read_mesh_file(mesh_file)
-anterior = points[:, 1] > np.quantile(points[:, 1], 0.9)
-centre = points[anterior][np.argmin(points[anterior, 0])] * [0.5, 1, 1]  # towards the right lobe
-centre = points[np.argmin(np.linalg.norm(points - centre, axis=1) + 1e3 * ~anterior)]
-patch = lr.Ball(tuple(centre), 0.015) & lr.NormalCone((0, 1, 0), 60.0)
+points, tets, groups, _ = lr.read_mesh_file(mesh_file)
+anterior = np.unique(groups["matching"])
+tool = np.array([-0.04, 0.2, 0.0])
+centre = points[anterior[np.argmin(np.linalg.norm(points[anterior] - tool, axis=1))]]
+patch = lr.Ball(tuple(centre), 0.02) & lr.NormalCone((0, 1, 0), 60.0)
 body = lr.load_mesh(mesh_file, fixed="fixed", loaded=patch, matching="matching")
 print(f"phantom: {body.n_input} nodes, patch of {len(body.zones['loaded'].nodes)} nodes "
       f"around {np.round(centre, 3)} m")
 
 # %% [markdown]
-# A traction of 300 Pa, pressing inwards (-y) and pulling down (-z) a little.
+# A traction of 150 Pa, pressing inwards (-y) and pulling down (-z) a little.
 
 # %%
-traction = np.array([0.0, -300.0, -100.0])
+traction = np.array([0.0, -150.0, -50.0])
 fields = {}
 for name, material in [("neohookean", lr.NeoHookean(4500.0, 0.45)),
                        ("linear", lr.LinearElastic(4500.0, 0.45))]:
