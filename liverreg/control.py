@@ -74,6 +74,9 @@ class Control:
                              "use inner_product='nodal' for a set of isolated nodes")
         self.body, self.inner_product = body, inner_product
         self.nodes = np.unique(zone.triangles) if inner_product == "l2" else zone.nodes
+        if "fixed" in body.zones and np.isin(self.nodes, body.zones["fixed"].nodes).all():
+            raise ValueError("every node of the loaded zone is in the fixed zone: "
+                             "no load there can move the body")
         self.size = 3 * len(self.nodes)
         self._pos = np.full(body.n_input, -1, dtype=np.int64)  # input node -> control node
         self._pos[self.nodes] = np.arange(len(self.nodes))

@@ -28,7 +28,7 @@ from .mesh import Body
 LINEAR_SOLVER = {"ksp_type": "preonly", "pc_type": "cholesky",
                  "pc_factor_mat_solver_type": "mumps"}
 NEWTON = {"snes_type": "newtonls", "snes_linesearch_type": "bt", "snes_rtol": 1e-10,
-          "snes_atol": 1e-13, "snes_stol": 0.0, "snes_max_it": 30,
+          "snes_atol": 0.0, "snes_stol": 0.0, "snes_max_it": 30,
           "ksp_type": "preonly", "pc_type": "lu", "pc_factor_mat_solver_type": "mumps"}
 
 _prefixes = itertools.count()
@@ -63,16 +63,27 @@ class ForwardModel:
             a huge degree for non-polynomial expressions).
         max_load_steps: how many load increments a failed Newton solve may be
             split into before `ConvergenceError` is raised.
+        load_rtol: Newton also stops when the residual is below this fraction of
+            the norm of the loads (sought and current): a warm start's first
+            residual can be so small that ``snes_rtol`` alone would ask for less
+            than round-off.
+
+    Attributes:
+        solves: counts the calls that may have changed the state ``u`` (also
+            the failed ones), so that a cached state can be recognised.
     """
 
     def __init__(self, body: Body, material: Material, body_force=None, traction=None,
                  dirichlet: Callable | fem.Function | None = None,
                  petsc_options: dict | None = None, quadrature_degree: int = 1,
-                 load_quadrature_degree: int = 4, max_load_steps: int = 64):
+                 load_quadrature_degree: int = 4, max_load_steps: int = 64,
+                 load_rtol: float = 1e-11):
         if "fixed" not in body.zones:
             raise ValueError("the body has no fixed zone: equilibrium would not be unique")
         self.body, self.material = body, material
         self.max_load_steps = max_load_steps
+        self.load_rtol = load_rtol
+        self.solves = 0
         V = body.V
         self.u = fem.Function(V, name="displacement")
         v, du = ufl.TestFunction(V), ufl.TrialFunction(V)
@@ -148,6 +159,18 @@ class ForwardModel:
         fem_petsc.set_bc(self._lift, self.bcs)
 
     def _init_newton(self, options: dict) -> None:
+        # Round-off floor of the residual: about eps times the internal force of a
+        # unit strain on an element, stiffness diagonal (N/m) times a cell size (m).
+        from mpi4py import MPI
+
+        body = self.body
+        one = fem.Constant(body.mesh, _compat.scalar_type(1.0))
+        volume = body.comm.allreduce(fem.assemble_scalar(
+            _compat.form(one * ufl.dx(domain=body.mesh))), op=MPI.SUM)
+        cells = body.mesh.topology.index_map(body.mesh.topology.dim).size_global
+        diag = self._A.getDiagonal()
+        self.residual_floor = 1e3 * np.finfo(float).eps * diag.norm() * (volume / cells) ** (1 / 3)
+        diag.destroy()
         _set_options(self.prefix, {**NEWTON, **options})
         self.snes = PETSc.SNES().create(self.body.comm)
         self.snes.setOptionsPrefix(self.prefix)
@@ -173,10 +196,19 @@ class ForwardModel:
         fem_petsc.set_bc(F, self.bcs, self._x, -1.0)
 
     def _eval_tangent(self, snes, x, A, P) -> None:
+        x.copy(self._x)
+        _compat.ghost_update_forward(self._x)
         # Newton's first tangent, at a warm start, is often the adjoint's last one:
         # leaving the matrix untouched keeps its factorisation too
-        if not np.array_equal(self._A_at, self.u.x.array):
+        if self._state_changed():
             self._assemble_tangent()
+
+    def _state_changed(self) -> bool:
+        """Whether u moved since the tangent was assembled, on any rank (collective)."""
+        from mpi4py import MPI
+
+        moved = not np.array_equal(self._A_at, self.u.x.array)
+        return self.body.comm.allreduce(moved, op=MPI.LOR)
 
     def _assemble_tangent(self) -> None:
         self._A.zeroEntries()
@@ -189,16 +221,19 @@ class ForwardModel:
         """Solve F(u) = dead loads + ``load``.
 
         Args:
-            load: owned nodal forces, (3 n_owned,) in dof order (see
-                `liverreg.control`), or None for the dead loads alone.
+            load: owned nodal forces, (3 n_owned,) in this rank's dof order, as
+                `Control.load` gives, or None for the dead loads alone; for
+                forces in input node order use `solve_forces`.
 
         Returns:
             The displacement (``self.u``, updated in place and warm-started).
 
         Raises:
             ConvergenceError: when Newton fails even with load stepping.
+            ValueError: on a load of the wrong shape or with non-finite values.
         """
-        total = self.dead_load if load is None else self.dead_load + np.asarray(load)
+        total = self.dead_load if load is None else self.dead_load + self._check_owned(load)
+        self.solves += 1
         if self.material.is_linear:
             self._rhs.array[:] = self._lift.array + np.where(self.free, total, 0.0)
             self.ksp.solve(self._rhs, self._x)
@@ -209,8 +244,34 @@ class ForwardModel:
         self._solved = True
         return self.u
 
+    def solve_forces(self, forces: np.ndarray | None) -> fem.Function:
+        """Solve under nodal forces (n_input, 3) given in the node order of the input file."""
+        forces = np.asarray(forces, dtype=float)
+        if forces.shape != (self.body.n_input, 3):
+            raise ValueError(f"nodal forces must be ({self.body.n_input}, 3) in input node "
+                             f"order, got {forces.shape}")
+        return self.solve(self.body.from_input_order(forces)[: self.body.n_owned].ravel())
+
+    def _check_owned(self, v) -> np.ndarray:
+        v = np.asarray(v, dtype=float)
+        n = 3 * self.body.n_owned
+        if v.shape != (n,):
+            hint = " (input-order forces go to solve_forces)" if v.ndim == 2 else ""
+            raise ValueError(f"expected {n} owned dof values, got shape {v.shape}{hint}")
+        if not np.all(np.isfinite(v)):
+            raise ValueError("non-finite values in a load or adjoint right-hand side")
+        return v
+
     def _newton(self, load: np.ndarray) -> bool:
+        from mpi4py import MPI
+
         self._load.array[:] = load
+        # the internal forces are about the load balanced now or the one sought
+        sq = np.array([load @ load, self._state_load @ self._state_load])
+        scale = np.sqrt(self.body.comm.allreduce(sq, op=MPI.SUM).max())
+        atol = max(float(PETSc.Options().getReal(self.prefix + "snes_atol", 0.0)),
+                   self.load_rtol * scale, self.residual_floor)
+        self.snes.setTolerances(atol=atol)
         x = self._x.copy()
         self.snes.setConvergenceHistory(reset=True)
         self.snes.solve(None, x)
@@ -254,7 +315,8 @@ class ForwardModel:
         """
         if not self._solved:
             raise RuntimeError("solve() must run before adjoint()")
-        if not self.material.is_linear and not np.array_equal(self._A_at, self.u.x.array):
+        rhs = self._check_owned(rhs)
+        if not self.material.is_linear and self._state_changed():
             # the last Newton tangent was taken one iterate before the solution
             self._assemble_tangent()
             self.ksp.setOperators(self._A)

@@ -8,6 +8,7 @@ method.
 
 from __future__ import annotations
 
+import numbers
 from dataclasses import dataclass
 
 import ufl
@@ -30,7 +31,7 @@ class Material:
     def __post_init__(self):
         for name in ("E", "nu"):
             v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, float)):
+            if isinstance(v, bool) or not isinstance(v, numbers.Real):
                 raise ValueError(f"{name} must be a number, got {v!r}")
         if not self.E > 0:
             raise ValueError(f"Young's modulus E must be positive, got {self.E}")

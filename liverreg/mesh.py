@@ -215,45 +215,30 @@ def create_body(
     Args:
         points: (n, 3) node coordinates (metres); rank 0's are used.
         tets: (c, 4) node indices of the tetrahedra; rank 0's are used.
-        fixed, loaded, matching: zone specifications (see `liverreg.zones`); a zone
-            left as None defaults to the physical group of that name when the mesh
-            has one, and is otherwise absent.
+        fixed, loaded, matching: zone specifications (see `liverreg.zones`), rank
+            0's are used; a zone left as None defaults to the physical group of
+            that name when the mesh has one, and is otherwise absent. Nodes that
+            no tetrahedron uses are dropped from the zones.
         groups: physical surface groups, name -> (k, 3) triangles.
         group_tags: physical tag -> group name.
 
     Raises:
         MeshError: on malformed arrays. ZoneError: on bad zones.
     """
-    # every rank resolves the (small, surface) zones identically from rank 0's data,
-    # so that a bad input raises the same error everywhere
-    points, tets, groups, group_tags = comm.bcast(
-        (points, tets, groups, group_tags) if comm.rank == 0 else None, root=0)
-    groups = dict(groups or {})
-    group_tags = dict(group_tags or {})
-    points = np.asarray(points, dtype=np.float64)
-    tets = np.asarray(tets)
-    if points.ndim != 2 or points.shape[1] != 3 or not np.all(np.isfinite(points)):
-        raise MeshError(f"points must be a finite (n, 3) array, got shape {points.shape}")
-    if tets.ndim != 2 or tets.shape[1] != 4 or len(tets) == 0:
-        raise MeshError(f"tetrahedra must be a non-empty (c, 4) array, got shape {tets.shape}")
-    if tets.min() < 0 or tets.max() >= len(points):
-        raise MeshError(f"tetrahedra refer to nodes outside [0, {len(points)})")
-    tets = tets.astype(np.int64)
+    # rank 0 checks the input and resolves the zones (reading zone files there
+    # only); every rank then gets the same arrays, or the same error
+    data = None
+    if comm.rank == 0:
+        try:
+            data = _prepare(points, tets, {"fixed": fixed, "loaded": loaded,
+                                           "matching": matching}, groups, group_tags)
+        except Exception as e:  # noqa: BLE001 - re-raised on every rank below
+            data = e
+    data = comm.bcast(data, root=0)
+    if isinstance(data, Exception):
+        raise data
+    points, tets, zones = data
     n_input = len(points)
-
-    specs = {"fixed": fixed, "loaded": loaded, "matching": matching}
-    zones: dict[str, Zone] = {}
-    for name in ZONE_NAMES:
-        spec = specs[name]
-        if spec is None and name in groups:
-            spec = name
-        if spec is not None:
-            zones[name] = resolve_zone(name, spec, points, tets, groups, group_tags)
-
-    vol = _signed_volumes(points, tets)
-    if np.any(np.abs(vol) <= 1e-14 * np.abs(vol).max()):
-        raise MeshError(f"{np.count_nonzero(np.abs(vol) <= 1e-14 * np.abs(vol).max())} "
-                        "tetrahedra have zero volume")
 
     msh = _compat.create_mesh(comm, tets if comm.rank == 0 else np.empty((0, 4), np.int64),
                               points if comm.rank == 0 else np.empty((0, 3)))
@@ -282,6 +267,39 @@ def create_body(
     return Body(mesh=msh, V=V, facet_tags=tags, zones=zones, n_input=n_input,
                 input_points=points,
                 dof_input=dof_input)
+
+
+def _prepare(points, tets, specs, groups, group_tags):
+    """Check the input arrays and resolve the zones (rank 0)."""
+    groups = dict(groups or {})
+    group_tags = dict(group_tags or {})
+    points = np.asarray(points, dtype=np.float64)
+    tets = np.asarray(tets)
+    if points.ndim != 2 or points.shape[1] != 3 or not np.all(np.isfinite(points)):
+        raise MeshError(f"points must be a finite (n, 3) array, got shape {points.shape}")
+    if tets.ndim != 2 or tets.shape[1] != 4 or len(tets) == 0:
+        raise MeshError(f"tetrahedra must be a non-empty (c, 4) array, got shape {tets.shape}")
+    if tets.min() < 0 or tets.max() >= len(points):
+        raise MeshError(f"tetrahedra refer to nodes outside [0, {len(points)})")
+    tets = tets.astype(np.int64)
+    vol = np.abs(_signed_volumes(points, tets))
+    flat = vol <= 1e-14 * vol.max()
+    if np.any(flat):
+        raise MeshError(f"{np.count_nonzero(flat)} tetrahedra have zero volume")
+    used = np.zeros(len(points), dtype=bool)
+    used[tets] = True
+    zones: dict[str, Zone] = {}
+    for name in ZONE_NAMES:
+        spec = specs[name]
+        if spec is None and name in groups:
+            spec = name
+        if spec is not None:
+            z = resolve_zone(name, spec, points, tets, groups, group_tags)
+            nodes = z.nodes[used[z.nodes]]
+            if nodes.size == 0:
+                raise ZoneError(f"{name} zone: none of its nodes belongs to a tetrahedron")
+            zones[name] = Zone(nodes=nodes, triangles=z.triangles)
+    return points, tets, zones
 
 
 def _signed_volumes(points: np.ndarray, tets: np.ndarray) -> np.ndarray:

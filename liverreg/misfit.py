@@ -90,7 +90,7 @@ class Misfit:
                     or not np.all(np.isfinite(self.weights)):
                 raise ValueError(f"weights must be {m} finite values >= 0, not all zero")
         zone = body.zones["matching"]
-        self.nodes = zone.nodes
+        self.nodes = np.unique(zone.triangles)  # the surface; isolated zone nodes play no part
         self.triangles = np.searchsorted(self.nodes, zone.triangles).astype(np.int64)
         self.reference = body.input_points[self.nodes]
         self._pos, self._dofs = body.owned_dofs(self.nodes)

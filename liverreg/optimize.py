@@ -9,6 +9,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.optimize
 
+from .forward import ConvergenceError
 from .reduced import ReducedFunctional
 
 log = logging.getLogger("liverreg")
@@ -59,6 +60,10 @@ class _Converged(Exception):
     pass
 
 
+class _Failed(Exception):
+    pass
+
+
 def control_bounds(control, bounds, zone_weights=None) -> tuple[np.ndarray, np.ndarray]:
     """Lower and upper bounds on the control from a user's specification.
 
@@ -89,7 +94,7 @@ def _bounds(control, bounds) -> tuple[np.ndarray, np.ndarray]:
     n = control.size
     if bounds is None:
         return np.full(n, -np.inf), np.full(n, np.inf)
-    if np.isscalar(bounds):
+    if np.ndim(bounds) == 0:
         M = float(bounds)
         if not M >= 0:
             raise ValueError(f"a maximal intensity must be >= 0, got {bounds}")
@@ -176,11 +181,17 @@ def minimize(rf: ReducedFunctional, c0: np.ndarray | None = None, bounds=None,
             if record(zk) <= gtol * g0:
                 raise _Converged
 
+        def fun(z):
+            try:
+                return rf(z)
+            except ConvergenceError as e:  # keep the last iterate rather than lose the run
+                raise _Failed(str(e)) from e
+
         options = {"maxiter": int(maxiter), "gtol": 0.0, "ftol": 1e-15}
         if maxfun is not None:
             options["maxfun"] = int(maxfun)
         try:
-            res = scipy.optimize.minimize(rf, z0, jac=True, method="L-BFGS-B",
+            res = scipy.optimize.minimize(fun, z0, jac=True, method="L-BFGS-B",
                                           bounds=scipy.optimize.Bounds(lo, hi), callback=cb,
                                           options=options)
             reason = res.message if isinstance(res.message, str) else res.message.decode()
@@ -189,6 +200,8 @@ def minimize(rf: ReducedFunctional, c0: np.ndarray | None = None, bounds=None,
                 record(res.x)
         except _Converged:
             reason, success = f"relative projected gradient below {gtol:g}", True
+        except _Failed as e:
+            reason = f"stopped at the last iterate: the forward solve failed at a trial point ({e})"
 
     z = state["z"]
     c = ctl.from_optimizer(z)

@@ -65,17 +65,20 @@ class ReducedFunctional:
             self._build_operator()
             self.timings["setup"] += time.perf_counter() - t
 
-    def _build_operator(self) -> None:
+    def _build_operator(self, block: int = 32) -> None:
         u0 = self.model.solve(None).x.array.reshape(-1, 3)
-        self._state = None
         self._u0 = self.misfit.surface_displacement(u0)
-        X = self.model.sensitivity(self.control.B.toarray())  # (3 n_owned, n_c)
-        body, mf = self.model.body, self.misfit
+        body, mf, B = self.model.body, self.misfit, self.control.B.tocsc()
         S = np.empty((len(mf.nodes), 3, self.control.size))
-        local = X.reshape(body.n_owned, 3, -1)[mf._dofs]
-        parts = body.comm.allgather((mf._pos, local)) if body.comm.size > 1 else [(mf._pos, local)]
-        for pos, val in parts:
-            S[pos] = val
+        # a block of columns at a time, keeping only the matching-surface rows
+        for k in range(0, self.control.size, block):
+            cols = slice(k, min(k + block, self.control.size))
+            X = self.model.sensitivity(B[:, cols].toarray())  # (3 n_owned, block)
+            local = X.reshape(body.n_owned, 3, -1)[mf._dofs]
+            parts = (body.comm.allgather((mf._pos, local)) if body.comm.size > 1
+                     else [(mf._pos, local)])
+            for pos, val in parts:
+                S[pos, :, cols] = val
         self._S = S.reshape(-1, self.control.size)
         self._ST = np.ascontiguousarray(self._S.T)
 
@@ -96,7 +99,7 @@ class ReducedFunctional:
             grad = self._ST @ g_match.ravel()
         else:
             u = self.model.solve(self.control.load(c))
-            self._state = c.copy()
+            self._state = (self.model.solves, c.copy())
             t1 = time.perf_counter()
             value, dJ = self.misfit.value_and_gradient(u.x.array.reshape(-1, 3))
             t2 = time.perf_counter()
@@ -104,6 +107,9 @@ class ReducedFunctional:
         t3 = time.perf_counter()
         r, dr = self.control.regularisation(self.regularisation, c)
         value, grad = value + r, grad + dr
+        comm = self.model.body.comm
+        if comm.size > 1:  # bit-identical on every rank, so that L-BFGS-B runs in step
+            value, grad = comm.bcast((value, grad), root=0)
         self.timings["forward"] += t1 - t0
         self.timings["misfit"] += t2 - t1
         self.timings["adjoint"] += t3 - t2
@@ -127,7 +133,10 @@ class ReducedFunctional:
     def displacement(self, c: np.ndarray):
         """The model's displacement Function at control c (solved if not the current state)."""
         c = self.control.check(c)
-        if self._state is None or not np.array_equal(self._state, c):
+        # the model's state is that of c only if nothing solved since (a failed
+        # solve, another functional or the user may have moved it)
+        if (self._state is None or self._state[0] != self.model.solves
+                or not np.array_equal(self._state[1], c)):
             self.model.solve(self.control.load(c))
-            self._state = c.copy()
+            self._state = (self.model.solves, c.copy())
         return self.model.u

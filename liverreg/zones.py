@@ -4,7 +4,8 @@ A zone is resolved, in the node numbering of the input file, to a set of nodes a
 the set of boundary triangles whose three nodes are all in it. It can be given as
 
 * a gmsh physical group (its name, or its integer tag),
-* an array or a ``.npy``/``.txt`` file of node indices (1-D),
+* an array or a ``.npy``/``.txt`` file of node indices (1-D), or a boolean mask
+  over the nodes,
 * an array or a file of surface triangles (``k x 3`` node indices),
 * a geometric selector: `Box`, `Ball`, `NormalCone`, or an intersection of them
   (``Box(...) & NormalCone(...)``), applied to the boundary triangles.
@@ -189,6 +190,11 @@ def resolve_zone(
         else:
             arr = np.asarray(spec)
         arr = np.asarray(arr)
+        if arr.dtype == bool:  # a mask over the nodes
+            if arr.shape != (n,):
+                raise ZoneError(f"{name} zone: a boolean mask needs one value per node ({n}), "
+                                f"got shape {arr.shape}")
+            arr = np.flatnonzero(arr)
         if arr.size and (not np.all(np.isfinite(arr)) or np.any(arr != np.round(arr))):
             raise ZoneError(f"{name} zone: node indices must be integers")
         arr = arr.astype(np.int64)

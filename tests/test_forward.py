@@ -108,3 +108,22 @@ def test_material_parameters_are_checked(E, nu):
 def test_unknown_material_name():
     with pytest.raises(ValueError, match="unknown material"):
         lr.material("rubber", 1.0, 0.3)
+
+
+def test_forces_in_input_order_and_bad_loads(beam):
+    model = lr.ForwardModel(beam, MATERIALS["linear"])
+    control = lr.Control(beam, "l2")
+    c = control.uniform((0, 0, 100.0))
+    u1 = model.solve(control.load(c)).x.array.copy()
+    u2 = model.solve_forces(control.nodal_forces(c)).x.array
+    assert np.allclose(u1, u2, rtol=1e-12, atol=1e-16)
+    with pytest.raises(ValueError, match="solve_forces"):
+        model.solve(control.nodal_forces(c))
+    with pytest.raises(ValueError, match="owned dof values"):
+        model.solve(np.zeros(5))
+    bad = control.load(c)
+    bad[0] = np.nan
+    with pytest.raises(ValueError, match="non-finite"):
+        model.solve(bad)
+    with pytest.raises(ValueError, match="input node order"):
+        model.solve_forces(np.zeros((3, 3)))

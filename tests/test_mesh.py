@@ -27,15 +27,12 @@ def _shuffled_copy(path, tmp_path, fmt, ext):
 
 
 def _identity_field_roundtrip(body):
-    """u = X set node by node in input order comes back in input order."""
+    """The input node of every dof sits where dolfinx puts that dof; u = X round-trips."""
+    xdof = body.V.tabulate_dof_coordinates()[:, :3]
+    assert np.allclose(xdof, body.input_points[body.dof_input])
     u = body.function(body.input_points)
-    x = body.mesh.geometry.x
-    # dolfinx's own node coordinates agree with the input node of each dof
-    dofs = np.arange(len(body.dof_input))
-    assert np.allclose(u.x.array.reshape(-1, 3)[dofs], body.input_points[body.dof_input])
-    assert len(x) >= body.n_owned
-    back = body.to_input_order(u.x.array.reshape(-1, 3))
-    return back
+    assert np.allclose(u.x.array.reshape(-1, 3), xdof)
+    return body.to_input_order(u.x.array.reshape(-1, 3))
 
 
 @serial
@@ -144,3 +141,26 @@ def test_forward_model_needs_fixed_zone(box_mesh):
     body = lr.load_mesh(box_mesh(1.0, 0.5, 0.5, 0.25), fixed=None, loaded="top")
     with pytest.raises(ValueError, match="no fixed zone"):
         lr.ForwardModel(body, lr.LinearElastic(1.0, 0.3))
+
+
+def test_boolean_mask_and_orphan_nodes(box_mesh):
+    points, tets, groups, tags = lr.read_mesh_file(box_mesh(1.0, 0.5, 0.5, 0.25))
+    # an extra node that no tetrahedron uses, as gmsh files often have
+    points = np.vstack([points, [[5.0, 5.0, 5.0]]])
+    orphan = len(points) - 1
+    top = np.append(np.unique(groups["top"]), orphan)
+    mask = np.zeros(len(points), bool)
+    mask[np.unique(groups["left"])] = True
+    body = lr.create_body(points, tets, fixed=mask, matching=top, groups=groups,
+                          group_tags=tags)
+    assert np.array_equal(body.zones["fixed"].nodes, np.unique(groups["left"]))
+    assert orphan not in body.zones["matching"].nodes
+    mf = lr.Misfit(body, points[np.unique(groups["top"])] + [0, 0, 0.01])
+    value, _ = mf.value_and_gradient(np.zeros((len(body.dof_input), 3)))
+    assert np.isclose(value, 0.01**2 / 2)
+    out = body.to_input_order(np.ones((len(body.dof_input), 3)))
+    assert np.all(np.isnan(out[orphan])) and not np.isnan(out[:orphan]).any()
+    with pytest.raises(lr.ZoneError, match="boolean mask"):
+        lr.create_body(points, tets, fixed=mask[:-1])
+    with pytest.raises(lr.ZoneError, match="none of its nodes"):
+        lr.create_body(points, tets, fixed=[orphan])

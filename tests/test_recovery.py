@@ -52,12 +52,44 @@ def test_bounds_hold_at_every_iterate(box_mesh):
     assert np.isclose(np.abs(res.control).max(), cap)
 
 
-def test_warm_start_from_solution_stops_at_once(box_mesh):
+def test_warm_start_from_solution_stays_there(box_mesh):
     rf, _ = registration(box_mesh, "linear", "l2")
     first = lr.minimize(rf, gtol=1e-6)
+    # the criterion is relative to the first gradient of the run, so at the
+    # optimum L-BFGS-B stops on no further decrease instead, after few steps
     again = lr.minimize(rf, c0=first.control, gtol=1e-6)
     assert again.evaluations <= first.evaluations // 3
+    assert again.objective <= first.objective * (1 + 1e-9)
     assert np.allclose(again.force, first.force, rtol=1e-3)
+
+
+def test_failed_forward_solve_keeps_the_last_iterate(box_mesh):
+    rf, _ = registration(box_mesh, "neohookean", "l2")
+    model, solve = rf.model, rf.model.solve
+    calls = {"n": 0}
+
+    def flaky(load=None):
+        calls["n"] += 1
+        if calls["n"] == 6:  # the state moves part of the way, then Newton fails
+            solve(None if load is None else 0.5 * load)
+            model.solves += 1
+            raise lr.ConvergenceError("simulated failure")
+        return solve(load)
+
+    model.solve = flaky
+    res = lr.minimize(rf, gtol=1e-9, maxiter=50)
+    assert not res.success and "forward solve failed" in res.reason
+    assert res.iterations >= 1 and len(res.history) == res.iterations + 1
+    model.solve = solve
+    fresh = lr.ForwardModel(model.body, model.material)
+    expected = fresh.solve(rf.control.load(res.control)).x.array.reshape(-1, 3)
+    assert np.allclose(res.displacement, model.body.to_input_order(expected), atol=1e-12)
+
+
+def test_loaded_zone_inside_fixed_zone_is_refused(box_mesh):
+    body = lr.load_mesh(box_mesh(*BOX, 0.0125), fixed="left", loaded="left")
+    with pytest.raises(ValueError, match="fixed zone"):
+        lr.Control(body, "l2")
 
 
 def test_zone_weights_scale_and_exclude(box_mesh):
