@@ -24,15 +24,28 @@ def _norm(comm, a):
     return np.sqrt(comm.allreduce(float(a @ a), MPI.SUM))
 
 
+def newton_step_residuals(model, load, dload, deltas):
+    """First Newton residual after a load perturbation delta * dload from equilibrium."""
+    out = []
+    for d in deltas:
+        model.solve(load)  # back to equilibrium under the base load
+        model.solve(load + d * dload)
+        r = model.residual_history
+        out.append((r[0], r[1]))
+    return np.array(out)
+
+
 @pytest.mark.parametrize("name", ["neohookean", "svk"])
 def test_newton_converges_quadratically(beam, name):
+    # near a solution one Newton step squares the residual: halving the
+    # perturbation divides the next residual by 4 (by 2 with an inexact tangent)
     model = lr.ForwardModel(beam, MATERIALS[name])
-    model.solve(_patch_load(beam, (0, 0, 1500.0)))
-    r = np.array(model.residual_history)
-    assert r[-1] < 1e-9 * r[0]
-    # orders of convergence of the last steps before the tolerance
-    orders = np.log(r[2:] / r[1:-1]) / np.log(r[1:-1] / r[:-2])
-    assert orders[-2:].max() > 1.8, (r, orders)
+    load, dload = _patch_load(beam, (0, 0, 1500.0)), _patch_load(beam, (0, 300.0, 300.0))
+    r = newton_step_residuals(model, load, dload, [0.08, 0.04, 0.02])
+    assert np.allclose(r[:-1, 0] / r[1:, 0], 2.0, rtol=0.05)
+    ratios = r[:-1, 1] / r[1:, 1]
+    assert np.all(ratios > 3.8), (r, ratios)
+    assert model.residual_history[-1] < 1e-9 * model.residual_history[0]
 
 
 @pytest.mark.parametrize("name", ["neohookean", "svk"])
