@@ -23,7 +23,7 @@ import gmsh
 # The shared helpers live next to this file; make them importable however
 # this file is loaded (as a script, a module of the folder, or by path).
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from gmshtools import BASE_OPTIONS, GmshSession, add_physical_groups, describe, write_msh  # noqa: E402
+from gmshtools import BASE_OPTIONS, GmshSession, mesh_and_write  # noqa: E402
 
 #: Physical group name -> (dimension, tag).
 GROUPS: dict[str, tuple[int, int]] = {
@@ -86,12 +86,7 @@ def build_box(lx: float, ly: float, lz: float, h: float, output: str, *,
                 if abs(value - target) < tol:
                     entities[name] = [surf]
         gmsh.model.mesh.setTransfiniteVolume(vol)  # no recombination: tetrahedra
-        add_physical_groups(GROUPS, entities)
-        gmsh.model.mesh.generate(3)
-        write_msh(output)
-        if verbose:
-            print(describe(GROUPS))
-    return output
+        return mesh_and_write(GROUPS, entities, output, verbose)
 
 
 def main(argv: list[str] | None = None) -> None:

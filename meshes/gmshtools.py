@@ -121,6 +121,22 @@ def add_physical_groups(groups: Mapping[str, tuple[int, int]],
         gmsh.model.setPhysicalName(dim, tag, name)
 
 
+def mesh_and_write(groups: Mapping[str, tuple[int, int]],
+                   entities: Mapping[str, Sequence[int]], output: str,
+                   verbose: bool = False) -> str:
+    """Name the groups, mesh in 3-D, write the file and, if asked, describe it.
+
+    Returns:
+        ``output``.
+    """
+    add_physical_groups(groups, entities)
+    gmsh.model.mesh.generate(3)
+    write_msh(output)
+    if verbose:
+        print(describe(groups))
+    return output
+
+
 def write_msh(path: str) -> None:
     """Write the current mesh as MSH 4.1 ASCII, physical groups only.
 

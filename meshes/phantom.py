@@ -47,7 +47,7 @@ import gmsh
 # The shared helpers live next to this file; make them importable however
 # this file is loaded (as a script, a module of the folder, or by path).
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from gmshtools import BASE_OPTIONS, GmshSession, add_physical_groups, describe, write_msh  # noqa: E402
+from gmshtools import BASE_OPTIONS, GmshSession, mesh_and_write  # noqa: E402
 
 #: Default target edge length (m): about 3 200 nodes, a few seconds to solve.
 DEFAULT_SIZE = 0.0075
@@ -212,12 +212,7 @@ def build_phantom(size: float = DEFAULT_SIZE, output: str | None = None, *,
         fd, output = tempfile.mkstemp(prefix="phantom-", suffix=".msh")
         os.close(fd)
     with GmshSession("phantom", dict(_OPTIONS, **{"Mesh.MeshSizeMax": size})):
-        add_physical_groups(GROUPS, _build_geometry())
-        gmsh.model.mesh.generate(3)
-        write_msh(output)
-        if verbose:
-            print(describe(GROUPS))
-    return output
+        return mesh_and_write(GROUPS, _build_geometry(), output, verbose)
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -23,7 +23,7 @@ import gmsh
 # The shared helpers live next to this file; make them importable however
 # this file is loaded (as a script, a module of the folder, or by path).
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from gmshtools import BASE_OPTIONS, GmshSession, add_physical_groups, describe, write_msh  # noqa: E402
+from gmshtools import BASE_OPTIONS, GmshSession, mesh_and_write  # noqa: E402
 
 #: Physical group name -> (dimension, tag).
 GROUPS: dict[str, tuple[int, int]] = {
@@ -64,12 +64,7 @@ def build_sphere_cap(radius: float, cut_height: float, h: float, output: str, *,
         for _, surf in gmsh.model.getBoundary([(3, vol)], oriented=False):
             kind = "flat" if gmsh.model.getType(2, surf) == "Plane" else "cap"
             entities[kind].append(surf)
-        add_physical_groups(GROUPS, entities)
-        gmsh.model.mesh.generate(3)
-        write_msh(output)
-        if verbose:
-            print(describe(GROUPS))
-    return output
+        return mesh_and_write(GROUPS, entities, output, verbose)
 
 
 def main(argv: list[str] | None = None) -> None:
