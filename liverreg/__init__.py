@@ -6,7 +6,7 @@ The pipeline, one module per stage: `mesh` and `zones` (the body), `materials`,
 """
 
 from .control import Control, Regularisation
-from .forward import ConvergenceError, ForwardModel
+from .forward import ConvergenceError, ForwardModel, LinearSolveError
 from .materials import LinearElastic, Material, NeoHookean, SaintVenantKirchhoff, material
 from .mesh import Body, MeshError, create_body, load_mesh, read_mesh_file
 from .misfit import Misfit, load_points
@@ -16,7 +16,7 @@ from .zones import Ball, Box, NormalCone, ZoneError
 
 __all__ = [
     "Ball", "Body", "Box", "Control", "ConvergenceError", "ForwardModel", "Iteration",
-    "LinearElastic", "Material", "MeshError", "Misfit", "NeoHookean", "NormalCone",
+    "LinearElastic", "LinearSolveError", "Material", "MeshError", "Misfit", "NeoHookean", "NormalCone",
     "ReducedFunctional", "RegistrationResult", "Regularisation", "SaintVenantKirchhoff",
     "ZoneError", "control_bounds", "create_body", "load_mesh", "load_points", "material",
     "minimize", "read_mesh_file",

@@ -38,6 +38,10 @@ class ConvergenceError(RuntimeError):
     """The nonlinear solve did not converge, even with load stepping."""
 
 
+class LinearSolveError(RuntimeError):
+    """The direct solver failed (e.g. a factorisation error), even after a retry."""
+
+
 def _set_options(prefix: str, options: dict) -> None:
     opts = PETSc.Options()
     for k, v in options.items():
@@ -236,13 +240,34 @@ class ForwardModel:
         self.solves += 1
         if self.material.is_linear:
             self._rhs.array[:] = self._lift.array + np.where(self.free, total, 0.0)
-            self.ksp.solve(self._rhs, self._x)
+            self._linear_solve(self._rhs, self._x)
             _compat.ghost_update_forward(self._x)
         else:
             self._solve_nonlinear(total)
         self._state_load = total.copy()
         self._solved = True
         return self.u
+
+    def _linear_solve(self, b, x, transpose: bool = False) -> None:
+        """One solve with the current factorisation; a failed one is retried once
+        on a fresh factorisation, then raises rather than leave inf in x."""
+        for attempt in range(2):
+            (self.ksp.solveTranspose if transpose else self.ksp.solve)(b, x)
+            reason = self.ksp.getConvergedReason()
+            if reason >= 0:
+                return
+            info = ""
+            try:
+                F = self.ksp.getPC().getFactorMatrix()
+                info = f", MUMPS INFOG(1) = {F.getMumpsInfog(1)}"
+            except Exception:  # noqa: BLE001 - not MUMPS, or no factor yet
+                pass
+            if attempt == 0:
+                self.ksp.reset()  # drop the factorisation; set it up anew
+                self.ksp.setOperators(self._A)
+                self.ksp.setFromOptions()
+        raise LinearSolveError(f"the direct solve failed twice (KSP reason {reason}{info}); "
+                               "try other PETSc options, e.g. mat_mumps_icntl_14: 200")
 
     def solve_forces(self, forces: np.ndarray | None) -> fem.Function:
         """Solve under nodal forces (n_input, 3) given in the node order of the input file."""
@@ -322,7 +347,7 @@ class ForwardModel:
             self.ksp.setOperators(self._A)
         self._rhs.array[:] = np.where(self.free, rhs, 0.0)
         p = self._rhs.duplicate()
-        self.ksp.solveTranspose(self._rhs, p)
+        self._linear_solve(self._rhs, p, transpose=True)
         out = p.array.copy()
         p.destroy()
         return out
@@ -343,7 +368,7 @@ class ForwardModel:
         b, x = self._rhs.duplicate(), self._rhs.duplicate()
         for k in range(loads.shape[1]):  # one back-substitution per column
             b.array[:] = loads[:, k]
-            self.ksp.solve(b, x)
+            self._linear_solve(b, x)
             out[:, k] = x.array
         b.destroy()
         x.destroy()

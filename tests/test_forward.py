@@ -140,3 +140,13 @@ def test_forces_in_input_order_and_bad_loads(beam):
         model.solve(bad)
     with pytest.raises(ValueError, match="input node order"):
         model.solve_forces(np.zeros((3, 3)))
+
+
+@pytest.mark.skipif(MPI.COMM_WORLD.size > 1, reason="PETSc's own LU is serial")
+def test_failed_factorisation_raises_instead_of_returning_inf(beam):
+    # a zero-pivot threshold no pivot passes: PETSc's LU fails every time
+    options = {"pc_type": "lu", "pc_factor_mat_solver_type": "petsc",
+               "pc_factor_zeropivot": 1e30}
+    model = lr.ForwardModel(beam, MATERIALS["linear"], petsc_options=options)
+    with pytest.raises(lr.LinearSolveError, match="failed twice"):
+        model.solve(_patch_load(beam, (0, 0, 100.0)))
