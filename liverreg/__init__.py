@@ -18,7 +18,7 @@ __all__ = [
     "Ball", "Body", "Box", "Control", "ConvergenceError", "ForwardModel", "Iteration",
     "LinearElastic", "LinearSolveError", "Material", "MeshError", "Misfit", "NeoHookean",
     "NormalCone", "ReducedFunctional", "RegistrationResult", "Regularisation",
-    "SaintVenantKirchhoff", "ZoneError", "control_bounds", "create_body", "load_mesh", "load_points", "material",
-    "minimize", "read_mesh_file",
+    "SaintVenantKirchhoff", "ZoneError", "control_bounds", "create_body", "load_mesh",
+    "load_points", "material", "minimize", "read_mesh_file",
 ]
 __version__ = "0.1.0"
