@@ -18,6 +18,7 @@ import numpy as np
 import ufl
 from dolfinx import fem
 from dolfinx.fem import petsc as fem_petsc
+from mpi4py import MPI
 from petsc4py import PETSc
 
 from . import _compat
@@ -165,8 +166,6 @@ class ForwardModel:
     def _init_newton(self, options: dict) -> None:
         # Round-off floor of the residual: about eps times the internal force of a
         # unit strain on an element, stiffness diagonal (N/m) times a cell size (m).
-        from mpi4py import MPI
-
         body = self.body
         one = fem.Constant(body.mesh, _compat.scalar_type(1.0))
         volume = body.comm.allreduce(fem.assemble_scalar(
@@ -209,8 +208,6 @@ class ForwardModel:
 
     def _state_changed(self) -> bool:
         """Whether u moved since the tangent was assembled, on any rank (collective)."""
-        from mpi4py import MPI
-
         moved = not np.array_equal(self._A_at, self.u.x.array)
         return self.body.comm.allreduce(moved, op=MPI.LOR)
 
@@ -288,8 +285,6 @@ class ForwardModel:
         return v
 
     def _newton(self, load: np.ndarray) -> bool:
-        from mpi4py import MPI
-
         self._load.array[:] = load
         # the internal forces are about the load balanced now or the one sought
         sq = np.array([load @ load, self._state_load @ self._state_load])
