@@ -58,33 +58,42 @@ class _And(Selector):
         return self.a.select(points, triangles, normals) & self.b.select(points, triangles, normals)
 
 
+class _Region(Selector):
+    """Boundary triangles whose three nodes lie in a region of space."""
+
+    def inside(self, points: np.ndarray) -> np.ndarray:
+        """Boolean mask over the nodes."""
+        raise NotImplementedError
+
+    def select(self, points, triangles, normals):
+        return self.inside(points)[triangles].all(axis=1)
+
+
 @dataclass(frozen=True)
-class Box(Selector):
+class Box(_Region):
     """Boundary triangles whose three nodes lie in the box ``lower <= x <= upper``."""
 
     lower: tuple[float, float, float]
     upper: tuple[float, float, float]
 
-    def select(self, points, triangles, normals):
+    def inside(self, points):
         lo, hi = np.asarray(self.lower, float), np.asarray(self.upper, float)
         if lo.shape != (3,) or hi.shape != (3,) or np.any(lo > hi):
             raise ZoneError(f"Box needs 3 lower bounds below 3 upper bounds, got {lo}, {hi}")
-        inside = np.all((points >= lo) & (points <= hi), axis=1)
-        return inside[triangles].all(axis=1)
+        return np.all((points >= lo) & (points <= hi), axis=1)
 
 
 @dataclass(frozen=True)
-class Ball(Selector):
+class Ball(_Region):
     """Boundary triangles whose three nodes lie within ``radius`` of ``center``."""
 
     center: tuple[float, float, float]
     radius: float
 
-    def select(self, points, triangles, normals):
+    def inside(self, points):
         if not self.radius > 0:
             raise ZoneError(f"Ball radius must be positive, got {self.radius}")
-        inside = np.linalg.norm(points - np.asarray(self.center, float), axis=1) <= self.radius
-        return inside[triangles].all(axis=1)
+        return np.linalg.norm(points - np.asarray(self.center, float), axis=1) <= self.radius
 
 
 @dataclass(frozen=True)
