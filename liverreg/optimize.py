@@ -127,7 +127,9 @@ def _projected(z, g, lo, hi):
 
 def minimize(rf: ReducedFunctional, c0: np.ndarray | None = None, bounds=None,
              zone_weights=None, gtol: float = 5e-4, maxiter: int = 200, maxfun: int | None = None,
-             callback=None, verbose: bool = False) -> RegistrationResult:
+             callback=None, verbose: bool = False, gtol_abs: float | None = None,
+             memory: int = 10, factr: float = 1e-15 / np.finfo(float).eps,
+             norm: str = "l2") -> RegistrationResult:
     """Minimise Phi with L-BFGS-B.
 
     Args:
@@ -136,16 +138,31 @@ def minimize(rf: ReducedFunctional, c0: np.ndarray | None = None, bounds=None,
         bounds, zone_weights: the admissible set, see `control_bounds`; c0 is
             clipped into it.
         gtol: stop when the projected gradient's norm falls below ``gtol`` times
-            that at the start (the paper's criterion, 5e-4).
+            that at the start of this run (the relative rule).
         maxiter, maxfun: limits on iterations and evaluations.
-        callback: called with each `Iteration` as it is recorded.
+        callback: called with each `Iteration` as it is recorded; when it returns
+            a non-empty string the run stops there, successfully, with that string
+            as the reason (e.g. a discrepancy-principle stop).
         verbose: log each iteration at INFO level on the ``liverreg`` logger.
+        gtol_abs: when given, stop instead when the projected gradient's norm is
+            below this absolute value (the rule of a sequence, see `Tracker`).
+        memory: L-BFGS-B's number of stored corrections (``maxcor``).
+        factr: L-BFGS-B's relative decrease tolerance in units of machine epsilon
+            (the paper uses 10); the default all but disables it.
+        norm: ``"l2"`` or ``"inf"``: the norm of the projected gradient in both rules.
 
     Returns:
         A `RegistrationResult`.
     """
     if not gtol > 0:
         raise ValueError(f"gtol must be > 0, got {gtol}")
+    if gtol_abs is not None and not gtol_abs > 0:
+        raise ValueError(f"gtol_abs must be > 0, got {gtol_abs}")
+    if norm not in ("l2", "inf"):
+        raise ValueError(f"norm must be 'l2' or 'inf', got {norm!r}")
+    if int(memory) < 1 or not factr > 0:
+        raise ValueError(f"memory must be >= 1 and factr > 0, got {memory}, {factr}")
+    order = 2 if norm == "l2" else np.inf
     if int(maxiter) < 1:
         raise ValueError(f"maxiter must be >= 1, got {maxiter}")
     ctl = rf.control
@@ -160,7 +177,7 @@ def minimize(rf: ReducedFunctional, c0: np.ndarray | None = None, bounds=None,
 
     def record(z):
         value, g = rf(z)
-        gn = float(np.linalg.norm(_projected(z, g, lo, hi)))
+        gn = float(np.linalg.norm(_projected(z, g, lo, hi), ord=order))
         it = Iteration(len(history), value, gn, rf.evaluations - start_evals,
                        time.perf_counter() - t0)
         history.append(it)
@@ -168,18 +185,27 @@ def minimize(rf: ReducedFunctional, c0: np.ndarray | None = None, bounds=None,
         if verbose:
             log.info("it %3d  Phi %.6e  |g| %.3e  evals %d", it.iteration, value, gn,
                      it.evaluations)
-        if callback is not None:
-            callback(it)
-        return gn
+        stop = callback(it) if callback is not None else None
+        return gn, stop
 
-    g0 = record(z0)
+    g0, stop0 = record(z0)
+    tol = gtol * g0 if gtol_abs is None else gtol_abs
+    rule = (f"relative projected gradient below {gtol:g}" if gtol_abs is None
+            else f"projected gradient below {gtol_abs:.3g}")
     reason, success = "", False
     if g0 == 0.0:
         reason, success = "the starting point is stationary", True
+    elif stop0:
+        reason, success = str(stop0), True
+    elif gtol_abs is not None and g0 <= tol:
+        reason, success = rule + " at the start", True
     else:
         def cb(zk):
-            if record(zk) <= gtol * g0:
-                raise _Converged
+            gn, stop = record(zk)
+            if stop:
+                raise _Converged(str(stop))
+            if gn <= tol:
+                raise _Converged(rule)
 
         def fun(z):
             try:
@@ -187,7 +213,8 @@ def minimize(rf: ReducedFunctional, c0: np.ndarray | None = None, bounds=None,
             except ConvergenceError as e:  # keep the last iterate rather than lose the run
                 raise _Failed(str(e)) from e
 
-        options = {"maxiter": int(maxiter), "gtol": 0.0, "ftol": 1e-15}
+        options = {"maxiter": int(maxiter), "gtol": 0.0, "ftol": factr * np.finfo(float).eps,
+                   "maxcor": int(memory)}
         if maxfun is not None:
             options["maxfun"] = int(maxfun)
         try:
@@ -195,11 +222,13 @@ def minimize(rf: ReducedFunctional, c0: np.ndarray | None = None, bounds=None,
                                           bounds=scipy.optimize.Bounds(lo, hi), callback=cb,
                                           options=options)
             reason = res.message if isinstance(res.message, str) else res.message.decode()
+            # L-BFGS-B's own tests (no relative decrease left, factr) are a convergence
+            success = reason.startswith("CONVERGENCE")
             # the last iterate is recorded if L-BFGS-B stopped between callbacks
             if not np.array_equal(res.x, state["z"]):
                 record(res.x)
-        except _Converged:
-            reason, success = f"relative projected gradient below {gtol:g}", True
+        except _Converged as e:
+            reason, success = str(e), True
         except _Failed as e:
             reason = f"stopped at the last iterate: the forward solve failed at a trial point ({e})"
 
