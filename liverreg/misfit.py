@@ -8,6 +8,16 @@ onto the nodes of the triangle hit with the barycentric weights of p_j: a
 projection on an edge or a vertex has zero weight on the other nodes, so the
 triangle libigl picks there does not matter.
 
+Speed: building libigl's tree on the whole surface at every evaluation costs
+more than everything else of a linear evaluation. The query is therefore run on
+the triangles near the cloud only, chosen at an *anchor* state X_a: those whose
+circumscribing ball (centre c_T, radius r_T at X_a) comes within R of a cloud
+point. Any point of a triangle left out lies, at a state X, within r_T + delta of
+c_T, delta = max_nodes |X - X_a|, so it is farther than R - delta from every cloud
+point. The subset's answer is therefore exact whenever every point's distance is
+at most R - delta; when that check fails the subset is chosen anew at X (with a
+larger R if needed). Nothing is approximate: the result is that of the full tree.
+
 In parallel every rank holds the whole deformed matching surface (gathered, it
 is small) and returns the derivative on the dofs it owns.
 """
@@ -18,6 +28,7 @@ import os
 
 import igl
 import numpy as np
+from scipy.spatial import cKDTree
 
 from .mesh import Body
 
@@ -80,21 +91,36 @@ class Misfit:
         if loss == "trimmed" and not 0 <= trim < 1:
             raise ValueError(f"trim must be in [0, 1), got {trim}")
         self.body, self.loss, self.delta, self.trim = body, loss, delta, trim
-        self.points = load_points(points)
-        m = len(self.points)
-        if weights is None:
-            self.weights = np.ones(m)
-        else:
-            self.weights = np.asarray(weights, dtype=float).ravel()
-            if self.weights.shape != (m,) or np.any(self.weights < 0) or not self.weights.any() \
-                    or not np.all(np.isfinite(self.weights)):
-                raise ValueError(f"weights must be {m} finite values >= 0, not all zero")
         zone = body.zones["matching"]
         self.nodes = np.unique(zone.triangles)  # the surface; isolated zone nodes play no part
-        self.triangles = np.searchsorted(self.nodes, zone.triangles).astype(np.int64)
+        self.triangles = np.ascontiguousarray(
+            np.searchsorted(self.nodes, zone.triangles).astype(np.int64))
         self.reference = body.input_points[self.nodes]
         self._pos, self._dofs = body.owned_dofs(self.nodes)
         self._serial = body.comm.size == 1
+        #: counts of closest-point queries: on the near subset, and subset (re)choices
+        self.queries = {"subset": 0, "anchor": 0}
+        self._radius = None  # first radius tried when a subset is chosen
+        self.set_points(points, weights)
+
+    def set_points(self, points, weights=None) -> None:
+        """Observe another cloud (e.g. the next camera frame), keeping the surface set-up.
+
+        Args:
+            points: (m, 3) observed points (metres), or a file of them.
+            weights: optional per-point weights (m,), >= 0, not all zero.
+        """
+        pts = load_points(points)
+        m = len(pts)
+        if weights is None:
+            w = np.ones(m)
+        else:
+            w = np.asarray(weights, dtype=float).ravel()
+            if w.shape != (m,) or np.any(w < 0) or not w.any() or not np.all(np.isfinite(w)):
+                raise ValueError(f"weights must be {m} finite values >= 0, not all zero")
+        self.points, self.weights = np.ascontiguousarray(pts), w
+        self._cloud_tree = cKDTree(self.points)
+        self._near = None  # (anchor state, R, subset, its triangles): chosen at first use
         self.last = None  # details of the last evaluation, for diagnostics
 
     def surface_displacement(self, u_local: np.ndarray) -> np.ndarray:
@@ -114,7 +140,7 @@ class Misfit:
         """J and dJ/du on the matching nodes (n_match, 3), given their displacement."""
         X = np.ascontiguousarray(self.reference + u_match)
         y = self.points
-        _, tri, proj = igl.point_mesh_squared_distance(y, X, self.triangles)
+        tri, proj = self._closest(X)
         res = proj - y
         r = np.linalg.norm(res, axis=1)
         w = self.weights.copy()
@@ -134,11 +160,52 @@ class Misfit:
         f = self.triangles[tri]
         lam = _barycentric(proj, X[f[:, 0]], X[f[:, 1]], X[f[:, 2]])
         coef = (w * scale / m)[:, None] * res
-        grad = np.zeros_like(X)
-        for k in range(3):
-            np.add.at(grad, f[:, k], lam[:, k:k + 1] * coef)
+        contrib = (lam[:, :, None] * coef[:, None, :]).reshape(-1, 3)
+        idx = f.ravel()
+        grad = np.column_stack([np.bincount(idx, weights=contrib[:, d], minlength=len(X))
+                                for d in range(3)])
         self.last = {"distances": r, "projections": proj, "triangles": tri, "weights": w}
         return value, grad
+
+    def _closest(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Closest triangle (index into ``triangles``) and point of each cloud point at X."""
+        y = self.points
+        if self._near is not None:
+            Xa, R, subset, tris = self._near
+            delta = float(np.sqrt(np.max(np.einsum("ij,ij->i", X - Xa, X - Xa))))
+            if delta < R:
+                sq, t, p = igl.point_mesh_squared_distance(y, X, tris)
+                self.queries["subset"] += 1
+                if sq.max() <= (R - delta) ** 2:  # no left-out triangle can be closer
+                    return subset[t], p
+        # choose the subset anew at X: start from the last radius, double until proven
+        self.queries["anchor"] += 1
+        T = self.triangles
+        corners = X[T]
+        centre = corners.mean(axis=1)
+        radius = np.sqrt(np.max(np.einsum("ijk,ijk->ij", corners - centre[:, None],
+                                          corners - centre[:, None]), axis=1))
+        R = self._radius if self._radius is not None else float(radius.mean())
+        while True:
+            d, _ = self._cloud_tree.query(centre, distance_upper_bound=R + radius.max())
+            subset = np.flatnonzero(d <= R + radius)
+            if len(subset) == 0:
+                R *= 2.0
+                continue
+            if len(subset) == len(T):
+                _, t, p = igl.point_mesh_squared_distance(y, X, T)
+                self._near = None
+                return t, p
+            tris = np.ascontiguousarray(T[subset])
+            sq, t, p = igl.point_mesh_squared_distance(y, X, tris)
+            dmax = float(np.sqrt(sq.max()))
+            if dmax <= R:
+                # next time, leave room for the state to move about as far as the
+                # points are off now (a failed check only costs a new choice)
+                self._radius = 2.0 * dmax + 0.25 * float(radius.mean())
+                self._near = (X.copy(), R, subset, tris)
+                return subset[t], p
+            R = max(2.0 * R, 2.0 * dmax)
 
     def value_and_gradient(self, u_local: np.ndarray) -> tuple[float, np.ndarray]:
         """J(u) and its derivative on the owned dofs (3 n_owned,).

@@ -129,7 +129,8 @@ def minimize(rf: ReducedFunctional, c0: np.ndarray | None = None, bounds=None,
              zone_weights=None, gtol: float = 5e-4, maxiter: int = 200, maxfun: int | None = None,
              callback=None, verbose: bool = False, gtol_abs: float | None = None,
              memory: int = 10, factr: float = 1e-15 / np.finfo(float).eps,
-             norm: str = "l2") -> RegistrationResult:
+             norm: str = "l2", first_step: float | None = None,
+             objective_scale: float = 1.0) -> RegistrationResult:
     """Minimise Phi with L-BFGS-B.
 
     Args:
@@ -150,6 +151,12 @@ def minimize(rf: ReducedFunctional, c0: np.ndarray | None = None, bounds=None,
         factr: L-BFGS-B's relative decrease tolerance in units of machine epsilon
             (the paper uses 10); the default all but disables it.
         norm: ``"l2"`` or ``"inf"``: the norm of the projected gradient in both rules.
+        first_step: length, in the variable z that L-BFGS-B sees, of its first trial
+            step (None: L-BFGS-B's own, a step of length 1 whatever the problem's
+            scale). Implemented by scaling the variable; later steps are scale-free.
+        objective_scale: L-BFGS-B is given Phi times this (> 0). Only its decrease
+            test (``factr``, relative to max(|Phi|, 1)) depends on it: a scale of
+            1/Phi(0) makes that test independent of the units (J is in m^2).
 
     Returns:
         A `RegistrationResult`.
@@ -165,6 +172,10 @@ def minimize(rf: ReducedFunctional, c0: np.ndarray | None = None, bounds=None,
     order = 2 if norm == "l2" else np.inf
     if int(maxiter) < 1:
         raise ValueError(f"maxiter must be >= 1, got {maxiter}")
+    if not (np.isfinite(objective_scale) and objective_scale > 0):
+        raise ValueError(f"objective_scale must be finite and > 0, got {objective_scale}")
+    if first_step is not None and not (np.isfinite(first_step) and first_step > 0):
+        raise ValueError(f"first_step must be finite and > 0, got {first_step}")
     ctl = rf.control
     clo, chi = control_bounds(ctl, bounds, zone_weights)
     c0 = np.zeros(ctl.size) if c0 is None else ctl.check(c0)
@@ -200,16 +211,29 @@ def minimize(rf: ReducedFunctional, c0: np.ndarray | None = None, bounds=None,
     elif gtol_abs is not None and g0 <= tol:
         reason, success = rule + " at the start", True
     else:
+        # L-BFGS-B sees zeta = z / sigma: its first step is 1/|g| along -g (unit length)
+        # or, when every variable is boxed, -g itself (length sigma^2 |g_z|)
+        sigma = 1.0
+        if first_step is not None:
+            gz = np.linalg.norm(_projected(z0, rf(z0)[1], lo, hi))
+            boxed = bool(np.all(np.isfinite(lo)) and np.all(np.isfinite(hi)))
+            sigma = np.sqrt(first_step / gz) if boxed else first_step
+        zeta0 = z0 / sigma
+
+        def to_z(zeta):  # exactly z0 at the start, so that the cache answers there
+            return z0 if np.array_equal(zeta, zeta0) else sigma * zeta
+
         def cb(zk):
-            gn, stop = record(zk)
+            gn, stop = record(to_z(zk))
             if stop:
                 raise _Converged(str(stop))
             if gn <= tol:
                 raise _Converged(rule)
 
-        def fun(z):
+        def fun(zeta):
             try:
-                return rf(z)
+                value, g = rf(to_z(zeta))
+                return objective_scale * value, (objective_scale * sigma) * g
             except ConvergenceError as e:  # keep the last iterate rather than lose the run
                 raise _Failed(str(e)) from e
 
@@ -218,15 +242,15 @@ def minimize(rf: ReducedFunctional, c0: np.ndarray | None = None, bounds=None,
         if maxfun is not None:
             options["maxfun"] = int(maxfun)
         try:
-            res = scipy.optimize.minimize(fun, z0, jac=True, method="L-BFGS-B",
-                                          bounds=scipy.optimize.Bounds(lo, hi), callback=cb,
-                                          options=options)
+            res = scipy.optimize.minimize(fun, zeta0, jac=True, method="L-BFGS-B",
+                                          bounds=scipy.optimize.Bounds(lo / sigma, hi / sigma),
+                                          callback=cb, options=options)
             reason = res.message if isinstance(res.message, str) else res.message.decode()
             # L-BFGS-B's own tests (no relative decrease left, factr) are a convergence
             success = reason.startswith("CONVERGENCE")
             # the last iterate is recorded if L-BFGS-B stopped between callbacks
-            if not np.array_equal(res.x, state["z"]):
-                record(res.x)
+            if not np.array_equal(to_z(res.x), state["z"]):
+                record(to_z(res.x))
         except _Converged as e:
             reason, success = str(e), True
         except _Failed as e:

@@ -66,10 +66,11 @@ class ReducedFunctional:
             self.timings["setup"] += time.perf_counter() - t
 
     def _build_operator(self, block: int = 32) -> None:
-        u0 = self.model.solve(None).x.array.reshape(-1, 3)
+        u0 = self.model.solve(None).x.array.reshape(-1, 3).copy()
         self._u0 = self.misfit.surface_displacement(u0)
         body, mf, B = self.model.body, self.misfit, self.control.B.tocsc()
         S = np.empty((len(mf.nodes), 3, self.control.size))
+        X_all = np.empty((3 * body.n_owned, self.control.size))
         # a block of columns at a time, keeping only the matching-surface rows
         for k in range(0, self.control.size, block):
             cols = slice(k, min(k + block, self.control.size))
@@ -79,8 +80,37 @@ class ReducedFunctional:
                      else [(mf._pos, local)])
             for pos, val in parts:
                 S[pos, :, cols] = val
+            X_all[:, cols] = X
         self._S = S.reshape(-1, self.control.size)
+        self._X = X_all  # owned dofs: the whole displacement is a product too
+        self._u0_owned = u0.ravel()[: X_all.shape[0]].copy()
         self._ST = np.ascontiguousarray(self._S.T)
+
+    def set_points(self, points, weights=None) -> None:
+        """Observe another cloud: the misfit's points change, everything else is kept
+        (factorisation, reduced operator, the model's state as a warm start)."""
+        self.misfit.set_points(points, weights)
+        self._cache.clear()  # the cached values are those of the old cloud
+
+    def surface_displacement(self, c: np.ndarray) -> np.ndarray:
+        """Displacement (n_match, 3) of the matching nodes at control c, on every rank."""
+        c = self.control.check(c)
+        if self.dense:
+            return self._u0 + (self._S @ c).reshape(-1, 3)
+        return self.misfit.surface_displacement(self.displacement(c).x.array.reshape(-1, 3))
+
+    def linearised_surface_response(self, c: np.ndarray, dc: np.ndarray) -> np.ndarray:
+        """First-order change (n_match, 3) of the matching nodes' displacement when the
+        control moves from c by dc: exact for a linear model; otherwise one solve with
+        the tangent at the state of c (symmetric for a hyperelastic energy)."""
+        dc = self.control.check(dc)
+        if self.dense:
+            return (self._S @ dc).reshape(-1, 3)
+        self.displacement(c)
+        du = self.model.adjoint(self.control.load(dc))  # K^T = K: the tangent response
+        local = np.zeros_like(self.model.u.x.array)
+        local[: du.size] = du
+        return self.misfit.surface_displacement(local.reshape(-1, 3))
 
     def evaluate(self, c: np.ndarray) -> tuple[float, np.ndarray]:
         """Phi(c) and its derivative dPhi/dc (Euclidean, control vector)."""
@@ -137,6 +167,11 @@ class ReducedFunctional:
         # solve, another functional or the user may have moved it)
         if (self._state is None or self._state[0] != self.model.solves
                 or not np.array_equal(self._state[1], c)):
-            self.model.solve(self.control.load(c))
+            if self.dense:  # exact, and a product instead of a solve
+                u = self.model.u
+                u.x.array[: self._X.shape[0]] = self._u0_owned + self._X @ c
+                u.x.scatter_forward()
+            else:
+                self.model.solve(self.control.load(c))
             self._state = (self.model.solves, c.copy())
         return self.model.u

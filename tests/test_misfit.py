@@ -111,3 +111,41 @@ def test_bad_inputs(cap, kwargs, message):
 def test_missing_cloud_file(cap, tmp_path):
     with pytest.raises(FileNotFoundError):
         lr.Misfit(cap, tmp_path / "none.txt")
+
+
+def test_near_subset_gives_the_full_surface_answer(cap):
+    """The subset query is exact: same distances as libigl on the whole surface, over a
+    walk of states that moves the surface, and across a change of cloud."""
+    import igl
+
+    rng = np.random.default_rng(3)
+    y = _cloud(cap, rng, m=80, offset=1e-3)
+    y = y[y[:, 0] > 0]  # a partial cloud, so that the subset is a real one
+    mf = lr.Misfit(cap, y)
+    u = np.zeros((len(mf.nodes), 3))
+    smooth = np.sin(40 * mf.reference[:, [1, 2, 0]])
+    for k in range(12):
+        u = u + 4e-4 * k * smooth * rng.standard_normal(3)  # growing steps re-anchor
+        mf.surface_value_and_gradient(u)
+        X = mf.reference + u
+        sq, _, _ = igl.point_mesh_squared_distance(mf.points, X, mf.triangles)
+        assert np.allclose(mf.last["distances"], np.sqrt(sq), rtol=0, atol=1e-12)
+        if k == 6:
+            mf.set_points(y + 5e-4)
+    assert mf.queries["subset"] > 0 and mf.queries["anchor"] > 1, mf.queries
+
+
+def test_set_points_equals_a_new_misfit(cap):
+    rng = np.random.default_rng(4)
+    y1, y2 = _cloud(cap, rng, m=30), _cloud(cap, rng, m=45)
+    u = 1e-3 * np.cos(30 * lr.Misfit(cap, y1).reference)
+    mf = lr.Misfit(cap, y1)
+    mf.surface_value_and_gradient(u)
+    mf.set_points(y2)
+    v1, g1 = mf.surface_value_and_gradient(u)
+    v2, g2 = lr.Misfit(cap, y2).surface_value_and_gradient(u)
+    # the same projections up to round-off (another tree may order the sums differently)
+    assert v1 == pytest.approx(v2, rel=1e-12)
+    assert np.allclose(g1, g2, rtol=0, atol=1e-9 * np.abs(g2).max())
+    with pytest.raises(ValueError, match="weights"):
+        mf.set_points(y1, weights=np.ones(3))

@@ -1,0 +1,117 @@
+"""Force tracking on the paper's published sequences (Mestdagh & Cotin 2022, Table 2).
+
+Every sequence is registered on mesh-remeshed (the data were generated on
+mesh-default: no inverse crime) with its remeshed admissible zone, the nodal
+control, and the `Tracker`'s defaults (the paper's sequence stopping rule, warm
+starts). Prints, per sequence: evaluations per update, mean update time excluding
+the first cloud (a cold start), mean relative error of the resultant
+|f - f_true| / |f_true| (over the updates, as the authors average it, and over
+every step), converged steps and the set-up time.
+
+Usage:
+    python benchmarks/force_sequences.py [--data DIR] [--model linear neohookean]
+        [--sequences s1 s2 ...] [--steps N] [--first-step gauss-newton|unit] [--json FILE]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+import liverreg as lr
+
+ROOT = Path(__file__).resolve().parents[1]
+MATERIALS = {"linear": lambda: lr.LinearElastic(20000.0, 0.45),
+             "neohookean": lambda: lr.NeoHookean(4500.0, 0.49)}
+#: what the authors' code gives on this machine kind (s1..s5), from the data's README
+AUTHORS = {"linear": {"ms": [710, 440, 510, 680, 700], "evals": [11.1, 6.7, 8.0, 10.9, 11.4],
+                      "err": [8.6, 6.7, 4.0, 3.8, 8.4]}}
+
+
+def run_sequence(data: Path, model_name: str, seq: str, steps: int | None, first_step: str):
+    mesh = data / "liver" / "mesh-remeshed"
+    sdir = data / "liver" / "sequences" / model_name / seq
+    t0 = time.perf_counter()
+    body = lr.load_mesh(mesh / "liver.msh", fixed=mesh / "dirichlet-vertices.npy",
+                        loaded=sdir / "forces-vertices-remeshed.npy",
+                        matching=mesh / "matching-triangles.npy")
+    t_mesh = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    model = lr.ForwardModel(body, MATERIALS[model_name]())
+    control = lr.Control(body, "nodal")
+    tracker = lr.Tracker(model, control, first_step=first_step)
+    t_model = time.perf_counter() - t0
+    clouds = sorted((sdir / "pointclouds").glob("pc*.txt"))[:steps]
+    truth = np.load(sdir / "true-forces.npy")[: len(clouds)]
+    points = [np.loadtxt(c) for c in clouds]  # file reading is not the tracker's time
+    out = tracker.run(points, progress=False)
+    err = np.array([np.linalg.norm(s.force - f) / np.linalg.norm(f)
+                    for s, f in zip(out, truth, strict=True)])
+    upd = out[1:] if len(out) > 1 else out
+    return {
+        "model": model_name, "sequence": seq, "steps": len(out),
+        "ms_per_update": 1e3 * float(np.mean([s.time for s in upd])),
+        "ms_max_update": 1e3 * float(np.max([s.time for s in upd])),
+        "evaluations_per_update": float(np.mean([s.evaluations for s in upd])),
+        "newton_per_update": float(np.mean([s.newton_iterations for s in upd])),
+        "error_percent": 100 * float(np.nanmean(err[1:] if len(err) > 1 else err)),
+        "error_percent_all_steps": 100 * float(np.nanmean(err)),
+        "converged_steps": int(sum(s.converged for s in out)),
+        "failed_steps": int(sum(s.failed for s in out)),
+        "setup_s": t_model + tracker.setup_time, "mesh_read_s": t_mesh,
+        "first_update_s": out[0].time,
+        "reasons": sorted({s.reason for s in out}),
+        "misfit_queries": dict(tracker.rf.misfit.queries),
+    }
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--data", default=str(ROOT.parent / "shared" / "data" / "mestdagh2022"))
+    p.add_argument("--model", nargs="+", default=["linear", "neohookean"],
+                   choices=sorted(MATERIALS))
+    p.add_argument("--sequences", nargs="+", default=[f"s{i}" for i in range(1, 6)])
+    p.add_argument("--steps", type=int, default=None, help="clouds per sequence (all: 50)")
+    p.add_argument("--first-step", default="gauss-newton", choices=lr.tracking.FIRST_STEPS)
+    p.add_argument("--json", default=None, help="write the figures to this file")
+    args = p.parse_args(argv)
+    data = Path(args.data)
+    if not (data / "liver" / "mesh-remeshed").is_dir():
+        print(f"published data not found at {data} (give --data DIR): nothing measured")
+        return 0
+    print(f"# liverreg force tracking, mesh-remeshed, nodal control, first step "
+          f"{args.first_step}; {time.strftime('%Y-%m-%d')} on {platform.node()}")
+    print("| model | seq | steps | evals/update | ms/update (max) | error % (all steps) | "
+          "converged | set-up s | authors: ms, evals, error % |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    rows = []
+    for model_name in args.model:
+        for seq in args.sequences:
+            r = run_sequence(data, model_name, seq, args.steps, args.first_step)
+            rows.append(r)
+            a = AUTHORS.get(model_name)
+            i = int(seq[1:]) - 1
+            ref = (f"{a['ms'][i]}, {a['evals'][i]}, {a['err'][i]}" if a and 0 <= i < 5 else "-")
+            print(f"| {model_name} | {seq} | {r['steps']} | {r['evaluations_per_update']:.1f} | "
+                  f"{r['ms_per_update']:.1f} ({r['ms_max_update']:.0f}) | "
+                  f"{r['error_percent']:.2f} ({r['error_percent_all_steps']:.2f}) | "
+                  f"{r['converged_steps']}/{r['steps']} | {r['setup_s']:.2f} | {ref} |",
+                  flush=True)
+    for model_name in args.model:
+        sel = [r for r in rows if r["model"] == model_name]
+        print(f"{model_name}: mean error {np.mean([r['error_percent'] for r in sel]):.2f} %, "
+              f"mean update {np.mean([r['ms_per_update'] for r in sel]):.1f} ms")
+    if args.json:
+        Path(args.json).write_text(json.dumps({"sequences": rows, "first_step": args.first_step,
+                                               "date": time.strftime("%Y-%m-%d")}, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

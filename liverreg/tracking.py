@@ -1,0 +1,297 @@
+"""Force tracking over a sequence of point clouds: one registration per frame, warm-started.
+
+A tool pulls on the organ, a camera delivers a cloud per frame, and the force is
+estimated frame after frame. `Tracker` is built once per sequence and keeps what
+does not change between frames: the model with its factorisation (and, for a
+linear model with a small control, the reduced operator), the control, the
+misfit's surface structures and the last state. Each `Tracker.update` swaps the
+points in and runs L-BFGS-B from the previous frame's control.
+
+Stopping rule of a sequence (the paper's, ``rule="sequence"``, the default): stop
+when the inf-norm of the projected gradient falls below ``gtol`` times that of the
+gradient at zero control for the FIRST cloud, a threshold then held fixed for the
+whole sequence. A rule relative to each run's own start (``rule="relative"``)
+would ask a warm start, whose first gradient is already small, for ever smaller
+gradients and run it to the iteration limit. Stopping early is also what keeps
+this ill-posed problem from fitting the noise of each frame.
+
+First trial step (``first_step="gauss-newton"``, the default): L-BFGS-B's first
+step of each run has unit length in its variable whatever the problem's scale (a
+1 N trial for a 0.5 N force), which a hyperelastic model pays for with hundreds
+of Newton iterations. The tracker sets it instead to the minimiser, along the
+steepest descent direction, of the Gauss-Newton point-to-plane model of the
+misfit: one linearised solve per frame, exact for a linear model.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import sys
+import time
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .control import Control, Regularisation
+from .forward import ConvergenceError, ForwardModel, LinearSolveError
+from .misfit import Misfit, _barycentric, load_points
+from .optimize import Iteration, _projected, control_bounds, minimize
+from .reduced import ReducedFunctional
+
+log = logging.getLogger("liverreg")
+
+RULES = ("sequence", "relative")
+FIRST_STEPS = ("gauss-newton", "unit")
+
+
+@dataclass
+class TrackingStep:
+    """What one frame of a sequence gave.
+
+    Attributes:
+        step: index of the frame (0 for the first cloud).
+        force, moment: resultant force (N) and moment (N m, about ``moment_point``).
+        nodal_forces, displacement: (n_input, 3) in the node order of the input file.
+        control: the control vector (see `Control`).
+        evaluations, iterations: of Phi, and of L-BFGS-B, in this frame.
+        newton_iterations: Newton iterations of the forward solves (0 if linear).
+        time: wall-clock seconds of the update (point swap included).
+        misfit: J at the control; rms: RMS distance of the points (metres).
+        reason: why L-BFGS-B stopped (or what failed).
+        converged: True when stopped by the stopping rule or L-BFGS-B's own tests.
+        failed: True when a solve failed: force, displacement and control are then
+            NaN and the tracker goes on from the last good control.
+        error: the failure's message, if any.
+        history: the L-BFGS-B iterations of this frame.
+    """
+
+    step: int
+    force: np.ndarray
+    moment: np.ndarray
+    nodal_forces: np.ndarray
+    displacement: np.ndarray
+    control: np.ndarray
+    evaluations: int
+    iterations: int
+    newton_iterations: int
+    time: float
+    misfit: float
+    rms: float
+    reason: str
+    converged: bool
+    failed: bool = False
+    error: str | None = None
+    history: list[Iteration] = field(default_factory=list)
+
+    def summary(self) -> dict:
+        """The scalars of the step, JSON-friendly."""
+        return {"step": self.step, "force": self.force.tolist(), "moment": self.moment.tolist(),
+                "norm": float(np.linalg.norm(self.force)), "evaluations": self.evaluations,
+                "iterations": self.iterations, "newton_iterations": self.newton_iterations,
+                "time_s": self.time, "misfit": self.misfit, "rms": self.rms,
+                "reason": self.reason, "converged": self.converged, "failed": self.failed,
+                "error": self.error}
+
+
+class Tracker:
+    """Registration of a sequence of clouds, each warm-started from the last good one.
+
+    Args:
+        model: the direct model (built once: its factorisation is reused).
+        control: the control on the loaded zone.
+        bounds, zone_weights: the admissible set (see `liverreg.control_bounds`).
+        rule: ``"sequence"`` (threshold from the first cloud, held fixed) or
+            ``"relative"`` (relative to each run's first gradient, `minimize`'s rule).
+        gtol: the factor of either rule (5e-4, the paper's).
+        maxiter: L-BFGS-B iterations per frame at most.
+        memory: L-BFGS-B corrections kept; default the control's size (the paper's).
+        factr: L-BFGS-B's relative decrease test in units of machine epsilon (10,
+            the paper's).
+        first_step: ``"gauss-newton"`` or ``"unit"`` (L-BFGS-B's own), see the module.
+        regularisation: optional `Regularisation`.
+        reduced_operator: passed to `ReducedFunctional`.
+        loss, delta, trim: the misfit's loss (see `Misfit`).
+        moment_point: point the moments are taken about (default: the origin).
+    """
+
+    def __init__(self, model: ForwardModel, control: Control, *, bounds=None,
+                 zone_weights=None, rule: str = "sequence", gtol: float = 5e-4,
+                 maxiter: int = 1000, memory: int | None = None, factr: float = 10.0,
+                 first_step: str = "gauss-newton", regularisation: Regularisation | None = None,
+                 reduced_operator="auto", loss: str = "l2", delta: float | None = None,
+                 trim: float = 0.1, moment_point=(0.0, 0.0, 0.0)):
+        if model.body is not control.body:
+            raise ValueError("model and control must be built on the same body")
+        if rule not in RULES:
+            raise ValueError(f"rule must be one of {RULES}, got {rule!r}")
+        if first_step not in FIRST_STEPS:
+            raise ValueError(f"first_step must be one of {FIRST_STEPS}, got {first_step!r}")
+        if not gtol > 0:
+            raise ValueError(f"gtol must be > 0, got {gtol}")
+        if int(maxiter) < 1:
+            raise ValueError(f"maxiter must be >= 1, got {maxiter}")
+        self.model, self.control = model, control
+        self.rule, self.gtol, self.maxiter = rule, gtol, int(maxiter)
+        self.memory = control.size if memory is None else int(memory)
+        self.factr, self.first_step = factr, first_step
+        self.regularisation, self.reduced_operator = regularisation, reduced_operator
+        self.misfit_options = {"loss": loss, "delta": delta, "trim": trim}
+        self.moment_point = np.asarray(moment_point, dtype=float)
+        self.bounds = control_bounds(control, bounds, zone_weights)
+        self.rf: ReducedFunctional | None = None
+        #: the absolute threshold of the sequence rule (set by the first cloud)
+        self.tolerance: float | None = None
+        self.current = np.zeros(control.size)  # the last good control
+        self.steps: list[TrackingStep] = []
+        self.setup_time = 0.0
+        self.objective_scale = 1.0
+
+    # -- one frame ------------------------------------------------------------------
+    def update(self, cloud, weights=None) -> TrackingStep:
+        """Register the next cloud, warm-started from the last good control.
+
+        Args:
+            cloud: (m, 3) points (metres) or a file of them.
+            weights: optional per-point weights.
+
+        Returns:
+            The `TrackingStep`, also appended to ``steps``.
+
+        Raises:
+            ValueError: on an unusable cloud (nothing is changed then).
+        """
+        t0 = time.perf_counter()
+        points = load_points(cloud)
+        ctl = self.control
+        if self.rf is None:
+            misfit = Misfit(self.model.body, points, weights=weights, **self.misfit_options)
+            self.rf = ReducedFunctional(self.model, ctl, misfit, self.regularisation,
+                                        reduced_operator=self.reduced_operator)
+            self.setup_time = time.perf_counter() - t0
+            z = np.zeros(ctl.size)
+            phi0, g = self.rf(z)
+            # L-BFGS-B's decrease test is relative to max(|Phi|, 1): with Phi in m^2
+            # it would be an absolute, unit-dependent one without this scale
+            self.objective_scale = 1.0 / phi0 if phi0 > 0 else 1.0
+            if self.rule == "sequence":
+                lo, hi = (ctl.to_optimizer(b) for b in self.bounds)
+                self.tolerance = self.gtol * float(np.max(np.abs(_projected(z, g, lo, hi))))
+        else:
+            self.rf.set_points(points, weights)
+        rf, k = self.rf, len(self.steps)
+        evals0, newton0 = rf.evaluations, self.model.newton_iterations
+        try:
+            step = self._register(k, t0)
+        except (ConvergenceError, LinearSolveError) as e:
+            # the model's state is a converged one (or is solved anew at the next
+            # frame); the next frame starts from the last good control
+            nan3 = np.full(3, np.nan)
+            nan_n = np.full((self.model.body.n_input, 3), np.nan)
+            step = TrackingStep(
+                step=k, force=nan3, moment=nan3.copy(), nodal_forces=nan_n,
+                displacement=nan_n.copy(), control=np.full(ctl.size, np.nan),
+                evaluations=rf.evaluations - evals0, iterations=0,
+                newton_iterations=self.model.newton_iterations - newton0,
+                time=time.perf_counter() - t0, misfit=np.nan, rms=np.nan,
+                reason=f"failed: {e}", converged=False, failed=True, error=str(e))
+            log.warning("step %d failed: %s", k, e)
+        step.evaluations = rf.evaluations - evals0
+        step.newton_iterations = self.model.newton_iterations - newton0
+        self.steps.append(step)
+        return step
+
+    def _register(self, k: int, t0: float) -> TrackingStep:
+        rf, ctl = self.rf, self.control
+        lo, hi = self.bounds
+        c0 = np.clip(self.current, lo, hi)
+        first = self._first_step(c0) if self.first_step == "gauss-newton" else None
+        options = {"gtol": self.gtol} if self.rule == "relative" else {
+            "gtol_abs": self.tolerance, "norm": "inf"}
+        res = minimize(rf, c0=c0, bounds=(lo, hi), maxiter=self.maxiter, memory=self.memory,
+                       factr=self.factr, first_step=first,
+                       objective_scale=self.objective_scale, **options)
+        failed_trial = res.reason.startswith("stopped at the last iterate")
+        self.current = res.control
+        rf.evaluate(res.control)  # cached: the misfit's last evaluation is the iterate's
+        distances = rf.misfit.last["distances"]
+        return TrackingStep(
+            step=k, force=res.force, moment=ctl.moment(res.control, self.moment_point),
+            nodal_forces=res.nodal_forces, displacement=res.displacement,
+            control=res.control, evaluations=res.evaluations, iterations=res.iterations,
+            newton_iterations=0, time=time.perf_counter() - t0, misfit=res.misfit,
+            rms=float(np.sqrt(np.mean(distances ** 2))), reason=res.reason,
+            converged=res.success and not failed_trial, history=res.history)
+
+    def _first_step(self, c0: np.ndarray) -> float | None:
+        """Length in z of the Gauss-Newton (point-to-plane) minimiser along -grad."""
+        rf, ctl = self.rf, self.control
+        z0 = ctl.to_optimizer(c0)
+        _, g = rf(z0)
+        lo, hi = (ctl.to_optimizer(b) for b in self.bounds)
+        pg = _projected(z0, g, lo, hi)
+        gn = np.linalg.norm(pg)
+        if gn == 0:
+            return None
+        dz = -pg / gn
+        dc = ctl.from_optimizer(dz)
+        mf = rf.misfit
+        mf.surface_value_and_gradient(rf.surface_displacement(c0))  # projections at c0
+        last = mf.last
+        du = rf.linearised_surface_response(c0, dc)
+        f = mf.triangles[last["triangles"]]
+        X = mf.reference + rf.surface_displacement(c0)
+        lam = _barycentric(last["projections"], X[f[:, 0]], X[f[:, 1]], X[f[:, 2]])
+        du_p = np.einsum("jk,jkd->jd", lam, du[f])  # motion of each projection point
+        res = last["projections"] - mf.points
+        r = np.linalg.norm(res, axis=1)
+        normal = np.divide(res, r[:, None], out=np.zeros_like(res), where=r[:, None] > 0)
+        w = last["weights"] / max(np.count_nonzero(last["weights"]), 1)
+        slope = float(g @ dz)  # the exact derivative along dz
+        curvature = float(w @ np.einsum("jd,jd->j", normal, du_p) ** 2)
+        if rf.regularisation is not None:
+            curvature += 2 * ctl.regularisation(rf.regularisation, dc)[0]
+        if not (curvature > 0 and slope < 0 and np.isfinite(curvature)):
+            return None
+        return -slope / curvature
+
+    # -- a sequence -----------------------------------------------------------------
+    def run(self, clouds: Iterable, progress: bool | None = None) -> list[TrackingStep]:
+        """Update with each cloud in turn (arrays or files); returns the new steps.
+
+        Args:
+            clouds: the clouds in order.
+            progress: show a tqdm bar; default: when stderr is a terminal.
+        """
+        clouds = list(clouds)
+        if progress is None:
+            progress = sys.stderr.isatty()
+        bar = None
+        if progress:
+            from tqdm import tqdm
+
+            bar = tqdm(total=len(clouds), unit="cloud", desc="tracking")
+        out = []
+        try:
+            for cloud in clouds:
+                step = self.update(cloud)
+                out.append(step)
+                if bar is not None:
+                    name = os.path.basename(os.fspath(cloud)) if isinstance(
+                        cloud, (str, os.PathLike)) else f"step {step.step}"
+                    bar.set_postfix_str(f"{name} |F| {np.linalg.norm(step.force):.3g} N")
+                    bar.update()
+        finally:
+            if bar is not None:
+                bar.close()
+        return out
+
+
+def track(model: ForwardModel, control: Control, clouds: Iterable, progress: bool | None = None,
+          **options) -> list[TrackingStep]:
+    """Track a force over clouds (arrays or files, in order): `Tracker` (options) then run."""
+    return Tracker(model, control, **options).run(clouds, progress=progress)
+
+
+__all__ = ["FIRST_STEPS", "RULES", "Tracker", "TrackingStep", "track"]

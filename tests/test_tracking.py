@@ -1,0 +1,116 @@
+"""Force tracking over a sequence of clouds: recovery at every step, warm starts, failures."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from conftest import ROOT
+from mpi4py import MPI
+from scenes import BOX, MATERIALS, make_body, observed_cloud, true_traction
+
+import liverreg as lr
+
+STEPS = 8
+
+
+def _sequence(box_mesh, material="linear"):
+    """A tool pulling harder and turning a little from frame to frame, as a camera sees
+    it: the true resultants and the clouds."""
+    body = make_body(box_mesh(*BOX, 0.0125), matching=lr.Box((-1, -1, BOX[2] - 1e-9),
+                                                             (1, 1, BOX[2] + 1e-9)))
+    model = lr.ForwardModel(body, MATERIALS[material])
+    control = lr.Control(body, "l2")
+    truths, clouds = [], []
+    for k in range(STEPS):
+        s = 0.6 + 0.4 * k / STEPS
+        c = true_traction(control, (60.0 * s * np.cos(s), 60.0 * s * np.sin(s), 200 * s))
+        clouds.append(observed_cloud(body, model, control, c, n_per_triangle=2, seed=k))
+        truths.append(control.resultant(c))
+    model.solve(None)  # forget the last true state
+    return model, control, truths, clouds
+
+
+@pytest.mark.parametrize("material", ["linear", "neohookean"])
+def test_tracking_recovers_every_step(box_mesh, material):
+    model, control, truths, clouds = _sequence(box_mesh, material)
+    tracker = lr.Tracker(model, control, gtol=1e-6)
+    steps = tracker.run(clouds, progress=False)
+    assert [s.step for s in steps] == list(range(STEPS))
+    for s, f in zip(steps, truths, strict=True):
+        err = np.linalg.norm(s.force - f) / np.linalg.norm(f)
+        assert s.converged and not s.failed, s.reason
+        assert err < 0.03, f"step {s.step}: {s.force} vs {f} ({err:.1%}, {s.reason})"
+        assert np.allclose(s.nodal_forces.sum(axis=0), s.force)
+        assert s.displacement.shape == (model.body.n_input, 3)
+        assert s.rms < 1e-3 * BOX[0]
+    if material != "linear":
+        assert sum(s.newton_iterations for s in steps) > 0
+
+
+def test_warm_starts_need_far_fewer_evaluations(box_mesh):
+    model, control, truths, clouds = _sequence(box_mesh)
+    tracker = lr.Tracker(model, control)
+    warm = [s.evaluations for s in tracker.run(clouds, progress=False)][1:]
+    # the same rule, threshold and first step, each frame from zero
+    cold = []
+    for cloud in clouds[1:]:
+        tracker.rf.set_points(cloud)
+        res = lr.minimize(tracker.rf, gtol_abs=tracker.tolerance, norm="inf",
+                          memory=control.size, factr=10.0, maxiter=1000,
+                          first_step=tracker._first_step(np.zeros(control.size)),
+                          objective_scale=tracker.objective_scale)
+        cold.append(res.evaluations)
+    print("evaluations per frame, warm", warm, "cold", cold)
+    assert np.mean(warm) < 0.5 * np.mean(cold), (warm, cold)
+
+
+def test_a_failed_step_is_reported_and_the_next_recovers(box_mesh, monkeypatch):
+    model, control, truths, clouds = _sequence(box_mesh)
+    tracker = lr.Tracker(model, control, gtol=1e-6, reduced_operator=False)
+    for cloud in clouds[:4]:
+        tracker.update(cloud)
+    good = tracker.current.copy()
+    solve = model.solve
+
+    def broken(*args, **kwargs):
+        raise lr.ConvergenceError("Newton did not converge (injected)")
+
+    monkeypatch.setattr(model, "solve", broken)
+    failed = tracker.update(clouds[4])
+    assert failed.failed and not failed.converged and "injected" in failed.error
+    assert np.all(np.isnan(failed.force)) and np.all(np.isnan(failed.displacement))
+    assert np.array_equal(tracker.current, good)  # the last good control is kept
+    monkeypatch.setattr(model, "solve", solve)
+    nxt = tracker.update(clouds[5])
+    err = np.linalg.norm(nxt.force - truths[5]) / np.linalg.norm(truths[5])
+    assert not nxt.failed and nxt.converged and err < 0.03, (nxt.reason, err)
+    assert len(tracker.steps) == 6
+
+
+def test_bad_input_changes_nothing(box_mesh):
+    model, control, truths, clouds = _sequence(box_mesh)
+    tracker = lr.Tracker(model, control)
+    tracker.update(clouds[0])
+    with pytest.raises(ValueError, match="non-finite"):
+        tracker.update(np.full((10, 3), np.nan))
+    assert len(tracker.steps) == 1
+    with pytest.raises(ValueError, match="rule"):
+        lr.Tracker(model, control, rule="paper")
+
+
+@pytest.mark.data
+@pytest.mark.skipif(MPI.COMM_WORLD.size > 1, reason="the benchmark is a serial run")
+def test_benchmark_runs_on_three_steps(data_dir, tmp_path):
+    out = tmp_path / "seq.json"
+    subprocess.run([sys.executable, str(ROOT / "benchmarks" / "force_sequences.py"),
+                    "--data", str(data_dir), "--model", "linear", "--sequences", "s1",
+                    "--steps", "3", "--json", str(out)], check=True, capture_output=True)
+    (row,) = json.loads(out.read_text())["sequences"]
+    assert row["steps"] == 3 and row["converged_steps"] == 3
+    assert {"model", "sequence", "ms_per_update", "evaluations_per_update", "error_percent",
+            "converged_steps", "setup_s"} <= set(row)
+    assert row["error_percent"] < 20
