@@ -117,3 +117,28 @@ def ghost_update_forward(v) -> None:
 def ghost_update_reverse(v) -> None:
     """Accumulate ghost contributions of a PETSc ghosted vector onto their owners."""
     v.ghostUpdate(addv=PETSc.InsertMode.ADD, mode=PETSc.ScatterMode.REVERSE)
+
+
+def bounding_box_tree(msh: mesh.Mesh, dim: int, entities: np.ndarray):
+    """A bounding box tree of mesh entities (``bb_tree`` from 0.8, a class before)."""
+    from dolfinx import geometry
+
+    entities = np.asarray(entities, dtype=np.int32)
+    if hasattr(geometry, "bb_tree"):  # dolfinx >= 0.8
+        return geometry.bb_tree(msh, dim, entities)
+    return geometry.BoundingBoxTree(msh, dim, entities)
+
+
+def point_collisions(tree, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Leaf boxes of a tree that contain each point, as CSR (offsets, entities).
+
+    ``compute_collisions_points`` from dolfinx 0.8, ``compute_collisions`` before.
+    """
+    from dolfinx import geometry
+
+    points = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
+    if hasattr(geometry, "compute_collisions_points"):
+        adj = geometry.compute_collisions_points(tree, points)
+    else:
+        adj = geometry.compute_collisions(tree, points)
+    return np.asarray(adj.offsets, dtype=np.int64), np.asarray(adj.array, dtype=np.int64)
