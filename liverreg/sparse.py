@@ -1,0 +1,451 @@
+"""Sparse-data registration: rigid pre-alignment, then elastic registration that stops at the noise.
+
+The pipeline (`SparseRegistration.register`):
+
+1. Rigid: trimmed ICP of the matching surface onto the cloud (`liverreg.rigid`),
+   skippable or replaced by a user's 4x4 transform. The cloud is mapped into the
+   model frame by its inverse, and the transform is composed into every output.
+2. Elastic: optimal control of the traction on the loaded (posterior) zone with
+   the ``l2`` inner product (L-BFGS-B steps are those of L2(loaded surface): the
+   smooth, mesh-independent loads come first), started from zero load, and
+   stopped by the discrepancy principle (Morozov): the first iterate whose RMS
+   point-to-surface distance is at most ``tau * sigma``. Fitting closer than
+   the noise level can only fit the noise; early stopping of a gradient-type
+   iteration is itself a regularisation, whose parameter (the iteration count)
+   this rule chooses from the data. ``sigma`` is the noise given by the user,
+   or else estimated from the cloud's own roughness (`estimate_noise`); ``tau``
+   = 1.15 > 1, as the principle asks, leaves room for the error of that estimate
+   and for the discretisation of the model's surface.
+3. Outputs: registered node positions and displacement in input order (both in
+   the cloud frame, the transform composed), traction, resultant force, the
+   misfit history; targets are mapped by `SparseResult.map`.
+
+The fictive-spring baseline (`SparseRegistration.spring_baseline`) is the classic
+non-rigid ICP on a finite element model: each cloud point is tied by a spring of
+stiffness k to its closest point of the deformed matching surface, the body is
+solved to equilibrium with those springs (same model, same fixed zone), the
+closest points are taken again, and so on until the surface stops moving.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import igl
+import numpy as np
+from petsc4py import PETSc
+from scipy.spatial import cKDTree
+from scipy.stats import chi2
+
+from .control import Control
+from .forward import LINEAR_SOLVER, ForwardModel, _set_options
+from .materials import LinearElastic, Material
+from .mesh import Body
+from .misfit import Misfit, load_points
+from .optimize import RegistrationResult, minimize
+from .reduced import ReducedFunctional
+from .synthetic import sample_on_triangles, triangle_areas
+from .rigid import RigidResult, apply_transform, as_transform, icp, invert
+from .targets import TargetInterpolator
+from .zones import boundary_triangles, outward_normals
+
+#: Discrepancy-principle factor: stop at RMS distance <= TAU * sigma.
+TAU = 1.15
+#: Neighbours of the local quadric fits of `estimate_noise`.
+NOISE_NEIGHBOURS = 24
+
+
+def estimate_noise(cloud: np.ndarray, k: int = NOISE_NEIGHBOURS) -> float:
+    """Noise level (standard deviation per coordinate, m) of a cloud sampled on a smooth surface.
+
+    For each point, a quadric height function ``h = a + b x + c y + d x^2 + e xy + f y^2``
+    is fitted by least squares to it and its k-1 nearest neighbours, in the frame of
+    their principal axes (h along the smallest). The surface is smooth at the scale
+    of the neighbourhood, so what the quadric cannot explain is the noise along the
+    normal, which for isotropic noise has the per-coordinate standard deviation:
+    ``s_i^2 = RSS_i / (k - 6)`` is unbiased. The estimate is the median of the s_i^2
+    (robust to outliers and to the few neighbourhoods across an edge of the
+    surface), divided by the median of chi2(k-6)/(k-6), its value for pure noise.
+    """
+    cloud = load_points(cloud)
+    m = len(cloud)
+    k = min(int(k), m)
+    if k < 10:
+        raise ValueError(f"estimating the noise needs at least 10 points, got {m}")
+    _, nbr = cKDTree(cloud).query(cloud, k=k)
+    Q = cloud[nbr] - cloud[nbr].mean(axis=1, keepdims=True)  # (m, k, 3)
+    _, _, Vt = np.linalg.svd(Q, full_matrices=False)
+    loc = np.einsum("mkj,mij->mki", Q, Vt)  # principal coordinates, 3rd = normal
+    x, y, h = loc[..., 0], loc[..., 1], loc[..., 2]
+    A = np.stack([np.ones_like(x), x, y, x * x, x * y, y * y], axis=-1)
+    AtA = np.einsum("mki,mkj->mij", A, A)
+    Atb = np.einsum("mki,mk->mi", A, h)
+    # tiny ridge for degenerate (collinear) neighbourhoods; negligible otherwise
+    ridge = 1e-12 * np.trace(AtA, axis1=1, axis2=2)[:, None, None] * np.eye(6)
+    sol = np.linalg.solve(AtA + ridge, Atb[..., None])[..., 0]
+    rss = np.sum((h - np.einsum("mki,mi->mk", A, sol)) ** 2, axis=1)
+    dof = k - 6
+    s2 = rss / dof
+    return float(np.sqrt(np.median(s2) / (chi2.median(dof) / dof)))
+
+
+def view_zones(points: np.ndarray, tets: np.ndarray, fixed_nodes: np.ndarray,
+               view=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Split a boundary into the face a camera sees and the hidden face.
+
+    Args:
+        points, tets: the mesh in input numbering.
+        fixed_nodes: input indices of the fixed zone (kept out of both faces).
+        view: unit vector towards the camera (outward normal of the seen side),
+            or None: the organ's thinnest principal axis (an organ lying in the
+            abdomen, a liver, is thinnest antero-posteriorly), oriented away
+            from the fixed zone (the veins and ligaments that hold a liver
+            attach it posteriorly).
+
+    Returns:
+        (seen triangles, hidden triangles, view): boundary triangles with an
+        outward normal towards the camera (n . view > 0), the others, both
+        without a fixed node, and the view vector used.
+    """
+    points, tets = np.asarray(points, float), np.asarray(tets, np.int64)
+    fixed_nodes = np.asarray(fixed_nodes, np.int64)
+    if view is None:
+        used = np.unique(tets)
+        c = points[used].mean(axis=0)
+        _, vec = np.linalg.eigh(np.cov((points[used] - c).T))
+        view = vec[:, 0]
+        if (points[fixed_nodes].mean(axis=0) - c) @ view > 0:
+            view = -view
+    view = np.asarray(view, float) / np.linalg.norm(view)
+    bnd, opp = boundary_triangles(tets)
+    n = outward_normals(points, bnd, opp)
+    free = ~np.isin(bnd, fixed_nodes).any(axis=1)
+    seen = (n @ view > 0) & free
+    return bnd[seen], bnd[~seen & free], view
+
+
+@dataclass
+class SparseResult:
+    """What a sparse-data registration found.
+
+    Attributes:
+        method: "rigid", "optimal-control" or "springs".
+        transform: 4x4 rigid transform model frame -> cloud frame used.
+        rigid: the ICP result (None when skipped or given).
+        displacement: (n_input, 3) elastic displacement in the model frame.
+        positions: (n_input, 3) registered node positions in the cloud frame.
+        noise: the noise level used by the stopping rule (m), and whether it
+            was estimated from the cloud (``noise_estimated``).
+        discrepancy: the RMS distance at which the elastic stage stops (m).
+        rms_history: RMS distance of the cloud to the surface per iteration (m).
+        reason: why the elastic stage stopped.
+        control, traction, nodal_forces, force: the load found (optimal control:
+            traction on the control nodes, nodal forces in input order, resultant;
+            springs: the spring forces).
+        time, timings: wall-clock seconds, in total and per stage.
+        registration: the `RegistrationResult` of the elastic stage, if any.
+    """
+
+    method: str
+    transform: np.ndarray
+    rigid: RigidResult | None
+    displacement: np.ndarray
+    positions: np.ndarray
+    noise: float | None = None
+    noise_estimated: bool = False
+    discrepancy: float | None = None
+    rms_history: list[float] = field(default_factory=list)
+    reason: str = ""
+    control: np.ndarray | None = None
+    nodal_forces: np.ndarray | None = None
+    force: np.ndarray | None = None
+    iterations: int = 0
+    time: float = 0.0
+    timings: dict = field(default_factory=dict)
+    registration: RegistrationResult | None = None
+    _body: Body | None = field(default=None, repr=False)
+
+    @property
+    def rms(self) -> float:
+        return self.rms_history[-1] if self.rms_history else float("nan")
+
+    def map(self, points: np.ndarray | TargetInterpolator) -> np.ndarray:
+        """Registered positions (cloud frame) of reference points inside the volume."""
+        interp = points if isinstance(points, TargetInterpolator) else \
+            TargetInterpolator(self._body, points)
+        return apply_transform(self.transform, interp.positions(self.displacement))
+
+
+class SparseRegistration:
+    """Registration of a body onto partial clouds of its matching surface.
+
+    Built once per mesh (the model's factorisation is shared by every cloud).
+
+    Args:
+        body: zones matching (the seen face), loaded (the hidden face where the
+            contacts act) and a small fixed zone.
+        material: linear elastic (E = 20 kPa, nu = 0.45) by default; any other
+            is allowed for the optimal control, the springs need a linear one.
+        inner_product: of the control, ``"l2"`` by default (see the module).
+        petsc_options: passed to the forward model.
+        reduced_operator: ``"auto"`` (default): for a linear material, the response
+            of the matching surface to every control dof is computed once here
+            (one back-substitution per dof: seconds, before the operation, when
+            the pre-operative model is known), so that each evaluation during
+            the registration is a dense product; True forces it, False never.
+    """
+
+    def __init__(self, body: Body, material: Material | None = None,
+                 inner_product: str = "l2", petsc_options: dict | None = None,
+                 reduced_operator="auto"):
+        for z in ("fixed", "loaded", "matching"):
+            if z not in body.zones:
+                raise ValueError(f"sparse registration needs a {z} zone on the body")
+        t = time.perf_counter()
+        self.body = body
+        self.material = material if material is not None else LinearElastic(20e3, 0.45)
+        self.model = ForwardModel(body, self.material, petsc_options=petsc_options)
+        self.control = Control(body, inner_product)
+        zone = body.zones["matching"]
+        self.surface_nodes = np.unique(zone.triangles)
+        self.surface_triangles = np.searchsorted(self.surface_nodes, zone.triangles)
+        self.dense = reduced_operator is True or (reduced_operator == "auto"
+                                                  and self.material.is_linear)
+        self._operator = None
+        if self.dense:  # built once: every cloud's functional shares it
+            rf = ReducedFunctional(self.model, self.control,
+                                   Misfit(body, body.input_points[self.surface_nodes[:3]]),
+                                   reduced_operator=True)
+            self._operator = (rf._u0, rf._S, rf._ST)
+        self.setup_time = time.perf_counter() - t
+        self._spring_ksp = None
+        self._roughness: dict[float, float] = {}
+
+    def discretisation_error(self, cloud: np.ndarray) -> float:
+        """How far the model's flat triangles are from a smooth surface, seen as noise (m).
+
+        `estimate_noise` of points sampled (a fixed seed) on the matching surface
+        at the cloud's density: what a perfect registration of noise-free data of
+        the smooth organ would still leave, which the stopping rule adds to the
+        noise (in quadrature) rather than ask the model to fit below it.
+        """
+        k = min(NOISE_NEIGHBOURS, len(cloud))
+        r, _ = cKDTree(cloud).query(cloud, k=k)
+        density = k / (np.pi * np.median(r[:, -1]) ** 2)  # points per m^2
+        key = round(float(np.log(density)), 1)
+        if key not in self._roughness:
+            tris = self.body.zones["matching"].triangles
+            P = self.body.input_points
+            area = triangle_areas(P, tris).sum()
+            n = int(min(max(density * area, 50), 2e5))
+            pts = sample_on_triangles(P, tris, n, np.random.default_rng(0))
+            self._roughness[key] = estimate_noise(pts)
+        return self._roughness[key]
+
+    # -- stages -----------------------------------------------------------------
+    def align(self, cloud: np.ndarray, rigid=True, **icp_options) -> tuple[np.ndarray,
+                                                                           RigidResult | None]:
+        """The rigid stage: (transform model -> cloud, ICP result or None)."""
+        if rigid is True:
+            r = icp(cloud, self.body.input_points[self.surface_nodes], self.surface_triangles,
+                    **icp_options)
+            return r.matrix, r
+        if rigid is False or rigid is None:
+            return np.eye(4), None
+        return as_transform(rigid), None
+
+    def _result(self, method, T, rigid, u, **kw) -> SparseResult:
+        return SparseResult(method=method, transform=T, rigid=rigid, displacement=u,
+                            positions=apply_transform(T, self.body.input_points + u),
+                            _body=self.body, **kw)
+
+    def rigid_only(self, cloud, rigid=True, **icp_options) -> SparseResult:
+        """The rigid stage alone, as a registration result (zero displacement)."""
+        t = time.perf_counter()
+        cloud = load_points(cloud)
+        T, r = self.align(cloud, rigid, **icp_options)
+        u = np.zeros((self.body.n_input, 3))
+        hist = [r.rms_all] if r is not None else []
+        dt = time.perf_counter() - t
+        return self._result("rigid", T, r, u, rms_history=hist, time=dt,
+                            timings={"rigid": dt}, reason="rigid only")
+
+    def register(self, cloud, noise: float | None = None, rigid=True, tau: float = TAU,
+                 maxiter: int = 500, gtol: float = 1e-6, bounds=None,
+                 icp_options: dict | None = None, **misfit_options) -> SparseResult:
+        """Rigid pre-alignment, then optimal control stopped at the noise level.
+
+        Args:
+            cloud: (m, 3) observed points (cloud frame), or a file of them.
+            noise: noise standard deviation per coordinate (m); estimated from the
+                cloud (`estimate_noise`) when None; 0 disables the noise stop.
+            rigid: True (ICP), False (the cloud is aligned already) or a 4x4
+                transform model -> cloud.
+            tau: discrepancy factor (> 1).
+            maxiter, gtol: L-BFGS-B limits when the noise stop is not reached.
+            bounds: admissible set of the traction (see `liverreg.minimize`).
+            icp_options: passed to `liverreg.rigid.icp`.
+            misfit_options: passed to `Misfit` (weights, loss, delta, trim).
+        """
+        t0 = time.perf_counter()
+        cloud = load_points(cloud)
+        if not tau >= 1:
+            raise ValueError(f"tau must be >= 1 (the discrepancy principle), got {tau}")
+        T, r = self.align(cloud, rigid, **(icp_options or {}))
+        t1 = time.perf_counter()
+        estimated = noise is None
+        sigma = estimate_noise(cloud) if estimated else float(noise)
+        if sigma < 0:
+            raise ValueError(f"noise must be >= 0, got {noise}")
+        delta_h = self.discretisation_error(cloud) if sigma > 0 else 0.0
+        sigma_eff = float(np.hypot(sigma, delta_h))
+        t2 = time.perf_counter()
+        y = apply_transform(invert(T), cloud)
+        misfit = Misfit(self.body, y, **misfit_options)
+        rf = ReducedFunctional(self.model, self.control, misfit, reduced_operator=False)
+        if self._operator is not None:  # the shared precomputed response
+            rf.dense = True
+            rf._u0, rf._S, rf._ST = self._operator
+        exact = misfit.loss == "l2" and np.all(misfit.weights == 1.0)
+        rms_hist: list[float] = []
+        target = tau * sigma_eff
+
+        def stop(it) -> str | None:
+            # Phi = J = 1/(2m) sum d^2 at the iterate itself: RMS = sqrt(2 Phi)
+            rms = (np.sqrt(2.0 * it.objective) if exact
+                   else float(np.sqrt(np.mean(misfit.last["distances"] ** 2))))
+            rms_hist.append(float(rms))
+            if sigma > 0 and rms <= target:
+                return (f"discrepancy principle: RMS distance {rms * 1e3:.3g} mm <= "
+                        f"{tau:g} x {sigma_eff * 1e3:.3g} mm (noise {sigma * 1e3:.3g} mm"
+                        + (" estimated" if estimated else "")
+                        + f", surface discretisation {delta_h * 1e3:.2g} mm)")
+            return None
+
+        res = minimize(rf, bounds=bounds, gtol=gtol, maxiter=maxiter, callback=stop)
+        t3 = time.perf_counter()
+        return self._result(
+            "optimal-control", T, r, res.displacement, noise=sigma, noise_estimated=estimated,
+            discrepancy=target,
+            rms_history=rms_hist, reason=res.reason, control=res.control,
+            nodal_forces=res.nodal_forces, force=res.force, iterations=res.iterations,
+            time=t3 - t0, registration=res,
+            timings={"rigid": t1 - t0, "noise": t2 - t1, "elastic": t3 - t2})
+
+    # -- the fictive-spring baseline -----------------------------------------------
+    def spring_baseline(self, cloud, stiffness: float, rigid=True, max_iterations: int = 30,
+                        tol: float = 1e-3, icp_options: dict | None = None) -> SparseResult:
+        """Non-rigid ICP with fictive springs on the same model and fixed zone.
+
+        Args:
+            cloud: (m, 3) observed points (cloud frame).
+            stiffness: spring stiffness per cloud point (N/m).
+            rigid: as in `register`.
+            max_iterations: bound on the closest-point updates.
+            tol: stop when no surface node moves by more than ``tol`` times the
+                largest displacement in an update.
+        """
+        if not self.material.is_linear:
+            raise ValueError("the spring baseline is implemented for a linear material")
+        if not stiffness > 0:
+            raise ValueError(f"the spring stiffness must be > 0, got {stiffness}")
+        t0 = time.perf_counter()
+        cloud = load_points(cloud)
+        T, r = self.align(cloud, rigid, **(icp_options or {}))
+        t1 = time.perf_counter()
+        y = apply_transform(invert(T), cloud)
+        body, model = self.body, self.model
+        m = len(y)
+        nodes, tris = self.surface_nodes, self.surface_triangles
+        X0 = body.input_points[nodes]
+        fixed = np.isin(nodes, body.zones["fixed"].nodes)
+        g_of_input = np.empty(body.n_input, dtype=np.int64)  # input node -> global block dof
+        g_of_input[body.global_input()] = np.arange(len(body.global_input()))
+        u = np.zeros((body.n_input, 3))
+        A = model._A.duplicate(copy=True)  # K with the fixed rows; springs are added to it
+        A.setOption(PETSc.Mat.Option.NEW_NONZERO_ALLOCATION_ERR, False)
+        ksp = self._spring_solver(A)
+        b, x = A.createVecRight(), A.createVecRight()
+        hist, reason, it = [], f"{max_iterations} closest-point updates", 0
+        for it in range(1, max_iterations + 1):
+            Xs = np.ascontiguousarray(X0 + u[nodes])
+            d2, tri, proj = igl.point_mesh_squared_distance(y, Xs, tris)
+            hist.append(float(np.sqrt(np.mean(d2))))
+            f = tris[tri]
+            lam = _barycentric(proj, Xs[f[:, 0]], Xs[f[:, 1]], Xs[f[:, 2]])
+            lam[fixed[f]] = 0.0  # a fixed node takes no spring
+            # springs k/2 |sum_a lam_a (X0_a + u_a) - y|^2: stiffness k lam_a lam_b,
+            # load k lam_a (y - sum_b lam_b X0_b)
+            gap = y - np.einsum("ij,ijk->ik", lam, X0[f])
+            rhs = np.zeros((len(nodes), 3))
+            for a in range(3):
+                np.add.at(rhs, f[:, a], stiffness * lam[:, a:a + 1] * gap)
+            model._A.copy(A, structure=PETSc.Mat.Structure.SAME_NONZERO_PATTERN)
+            if body.comm.rank == 0:
+                ii = np.repeat(f, 3, axis=1).ravel()
+                jj = np.tile(f, (1, 3)).ravel()
+                vv = stiffness * (lam[:, :, None] * lam[:, None, :]).ravel()
+                keep = vv != 0
+                gi, gj, vv = g_of_input[nodes[ii[keep]]], g_of_input[nodes[jj[keep]]], vv[keep]
+                pair = gi * (g_of_input.max() + 1) + gj
+                uniq, inv = np.unique(pair, return_inverse=True)
+                vals = np.bincount(inv, weights=vv)
+                ri, rj = uniq // (g_of_input.max() + 1), uniq % (g_of_input.max() + 1)
+                for comp in range(3):
+                    for i_, j_, v_ in zip(3 * ri + comp, 3 * rj + comp, vals, strict=True):
+                        A.setValue(int(i_), int(j_), float(v_), addv=PETSc.InsertMode.ADD_VALUES)
+            A.assemble()
+            load = np.zeros((body.n_input, 3))
+            load[nodes] = rhs
+            owned = body.from_input_order(load)[: body.n_owned].ravel()
+            b.array[:] = np.where(model.free, owned, 0.0)
+            ksp.setOperators(A)
+            ksp.solve(b, x)
+            if ksp.getConvergedReason() < 0:
+                raise RuntimeError(f"the spring system solve failed ({ksp.getConvergedReason()})")
+            u_new = body.to_input_order(x.array.reshape(-1, 3))
+            move = np.abs(u_new[nodes] - u[nodes]).max()
+            u = u_new
+            if move <= tol * max(np.abs(u[nodes]).max(), 1e-300):
+                reason = "the surface stopped moving"
+                break
+        Xs = np.ascontiguousarray(X0 + u[nodes])
+        d2, tri, proj = igl.point_mesh_squared_distance(y, Xs, tris)
+        hist.append(float(np.sqrt(np.mean(d2))))
+        for v in (b, x, A):
+            v.destroy()
+        t2 = time.perf_counter()
+        # what the springs pull with at the end, spread on the nodes
+        f = tris[tri]
+        lam = _barycentric(proj, Xs[f[:, 0]], Xs[f[:, 1]], Xs[f[:, 2]])
+        lam[fixed[f]] = 0.0
+        pull = np.zeros((len(nodes), 3))
+        for a in range(3):
+            np.add.at(pull, f[:, a], stiffness * lam[:, a:a + 1] * (y - proj))
+        forces = np.zeros((body.n_input, 3))
+        forces[nodes] = pull
+        return self._result("springs", T, r, u, rms_history=hist, reason=reason,
+                            iterations=it, time=t2 - t0, nodal_forces=forces,
+                            force=forces.sum(axis=0),
+                            timings={"rigid": t1 - t0, "elastic": t2 - t1})
+
+    def _spring_solver(self, A):
+        if self._spring_ksp is None:
+            prefix = self.model.prefix + "springs_"
+            _set_options(prefix, LINEAR_SOLVER)
+            ksp = PETSc.KSP().create(self.body.comm)
+            ksp.setOptionsPrefix(prefix)
+            ksp.setOperators(A)
+            ksp.setFromOptions()
+            self._spring_ksp = ksp
+        return self._spring_ksp
+
+
+def _barycentric(p, a, b, c) -> np.ndarray:
+    from .misfit import _barycentric as bary
+
+    return bary(p, a, b, c)
+
+
+__all__ = ["TAU", "SparseRegistration", "SparseResult", "estimate_noise", "view_zones"]
