@@ -1,0 +1,106 @@
+"""Sparse-data registration end to end: a synthetic case generated on one phantom mesh
+and registered on a coarser one; the noise estimate; the noise-aware stop."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from conftest import ROOT
+
+import liverreg as lr
+from liverreg.sparse import SparseRegistration, estimate_noise, view_zones
+from liverreg.synthetic import SparseCase, generate_sparse_case, input_tetrahedra
+from liverreg.targets import TargetInterpolator, tre
+
+MATERIAL = lr.LinearElastic(20e3, 0.45)
+
+
+@pytest.fixture(scope="module")
+def setting():
+    from phantom import build_phantom
+
+    gen = lr.load_mesh(ROOT / "meshes" / "phantom.msh")
+    reg = lr.load_mesh(build_phantom(0.011))
+    # direct solves: the precomputed response would cost more than this test's runs
+    return gen, lr.ForwardModel(gen, MATERIAL), SparseRegistration(reg, MATERIAL,
+                                                                   reduced_operator=False)
+
+
+def test_optimal_control_beats_rigid_on_a_clean_case(setting):
+    gen, gm, sr = setting
+    case = generate_sparse_case(gen, MATERIAL, seed=4, coverage=(0.36, 0.44), model=gm)
+    interp = TargetInterpolator(sr.body, case.targets)
+    rigid = tre(sr.rigid_only(case.cloud).map(interp), case.targets_true)
+    res = sr.register(case.cloud, rigid=False, maxiter=150)
+    oc = tre(res.map(interp), case.targets_true)
+    none = tre(case.targets, case.targets_true)
+    assert oc.mean < 0.5 * rigid.mean < 0.5 * none.mean, (oc.mean, rigid.mean, none.mean)
+    assert res.displacement.shape == (sr.body.n_input, 3)
+    assert np.allclose(res.positions, sr.body.input_points + res.displacement)
+    assert np.allclose(res.nodal_forces.sum(axis=0), res.force)
+
+
+def test_noise_aware_stop_ends_before_fitting_the_noise(setting):
+    gen, gm, sr = setting
+    sigma = 0.001
+    case = generate_sparse_case(gen, MATERIAL, seed=5, coverage=(0.28, 0.36), noise=sigma,
+                                model=gm)
+    est = estimate_noise(case.cloud)
+    assert abs(est - sigma) < 0.15 * sigma, est
+    stopped = sr.register(case.cloud, rigid=False)  # noise estimated
+    assert stopped.reason.startswith("discrepancy principle"), stopped.reason
+    assert stopped.noise_estimated and stopped.noise == pytest.approx(est)
+    assert sigma <= stopped.rms <= 1.15 * 1.05 * sigma  # at the noise level, not below
+    # the same run told there is no noise goes on and fits below the noise
+    fitted = sr.register(case.cloud, rigid=False, noise=0.0, maxiter=150)
+    assert fitted.rms < min(est, stopped.rms / 1.1), (fitted.rms, est, stopped.rms)
+    assert fitted.iterations > 3 * stopped.iterations
+    interp = TargetInterpolator(sr.body, case.targets)
+    rigid = tre(sr.rigid_only(case.cloud).map(interp), case.targets_true)
+    assert tre(stopped.map(interp), case.targets_true).mean < rigid.mean
+
+
+def test_springs_and_misaligned_case_round_trip(setting, tmp_path):
+    gen, gm, sr = setting
+    case = generate_sparse_case(gen, MATERIAL, seed=6, coverage=(0.36, 0.44), misalign=True,
+                                model=gm, n_targets=30)
+    path = tmp_path / "case.npz"
+    case.save(path)
+    again = SparseCase.load(path)
+    assert np.array_equal(again.cloud, case.cloud) and again.metadata == case.metadata
+    R = case.misalignment[:3, :3]
+    assert np.allclose(R.T @ R, np.eye(3)) and not np.allclose(case.misalignment, np.eye(4))
+    # ICP undoes most of the misalignment; the springs then reduce the distance
+    interp = TargetInterpolator(sr.body, case.targets)
+    rigid = sr.rigid_only(case.cloud)
+    unaligned = tre(case.targets, case.targets_true).mean
+    assert tre(rigid.map(interp), case.targets_true).mean < 0.5 * unaligned
+    springs = sr.spring_baseline(case.cloud, stiffness=3.0, max_iterations=4)
+    assert springs.rms < rigid.rms
+    assert np.array_equal(springs.transform, rigid.transform)
+
+
+def test_view_zones_split_the_boundary():
+    points, tets, groups, _ = lr.read_mesh_file(ROOT / "meshes" / "phantom.msh")
+    fixed = np.unique(groups["fixed"])
+    seen, hidden, view = view_zones(points, tets, fixed, view=(0.0, 1.0, 0.0))
+    assert len(seen) + len(hidden) + np.isin(groups["fixed"], fixed).all(axis=1).sum() >= \
+        len(groups["matching"]) + len(groups["loaded"])
+    assert not np.isin(seen, fixed).any() and not np.isin(hidden, fixed).any()
+    assert points[seen].mean(axis=(0, 1))[1] > points[hidden].mean(axis=(0, 1))[1]
+    _, _, auto = view_zones(points, tets, fixed)
+    assert np.isclose(np.linalg.norm(auto), 1.0)
+    body = lr.create_body(points, tets, fixed=fixed, loaded=hidden, matching=seen)
+    assert len(input_tetrahedra(body)) == len(tets)
+
+
+def test_bad_input_is_refused(setting):
+    _, _, sr = setting
+    with pytest.raises(ValueError, match="tau"):
+        sr.register(sr.body.input_points[:50], tau=0.5)
+    with pytest.raises(ValueError, match="stiffness"):
+        sr.spring_baseline(sr.body.input_points[:50], stiffness=0.0)
+    with pytest.raises(ValueError, match="coverage"):
+        generate_sparse_case(sr.body, MATERIAL, 0, coverage=(0.5, 0.2))
+    with pytest.raises(ValueError, match="10 points"):
+        estimate_noise(np.random.default_rng(0).normal(size=(5, 3)))

@@ -1,0 +1,78 @@
+"""Targets: P1 interpolation at interior points (exact for an affine field), TRE."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from conftest import ROOT
+
+import liverreg as lr
+from liverreg.synthetic import input_tetrahedra, interior_points
+from liverreg.targets import TargetInterpolator, barycentric_tet, tre
+
+PHANTOM = ROOT / "meshes" / "phantom.msh"
+
+
+@pytest.fixture(scope="module")
+def body():
+    return lr.load_mesh(PHANTOM)
+
+
+def affine(x):
+    A = np.array([[0.1, -0.3, 0.2], [0.05, 0.2, -0.1], [-0.2, 0.1, 0.3]])
+    return x @ A.T + np.array([0.01, -0.02, 0.003])
+
+
+def test_affine_field_is_interpolated_exactly(body):
+    rng = np.random.default_rng(0)
+    tets = input_tetrahedra(body)
+    inside = interior_points(body.input_points, tets, 150, rng, depth=0.0)
+    # nodes, and points just outside the surface (another mesh's targets may be)
+    nodes = body.input_points[rng.choice(body.n_input, 20, replace=False)]
+    centre = body.input_points.mean(axis=0)
+    outside = body.zones["matching"].nodes[:10]
+    outside = centre + 1.003 * (body.input_points[outside] - centre)
+    targets = np.vstack([inside, nodes, outside])
+    interp = TargetInterpolator(body, targets)
+    values = interp.from_input_order(affine(body.input_points))
+    assert np.abs(values - affine(targets)).max() < 1e-12
+    assert not interp.outside[:170].any()
+    assert interp.outside[170:].sum() >= 1  # some really are outside, and still exact
+    u = body.function(affine(body.input_points))
+    assert np.allclose(interp(u), values, atol=1e-15)
+    assert np.allclose(interp.positions(affine(body.input_points)), targets + values)
+
+
+def test_barycentric_and_tre():
+    v = np.array([[[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]]], dtype=float)
+    lam = barycentric_tet(np.array([[0.1, 0.2, 0.3]]), v)
+    assert np.allclose(lam, [[0.4, 0.1, 0.2, 0.3]])
+    e = tre(np.zeros((3, 3)), np.array([[3.0, 4.0, 0.0], [0, 0, 1], [0, 0, 2]]))
+    assert np.allclose(e.errors, [5, 1, 2])
+    assert (e.mean, e.median, e.max) == pytest.approx((8 / 3, 2.0, 5.0))
+    assert set(e.as_dict()) == {"mean", "std", "median", "max"}
+    with pytest.raises(ValueError, match="same shape"):
+        tre(np.zeros((3, 3)), np.zeros((2, 3)))
+
+
+def test_bad_targets_are_refused(body):
+    with pytest.raises(ValueError, match="targets"):
+        TargetInterpolator(body, np.zeros((4, 2)))
+
+
+@pytest.mark.mpi
+def test_affine_field_on_two_ranks():
+    import shutil
+    import sys
+
+    from mpi4py import MPI
+    from test_mpi import _run
+
+    if MPI.COMM_WORLD.size > 1:
+        pytest.skip("launches mpirun itself")
+    if shutil.which("mpirun") is None:
+        pytest.skip("no mpirun on PATH")
+    proc = _run(["mpirun", "-n", "2", sys.executable, "-m", "pytest", "-q", "-x",
+                 "-p", "no:cacheprovider", "tests/test_targets.py", "-k", "exactly"])
+    assert proc.returncode == 0, proc.stdout[-5000:] + proc.stderr[-3000:]
+    assert "1 passed" in proc.stdout
