@@ -21,4 +21,13 @@ __all__ = [
     "SaintVenantKirchhoff", "ZoneError", "control_bounds", "create_body", "load_mesh",
     "load_points", "material", "minimize", "read_mesh_file",
 ]
+from .rigid import RigidResult, icp  # noqa: E402 - the sparse-data layer, above the core
+from .sparse import SparseRegistration, SparseResult, estimate_noise, view_zones  # noqa: E402
+from .synthetic import SparseCase, generate_sparse_case  # noqa: E402
+from .targets import TargetInterpolator, TREStats, tre  # noqa: E402
+
+__all__ += [
+    "RigidResult", "SparseCase", "SparseRegistration", "SparseResult", "TREStats",
+    "TargetInterpolator", "estimate_noise", "generate_sparse_case", "icp", "tre", "view_zones",
+]
 __version__ = "0.1.0"

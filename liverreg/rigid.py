@@ -209,7 +209,7 @@ def icp(cloud: np.ndarray, vertices: np.ndarray, triangles: np.ndarray, init=Non
 
     y, d, tri, p = closest(A)
     keep = _inliers(d, trim)
-    for it in range(1, int(max_iterations) + 1):
+    for it in range(1, int(max_iterations) + 1):  # noqa: B007 - the count is returned
         err = float(np.sqrt(np.mean(d[keep] ** 2)))
         history.append(err)
         step = None

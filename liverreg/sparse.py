@@ -45,8 +45,8 @@ from .mesh import Body
 from .misfit import Misfit, load_points
 from .optimize import RegistrationResult, minimize
 from .reduced import ReducedFunctional
-from .synthetic import sample_on_triangles, triangle_areas
 from .rigid import RigidResult, apply_transform, as_transform, icp, invert
+from .synthetic import sample_on_triangles, triangle_areas
 from .targets import TargetInterpolator
 from .zones import boundary_triangles, outward_normals
 
@@ -356,7 +356,6 @@ class SparseRegistration:
         t1 = time.perf_counter()
         y = apply_transform(invert(T), cloud)
         body, model = self.body, self.model
-        m = len(y)
         nodes, tris = self.surface_nodes, self.surface_triangles
         X0 = body.input_points[nodes]
         fixed = np.isin(nodes, body.zones["fixed"].nodes)
@@ -368,7 +367,7 @@ class SparseRegistration:
         ksp = self._spring_solver(A)
         b, x = A.createVecRight(), A.createVecRight()
         hist, reason, it = [], f"{max_iterations} closest-point updates", 0
-        for it in range(1, max_iterations + 1):
+        for it in range(1, max_iterations + 1):  # noqa: B007 - the count is returned
             Xs = np.ascontiguousarray(X0 + u[nodes])
             d2, tri, proj = igl.point_mesh_squared_distance(y, Xs, tris)
             hist.append(float(np.sqrt(np.mean(d2))))

@@ -1,0 +1,107 @@
+# %% [markdown]
+# # Sparse-data registration on the phantom liver
+#
+# A synthetic intra-operative case, as in the Sparse Data Challenge: contacts push
+# on the hidden posterior face of the phantom, a camera sees a third of the
+# deformed anterior face, with 1 mm noise and a rigid misalignment of the frames.
+# We register the pre-operative model onto that cloud: rigid ICP first, then the
+# elastic stage (optimal control of the posterior traction, stopped by the
+# discrepancy principle at the noise level estimated from the cloud), and compare
+# the target registration error (TRE) on 150 interior targets with rigid-only.
+# The case is generated on a finer phantom mesh than the one registered (no
+# inverse crime). Run: `python demos/sparse_registration.py [outdir]` (under a
+# minute).
+
+# %%
+import sys
+import time
+from pathlib import Path
+
+import liverreg as lr
+from liverreg.sparse import SparseRegistration
+from liverreg.synthetic import generate_sparse_case
+from liverreg.targets import TargetInterpolator, tre
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "meshes"))
+from phantom import build_phantom  # noqa: E402
+
+out = Path(sys.argv[1]) if len(sys.argv) > 1 else ROOT / "output"
+material = lr.LinearElastic(E=20e3, nu=0.45)
+
+# %% [markdown]
+# The generating mesh (6.5 mm) and the registering one (`meshes/phantom.msh`,
+# 7.5 mm). Its groups are the zones: `matching` the anterior face the camera
+# sees, `loaded` the posterior face where the contacts act, `fixed` a small patch.
+
+# %%
+t0 = time.perf_counter()
+gen = lr.load_mesh(build_phantom(0.0065))
+body = lr.load_mesh(ROOT / "meshes" / "phantom.msh")
+case = generate_sparse_case(gen, material, seed=11, coverage=(0.28, 0.36), noise=0.001,
+                            misalign=True, source="phantom 6.5 mm")
+print(f"cloud: {len(case.cloud)} points on {case.coverage:.0%} of the anterior face, "
+      f"noise 1 mm, peak deformation {case.metadata['peak'] * 1e3:.1f} mm, "
+      f"{len(case.targets)} targets")
+
+# %% [markdown]
+# Registration. The model is factorised once (`SparseRegistration`); a cloud
+# then takes the ICP and a few L-BFGS-B iterations. With `reduced_operator=False`
+# each iteration is a forward and an adjoint solve; the default precomputes the
+# surface response (seconds, before the operation) and makes iterations cheaper.
+
+# %%
+sr = SparseRegistration(body, material, reduced_operator=False)
+interp = TargetInterpolator(body, case.targets)
+rigid = sr.rigid_only(case.cloud)
+elastic = sr.register(case.cloud)  # rigid, then elastic; noise estimated
+e_none = tre(case.targets, case.targets_true)
+e_rigid = tre(rigid.map(interp), case.targets_true)
+e_el = tre(elastic.map(interp), case.targets_true)
+print(f"noise estimated from the cloud: {elastic.noise * 1e3:.2f} mm; stop: {elastic.reason}")
+for name, e in [("no registration", e_none), ("rigid ICP only", e_rigid),
+                ("rigid + elastic", e_el)]:
+    print(f"{name:>16}: TRE mean {e.mean * 1e3:5.2f}  median {e.median * 1e3:5.2f}  "
+          f"max {e.max * 1e3:5.2f} mm")
+
+# %% [markdown]
+# On a partial cloud the ICP also takes out the part of the deformation that looks
+# like a rigid motion (the organ swinging about its fixed patch), often all the
+# cloud shows of it: the elastic stage, which may not fit below the noise, then
+# has little left to do. When the frames are known to agree (a calibrated,
+# tracked camera) the rigid stage can be skipped (`rigid=False`) and the elastic
+# stage must explain the whole motion itself; which is better depends on the
+# case (see `benchmarks/sparse_registration.py` for a set).
+
+# %%
+aligned = generate_sparse_case(gen, material, seed=11, coverage=(0.28, 0.36), noise=0.001)
+interp_a = TargetInterpolator(body, aligned.targets)
+e_rigid_a = tre(sr.rigid_only(aligned.cloud).map(interp_a), aligned.targets_true)
+e_el_a = tre(sr.register(aligned.cloud, rigid=False).map(interp_a), aligned.targets_true)
+print(f"aligned frames: rigid ICP only {e_rigid_a.mean * 1e3:.2f} mm, "
+      f"elastic alone {e_el_a.mean * 1e3:.2f} mm (mean TRE)")
+print(f"total {time.perf_counter() - t0:.1f} s")
+
+# %% [markdown]
+# Optional picture (only when matplotlib is importable): the TRE of every target,
+# rigid-only against rigid + elastic.
+
+# %%
+try:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+except ImportError:
+    plt = None
+if plt is not None:
+    out.mkdir(parents=True, exist_ok=True)
+    fig, ax = plt.subplots(figsize=(4, 4))
+    ax.scatter(e_rigid.errors * 1e3, e_el.errors * 1e3, s=8)
+    m = 1e3 * max(e_rigid.max, e_el.max)
+    ax.plot([0, m], [0, m], "k--", lw=0.8)
+    ax.set_xlabel("rigid only: TRE (mm)")
+    ax.set_ylabel("rigid + elastic: TRE (mm)")
+    fig.tight_layout()
+    fig.savefig(out / "sparse_registration.png", dpi=120)
+    print(f"wrote {out / 'sparse_registration.png'}")
