@@ -126,12 +126,15 @@ def _surface_normals(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:
     return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
 
 
-def _inliers(d: np.ndarray, trim) -> np.ndarray:
-    """Boolean mask of the points kept by the trimming rule (distances d)."""
+def _inliers(d: np.ndarray, trim, floor: float = 0.0) -> np.ndarray:
+    """Boolean mask of the points kept by the trimming rule (distances d).
+
+    ``floor``: distances below it (round-off of an exact fit) are never outliers.
+    """
     m = len(d)
     if trim == "auto":
         scale = np.median(d) / 0.6745  # robust sigma of half-normal distances
-        keep = d <= 3.0 * scale
+        keep = d <= max(3.0 * scale, floor)
         if keep.sum() < max(3, m // 2):  # never fewer than half: the rule is a guard only
             keep = np.zeros(m, bool)
             keep[np.argsort(d, kind="stable")[: max(3, m // 2)]] = True
@@ -208,7 +211,7 @@ def icp(cloud: np.ndarray, vertices: np.ndarray, triangles: np.ndarray, init=Non
         return y, np.sqrt(np.maximum(d2, 0.0)), np.asarray(tri, dtype=np.int64), p
 
     y, d, tri, p = closest(A)
-    keep = _inliers(d, trim)
+    keep = _inliers(d, trim, 1e-9 * size)
     for it in range(1, int(max_iterations) + 1):  # noqa: B007 - the count is returned
         err = float(np.sqrt(np.mean(d[keep] ** 2)))
         history.append(err)
@@ -228,7 +231,7 @@ def icp(cloud: np.ndarray, vertices: np.ndarray, triangles: np.ndarray, init=Non
         move = np.max(np.linalg.norm(y2 - y, axis=1))
         gain = err - float(np.sqrt(np.mean(d2[keep] ** 2)))
         A, y, d, tri, p = A_try, y2, d2, tri2, p2
-        keep = _inliers(d, trim)
+        keep = _inliers(d, trim, 1e-9 * size)
         if move <= tol * size or gain <= rtol * err:
             converged = True
             break
