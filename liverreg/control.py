@@ -21,6 +21,7 @@ Every array here is the same on all ranks except the owned-load arrays.
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 
 import numpy as np
@@ -33,6 +34,8 @@ from . import _compat
 from .mesh import Body
 
 INNER_PRODUCTS = ("l2", "nodal")
+
+log = logging.getLogger("liverreg")
 
 
 @dataclass(frozen=True)
@@ -74,9 +77,17 @@ class Control:
                              "use inner_product='nodal' for a set of isolated nodes")
         self.body, self.inner_product = body, inner_product
         self.nodes = np.unique(zone.triangles) if inner_product == "l2" else zone.nodes
-        if "fixed" in body.zones and np.isin(self.nodes, body.zones["fixed"].nodes).all():
+        fixed = (np.isin(self.nodes, body.zones["fixed"].nodes) if "fixed" in body.zones
+                 else np.zeros(len(self.nodes), dtype=bool))
+        if fixed.all():
             raise ValueError("every node of the loaded zone is in the fixed zone: "
                              "no load there can move the body")
+        #: control nodes (input indices) inside the fixed zone: their load is
+        #: taken by the support and moves nothing
+        self.clamped = self.nodes[fixed]
+        if fixed.any():
+            log.warning("%d of %d nodes of the loaded zone are in the fixed zone: the load "
+                        "there is taken by the support (check the zones)", fixed.sum(), len(fixed))
         self.size = 3 * len(self.nodes)
         self._pos = np.full(body.n_input, -1, dtype=np.int64)  # input node -> control node
         self._pos[self.nodes] = np.arange(len(self.nodes))

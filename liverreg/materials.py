@@ -8,10 +8,17 @@ method.
 
 from __future__ import annotations
 
+import logging
 import numbers
 from dataclasses import dataclass
 
 import ufl
+
+log = logging.getLogger("liverreg")
+
+#: Poisson's ratios above this are warned about: P1 tetrahedra lock near 0.5 (the
+#: paper's hyperelastic liver uses 0.49, which stays below)
+NEARLY_INCOMPRESSIBLE = 0.495
 
 
 @dataclass(frozen=True)
@@ -19,7 +26,8 @@ class Material:
     """An isotropic material given by Young's modulus E (Pa) and Poisson's ratio nu.
 
     Raises:
-        ValueError: unless E > 0 and 0 < nu < 0.5.
+        ValueError: unless E > 0 and 0 <= nu < 0.5. Above `NEARLY_INCOMPRESSIBLE`
+            a warning is logged: P1 tetrahedra lock.
     """
 
     E: float
@@ -35,8 +43,13 @@ class Material:
                 raise ValueError(f"{name} must be a number, got {v!r}")
         if not self.E > 0:
             raise ValueError(f"Young's modulus E must be positive, got {self.E}")
-        if not 0 < self.nu < 0.5:
-            raise ValueError(f"Poisson's ratio nu must be in (0, 0.5), got {self.nu}")
+        if not 0 <= self.nu < 0.5:
+            raise ValueError(f"Poisson's ratio nu must be in [0, 0.5), got {self.nu}")
+        if self.nu > NEARLY_INCOMPRESSIBLE:
+            log.warning("Poisson's ratio nu = %g is close to 0.5: linear tetrahedra lock "
+                        "(volumetric locking), so displacements come out too small and the "
+                        "estimated forces too large; results are doubtful above nu = %g",
+                        self.nu, NEARLY_INCOMPRESSIBLE)
 
     @property
     def mu(self) -> float:

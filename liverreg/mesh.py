@@ -282,10 +282,7 @@ def _prepare(points, tets, specs, groups, group_tags):
     if tets.min() < 0 or tets.max() >= len(points):
         raise MeshError(f"tetrahedra refer to nodes outside [0, {len(points)})")
     tets = tets.astype(np.int64)
-    vol = np.abs(_signed_volumes(points, tets))
-    flat = vol <= 1e-14 * vol.max()
-    if np.any(flat):
-        raise MeshError(f"{np.count_nonzero(flat)} tetrahedra have zero volume")
+    _check_cells(points, tets)
     used = np.zeros(len(points), dtype=bool)
     used[tets] = True
     zones: dict[str, Zone] = {}
@@ -300,6 +297,37 @@ def _prepare(points, tets, specs, groups, group_tags):
                 raise ZoneError(f"{name} zone: none of its nodes belongs to a tetrahedron")
             zones[name] = Zone(nodes=nodes, triangles=z.triangles)
     return points, tets, zones
+
+
+def _check_cells(points: np.ndarray, tets: np.ndarray) -> None:
+    """Refuse degenerate, inconsistently oriented or disconnected tetrahedra."""
+    import scipy.sparse as sp
+    from scipy.sparse.csgraph import connected_components
+
+    signed = _signed_volumes(points, tets)
+    vol = np.abs(signed)
+    flat = vol <= 1e-14 * vol.max()
+    if np.any(flat):
+        raise MeshError(f"{np.count_nonzero(flat)} of {len(tets)} tetrahedra have zero volume")
+    # a mesh generator orients every cell alike; cells of the other orientation are
+    # inverted (a folded mesh, or cells with two nodes swapped)
+    negative = np.count_nonzero(signed < 0)
+    minority = min(negative, len(tets) - negative)
+    if minority:
+        raise MeshError(f"{minority} of {len(tets)} tetrahedra are inverted (their orientation "
+                        "is opposite to the others'): the mesh is folded or its cells' node "
+                        "order is broken; re-mesh or reorient them")
+    # pieces: tetrahedra joined through shared nodes
+    n = len(points)
+    rows = np.repeat(tets[:, 0], 3)
+    cols = tets[:, 1:].ravel()
+    graph = sp.coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(n, n))
+    _, label = connected_components(graph, directed=False)
+    pieces, sizes = np.unique(label[tets[:, 0]], return_counts=True)
+    if len(pieces) > 1:
+        raise MeshError(f"the mesh has {len(pieces)} disconnected pieces (of "
+                        f"{', '.join(map(str, sorted(sizes, reverse=True)[:5]))} tetrahedra): "
+                        "keep one body per mesh")
 
 
 def _signed_volumes(points: np.ndarray, tets: np.ndarray) -> np.ndarray:

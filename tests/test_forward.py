@@ -109,7 +109,7 @@ def test_adjoint_is_the_transposed_tangent(beam):
     assert np.isclose(lhs, rhs_, rtol=1e-3)
 
 
-@pytest.mark.parametrize("E,nu", [(-1.0, 0.3), (0.0, 0.3), (1.0, 0.5), (1.0, 0.0), (1.0, -0.1),
+@pytest.mark.parametrize("E,nu", [(-1.0, 0.3), (0.0, 0.3), (1.0, 0.5), (1.0, -0.1),
                                   ("1", 0.3)])
 def test_material_parameters_are_checked(E, nu):
     with pytest.raises(ValueError):

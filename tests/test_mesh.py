@@ -6,6 +6,7 @@ import meshio
 import numpy as np
 import pytest
 from mpi4py import MPI
+from scenes import BOX, make_body
 
 import liverreg as lr
 from liverreg.zones import boundary_triangles
@@ -164,3 +165,40 @@ def test_boolean_mask_and_orphan_nodes(box_mesh):
         lr.create_body(points, tets, fixed=mask[:-1])
     with pytest.raises(lr.ZoneError, match="none of its nodes"):
         lr.create_body(points, tets, fixed=[orphan])
+
+
+def test_inverted_and_disconnected_meshes_are_refused(box_mesh):
+    points, tets, groups, tags = lr.read_mesh_file(box_mesh(*BOX, 0.025))
+    bad = tets.copy()
+    bad[[3, 7]] = bad[[3, 7]][:, [1, 0, 2, 3]]  # two cells with two nodes swapped
+    with pytest.raises(lr.MeshError, match="2 of .* inverted"):
+        lr.create_body(points, bad)
+    twice = np.vstack([points, points + [1.0, 0, 0]])
+    with pytest.raises(lr.MeshError, match="2 disconnected pieces"):
+        lr.create_body(twice, np.vstack([tets, tets + len(points)]))
+    lr.create_body(points, tets)  # the mesh itself is fine
+
+
+def test_material_edge_cases(box_mesh, caplog):
+    body = make_body(box_mesh(*BOX, 0.0125))
+    model = lr.ForwardModel(body, lr.LinearElastic(5000.0, 0.0))  # nu = 0 is valid
+    control = lr.Control(body, "l2")
+    u = model.solve(control.load(control.uniform((0, 0, 100.0))))
+    assert np.abs(u.x.array).max() > 0
+    with caplog.at_level("WARNING", logger="liverreg"):
+        lr.LinearElastic(5000.0, 0.4999)
+    assert "locking" in caplog.text
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="liverreg"):
+        lr.LinearElastic(5000.0, 0.49)
+    assert "locking" not in caplog.text
+
+
+def test_loaded_zone_partly_fixed_is_said(box_mesh, caplog):
+    # the patch reaches into the clamped face x = 0
+    body = lr.load_mesh(box_mesh(*BOX, 0.025), fixed="left",
+                        loaded=lr.Box((-1, -1, BOX[2] - 1e-9), (0.06, 1, BOX[2] + 1e-9)))
+    with caplog.at_level("WARNING", logger="liverreg"):
+        control = lr.Control(body, "l2")
+    assert len(control.clamped) > 0 and "in the fixed zone" in caplog.text
+    assert set(control.clamped) <= set(body.zones["fixed"].nodes)
