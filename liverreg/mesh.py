@@ -51,6 +51,8 @@ class Body:
     n_input: int
     input_points: np.ndarray
     dof_input: np.ndarray
+    #: (c, 4) tetrahedra of the input file, in its node numbering (every rank)
+    input_cells: np.ndarray | None = field(repr=False, default=None)
     _input_dof: np.ndarray = field(repr=False, default=None)
     _global_input: np.ndarray = field(repr=False, default=None)
 
@@ -265,8 +267,7 @@ def create_body(
     order = np.argsort(facets[keep])
     tags = dmesh.meshtags(msh, tdim - 1, facets[keep][order].astype(np.int32), values[keep][order])
     return Body(mesh=msh, V=V, facet_tags=tags, zones=zones, n_input=n_input,
-                input_points=points,
-                dof_input=dof_input)
+                input_points=points, dof_input=dof_input, input_cells=tets)
 
 
 def _prepare(points, tets, specs, groups, group_tags):

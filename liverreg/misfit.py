@@ -30,6 +30,7 @@ import igl
 import numpy as np
 from scipy.spatial import cKDTree
 
+from .checks import check_cloud
 from .mesh import Body
 
 LOSSES = ("l2", "huber", "trimmed")
@@ -130,6 +131,7 @@ class Misfit:
         #: counts of closest-point queries: on the near subset, and subset (re)choices
         self.queries = {"subset": 0, "anchor": 0}
         self._radius = None  # first radius tried when a subset is chosen
+        self._node_tree = cKDTree(self.reference)
         self.set_points(points, weights)
 
     def set_points(self, points, weights=None) -> None:
@@ -147,6 +149,9 @@ class Misfit:
             w = np.asarray(weights, dtype=float).ravel()
             if w.shape != (m,) or np.any(w < 0) or not w.any() or not np.all(np.isfinite(w)):
                 raise ValueError(f"weights must be {m} finite values >= 0, not all zero")
+        #: warnings on the cloud (duplicated points); bad clouds raise `CloudError`
+        self.warnings = check_cloud(pts, self.reference, self.triangles, self.body.input_points,
+                                    tree=self._node_tree)
         self.points, self.weights = np.ascontiguousarray(pts), w
         self._cloud_tree = cKDTree(self.points)
         self._near = None  # (anchor state, R, subset, its triangles): chosen at first use

@@ -9,6 +9,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.optimize
 
+from .checks import bound_warnings, deformation_warnings
 from .forward import ConvergenceError
 from .reduced import ReducedFunctional
 
@@ -36,7 +37,7 @@ class RegistrationResult:
         displacement: (n_input, 3) displacement in the node order of the input file.
         nodal_forces: (n_input, 3) nodal loads in input order.
         objective, misfit: Phi and J at the control.
-        reason: why it stopped; ``success`` is True when on the gradient criterion.
+        reason: why it stopped; ``success`` is True when on a convergence criterion.
         iterations, evaluations: L-BFGS-B iterations and evaluations of Phi.
         history: one `Iteration` per iteration (the first is the starting point).
         time: wall-clock seconds of the run.
@@ -54,6 +55,9 @@ class RegistrationResult:
     evaluations: int
     time: float
     history: list[Iteration] = field(default_factory=list)
+    #: sentences a careful user should read (active bounds, implausible
+    #: displacement or strain, inverted elements); also logged as warnings
+    warnings: list[str] = field(default_factory=list)
 
 
 class _Converged(Exception):
@@ -259,12 +263,18 @@ def minimize(rf: ReducedFunctional, c0: np.ndarray | None = None, bounds=None,
     z = state["z"]
     c = ctl.from_optimizer(z)
     c = np.clip(c, clo, chi)  # undo rounding of z / scale at an active bound
-    value, _ = rf.evaluate(c)
+    value, grad = rf.evaluate(c)
     u = rf.displacement(c)
+    body = rf.model.body
+    displacement = body.to_input_order(u.x.array.reshape(-1, 3))
+    warnings = bound_warnings(ctl.to_optimizer(c), grad / ctl.scale, lo, hi)
+    if body.input_cells is not None:
+        warnings += deformation_warnings(body.input_points, body.input_cells,
+                                         np.nan_to_num(displacement), rf.model.material.is_linear)
     return RegistrationResult(
         control=c, force=ctl.resultant(c),
-        displacement=rf.model.body.to_input_order(u.x.array.reshape(-1, 3)),
+        displacement=displacement,
         nodal_forces=ctl.nodal_forces(c), objective=value, misfit=rf.misfit_value(c),
         reason=reason, success=success, iterations=len(history) - 1,
         evaluations=rf.evaluations - start_evals, time=time.perf_counter() - t0,
-        history=history)
+        history=history, warnings=warnings)

@@ -65,6 +65,7 @@ class TrackingStep:
             NaN and the tracker goes on from the last good control.
         error: the failure's message, if any.
         history: the L-BFGS-B iterations of this frame.
+        warnings: what a careful user should read (cloud, bounds, plausibility).
     """
 
     step: int
@@ -84,6 +85,7 @@ class TrackingStep:
     failed: bool = False
     error: str | None = None
     history: list[Iteration] = field(default_factory=list)
+    warnings: list[str] = field(default_factory=list)
 
     def summary(self) -> dict:
         """The scalars of the step, JSON-friendly."""
@@ -92,7 +94,7 @@ class TrackingStep:
                 "iterations": self.iterations, "newton_iterations": self.newton_iterations,
                 "time_s": self.time, "misfit": self.misfit, "rms": self.rms,
                 "reason": self.reason, "converged": self.converged, "failed": self.failed,
-                "error": self.error}
+                "error": self.error, "warnings": list(self.warnings)}
 
 
 class Tracker:
@@ -222,7 +224,8 @@ class Tracker:
             control=res.control, evaluations=res.evaluations, iterations=res.iterations,
             newton_iterations=0, time=time.perf_counter() - t0, misfit=res.misfit,
             rms=float(np.sqrt(np.mean(distances ** 2))), reason=res.reason,
-            converged=res.success and not failed_trial, history=res.history)
+            converged=res.success and not failed_trial, history=res.history,
+            warnings=list(rf.misfit.warnings) + res.warnings)
 
     def _first_step(self, c0: np.ndarray) -> float | None:
         """Length in z of the Gauss-Newton (point-to-plane) minimiser along -grad."""

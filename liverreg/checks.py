@@ -1,0 +1,158 @@
+"""Plausibility checks: what a careful user would look at before trusting a registration.
+
+Errors are for inputs that cannot give a meaningful answer (a cloud in millimetres
+against a mesh in metres, a cloud far from the organ, too few points); warnings,
+returned as sentences and logged on the ``liverreg`` logger, for answers that may
+be right but deserve a look (active bounds, huge displacements or strains,
+inverted elements).
+"""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+log = logging.getLogger("liverreg")
+
+#: a cloud whose extent differs from the matching surface's by more than this
+#: factor is in other units (1000 for millimetres against metres)
+SCALE_MISMATCH = 20.0
+#: a cloud whose median distance to the matching surface exceeds this fraction of
+#: the body's size is not of this organ, or not aligned with it
+FAR_CLOUD = 0.5
+#: displacements beyond this fraction of the body's size are implausible
+LARGE_DISPLACEMENT = 0.25
+#: principal strains beyond this are outside small-strain (linear) elasticity
+LINEAR_STRAIN_LIMIT = 0.1
+#: and beyond this, doubtful for any model of soft tissue here
+STRAIN_LIMIT = 0.5
+
+
+class CloudError(ValueError):
+    """A point cloud that cannot be registered onto this body."""
+
+
+def body_size(points: np.ndarray) -> float:
+    """Diagonal of the axis-aligned bounding box (m)."""
+    points = np.asarray(points, dtype=float)
+    return float(np.linalg.norm(points.max(axis=0) - points.min(axis=0)))
+
+
+def check_cloud(cloud: np.ndarray, surface_points: np.ndarray, triangles: np.ndarray,
+                body_points: np.ndarray, name: str = "the point cloud",
+                tree: cKDTree | None = None) -> list[str]:
+    """Refuse a cloud that cannot be registered onto the surface; return warnings.
+
+    Args:
+        cloud: (m, 3) points.
+        surface_points, triangles: the matching surface (in the cloud's frame).
+        body_points: the body's nodes, for its size.
+        name: how to call the cloud in messages (e.g. its file name).
+        tree: a cKDTree of ``surface_points`` if one is at hand.
+
+    Raises:
+        CloudError: fewer than 3 distinct points, units off by a large factor, or
+            a cloud far from the surface.
+    """
+    cloud = np.asarray(cloud, dtype=float)
+    distinct = np.unique(cloud, axis=0)
+    if len(distinct) < 3:
+        raise CloudError(f"{name} has {len(distinct)} distinct point(s): at least 3 are "
+                         "needed to register anything")
+    warnings = []
+    if len(distinct) < len(cloud):
+        warnings.append(f"{name} has {len(cloud) - len(distinct)} duplicated points "
+                        "(kept: they weigh twice)")
+    extent = np.sqrt(np.mean(np.sum((distinct - distinct.mean(axis=0)) ** 2, axis=1)))
+    used = np.unique(triangles)
+    surf = surface_points[used]
+    surf_extent = np.sqrt(np.mean(np.sum((surf - surf.mean(axis=0)) ** 2, axis=1)))
+    ratio = extent / surf_extent if surf_extent > 0 else np.inf
+    # a partial cloud is smaller than the surface (a tool's patch, a tenth of it or
+    # less), never much larger: only a far smaller one means other units
+    if not (1 / SCALE_MISMATCH**2 <= ratio <= SCALE_MISMATCH):
+        guess = ""
+        if 300 <= ratio <= 3000:
+            guess = " (is it in millimetres while the mesh is in metres? give units='mm')"
+        elif 1 / 3000 <= ratio <= 1 / 300:
+            guess = " (is it in metres while the mesh is in millimetres?)"
+        raise CloudError(f"{name} is {ratio:.3g} times the size of the matching surface"
+                         f"{guess}: the units do not agree")
+    size = body_size(body_points)
+    # a lower bound of each point's distance to the surface, cheap enough for every
+    # frame: to the nearest surface node, less the largest triangle's reach
+    tree = cKDTree(surface_points) if tree is None else tree
+    d, _ = tree.query(cloud)
+    t = surface_points[triangles]
+    reach = float(np.max(np.linalg.norm(t - t.mean(axis=1)[:, None], axis=2)))
+    median = float(np.median(np.maximum(d - reach, 0.0)))
+    if median > FAR_CLOUD * size:
+        raise CloudError(f"{name} is far from the matching surface: median distance over "
+                         f"{median:.3g} m on a body of {size:.3g} m; align it first (a rigid "
+                         "pre-alignment or a transform)")
+    for w in warnings:
+        log.warning(w)
+    return warnings
+
+
+def deformation_warnings(points: np.ndarray, tets: np.ndarray, displacement: np.ndarray,
+                         linear: bool) -> list[str]:
+    """Warnings on a displacement field (input order) of a tetrahedral body.
+
+    Args:
+        points, tets: the body's nodes and tetrahedra (input order).
+        displacement: (n, 3) nodal displacement.
+        linear: whether the model is small-strain (linear elasticity).
+    """
+    u = np.asarray(displacement, dtype=float)
+    out = []
+    if not np.all(np.isfinite(u)):
+        return ["the displacement has non-finite values"]
+    size = body_size(points)
+    umax = float(np.max(np.linalg.norm(u, axis=1)))
+    if umax > LARGE_DISPLACEMENT * size:
+        out.append(f"the largest displacement, {umax:.3g} m, is {umax / size:.0%} of the body's "
+                   f"size ({size:.3g} m): implausible for an organ; check the cloud's units, "
+                   "its alignment and the bounds")
+    # deformation gradient per cell: F = I + (du) (dX)^-1 with edge matrices
+    X = points[tets]
+    dX = (X[:, 1:] - X[:, :1]).transpose(0, 2, 1)
+    du = (u[tets][:, 1:] - u[tets][:, :1]).transpose(0, 2, 1)
+    G = du @ np.linalg.inv(dX)
+    F = np.eye(3) + G
+    J = np.linalg.det(F)
+    inverted = int(np.count_nonzero(J <= 0))
+    if inverted:
+        out.append(f"{inverted} of {len(tets)} tetrahedra are inverted (det F <= 0) in the "
+                   "deformed state: the answer is not physical")
+    if linear:
+        strain = 0.5 * (G + G.transpose(0, 2, 1))
+        limit, what = LINEAR_STRAIN_LIMIT, "small-strain (linear) elasticity"
+    else:
+        strain = 0.5 * (F.transpose(0, 2, 1) @ F - np.eye(3))
+        limit, what = STRAIN_LIMIT, "the model"
+    emax = float(np.max(np.abs(np.linalg.eigvalsh(strain))))
+    if emax > limit:
+        out.append(f"the largest principal strain, {emax:.2g}, is beyond what {what} "
+                   f"describes well (about {limit:g})")
+    for w in out:
+        log.warning(w)
+    return out
+
+
+def bound_warnings(z: np.ndarray, g: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> list[str]:
+    """A warning when bounds hold the optimiser back (at a bound, gradient pushing out)."""
+    at = ((z <= lo) & (g > 0)) | ((z >= hi) & (g < 0))  # descent (-g) points out
+    at &= np.isfinite(lo) | np.isfinite(hi)
+    k = int(np.count_nonzero(at))
+    if not k:
+        return []
+    w = (f"bounds are active on {k} of {len(z)} control components: the maximal "
+         "intensity limits the answer, which may underestimate the force")
+    log.warning(w)
+    return [w]
+
+
+__all__ = ["CloudError", "body_size", "bound_warnings", "check_cloud", "deformation_warnings"]

@@ -1,0 +1,61 @@
+"""Plausibility checks: clouds that cannot be registered, and answers that need a look."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scenes import BOX, make_body, observed_cloud, true_traction
+
+import liverreg as lr
+from liverreg.checks import CloudError, deformation_warnings
+
+
+@pytest.fixture(scope="module")
+def scene(box_mesh):
+    body = make_body(box_mesh(*BOX, 0.0125), matching="top")
+    model = lr.ForwardModel(body, lr.LinearElastic(5000.0, 0.45))
+    control = lr.Control(body, "l2")
+    cloud = observed_cloud(body, model, control, true_traction(control, (0, 0, 200.0)))
+    return body, model, control, cloud
+
+
+def test_bad_clouds_are_refused(scene):
+    body, _, _, cloud = scene
+    with pytest.raises(CloudError, match="millimetres"):
+        lr.Misfit(body, cloud * 1000)
+    with pytest.raises(CloudError, match="far from the matching surface"):
+        lr.Misfit(body, cloud + [1.0, 0.0, 0.0])
+    with pytest.raises(CloudError, match="1 distinct point"):
+        lr.Misfit(body, cloud[:1])
+    with pytest.raises(CloudError, match="2 distinct point"):
+        lr.Misfit(body, np.vstack([cloud[:2], cloud[:2]]))
+    # duplicates are kept, and said; a small patch of the surface is a fine cloud
+    mf = lr.Misfit(body, np.vstack([cloud, cloud[:5]]))
+    assert "5 duplicated" in mf.warnings[0]
+    near = cloud[np.linalg.norm(cloud - cloud[0], axis=1) < 0.03]
+    assert len(lr.Misfit(body, near).points) == len(near)
+
+
+def test_active_bounds_are_said(scene):
+    body, model, control, cloud = scene
+    rf = lr.ReducedFunctional(model, control, lr.Misfit(body, cloud))
+    free = lr.minimize(rf, maxiter=30)
+    assert not any("bounds" in w for w in free.warnings)
+    capped = lr.minimize(rf, bounds=20.0, maxiter=30)  # the truth is 200 Pa
+    assert any("bounds are active" in w for w in capped.warnings), capped.warnings
+
+
+def test_implausible_deformations_are_said(scene):
+    body = scene[0]
+    X, tets = body.input_points, body.input_cells
+    assert deformation_warnings(X, tets, 1e-4 * X, linear=True) == []
+    big = deformation_warnings(X, tets, np.tile([0.1, 0, 0], (len(X), 1)), linear=False)
+    assert len(big) == 1 and "largest displacement" in big[0]
+    strained = deformation_warnings(X, tets, 0.3 * X, linear=True)
+    assert any("principal strain" in w for w in strained)
+    assert not any("principal strain" in w for w in
+                   deformation_warnings(X, tets, 0.3 * X, linear=False))
+    flipped = X.copy()
+    flipped[:, 2] *= -1  # a mirror image: every cell inverted
+    inv = deformation_warnings(X, tets, flipped - X, linear=False)
+    assert any(f"{len(tets)} of {len(tets)} tetrahedra are inverted" in w for w in inv)
