@@ -2,23 +2,75 @@
 
 The pipeline, one module per stage: `mesh` and `zones` (the body), `materials`,
 `forward` (the direct model and its adjoint), `control`, `misfit`, `reduced`
-(the reduced functional) and `optimize` (L-BFGS-B).
+(the reduced functional) and `optimize` (L-BFGS-B); `pointcloud` reads clouds,
+`results` saves what a registration found. The command line (`liverreg.cli`) is
+a face over these, which they never import.
 """
 
-from .control import Control, Regularisation
-from .forward import ConvergenceError, ForwardModel, LinearSolveError
-from .materials import LinearElastic, Material, NeoHookean, SaintVenantKirchhoff, material
-from .mesh import Body, MeshError, create_body, load_mesh, read_mesh_file
-from .misfit import Misfit, load_points
-from .optimize import Iteration, RegistrationResult, control_bounds, minimize
-from .reduced import ReducedFunctional
-from .zones import Ball, Box, NormalCone, ZoneError
+import logging as _logging
+
+__version__ = "0.1.0"
+
+# ffcx calls logging.basicConfig() when dolfinx imports it: a root handler that
+# would make a user's later logging.basicConfig(level=...) a silent no-op
+_root_handlers_before = list(_logging.getLogger().handlers)
+
+from .control import Control, Regularisation  # noqa: E402
+from .forward import ConvergenceError, ForwardModel, LinearSolveError  # noqa: E402
+from .materials import (  # noqa: E402
+    LinearElastic,
+    Material,
+    NeoHookean,
+    SaintVenantKirchhoff,
+    material,
+)
+from .mesh import Body, MeshError, create_body, load_mesh, read_mesh_file  # noqa: E402
+from .misfit import Misfit, load_points  # noqa: E402
+from .optimize import Iteration, RegistrationResult, control_bounds, minimize  # noqa: E402
+from .pointcloud import CloudError, read_cloud  # noqa: E402
+from .reduced import ReducedFunctional  # noqa: E402
+from .results import read_result, save_result  # noqa: E402
+from .zones import Ball, Box, NormalCone, ZoneError  # noqa: E402
+
+
+def _is_build_chatter(record: _logging.LogRecord) -> bool:
+    # the JIT compiles forms with setuptools' distutils, which logs every compiler
+    # command at INFO on the root logger (and sets the root level to INFO)
+    path = record.pathname.replace("\\", "/")
+    return record.levelno < _logging.WARNING and ("/distutils/" in path or "/setuptools/" in path)
+
+
+class _HideBuildChatter(_logging.Filter):
+    show = False
+
+    def filter(self, record):
+        return self.show or not _is_build_chatter(record)
+
+
+_jit_filter = _HideBuildChatter()
+
+
+def show_jit_log(show: bool = True) -> None:
+    """Let the JIT compiler's command lines through the root logger (hidden by default)."""
+    _jit_filter.show = bool(show)
+
+
+def _tidy_logging() -> None:
+    root = _logging.getLogger()
+    for h in list(root.handlers):
+        if h not in _root_handlers_before:
+            root.removeHandler(h)
+    if _jit_filter not in root.filters:
+        root.addFilter(_jit_filter)
+
+
+_tidy_logging()
 
 __all__ = [
-    "Ball", "Body", "Box", "Control", "ConvergenceError", "ForwardModel", "Iteration",
-    "LinearElastic", "LinearSolveError", "Material", "MeshError", "Misfit", "NeoHookean",
-    "NormalCone", "ReducedFunctional", "RegistrationResult", "Regularisation",
+    "Ball", "Body", "Box", "CloudError", "Control", "ConvergenceError", "ForwardModel",
+    "Iteration", "LinearElastic", "LinearSolveError", "Material", "MeshError", "Misfit",
+    "NeoHookean", "NormalCone", "ReducedFunctional", "RegistrationResult", "Regularisation",
     "SaintVenantKirchhoff", "ZoneError", "control_bounds", "create_body", "load_mesh",
-    "load_points", "material", "minimize", "read_mesh_file",
+    "load_points", "material", "minimize", "read_cloud", "read_mesh_file", "read_result",
+    "save_result", "show_jit_log",
 ]
-__version__ = "0.1.0"

@@ -1,4 +1,10 @@
-"""Writing results: ParaView files and plain arrays in the input node order."""
+"""Writing results: ParaView files and plain arrays in the input node order.
+
+Both writers go through meshio, in the node order of the input mesh file, so that
+``meshio.read`` gives the fields back in that order (dolfinx's own XDMFFile writes
+its partition's order, which a script cannot map back). Rank 0 writes. For a
+whole registration result see `liverreg.results.save_result`.
+"""
 
 from __future__ import annotations
 
@@ -7,28 +13,33 @@ from pathlib import Path
 
 import numpy as np
 from dolfinx import fem
-from dolfinx.io import XDMFFile
 
-from . import _compat
 from .mesh import Body
+from .results import input_tetrahedra, write_mesh_xdmf, zone_field
 
 
-def write_xdmf(path: str | os.PathLike, body: Body, *functions: fem.Function) -> Path:
-    """Write the reference mesh, its zone tags and P1 fields to XDMF (ParaView).
+def write_xdmf(path: str | os.PathLike, body: Body, *functions: fem.Function,
+               tets: np.ndarray | None = None) -> Path:
+    """Write the reference mesh, its zones and P1 fields to XDMF + HDF5 (ParaView).
 
-    The facet tags are a bit mask of `liverreg.mesh.ZONE_BITS`; in ParaView, "Warp
-    By Vector" with the displacement shows the deformed body.
+    Every node carries ``zones``, a bit mask of `liverreg.mesh.ZONE_BITS`, and
+    each function under its name; in ParaView (Xdmf3 reader), "Warp By Vector"
+    with a displacement shows the deformed body. Collective.
+
+    Args:
+        functions: P1 fields of the body (e.g. `ForwardModel.u`).
+        tets: the input tetrahedra (c, 4); gathered from the mesh when None.
     """
     path = Path(path)
+    tets = input_tetrahedra(body) if tets is None else np.asarray(tets)
+    data = {"zones": zone_field(body)}
+    for u in functions:
+        bs = u.function_space.dofmap.index_map_bs
+        data[u.name] = body.to_input_order(u.x.array.reshape(-1, bs), fill=0.0)
     if body.comm.rank == 0:
         path.parent.mkdir(parents=True, exist_ok=True)
+        write_mesh_xdmf(path, body.input_points, tets, data)
     body.comm.barrier()
-    with XDMFFile(body.comm, str(path), "w") as f:
-        f.write_mesh(body.mesh)
-        body.facet_tags.name = "zones"
-        _compat.write_meshtags(f, body.facet_tags, body.mesh)
-        for u in functions:
-            f.write_function(u)
     return path
 
 

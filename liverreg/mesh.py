@@ -9,6 +9,8 @@ order of the file they gave, whatever the partition and dolfinx's reordering.
 
 from __future__ import annotations
 
+import contextlib
+import io
 import os
 from dataclasses import dataclass, field
 
@@ -151,10 +153,17 @@ def read_mesh_file(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray, dic
     path = os.fspath(path)
     if not os.path.isfile(path):
         raise MeshError(f"mesh file not found: {path}")
+    # .msh is tried as ANSYS first, whose failure meshio prints (a blank line on
+    # stdout); when no format fits meshio calls sys.exit: both caught here
+    fmt = "gmsh" if path.lower().endswith(".msh") else None
+    said = io.StringIO()
     try:
-        m = meshio.read(path)
-    except Exception as e:  # meshio raises many kinds; say which file failed
-        raise MeshError(f"cannot read mesh {path}: {e}") from e
+        with contextlib.redirect_stdout(said), contextlib.redirect_stderr(said):
+            m = meshio.read(path, file_format=fmt)
+    except (Exception, SystemExit) as e:  # meshio raises many kinds; say which file failed
+        why = str(e) if not isinstance(e, SystemExit) else " ".join(said.getvalue().split())
+        why = why.removeprefix("Error: ")
+        raise MeshError(f"cannot read mesh {path}: {why or type(e).__name__}") from None
     tets = [c.data for c in m.cells if c.type == "tetra"]
     if not tets:
         kinds = sorted({c.type for c in m.cells})

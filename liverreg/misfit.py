@@ -14,12 +14,11 @@ is small) and returns the derivative on the dofs it owns.
 
 from __future__ import annotations
 
-import os
-
 import igl
 import numpy as np
 
 from .mesh import Body
+from .pointcloud import read_cloud
 
 LOSSES = ("l2", "huber", "trimmed")
 
@@ -39,19 +38,13 @@ def _barycentric(p: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarray) -> 
 
 
 def load_points(points) -> np.ndarray:
-    """An (m, 3) float array from an array or a text/.npy file of x y z rows."""
-    if isinstance(points, (str, os.PathLike)):
-        path = os.fspath(points)
-        if not os.path.isfile(path):
-            raise FileNotFoundError(f"point cloud file not found: {path}")
-        points = np.load(path) if path.endswith(".npy") else np.loadtxt(path, ndmin=2)
-    points = np.asarray(points, dtype=float)
-    if points.ndim != 2 or points.shape[1] != 3 or len(points) == 0:
-        raise ValueError("a point cloud must be a non-empty (m, 3) array, "
-                         f"got shape {points.shape}")
-    if not np.all(np.isfinite(points)):
-        raise ValueError("the point cloud has non-finite coordinates")
-    return points
+    """An (m, 3) float array from an array or a point-cloud file (`liverreg.pointcloud`).
+
+    Raises:
+        CloudError (a ValueError): on a malformed cloud; its FileNotFoundError
+            subclass when the file does not exist.
+    """
+    return read_cloud(points)
 
 
 class Misfit:

@@ -1,0 +1,459 @@
+"""Saving results: NumPy arrays, a JSON report and ParaView files, in the input node order.
+
+A result folder holds
+
+* ``displacement.npy`` (n, 3): positions minus reference coordinates, the rigid
+  part (when there is one) composed in; ``positions.npy`` (n, 3) the registered
+  node positions; ``nodal_forces.npy`` (n, 3) the estimated nodal loads (N);
+* ``report.json``: resultant force and moment, misfit and RMS distance at the start
+  and end, counts, time, stop reason, rigid transform, inputs with their SHA-256,
+  versions and units;
+* ``result.xdmf`` + ``result.h5``: the mesh with displacement, nodal forces,
+  traction and zone fields, written by meshio (ParaView: open ``result.xdmf`` with
+  the "Xdmf3 Reader (T)"; "Warp By Vector" by ``displacement`` shows the registered
+  organ; ``meshio.read`` gives the arrays back in input order);
+* for a sequence, ``forces.csv`` (one row a step, appended and flushed as each
+  step ends) and arrays with a leading step axis.
+
+Every array is in the node order of the input mesh file. Lengths are written in
+the unit the user chose (``length_scale`` is metres per unit); forces stay in N,
+moments in N m and tractions in Pa.
+
+A folder is written atomically: into a hidden sibling ``.NAME.partial-*`` first,
+renamed to NAME at the end, so a failed run leaves no half-written result and an
+existing folder is only replaced when asked (``force=True``). Rank 0 writes.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import hashlib
+import json
+import os
+import platform
+import shutil
+import tempfile
+import time
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+
+import numpy as np
+from mpi4py import MPI
+
+from . import __version__
+from .mesh import ZONE_BITS, Body
+
+#: columns of forces.csv
+FORCE_COLUMNS = ("step", "fx", "fy", "fz", "norm", "evaluations", "iterations", "time_s",
+                 "misfit", "converged")
+
+
+class OutputExistsError(FileExistsError):
+    """The output folder exists and replacing it was not asked for."""
+
+
+# -- the folder ------------------------------------------------------------------------
+@contextlib.contextmanager
+def output_dir(path: str | os.PathLike, force: bool = False,
+               comm: MPI.Comm = MPI.COMM_WORLD) -> Iterator[Path]:
+    """Write a result folder atomically: yields a temporary folder, renamed to ``path``.
+
+    On an exception the temporary folder is removed (on KeyboardInterrupt it is
+    kept, named in the message, so that finished steps are not lost) and ``path``
+    is left as it was. Collective: every rank gets the same temporary path, rank 0
+    does the file system work.
+
+    Raises:
+        OutputExistsError: ``path`` exists (and is not an empty folder) and
+            ``force`` is False; checked before anything is written.
+    """
+    path = Path(path).absolute()
+    tmp, error = None, None
+    if comm.rank == 0:
+        try:
+            if path.exists() and not force and not (path.is_dir() and not any(path.iterdir())):
+                raise OutputExistsError(f"{path} exists; use --force (force=True) to replace it")
+            if path.exists() and not path.is_dir():
+                raise OutputExistsError(f"{path} exists and is not a folder")
+            path.parent.mkdir(parents=True, exist_ok=True)
+            tmp = tempfile.mkdtemp(prefix=f".{path.name}.partial-", dir=path.parent)
+        except OSError as e:
+            error = e
+    error, tmp = comm.bcast((error, tmp), root=0)
+    if error is not None:
+        raise error
+    tmp = Path(tmp)
+    try:
+        yield tmp
+    except KeyboardInterrupt:
+        if comm.rank == 0:
+            print(f"interrupted: what was written is in {tmp}", flush=True)
+        raise
+    except BaseException:
+        if comm.rank == 0:
+            shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    comm.barrier()
+    error = None
+    if comm.rank == 0:
+        try:
+            old = None
+            if path.exists():
+                old = Path(tempfile.mkdtemp(prefix=f".{path.name}.old-", dir=path.parent))
+                os.replace(path, old / "x")  # move aside; then the new one in its place
+            os.replace(tmp, path)
+            if old is not None:
+                shutil.rmtree(old, ignore_errors=True)
+        except OSError as e:
+            error = e
+    error = comm.bcast(error, root=0)
+    if error is not None:
+        raise error
+
+
+def atomic_write(path: str | os.PathLike, write) -> Path:
+    """Write one file through ``write(tmp_path)`` to a temporary name, then rename it."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+    os.close(fd)
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.remove(tmp)
+        raise
+    return path
+
+
+def save_npy(path, array) -> Path:
+    """np.save, atomically (to a temporary name, then renamed)."""
+    def write(tmp):
+        with open(tmp, "wb") as f:
+            np.save(f, np.asarray(array))
+    return atomic_write(path, write)
+
+
+def save_json(path, data) -> Path:
+    """JSON with NumPy values turned into lists, atomically."""
+    def write(tmp):
+        with open(tmp, "w") as f:
+            json.dump(_jsonable(data), f, indent=2)
+            f.write("\n")
+    return atomic_write(path, write)
+
+
+def _jsonable(x):
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return _jsonable(x.tolist())
+    if isinstance(x, np.generic):
+        return _jsonable(x.item())
+    if isinstance(x, float) and not np.isfinite(x):
+        return None  # JSON has no inf/nan
+    if isinstance(x, Path):
+        return str(x)
+    return x
+
+
+def file_hash(path: str | os.PathLike) -> str:
+    """SHA-256 of a file, hex."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def describe_inputs(inputs: dict) -> dict:
+    """Inputs as given, with the SHA-256 of those that are files."""
+    out = {}
+    for k, v in inputs.items():
+        if isinstance(v, (list, tuple)) and v and all(isinstance(p, (str, Path)) for p in v) \
+                and all(os.path.isfile(p) for p in v):
+            out[k] = [{"path": str(Path(p).absolute()), "sha256": file_hash(p)} for p in v]
+        elif isinstance(v, (str, Path)) and os.path.isfile(v):
+            out[k] = {"path": str(Path(v).absolute()), "sha256": file_hash(v)}
+        else:
+            out[k] = v if isinstance(v, (str, int, float, bool, type(None), list, dict)) \
+                else repr(v)
+    return out
+
+
+def versions() -> dict:
+    """Versions of liverreg and the stack under it."""
+    out = {"liverreg": __version__, "python": platform.python_version()}
+    with contextlib.suppress(Exception):
+        import dolfinx
+
+        out["dolfinx"] = dolfinx.__version__
+    with contextlib.suppress(Exception):
+        from petsc4py import PETSc
+
+        out["petsc"] = ".".join(map(str, PETSc.Sys.getVersion()))
+    out["numpy"] = np.__version__
+    with contextlib.suppress(Exception):
+        import scipy
+
+        out["scipy"] = scipy.__version__
+    return out
+
+
+# -- geometry --------------------------------------------------------------------------
+def input_tetrahedra(body: Body) -> np.ndarray:
+    """The tetrahedra (c, 4) in input node numbering, gathered from the partition.
+
+    Sorted (by their sorted nodes) so that the answer does not depend on the
+    partition; the CLI passes the file's own tetrahedra instead.
+    """
+    from . import _compat
+
+    msh = body.mesh
+    tdim = msh.topology.dim
+    n_cells = msh.topology.index_map(tdim).size_local
+    node_input = np.asarray(msh.geometry.input_global_indices, dtype=np.int64)
+    tets = node_input[_compat.geometry_dofmap(msh)[:n_cells]]
+    parts = body.comm.allgather(tets)
+    tets = np.concatenate(parts)
+    key = np.sort(tets, axis=1)
+    return tets[np.lexsort(key.T[::-1])]
+
+
+def zone_field(body: Body) -> np.ndarray:
+    """Per input node, the bit mask of the zones it is in (`liverreg.mesh.ZONE_BITS`)."""
+    out = np.zeros(body.n_input, dtype=np.int32)
+    for name, zone in body.zones.items():
+        out[zone.nodes] |= ZONE_BITS[name]
+    return out
+
+
+def rms_distance(points: np.ndarray, cloud: np.ndarray, triangles: np.ndarray) -> float:
+    """RMS distance (points' unit) of a cloud to a triangulated surface over ``points``."""
+    import igl
+
+    nodes = np.unique(triangles)
+    tri = np.searchsorted(nodes, triangles).astype(np.int64)
+    d2, _, _ = igl.point_mesh_squared_distance(np.ascontiguousarray(cloud, float),
+                                               np.ascontiguousarray(points[nodes], float), tri)
+    return float(np.sqrt(np.mean(d2)))
+
+
+def apply_transform(T: np.ndarray | None, x: np.ndarray) -> np.ndarray:
+    """x -> R x + t for a 4x4 homogeneous transform (identity when None)."""
+    if T is None:
+        return x
+    T = np.asarray(T, dtype=float)
+    return x @ T[:3, :3].T + T[:3, 3]
+
+
+def traction_field(control, c: np.ndarray) -> np.ndarray:
+    """The P1 traction (Pa) of an ``l2`` control per input node, zero off the zone;
+    for a ``nodal`` control, the nodal forces divided by the lumped area of each node."""
+    out = np.zeros((control.body.n_input, 3))
+    c = np.asarray(c, dtype=float).reshape(-1, 3)
+    if control.inner_product == "l2":
+        out[control.nodes] = c
+        return out
+    # nodal: the lumped boundary mass of the loaded zone turns N into Pa where defined
+    from .control import Control
+
+    area = Control(control.body, "l2") if len(control.body.zones["loaded"].triangles) else None
+    if area is None:
+        return out
+    w = area.weights.reshape(-1, 3)[:, 0]
+    lumped = np.zeros(control.body.n_input)
+    lumped[area.nodes] = w
+    nodes = control.nodes
+    ok = lumped[nodes] > 0
+    out[nodes[ok]] = c[ok] / lumped[nodes[ok], None]
+    return out
+
+
+def write_mesh_xdmf(path: str | os.PathLike, points: np.ndarray, tets: np.ndarray,
+                    point_data: dict[str, np.ndarray]) -> Path:
+    """One mesh with point fields as XDMF + HDF5 (meshio), in the given node order."""
+    import meshio
+
+    path = Path(path)
+    data = {k: np.ascontiguousarray(np.nan_to_num(np.asarray(v))) for k, v in point_data.items()}
+    meshio.write(path, meshio.Mesh(np.asarray(points, float), [("tetra", np.asarray(tets))],
+                                   point_data=data))
+    return path
+
+
+def write_series_xdmf(path: str | os.PathLike, points: np.ndarray, tets: np.ndarray,
+                      steps: Sequence[dict[str, np.ndarray]],
+                      times: Sequence[float] | None = None) -> Path:
+    """A time series (one set of point fields a step) as XDMF + HDF5 (meshio)."""
+    import meshio
+
+    path = Path(path).absolute()
+    times = list(range(len(steps))) if times is None else list(times)
+    # meshio's TimeSeriesWriter puts the .h5 in the working directory
+    with contextlib.chdir(path.parent), meshio.xdmf.TimeSeriesWriter(path.name) as w:
+        w.write_points_cells(np.asarray(points, float), [("tetra", np.asarray(tets))])
+        for t, fields in zip(times, steps, strict=True):
+            w.write_data(float(t), point_data={
+                k: np.ascontiguousarray(np.nan_to_num(np.asarray(v))) for k, v in fields.items()})
+    return path
+
+
+# -- one registration ------------------------------------------------------------------
+def registration_report(result, control, cloud: np.ndarray | None = None,
+                        rigid: np.ndarray | None = None, length_scale: float = 1.0,
+                        length_unit: str = "m", inputs: dict | None = None,
+                        extra: dict | None = None) -> dict:
+    """The content of report.json for a `RegistrationResult` (lengths in the user's unit).
+
+    Args:
+        cloud: the registered cloud in the model's frame (metres), for the RMS.
+        rigid: the 4x4 model-to-cloud transform composed into the positions.
+        length_scale: metres per output unit (1e-3 for mm).
+    """
+    body = control.body
+    s = 1.0 / length_scale
+    report = {
+        "force": result.force, "force_norm": float(np.linalg.norm(result.force)),
+        "moment": control.moment(result.control),
+        "misfit_start": result.history[0].objective if result.history else None,
+        "misfit_end": result.misfit, "objective_end": result.objective,
+        "iterations": result.iterations, "evaluations": result.evaluations,
+        "time_s": result.time, "reason": result.reason, "success": bool(result.success),
+        "max_displacement": float(np.nanmax(np.linalg.norm(result.displacement, axis=1))) * s,
+        "control": {"kind": control.inner_product, "nodes": int(len(control.nodes))},
+    }
+    if cloud is not None and "matching" in body.zones:
+        tris = body.zones["matching"].triangles
+        report["points"] = int(len(cloud))
+        report["rms_start"] = rms_distance(body.input_points, cloud, tris) * s
+        report["rms_end"] = rms_distance(body.input_points + np.nan_to_num(result.displacement),
+                                         cloud, tris) * s
+    if rigid is not None:
+        T = np.array(rigid, dtype=float)
+        T[:3, 3] *= s
+        report["rigid_transform"] = T
+    report["units"] = {"length": length_unit, "force": "N", "moment": "N m",
+                       "traction": "Pa", "misfit": f"{length_unit}^2 (objective in m^2)"}
+    report["history"] = [{"iteration": h.iteration, "objective": h.objective,
+                          "gradient_norm": h.gradient_norm, "evaluations": h.evaluations,
+                          "time_s": h.time} for h in result.history]
+    report.update(extra or {})
+    if inputs is not None:
+        report["inputs"] = describe_inputs(inputs)
+    report["versions"] = versions()
+    report["written"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
+    return report
+
+
+def result_fields(result, control, rigid: np.ndarray | None = None,
+                  length_scale: float = 1.0) -> dict[str, np.ndarray]:
+    """The per-node arrays of a result, input order, lengths in the user's unit."""
+    body = control.body
+    X = body.input_points
+    u = np.asarray(result.displacement, dtype=float)
+    positions = apply_transform(rigid, X + u)
+    return {
+        "displacement": (positions - X) / length_scale,
+        "positions": positions / length_scale,
+        "elastic_displacement": u / length_scale,
+        "nodal_forces": np.asarray(result.nodal_forces, dtype=float),
+        "traction": traction_field(control, result.control),
+    }
+
+
+def save_result(out: str | os.PathLike, result, control, *, cloud=None, rigid=None,
+                tets: np.ndarray | None = None, length_scale: float = 1.0,
+                length_unit: str = "m", inputs: dict | None = None, extra: dict | None = None,
+                force: bool = False, directory: Path | None = None) -> Path:
+    """Save a `RegistrationResult` to a folder (see the module doc for the files).
+
+    Args:
+        out: the folder; replaced only when ``force`` (atomically, see `output_dir`).
+        result: what `liverreg.minimize` returned.
+        control: the `Control` of the registration (for the moment and traction).
+        cloud: the cloud registered (model frame, metres), for the RMS distance.
+        rigid: 4x4 model-to-cloud transform (metres), composed into the positions.
+        tets: the input tetrahedra (c, 4), else gathered from the mesh.
+        length_scale, length_unit: metres per output length unit, and its name.
+        inputs: name -> value (files get their SHA-256) recorded in the report.
+        extra: more report entries.
+        directory: write into this existing folder instead (no atomic rename;
+            the CLI uses it inside its own `output_dir`).
+
+    Returns:
+        The folder. Collective (every rank calls it; rank 0 writes).
+    """
+    body = control.body
+    if tets is None:
+        tets = input_tetrahedra(body)
+    fields = result_fields(result, control, rigid, length_scale)
+    report = registration_report(result, control, cloud, rigid, length_scale, length_unit,
+                                 inputs, extra)
+    if directory is not None:
+        _write_result_files(Path(directory), body, tets, fields, report, length_scale)
+        return Path(directory)
+    with output_dir(out, force=force, comm=body.comm) as tmp:
+        _write_result_files(tmp, body, tets, fields, report, length_scale)
+    return Path(out)
+
+
+def _write_result_files(d: Path, body: Body, tets, fields, report, length_scale) -> None:
+    if body.comm.rank == 0:
+        for name in ("displacement", "positions", "nodal_forces"):
+            save_npy(d / f"{name}.npy", fields[name])
+        data = dict(fields)
+        data.pop("positions")
+        data["zones"] = zone_field(body)
+        write_mesh_xdmf(d / "result.xdmf", body.input_points / length_scale, tets, data)
+        save_json(d / "report.json", report)
+    body.comm.barrier()
+
+
+# -- a sequence ------------------------------------------------------------------------
+class ForcesCSV:
+    """forces.csv of a sequence: one row a step, appended and flushed as it ends."""
+
+    def __init__(self, path: str | os.PathLike, comm: MPI.Comm = MPI.COMM_WORLD):
+        self.path, self.comm = Path(path), comm
+        if comm.rank == 0:
+            with open(self.path, "w", newline="") as f:
+                csv.writer(f).writerow(FORCE_COLUMNS)
+
+    def append(self, step: int, force, evaluations: int, iterations: int, time_s: float,
+               misfit: float, converged: bool) -> None:
+        if self.comm.rank != 0:
+            return
+        force = np.asarray(force, dtype=float)
+        with open(self.path, "a", newline="") as f:
+            csv.writer(f).writerow([step, *(f"{v:.10g}" for v in force),
+                                    f"{np.linalg.norm(force):.10g}", evaluations, iterations,
+                                    f"{time_s:.4f}", f"{misfit:.10g}", int(bool(converged))])
+            f.flush()
+            os.fsync(f.fileno())
+
+
+def read_forces_csv(path: str | os.PathLike) -> dict[str, np.ndarray]:
+    """forces.csv back as columns (arrays)."""
+    with open(path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    return {k: np.array([float(r[k]) for r in rows]) for k in FORCE_COLUMNS}
+
+
+def read_result(directory: str | os.PathLike) -> dict:
+    """A result folder back: its arrays and its report."""
+    d = Path(directory)
+    out = {name: np.load(d / f"{name}.npy") for name in ("displacement", "positions",
+                                                          "nodal_forces")
+           if (d / f"{name}.npy").exists()}
+    out["report"] = json.loads((d / "report.json").read_text())
+    return out
+
+
+__all__ = ["FORCE_COLUMNS", "ForcesCSV", "OutputExistsError", "atomic_write", "file_hash",
+           "input_tetrahedra", "output_dir", "read_forces_csv", "read_result",
+           "registration_report", "result_fields", "save_json", "save_npy", "save_result",
+           "write_mesh_xdmf", "write_series_xdmf"]
