@@ -73,7 +73,8 @@ def output_dir(path: str | os.PathLike, force: bool = False,
     if comm.rank == 0:
         try:
             if path.exists() and not force and not (path.is_dir() and not any(path.iterdir())):
-                raise OutputExistsError(f"{path} exists; use --force (force=True) to replace it")
+                raise OutputExistsError(f"{path} exists; replace it with --force "
+                                        "(force=True in Python)")
             if path.exists() and not path.is_dir():
                 raise OutputExistsError(f"{path} exists and is not a folder")
             path.parent.mkdir(parents=True, exist_ok=True)

@@ -1,0 +1,792 @@
+"""The ``liverreg`` command line: register, track, synth, mesh, demo.
+
+A face over the library (the library never imports it). Every command exits 0 on
+success; otherwise non-zero with one line on stderr naming the input and the
+problem (``--debug`` adds the traceback). Under ``mpirun`` every rank computes,
+rank 0 prints and writes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import logging
+import os
+import shlex
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]  # the source tree: meshes/ and demos/
+log = logging.getLogger("liverreg.cli")
+
+UNITS = {"m": 1.0, "mm": 1e-3}
+MATERIAL_NAMES = {"linear": "linear", "svk": "svk", "neo-hookean": "neohookean",
+                  "neohookean": "neohookean"}
+DEMOS = {"force": "force_estimation.py", "sparse": "sparse_registration.py",
+         "hyperelastic": "hyperelastic.py", "forward": "forward_phantom.py"}
+DEFAULT_DEMOS = ("force", "sparse")
+
+EXAMPLES = {
+    "register": """example:
+  liverreg register --mesh liver.msh --fixed fixed --loaded "ball:0.02,0.1,0,0.02" \\
+      --matching matching --cloud pc.txt --young 4500 --out result --png
+  liverreg register --scene scene.toml --max-iter 50 --out result --force""",
+    "track": """example:
+  liverreg track --mesh liver.msh --fixed fixed --loaded loaded --matching matching \\
+      --clouds pc01.txt pc02.txt pc03.txt --young 4500 --out seq --png --truth forces.npy""",
+    "synth": """example:
+  liverreg synth --mesh meshes/phantom.msh --out case1""",
+    "mesh": """example:
+  liverreg mesh phantom --size 0.01 --out phantom.msh
+  liverreg mesh box --lx 0.1 --ly 0.05 --lz 0.05 --size 0.0125 --out box.msh""",
+    "demo": """example:
+  liverreg demo                 # the force-estimation and sparse-registration demos
+  liverreg demo hyperelastic --out output""",
+}
+
+
+class CLIError(Exception):
+    """An error a user caused: printed as one line, without a traceback."""
+
+
+# -- argument parsing ------------------------------------------------------------------
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line, not argparse's usage block
+        raise CLIError(f"{message} (see {self.prog} --help)")
+
+
+class _Formatter(argparse.RawDescriptionHelpFormatter):
+    pass
+
+
+def _common(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("output and logging")
+    g.add_argument("--out", metavar="DIR", help="result folder (required)")
+    g.add_argument("--force", action="store_true", default=None,
+                   help="replace an existing --out")
+    g.add_argument("--png", action="store_true", default=None, help="also write pictures")
+    g.add_argument("--quiet", action="store_true", default=None, help="print nothing on success")
+    g.add_argument("--verbose", action="store_true", default=None,
+                   help="log every iteration (and the JIT compiler)")
+    g.add_argument("--debug", action="store_true", help="a traceback with errors")
+
+
+def _scene_options(p: argparse.ArgumentParser, track: bool) -> None:
+    g = p.add_argument_group("inputs (flags override --scene)")
+    g.add_argument("--scene", metavar="FILE", help="a TOML scene file (see liverreg.scene)")
+    g.add_argument("--mesh", metavar="FILE", help="tetrahedral mesh (gmsh .msh, .vtu, .xdmf...)")
+    zone = ("a gmsh physical group name or tag:N, a node-index or triangle file (.npy/.txt), "
+            "or a selector box:x0,y0,z0,x1,y1,z1 | ball:cx,cy,cz,r | normal:dx,dy,dz,deg, "
+            "joined by & to intersect")
+    g.add_argument("--fixed", metavar="ZONE", help=f"clamped zone: {zone} (default: group "
+                   "'fixed')")
+    g.add_argument("--loaded", metavar="ZONE", help="where the load acts (default: group "
+                   "'loaded')")
+    g.add_argument("--matching", metavar="ZONE", help="the surface the cloud sees (default: "
+                   "group 'matching')")
+    if track:
+        g.add_argument("--clouds", metavar="FILE", nargs="+",
+                       help="point clouds in order (.txt .xyz .csv .npy .ply .vtk .vtp .vtu)")
+        g.add_argument("--truth", metavar="FILE",
+                       help="true forces (k x 3, .npy or text) drawn with --png")
+    else:
+        g.add_argument("--cloud", metavar="FILE",
+                       help="point cloud (.txt .xyz .csv .npy .ply .vtk .vtp .vtu)")
+    g.add_argument("--units", choices=sorted(UNITS), help="length unit of every file in and "
+                   "out (default m); forces stay in N, tractions in Pa")
+    g.add_argument("--mesh-units", choices=sorted(UNITS), help="the mesh's unit, if not --units")
+    m = p.add_argument_group("model and solver")
+    m.add_argument("--material", choices=sorted(MATERIAL_NAMES), help="constitutive law "
+                   "(default linear)")
+    m.add_argument("--young", type=float, metavar="PA", help="Young's modulus (Pa), required")
+    m.add_argument("--poisson", type=float, metavar="NU", help="Poisson's ratio (default 0.45)")
+    m.add_argument("--control", choices=("l2", "nodal"), help="l2: a traction (Pa) on the "
+                   "loaded zone; nodal: nodal forces (N) (default l2)")
+    m.add_argument("--max-traction", type=float, metavar="M", help="bound |each component| "
+                   "of the control (Pa for l2, N for nodal)")
+    m.add_argument("--rigid", metavar="icp|none|FILE", help="rigid pre-alignment: a 4x4 "
+                   "model-to-cloud transform file, or icp (default none)")
+    m.add_argument("--max-iter", type=int, metavar="N", help="L-BFGS-B iterations "
+                   "(default 200)")
+    m.add_argument("--gtol-rel", type=float, metavar="TOL", help="stop when the projected "
+                   "gradient falls below TOL times its start (default 5e-4)")
+    m.add_argument("--petsc-options", metavar='"-key value ..."', help="PETSc options of the "
+                   "solver, e.g. \"-pc_factor_mat_solver_type superlu_dist\"")
+
+
+DEFAULTS = {"material": "linear", "poisson": 0.45, "control": "l2", "rigid": "none",
+            "max_iter": 200, "gtol_rel": 5e-4, "units": "m", "force": False, "png": False,
+            "quiet": False, "verbose": False}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="liverreg", description="Elastic registration of an organ model "
+                     "onto intra-operative point clouds, and force estimation.",
+                     formatter_class=_Formatter)
+    parser.add_argument("--version", action="store_true", help="print the version")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+    helps = {"register": "register the model onto one point cloud",
+             "track": "register a sequence of clouds (warm starts), forces per step",
+             "synth": "make a synthetic case (cloud, true forces) on a mesh",
+             "mesh": "build the phantom liver or a test mesh with gmsh",
+             "demo": "run the demos (force estimation, sparse registration, ...)"}
+    ps = {}
+    for name, text in helps.items():
+        ps[name] = sub.add_parser(name, help=text, description=text[0].upper() + text[1:] + ".",
+                                  epilog=EXAMPLES[name], formatter_class=_Formatter)
+    _scene_options(ps["register"], track=False)
+    _common(ps["register"])
+    _scene_options(ps["track"], track=True)
+    _common(ps["track"])
+
+    s = ps["synth"]
+    s.add_argument("--mesh", metavar="FILE", help="mesh (default: meshes/phantom.msh)")
+    s.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    s.add_argument("--units", choices=sorted(UNITS), default="m",
+                   help="length unit written (default m)")
+    _common(s)
+
+    m = ps["mesh"]
+    m.add_argument("kind", choices=("phantom", "box", "cap"), help="what to build")
+    m.add_argument("--size", type=float, help="target edge length (m); phantom 0.0075, "
+                   "box 0.125, cap 0.012 by default")
+    m.add_argument("--lx", type=float, default=1.0, help="box length along x (m, default 1)")
+    m.add_argument("--ly", type=float, default=0.5, help="box length along y (m, default 0.5)")
+    m.add_argument("--lz", type=float, default=0.5, help="box length along z (m, default 0.5)")
+    m.add_argument("--radius", type=float, default=0.05,
+                   help="cap: ball radius (m, default 0.05)")
+    m.add_argument("--cut-height", type=float, default=-0.02,
+                   help="cap: plane height (m, default -0.02)")
+    m.add_argument("--out", metavar="FILE", required=True, help="the .msh file to write")
+    m.add_argument("--force", action="store_true", help="replace an existing file")
+    m.add_argument("--quiet", action="store_true", help="print nothing on success")
+    m.add_argument("--debug", action="store_true", help="a traceback with errors")
+
+    d = ps["demo"]
+    d.add_argument("names", nargs="*", metavar="NAME",
+                   help=f"which: {', '.join(DEMOS)} (default: {' '.join(DEFAULT_DEMOS)})")
+    d.add_argument("--out", metavar="DIR", default="output",
+                   help="where the demos write (default output/)")
+    d.add_argument("--quick", action="store_true", help="small settings (as the tests run)")
+    d.add_argument("--quiet", action="store_true", help="print only the summary lines")
+    d.add_argument("--debug", action="store_true", help="a traceback with errors")
+    return parser
+
+
+# -- small parsers ---------------------------------------------------------------------
+def parse_floats(text: str, n: int, what: str) -> list[float]:
+    try:
+        vals = [float(v) for v in text.split(",")]
+    except ValueError:
+        raise CLIError(f"{what}: expected {n} comma-separated numbers, got {text!r}") from None
+    if len(vals) != n or not all(np.isfinite(vals)):
+        raise CLIError(f"{what}: expected {n} finite comma-separated numbers, got {text!r}")
+    return vals
+
+
+def parse_zone(spec, option: str, length_scale: float = 1.0):
+    """A zone option to what `liverreg.load_mesh` takes (coordinates scaled to metres)."""
+    import liverreg as lr
+
+    if spec is None or isinstance(spec, int):
+        return spec
+    spec = str(spec).strip()
+    if "&" in spec:
+        parts = [parse_zone(s, option, length_scale) for s in spec.split("&")]
+        if not all(isinstance(p, lr.zones.Selector) for p in parts):
+            raise CLIError(f"{option} {spec!r}: only selectors (box:, ball:, normal:) can be "
+                           "joined with &")
+        out = parts[0]
+        for p in parts[1:]:
+            out = out & p
+        return out
+    head, _, rest = spec.partition(":")
+    head = head.lower()
+    if head == "tag":
+        try:
+            return int(rest)
+        except ValueError:
+            raise CLIError(f"{option} {spec!r}: tag:N needs an integer N") from None
+    if head == "box":
+        v = np.array(parse_floats(rest, 6, f"{option} {spec!r}")) * length_scale
+        if np.any(v[:3] > v[3:]):
+            raise CLIError(f"{option} {spec!r}: box:x0,y0,z0,x1,y1,z1 needs x0 <= x1, y0 <= y1, "
+                           "z0 <= z1")
+        return lr.Box(tuple(v[:3]), tuple(v[3:]))
+    if head == "ball":
+        v = np.array(parse_floats(rest, 4, f"{option} {spec!r}")) * length_scale
+        if not v[3] > 0:
+            raise CLIError(f"{option} {spec!r}: the radius must be positive")
+        return lr.Ball(tuple(v[:3]), float(v[3]))
+    if head == "normal":
+        v = parse_floats(rest, 4, f"{option} {spec!r}")
+        if not np.linalg.norm(v[:3]) > 0 or not 0 <= v[3] <= 180:
+            raise CLIError(f"{option} {spec!r}: normal:dx,dy,dz,deg needs a non-zero direction "
+                           "and an angle in [0, 180]")
+        return lr.NormalCone(tuple(v[:3]), v[3])
+    return spec  # a group name or a file: liverreg.zones resolves it
+
+
+def parse_petsc_options(text: str | None) -> dict:
+    """"-key value -flag ..." -> {"key": "value", "flag": None}."""
+    if not text:
+        return {}
+    words = shlex.split(text)
+    out, key = {}, None
+    for w in words:
+        if w.startswith("-") and not _is_number(w):
+            key = w.lstrip("-")
+            if not key:
+                raise CLIError(f"--petsc-options: a lone dash in {text!r}")
+            out[key] = None
+        elif key is None:
+            raise CLIError(f"--petsc-options: {w!r} is not after an -option in {text!r}")
+        elif out[key] is not None:
+            raise CLIError(f"--petsc-options: two values for -{key} in {text!r}")
+        else:
+            out[key] = w
+    return out
+
+
+def _is_number(w: str) -> bool:
+    try:
+        float(w)
+        return True
+    except ValueError:
+        return False
+
+
+def read_matrix(path: str, length_scale: float) -> np.ndarray:
+    """A 4x4 rigid transform (model to cloud frame) from a .npy or text file, in metres."""
+    from .pointcloud import _read_text
+
+    p = Path(path)
+    if not p.is_file():
+        raise CLIError(f"--rigid {path}: neither icp, none nor an existing file")
+    try:
+        T = np.load(p) if p.suffix == ".npy" else _matrix_text(p, _read_text)
+    except Exception as e:  # noqa: BLE001 - say which file and why
+        raise CLIError(f"--rigid {path}: cannot read a 4x4 matrix ({e})") from None
+    T = np.asarray(T, dtype=float)
+    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+        raise CLIError(f"--rigid {path}: expected a finite 4x4 matrix, got shape {T.shape}")
+    R = T[:3, :3]
+    if not np.allclose(T[3], [0, 0, 0, 1], atol=1e-9) or \
+            not np.allclose(R.T @ R, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0:
+        raise CLIError(f"--rigid {path}: not a rigid transform (rotation with det +1, last row "
+                       "0 0 0 1)")
+    T = T.copy()
+    T[:3, 3] *= length_scale
+    return T
+
+
+def _matrix_text(p: Path, _unused) -> np.ndarray:
+    return np.loadtxt(p, delimiter="," if "," in p.read_text() else None, ndmin=2)
+
+
+def read_truth(path: str) -> np.ndarray:
+    from .pointcloud import read_cloud
+
+    if not Path(path).is_file():
+        raise CLIError(f"--truth {path}: file not found")
+    return read_cloud(path)  # a (k, 3) array of numbers, in N
+
+
+# -- the set-up shared by register and track -------------------------------------------
+class Settings:
+    """The options of a run after the scene file and the defaults are applied."""
+
+    def __init__(self, args: argparse.Namespace, track: bool):
+        from .scene import KEYS, load_scene
+
+        values = {k: v for k, v in vars(args).items()}
+        if args.scene:
+            allowed = set(KEYS) - ({"cloud"} if track else {"clouds", "truth"})
+            for k, v in load_scene(args.scene, allowed).items():
+                if values.get(k) is None:
+                    values[k] = v
+        for k, v in DEFAULTS.items():
+            if values.get(k) is None:
+                values[k] = v
+        self.__dict__.update(values)
+        self.length_scale = UNITS[self.units]
+        self.mesh_scale = UNITS[values.get("mesh_units") or self.units]
+        if not self.mesh:
+            raise CLIError("give --mesh FILE (or mesh = ... in --scene)")
+        if not self.out:
+            raise CLIError("give --out DIR, the result folder")
+        if self.young is None:
+            raise CLIError("give --young, Young's modulus in Pa (no default: the forces "
+                           "scale with it)")
+        if track and not self.clouds:
+            raise CLIError("give --clouds FILE... (the sequence, in order)")
+        if not track and not self.cloud:
+            raise CLIError("give --cloud FILE")
+        if self.max_iter < 1:
+            raise CLIError(f"--max-iter must be >= 1, got {self.max_iter}")
+        if not self.gtol_rel > 0:
+            raise CLIError(f"--gtol-rel must be > 0, got {self.gtol_rel}")
+        if self.max_traction is not None and not self.max_traction > 0:
+            raise CLIError(f"--max-traction must be > 0, got {self.max_traction}")
+        if str(self.material).lower() not in MATERIAL_NAMES:
+            raise CLIError(f"--material {self.material!r}: choose one of "
+                           f"{', '.join(sorted(MATERIAL_NAMES))}")
+        self.petsc = parse_petsc_options(self.petsc_options)
+        if self.png:
+            try:
+                import matplotlib  # noqa: F401
+            except ImportError:
+                raise CLIError("--png needs matplotlib (Debian: python3-matplotlib)") from None
+
+    def inputs(self) -> dict:
+        keys = ["scene", "mesh", "fixed", "loaded", "matching", "cloud", "clouds", "truth",
+                "material", "young", "poisson", "control", "max_traction", "rigid", "max_iter",
+                "gtol_rel", "petsc_options", "units", "mesh_units"]
+        return {k: self.__dict__.get(k) for k in keys if self.__dict__.get(k) is not None}
+
+
+def _context(label: str):
+    """Prefix the message of a ValueError/OSError with the input it is about."""
+    @contextlib.contextmanager
+    def cm():
+        try:
+            yield
+        except CLIError:
+            raise
+        except (ValueError, OSError, RuntimeError) as e:
+            msg = str(e)
+            raise CLIError(msg if label.split()[-1] in msg else f"{label}: {msg}") from e
+    return cm()
+
+
+def build_model(st: Settings):
+    """Mesh, zones, material, forward model and control of a run (collective)."""
+    from mpi4py import MPI
+
+    import liverreg as lr
+
+    comm = MPI.COMM_WORLD
+    data = None
+    if comm.rank == 0:
+        try:
+            data = lr.read_mesh_file(st.mesh)
+        except lr.MeshError as e:
+            data = e
+    data = comm.bcast(data, root=0)
+    if isinstance(data, Exception):
+        raise CLIError(str(data))
+    points, tets, groups, tags = data
+    points = points * st.mesh_scale
+    zones = {z: parse_zone(getattr(st, z), f"--{z}", st.length_scale)
+             for z in ("fixed", "loaded", "matching")}
+    with _context(f"--mesh {st.mesh}"):
+        body = lr.create_body(points, tets, groups=groups, group_tags=tags, **zones)
+    for z in ("fixed", "loaded", "matching"):
+        if z not in body.zones:
+            raise CLIError(f"--mesh {st.mesh}: no {z} zone (no physical group {z!r}); "
+                           f"give --{z}")
+    with _context("--material/--young/--poisson"):
+        mat = lr.material(MATERIAL_NAMES[str(st.material).lower()], st.young, st.poisson)
+    with _context("--petsc-options"):
+        model = lr.ForwardModel(body, mat, petsc_options=st.petsc)
+    with _context(f"--loaded {st.loaded or 'loaded'}"):
+        control = lr.Control(body, st.control)
+    return body, tets, model, control
+
+
+def read_cloud_model_frame(path: str, st: Settings, rigid: np.ndarray | None) -> np.ndarray:
+    """A cloud in metres, in the model's frame (the inverse rigid transform applied)."""
+    from mpi4py import MPI
+
+    import liverreg as lr
+
+    comm = MPI.COMM_WORLD
+    cloud = None
+    if comm.rank == 0:
+        try:
+            cloud = lr.read_cloud(path, scale=st.length_scale)
+        except lr.CloudError as e:
+            cloud = e
+    cloud = comm.bcast(cloud, root=0)
+    if isinstance(cloud, Exception):
+        raise CLIError(str(cloud))
+    if rigid is not None:
+        cloud = (cloud - rigid[:3, 3]) @ rigid[:3, :3]
+    return cloud
+
+
+def resolve_rigid(st: Settings, body, first_cloud_path: str) -> np.ndarray | None:
+    """The 4x4 model-to-cloud transform (metres), or None."""
+    spec = str(st.rigid)
+    if spec.lower() == "none":
+        return None
+    if spec.lower() == "icp":
+        try:
+            from . import rigid as rigid_mod
+        except ImportError:
+            raise CLIError("--rigid icp: liverreg.rigid is not in this version") from None
+        cloud = read_cloud_model_frame(first_cloud_path, st, None)
+        tris = body.zones["matching"].triangles
+        with _context(f"--rigid icp on {first_cloud_path}"):
+            res = rigid_mod.icp(cloud, body.input_points, tris)
+        T = np.asarray(res.transform, dtype=float)
+        # icp maps the cloud onto the model; the model-to-cloud transform is its inverse
+        return np.linalg.inv(T)
+    return read_matrix(spec, st.length_scale)
+
+
+# -- register --------------------------------------------------------------------------
+def _progress(total: int, desc: str, st: Settings):
+    from mpi4py import MPI
+
+    if st.quiet or st.verbose or MPI.COMM_WORLD.rank != 0:
+        return None
+    from tqdm import tqdm
+
+    # disable=None: silent when stderr is not a terminal
+    return tqdm(total=total, desc=desc, unit="it", leave=False, disable=None, file=sys.stderr)
+
+
+def cmd_register(args) -> int:
+    from mpi4py import MPI
+
+    import liverreg as lr
+    from liverreg import results
+
+    st = Settings(args, track=False)
+    comm = MPI.COMM_WORLD
+    with results.output_dir(st.out, force=st.force) as tmp:
+        body, tets, model, control = build_model(st)
+        rigid = resolve_rigid(st, body, st.cloud)
+        cloud = read_cloud_model_frame(st.cloud, st, rigid)
+        with _context(f"--cloud {st.cloud}"):
+            rf = lr.ReducedFunctional(model, control, lr.Misfit(body, cloud))
+        bar = _progress(st.max_iter, "register", st)
+
+        def tick(it):
+            if bar is not None and it.iteration > 0:
+                bar.update(1)
+                bar.set_postfix_str(f"misfit {it.objective:.3e}")
+
+        try:
+            result = lr.minimize(rf, bounds=st.max_traction, gtol=st.gtol_rel,
+                                 maxiter=st.max_iter, verbose=st.verbose, callback=tick)
+        finally:
+            if bar is not None:
+                bar.close()
+        results.save_result(st.out, result, control, cloud=cloud, rigid=rigid, tets=tets,
+                            length_scale=st.length_scale, length_unit=st.units,
+                            inputs=st.inputs(), directory=tmp)
+        if st.png and comm.rank == 0:
+            _pictures_register(tmp, body, tets, result, control, cloud, rigid, st)
+        comm.barrier()
+    if comm.rank == 0:
+        rep = results.read_result(st.out)["report"]
+        if not st.quiet:
+            _print_register(st, body, control, len(cloud), rep)
+        if not result.success:
+            print(f"liverreg register: warning: not converged ({result.reason}); the last "
+                  f"iterate is in {st.out}", file=sys.stderr)
+    return 0
+
+
+def _pictures_register(d, body, tets, result, control, cloud, rigid, st) -> None:
+    from liverreg import plots, results
+    from liverreg.zones import boundary_triangles
+
+    s = st.length_scale
+    fields = results.result_fields(result, control, rigid, s)
+    X = body.input_points / s
+    shown_cloud = results.apply_transform(rigid, cloud) / s
+    f = np.linalg.norm(result.force)
+    plots.plot_registration(d / "registration.png", X, fields["displacement"],
+                            body.zones["matching"].triangles, boundary_triangles(tets)[0],
+                            shown_cloud, fields["nodal_forces"], unit=st.units,
+                            title=f"|F| = {f:.3g} N, {result.iterations} iterations")
+    plots.plot_convergence(d / "convergence.png", result.history,
+                           title=f"stopped: {result.reason}")
+
+
+def _print_register(st, body, control, m, rep) -> None:
+    u = st.units
+    f = np.array(rep["force"])
+    print(f"mesh {st.mesh}: {body.n_input} nodes; {len(control.nodes)} control nodes "
+          f"({st.control}); cloud {st.cloud}: {m} points")
+    print(f"force [{f[0]:.4g} {f[1]:.4g} {f[2]:.4g}] N, |F| = {rep['force_norm']:.4g} N; "
+          f"max displacement {rep['max_displacement']:.4g} {u}")
+    if "rms_start" in rep:
+        print(f"RMS distance {rep['rms_start']:.4g} -> {rep['rms_end']:.4g} {u}; "
+              f"{rep['iterations']} iterations, {rep['evaluations']} evaluations, "
+              f"{rep['time_s']:.2f} s; stop: {rep['reason']}")
+    print(f"wrote {st.out}/: displacement.npy positions.npy nodal_forces.npy report.json "
+          "result.xdmf" + (" registration.png convergence.png" if st.png else ""))
+    print("  ParaView: open result.xdmf (Xdmf3 reader), Warp By Vector 'displacement'; "
+          "Python: numpy.load, json.load, meshio.read")
+
+
+# -- track -----------------------------------------------------------------------------
+def cmd_track(args) -> int:
+    from mpi4py import MPI
+
+    import liverreg as lr
+    from liverreg import results
+
+    if not hasattr(lr, "Tracker"):
+        raise CLIError("track needs liverreg.Tracker (liverreg/tracking.py), not in this "
+                       "version")
+    st = Settings(args, track=True)
+    comm = MPI.COMM_WORLD
+    truth = read_truth(st.truth) if st.truth else None
+    if truth is not None and len(truth) != len(st.clouds):
+        raise CLIError(f"--truth {st.truth}: {len(truth)} rows for {len(st.clouds)} clouds")
+    with results.output_dir(st.out, force=st.force) as tmp:
+        body, tets, model, control = build_model(st)
+        rigid = resolve_rigid(st, body, st.clouds[0])
+        clouds = [read_cloud_model_frame(p, st, rigid) for p in st.clouds]
+        with _context("--clouds"):
+            tracker = lr.Tracker(model, control, bounds=st.max_traction, gtol=st.gtol_rel,
+                                 maxiter=st.max_iter)
+        csv = results.ForcesCSV(tmp / "forces.csv")
+        s = st.length_scale
+        steps, fields = [], []
+        bar = _progress(len(clouds), "track", st)
+        for k, (path, cloud) in enumerate(zip(st.clouds, clouds, strict=True)):
+            with _context(f"--clouds {path}"):
+                step = tracker.update(cloud)
+            csv.append(k, step.force, step.evaluations, step.iterations, step.time,
+                       step.misfit, step.converged)
+            positions = results.apply_transform(rigid, body.input_points
+                                                + np.nan_to_num(step.displacement))
+            fields.append({"displacement": (positions - body.input_points) / s,
+                           "positions": positions / s,
+                           "nodal_forces": np.asarray(step.nodal_forces, float),
+                           "traction": results.traction_field(control, step.control)})
+            steps.append({"step": k, "cloud": path, "force": step.force,
+                          "moment": step.moment, "misfit": step.misfit,
+                          "rms": step.rms / s if step.rms is not None else None,
+                          "evaluations": step.evaluations, "iterations": step.iterations,
+                          "time_s": step.time, "reason": step.reason,
+                          "converged": bool(step.converged), "failed": bool(step.failed),
+                          "error": step.error})
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix_str(f"|F| {np.linalg.norm(step.force):.3g} N")
+            elif st.verbose and comm.rank == 0:
+                log.info("step %d: |F| %.4g N, %d iterations, %s", k,
+                         np.linalg.norm(step.force), step.iterations, step.reason)
+        if bar is not None:
+            bar.close()
+        if comm.rank == 0:
+            for name in ("displacement", "positions", "nodal_forces"):
+                results.save_npy(tmp / f"{name}.npy", np.stack([f[name] for f in fields]))
+            series = [{k: v for k, v in f.items() if k != "positions"} for f in fields]
+            zones = results.zone_field(body)
+            for f in series:
+                f["zones"] = zones
+            results.write_series_xdmf(tmp / "result.xdmf", body.input_points / s, tets, series)
+            forces = np.array([st_["force"] for st_ in steps])
+            report = {"steps": steps, "forces": forces,
+                      "failed_steps": [x["step"] for x in steps if x["failed"]],
+                      "units": {"length": st.units, "force": "N", "moment": "N m",
+                                "traction": "Pa"},
+                      "inputs": results.describe_inputs(st.inputs()),
+                      "versions": results.versions()}
+            if truth is not None:
+                err = np.linalg.norm(forces - truth, axis=1)
+                report["force_error"] = err
+            results.save_json(tmp / "report.json", report)
+            if st.png:
+                from liverreg import plots
+
+                plots.plot_forces(tmp / "forces.png", forces, truth,
+                                  title=f"{len(steps)} steps, {st.material}")
+                plots.plot_convergence(tmp / "convergence.png", steps_history(tracker, steps),
+                                       title="last step")
+        comm.barrier()
+    if comm.rank == 0 and not st.quiet:
+        forces = np.array([x["force"] for x in steps])
+        print(f"mesh {st.mesh}: {body.n_input} nodes; {len(st.clouds)} clouds; "
+              f"{sum(x['converged'] for x in steps)} steps converged")
+        for x in steps[-3:]:
+            f = np.asarray(x["force"])
+            print(f"  step {x['step']}: force [{f[0]:.4g} {f[1]:.4g} {f[2]:.4g}] N, "
+                  f"{x['iterations']} iterations, {x['time_s']:.2f} s")
+        if truth is not None:
+            rel = np.linalg.norm(forces - truth, axis=1) / np.maximum(
+                np.linalg.norm(truth, axis=1), 1e-300)
+            print(f"  force error vs truth: median {np.median(rel):.1%}, max {rel.max():.1%}")
+        print(f"wrote {st.out}/: forces.csv displacement.npy positions.npy nodal_forces.npy "
+              "(step, node, xyz) report.json result.xdmf (a time series)"
+              + (" forces.png convergence.png" if st.png else ""))
+    failed = [x["step"] for x in steps if x["failed"]]
+    if failed and comm.rank == 0:
+        print(f"liverreg track: warning: steps {failed} failed (see report.json)",
+              file=sys.stderr)
+    return 0
+
+
+def steps_history(tracker, steps) -> list:
+    last = getattr(tracker, "last", None)
+    hist = getattr(last, "history", None) if last is not None else None
+    return hist or []
+
+
+# -- synth -----------------------------------------------------------------------------
+def cmd_synth(args) -> int:
+    raise CLIError("synth needs liverreg.synthetic, not in this version")
+
+
+# -- mesh ------------------------------------------------------------------------------
+def _mesh_script(name: str):
+    import importlib.util
+
+    path = ROOT / "meshes" / f"{name}.py"
+    if not path.is_file():
+        raise CLIError(f"the gmsh scripts are in the source tree's meshes/ folder; {path} is "
+                       "not there (install liverreg from its source tree)")
+    spec = importlib.util.spec_from_file_location(f"_liverreg_meshes_{name}", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def cmd_mesh(args) -> int:
+    from mpi4py import MPI
+
+    out = Path(args.out).absolute()
+    if out.exists() and not args.force:
+        raise CLIError(f"{out} exists; use --force to replace it")
+    if out.suffix != ".msh":
+        raise CLIError(f"--out {args.out}: gmsh writes .msh files")
+    if args.size is not None and not args.size > 0:
+        raise CLIError(f"--size must be > 0, got {args.size}")
+    if MPI.COMM_WORLD.rank != 0:
+        return 0
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{out.stem}.", suffix=".msh", dir=out.parent)
+    os.close(fd)
+    try:
+        if args.kind == "phantom":
+            mod = _mesh_script("phantom")
+            mod.build_phantom(args.size or mod.DEFAULT_SIZE, output=tmp)
+        elif args.kind == "box":
+            _mesh_script("box").build_box(args.lx, args.ly, args.lz, args.size or 0.125, tmp)
+        else:
+            _mesh_script("sphere_cap").build_sphere_cap(args.radius, args.cut_height,
+                                                        args.size or 0.012, tmp)
+        os.replace(tmp, out)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.remove(tmp)
+        raise
+    if not args.quiet:
+        import liverreg as lr
+
+        points, tets, groups, _ = lr.read_mesh_file(out)
+        print(f"wrote {out}: {len(points)} nodes, {len(tets)} tetrahedra, groups "
+              + ", ".join(f"{k} ({len(v)} triangles)" for k, v in groups.items()))
+    return 0
+
+
+# -- demo ------------------------------------------------------------------------------
+def cmd_demo(args) -> int:
+    names = args.names or list(DEFAULT_DEMOS)
+    unknown = [n for n in names if n not in DEMOS]
+    if unknown:
+        raise CLIError(f"unknown demo {', '.join(unknown)}; choose from {', '.join(DEMOS)}")
+    out = Path(args.out).absolute()
+    failed = []
+    for name in names:
+        script = ROOT / "demos" / DEMOS[name]
+        if not script.is_file():
+            raise CLIError(f"demo {name}: {script} not found (demos live in the source tree)")
+        cmd = [sys.executable, str(script), str(out / name)] + (["--quick"] if args.quick else [])
+        t0 = time.perf_counter()
+        print(f"== demo {name}: {script.name} -> {out / name}", flush=True)
+        proc = subprocess.run(cmd, capture_output=args.quiet, text=True)
+        took = time.perf_counter() - t0
+        if proc.returncode != 0:
+            failed.append(name)
+            if args.quiet:
+                sys.stderr.write(proc.stderr[-2000:])
+        print(f"== demo {name}: {'done' if proc.returncode == 0 else 'FAILED'} in {took:.0f} s",
+              flush=True)
+    if failed:
+        raise CLIError(f"demo {', '.join(failed)} failed (output above)")
+    print(f"pictures and ParaView files (.xdmf: Xdmf3 reader) are in {out}/")
+    return 0
+
+
+# -- entry point -----------------------------------------------------------------------
+COMMANDS = {"register": cmd_register, "track": cmd_track, "synth": cmd_synth,
+            "mesh": cmd_mesh, "demo": cmd_demo}
+
+
+def _setup_logging(verbose: bool) -> None:
+    from mpi4py import MPI
+
+    import liverreg as lr
+
+    level = logging.INFO if verbose else logging.WARNING
+    if MPI.COMM_WORLD.rank != 0:
+        level = logging.ERROR
+    logging.basicConfig(level=level, format="%(name)s: %(message)s", stream=sys.stderr,
+                        force=True)
+    logging.getLogger("liverreg").setLevel(level)
+    lr.show_jit_log(verbose)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the command line; returns the exit code (0 on success)."""
+    argv = sys.argv[1:] if argv is None else list(argv)
+    debug = "--debug" in argv
+    command = "liverreg"
+    try:
+        parser = build_parser()
+        args = parser.parse_args(argv)
+        if args.version:
+            from . import __version__
+
+            print(f"liverreg {__version__}")
+            return 0
+        if not args.command:
+            parser.print_help()
+            return 2
+        command = f"liverreg {args.command}"
+        _setup_logging(bool(getattr(args, "verbose", False)))
+        return COMMANDS[args.command](args)
+    except KeyboardInterrupt:
+        print(f"{command}: interrupted", file=sys.stderr)
+        return 130
+    except SystemExit as e:  # --help
+        return int(e.code or 0) if not isinstance(e.code, str) else 2
+    except Exception as e:  # noqa: BLE001 - the one line a user reads
+        if debug:
+            import traceback
+
+            traceback.print_exc()
+        _print_error(command, e)
+        return 1 if isinstance(e, (CLIError, ValueError, OSError)) else 3
+
+
+def _print_error(command: str, e: Exception) -> None:
+    try:
+        from mpi4py import MPI
+
+        if MPI.COMM_WORLD.rank != 0:
+            return
+    except ImportError:  # pragma: no cover
+        pass
+    msg = " ".join(str(e).split()) or type(e).__name__
+    if not isinstance(e, (CLIError, ValueError, OSError)):
+        msg = f"{type(e).__name__}: {msg} (rerun with --debug for the traceback)"
+    print(f"{command}: error: {msg}", file=sys.stderr)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,165 @@
+"""Pictures of a registration with matplotlib, headless (the Agg backend, no display).
+
+* `plot_registration`: the registered matching surface coloured by displacement
+  magnitude, the point cloud, the estimated nodal forces as arrows, and the
+  initial boundary ghosted;
+* `plot_convergence`: objective and projected-gradient norm per iteration;
+* `plot_forces`: force components over the steps of a sequence, with the truth.
+
+Lengths are drawn in whatever unit the arrays are given in (``unit`` labels them).
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg", force=True)  # never a window, whatever MPLBACKEND says
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def plot_registration(path: str | os.PathLike, points: np.ndarray, displacement: np.ndarray,
+                      matching: np.ndarray, boundary: np.ndarray | None = None,
+                      cloud: np.ndarray | None = None, nodal_forces: np.ndarray | None = None,
+                      unit: str = "m", title: str | None = None, max_points: int = 3000) -> Path:
+    """Draw the registered surface, the cloud and the forces.
+
+    Args:
+        points: (n, 3) reference node coordinates.
+        displacement: (n, 3) displacement (positions = points + displacement).
+        matching: (k, 3) triangles of the matching surface (coloured, deformed).
+        boundary: (b, 3) triangles of the whole boundary, drawn ghosted at rest.
+        cloud: (m, 3) observed points (at most ``max_points`` of them drawn).
+        nodal_forces: (n, 3) in N; drawn as arrows where non-zero, scaled so that
+            the largest is a sixth of the body's size.
+    """
+    plt = _pyplot()
+    from mpl_toolkits.mplot3d.art3d import Poly3DCollection
+
+    points = np.asarray(points, float)
+    u = np.nan_to_num(np.asarray(displacement, float))
+    x = points + u
+    mag = np.linalg.norm(u, axis=1)
+    fig = plt.figure(figsize=(8, 6.5))
+    # artists drawn in the order added (matplotlib's depth sort hides the cloud)
+    ax = fig.add_subplot(projection="3d", computed_zorder=False)
+    if boundary is not None and len(boundary):
+        ghost = Poly3DCollection(points[np.asarray(boundary)], facecolor=(0.6, 0.6, 0.6, 0.06),
+                                 edgecolor=(0.4, 0.4, 0.4, 0.08), linewidths=0.2)
+        ghost.set_zorder(1)
+        ax.add_collection3d(ghost)
+    tri = np.asarray(matching)
+    vmax = float(mag.max()) if mag.max() > 0 else 1.0
+    cmap = plt.get_cmap("viridis")
+    face = mag[tri].mean(axis=1) / vmax
+    surf = Poly3DCollection(x[tri], facecolor=cmap(face), edgecolor=(0, 0, 0, 0.15),
+                            linewidths=0.2, alpha=0.9)
+    surf.set_zorder(2)
+    ax.add_collection3d(surf)
+    if cloud is not None and len(cloud):
+        c = np.asarray(cloud, float)
+        if len(c) > max_points:
+            c = c[np.random.default_rng(0).choice(len(c), max_points, replace=False)]
+        ax.scatter(c[:, 0], c[:, 1], c[:, 2], s=3, c="crimson", depthshade=False,
+                   label="point cloud", zorder=3)
+    extent = float(np.ptp(points, axis=0).max()) or 1.0
+    if nodal_forces is not None:
+        f = np.nan_to_num(np.asarray(nodal_forces, float))
+        on = np.linalg.norm(f, axis=1) > 0
+        if on.any():
+            scale = extent / 6 / np.linalg.norm(f[on], axis=1).max()
+            a = x[on]
+            ax.quiver(a[:, 0], a[:, 1], a[:, 2], *(scale * f[on]).T, color="black",
+                      linewidth=1.2, arrow_length_ratio=0.25, label="nodal forces", zorder=4)
+    lo, hi = x.min(axis=0), x.max(axis=0)
+    mid, half = (lo + hi) / 2, (hi - lo).max() / 2 * 1.05
+    ax.set_xlim(mid[0] - half, mid[0] + half)
+    ax.set_ylim(mid[1] - half, mid[1] + half)
+    ax.set_zlim(mid[2] - half, mid[2] + half)
+    for setter, name in ((ax.set_xlabel, "x"), (ax.set_ylabel, "y"), (ax.set_zlabel, "z")):
+        setter(f"{name} ({unit})")
+    sm = plt.cm.ScalarMappable(cmap=cmap, norm=plt.Normalize(0, vmax))
+    fig.colorbar(sm, ax=ax, shrink=0.6, label=f"displacement magnitude ({unit})")
+    if title:
+        ax.set_title(title)
+    if cloud is not None or nodal_forces is not None:
+        ax.legend(loc="upper left", fontsize=8)
+    path = Path(path)
+    fig.savefig(path, dpi=120, bbox_inches="tight")
+    plt.close(fig)
+    return path
+
+
+def plot_convergence(path: str | os.PathLike, history: Sequence, title: str | None = None
+                     ) -> Path:
+    """Objective and projected-gradient norm per iteration (log scale).
+
+    Args:
+        history: `liverreg.Iteration` objects, or dicts with ``objective`` and
+            ``gradient_norm``.
+    """
+    plt = _pyplot()
+
+    def get(h, k):
+        return h[k] if isinstance(h, dict) else getattr(h, k)
+
+    it = np.arange(len(history))
+    obj = np.array([get(h, "objective") for h in history], float)
+    grad = np.array([get(h, "gradient_norm") for h in history], float)
+    fig, axes = plt.subplots(1, 2, figsize=(9, 3.5))
+    for ax, y, label in ((axes[0], obj, "objective (misfit)"),
+                         (axes[1], grad, "projected gradient norm")):
+        ax.semilogy(it, np.where(y > 0, y, np.nan), "o-", ms=3)
+        ax.set_xlabel("iteration")
+        ax.set_ylabel(label)
+        ax.grid(True, which="both", alpha=0.3)
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def plot_forces(path: str | os.PathLike, forces: np.ndarray, truth: np.ndarray | None = None,
+                steps: np.ndarray | None = None, title: str | None = None) -> Path:
+    """Force components (N) over the steps of a sequence, the truth dashed when given."""
+    plt = _pyplot()
+    forces = np.asarray(forces, float).reshape(-1, 3)
+    steps = np.arange(len(forces)) if steps is None else np.asarray(steps)
+    fig, ax = plt.subplots(figsize=(7, 4))
+    colors = ("tab:red", "tab:green", "tab:blue", "black")
+    comps = [forces[:, 0], forces[:, 1], forces[:, 2], np.linalg.norm(forces, axis=1)]
+    for y, name, col in zip(comps, ("fx", "fy", "fz", "|F|"), colors, strict=True):
+        ax.plot(steps, y, "o-", ms=3, color=col, label=f"{name} estimated")
+    if truth is not None:
+        truth = np.asarray(truth, float).reshape(-1, 3)
+        if len(truth) != len(forces):
+            raise ValueError(f"the truth has {len(truth)} rows for {len(forces)} steps")
+        tc = [truth[:, 0], truth[:, 1], truth[:, 2], np.linalg.norm(truth, axis=1)]
+        for y, name, col in zip(tc, ("fx", "fy", "fz", "|F|"), colors, strict=True):
+            ax.plot(steps, y, "--", color=col, alpha=0.7, label=f"{name} true")
+    ax.set_xlabel("step")
+    ax.set_ylabel("force (N)")
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=7, ncol=2)
+    if title:
+        ax.set_title(title)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+__all__ = ["plot_convergence", "plot_forces", "plot_registration"]
