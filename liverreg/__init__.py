@@ -2,8 +2,9 @@
 
 The pipeline, one module per stage: `mesh` and `zones` (the body), `materials`,
 `forward` (the direct model and its adjoint), `control`, `misfit`, `reduced`
-(the reduced functional) and `optimize` (L-BFGS-B); `pointcloud` reads clouds,
-`results` saves what a registration found. The command line (`liverreg.cli`) is
+(the reduced functional) and `optimize` (L-BFGS-B); above the core, `tracking`
+(a force over a sequence of clouds); `pointcloud` reads clouds, `results` saves
+what a registration found. The command line (`liverreg.cli`) is
 a face over these, which they never import.
 """
 
@@ -30,6 +31,7 @@ from .optimize import Iteration, RegistrationResult, control_bounds, minimize  #
 from .pointcloud import CloudError, read_cloud  # noqa: E402
 from .reduced import ReducedFunctional  # noqa: E402
 from .results import read_result, save_result  # noqa: E402
+from .tracking import Tracker, TrackingStep, track  # noqa: E402
 from .zones import Ball, Box, NormalCone, ZoneError  # noqa: E402
 
 
@@ -70,7 +72,7 @@ __all__ = [
     "Ball", "Body", "Box", "CloudError", "Control", "ConvergenceError", "ForwardModel",
     "Iteration", "LinearElastic", "LinearSolveError", "Material", "MeshError", "Misfit",
     "NeoHookean", "NormalCone", "ReducedFunctional", "RegistrationResult", "Regularisation",
-    "SaintVenantKirchhoff", "ZoneError", "control_bounds", "create_body", "load_mesh",
-    "load_points", "material", "minimize", "read_cloud", "read_mesh_file", "read_result",
-    "save_result", "show_jit_log",
+    "SaintVenantKirchhoff", "Tracker", "TrackingStep", "ZoneError", "control_bounds",
+    "create_body", "load_mesh", "load_points", "material", "minimize", "read_cloud",
+    "read_mesh_file", "read_result", "save_result", "show_jit_log", "track",
 ]

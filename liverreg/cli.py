@@ -111,16 +111,17 @@ def _scene_options(p: argparse.ArgumentParser, track: bool) -> None:
                    "of the control (Pa for l2, N for nodal)")
     m.add_argument("--rigid", metavar="icp|none|FILE", help="rigid pre-alignment: a 4x4 "
                    "model-to-cloud transform file, or icp (default none)")
-    m.add_argument("--max-iter", type=int, metavar="N", help="L-BFGS-B iterations "
-                   "(default 200)")
+    m.add_argument("--max-iter", type=int, metavar="N", help="L-BFGS-B iterations at most "
+                   "(default 200 for register, 1000 per step for track)")
     m.add_argument("--gtol-rel", type=float, metavar="TOL", help="stop when the projected "
                    "gradient falls below TOL times its start (default 5e-4)")
     m.add_argument("--petsc-options", metavar='"-key value ..."', help="PETSc options of the "
                    "solver, e.g. \"-pc_factor_mat_solver_type superlu_dist\"")
 
 
+# max_iter: None leaves the library's default (minimize 200, Tracker 1000)
 DEFAULTS = {"material": "linear", "poisson": 0.45, "control": "l2", "rigid": "none",
-            "max_iter": 200, "gtol_rel": 5e-4, "units": "m", "force": False, "png": False,
+            "gtol_rel": 5e-4, "units": "m", "force": False, "png": False,
             "quiet": False, "verbose": False}
 
 
@@ -327,7 +328,7 @@ class Settings:
             raise CLIError("give --clouds FILE... (the sequence, in order)")
         if not track and not self.cloud:
             raise CLIError("give --cloud FILE")
-        if self.max_iter < 1:
+        if self.max_iter is not None and self.max_iter < 1:
             raise CLIError(f"--max-iter must be >= 1, got {self.max_iter}")
         if not self.gtol_rel > 0:
             raise CLIError(f"--gtol-rel must be > 0, got {self.gtol_rel}")
@@ -466,7 +467,8 @@ def cmd_register(args) -> int:
         cloud = read_cloud_model_frame(st.cloud, st, rigid)
         with _context(f"--cloud {st.cloud}"):
             rf = lr.ReducedFunctional(model, control, lr.Misfit(body, cloud))
-        bar = _progress(st.max_iter, "register", st)
+        maxiter = st.max_iter or 200
+        bar = _progress(maxiter, "register", st)
 
         def tick(it):
             if bar is not None and it.iteration > 0:
@@ -475,7 +477,7 @@ def cmd_register(args) -> int:
 
         try:
             result = lr.minimize(rf, bounds=st.max_traction, gtol=st.gtol_rel,
-                                 maxiter=st.max_iter, verbose=st.verbose, callback=tick)
+                                 maxiter=maxiter, verbose=st.verbose, callback=tick)
         finally:
             if bar is not None:
                 bar.close()
@@ -536,9 +538,6 @@ def cmd_track(args) -> int:
     import liverreg as lr
     from liverreg import results
 
-    if not hasattr(lr, "Tracker"):
-        raise CLIError("track needs liverreg.Tracker (liverreg/tracking.py), not in this "
-                       "version")
     st = Settings(args, track=True)
     comm = MPI.COMM_WORLD
     truth = read_truth(st.truth) if st.truth else None
@@ -549,8 +548,9 @@ def cmd_track(args) -> int:
         rigid = resolve_rigid(st, body, st.clouds[0])
         clouds = [read_cloud_model_frame(p, st, rigid) for p in st.clouds]
         with _context("--clouds"):
+            extra = {"maxiter": st.max_iter} if st.max_iter else {}
             tracker = lr.Tracker(model, control, bounds=st.max_traction, gtol=st.gtol_rel,
-                                 maxiter=st.max_iter)
+                                 **extra)
         csv = results.ForcesCSV(tmp / "forces.csv")
         s = st.length_scale
         steps, fields = [], []
@@ -605,8 +605,8 @@ def cmd_track(args) -> int:
 
                 plots.plot_forces(tmp / "forces.png", forces, truth,
                                   title=f"{len(steps)} steps, {st.material}")
-                plots.plot_convergence(tmp / "convergence.png", steps_history(tracker, steps),
-                                       title="last step")
+                plots.plot_convergence(tmp / "convergence.png", tracker.steps[-1].history,
+                                       title=f"last step: {tracker.steps[-1].reason}")
         comm.barrier()
     if comm.rank == 0 and not st.quiet:
         forces = np.array([x["force"] for x in steps])
@@ -628,12 +628,6 @@ def cmd_track(args) -> int:
         print(f"liverreg track: warning: steps {failed} failed (see report.json)",
               file=sys.stderr)
     return 0
-
-
-def steps_history(tracker, steps) -> list:
-    last = getattr(tracker, "last", None)
-    hist = getattr(last, "history", None) if last is not None else None
-    return hist or []
 
 
 # -- synth -----------------------------------------------------------------------------
