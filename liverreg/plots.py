@@ -149,6 +149,9 @@ def plot_forces(path: str | os.PathLike, forces: np.ndarray, truth: np.ndarray |
         tc = [truth[:, 0], truth[:, 1], truth[:, 2], np.linalg.norm(truth, axis=1)]
         for y, name, col in zip(tc, ("fx", "fy", "fz", "|F|"), colors, strict=True):
             ax.plot(steps, y, "--", color=col, alpha=0.7, label=f"{name} true")
+    from matplotlib.ticker import MaxNLocator
+
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
     ax.set_xlabel("step")
     ax.set_ylabel("force (N)")
     ax.grid(True, alpha=0.3)

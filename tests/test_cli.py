@@ -1,0 +1,273 @@
+"""The ``liverreg`` command line end to end, through subprocesses, on a small box.
+
+The runs are grouped (each start costs a dolfinx import): one in metres from a
+gmsh file, one on a permuted mesh with a rigid transform, one in millimetres from
+a scene file, one sequence, one failure; the error messages are checked in-process.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import meshio
+import numpy as np
+import pytest
+from conftest import ROOT
+from mpi4py import MPI
+from scenes import BOX, MATERIALS, make_body, observed_cloud, true_traction
+
+import liverreg as lr
+from liverreg import cli, results
+
+pytestmark = pytest.mark.skipif(MPI.COMM_WORLD.size > 1, reason="starts its own processes")
+
+EPS = 1e-7
+FIXED = f"box:-1,-1,-1,{EPS},1,1"  # x = 0
+LOADED = f"box:0.06,0.01,{BOX[2] - EPS},0.09,0.04,{BOX[2] + EPS}"
+MATCHING = f"box:-1,-1,{BOX[2] - EPS},1,1,1"  # the top face
+
+
+def mm(spec: str) -> str:
+    head, vals = spec.split(":")
+    return head + ":" + ",".join(repr(1e3 * float(v)) for v in vals.split(","))
+
+
+def liverreg(*args, env=None, cwd=None):
+    exe = Path(sys.executable).with_name("liverreg")
+    cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "liverreg.cli"]
+    full_env = dict(os.environ)
+    full_env.update(env or {})
+    return subprocess.run(cmd + [str(a) for a in args], capture_output=True, text=True,
+                          env=full_env, cwd=cwd, timeout=300)
+
+
+@pytest.fixture(scope="module")
+def case(box_mesh, tmp_path_factory):
+    """The box, the truth, and its inputs in several files and forms."""
+    d = tmp_path_factory.mktemp("cli")
+    mesh = box_mesh(*BOX, 0.0125)
+    body = make_body(mesh)
+    model = lr.ForwardModel(body, MATERIALS["linear"])
+    control = lr.Control(body, "l2")
+    truth = []
+    clouds = []
+    for k, scale in enumerate((1.0, 1.5, 2.0)):
+        c = true_traction(control, (0.0, 100.0 * scale, 200.0 * scale))
+        clouds.append(observed_cloud(body, model, control, c, n_per_triangle=2, seed=k))
+        truth.append(control.resultant(c))
+    points, tets, _, _ = lr.read_mesh_file(mesh)
+    rng = np.random.default_rng(1)
+    perm = rng.permutation(len(points))  # node i of the new file is node perm[i]
+    inv = np.argsort(perm)
+    meshio.write(d / "permuted.vtu", meshio.Mesh(points[perm], [("tetra", inv[tets])]))
+    meshio.write(d / "mm.vtu", meshio.Mesh(1e3 * points, [("tetra", tets)]))
+    c, s = np.cos(0.4), np.sin(0.4)
+    T = np.array([[c, 0, s, 0.2], [0, 1, 0, -0.1], [-s, 0, c, 0.05], [0, 0, 0, 1.0]])
+    np.savetxt(d / "rigid.txt", T)
+    np.savetxt(d / "cloud.txt", clouds[0], header="x y z", comments="")
+    moved = clouds[0] @ T[:3, :3].T + T[:3, 3]
+    meshio.write(d / "moved.ply", meshio.Mesh(moved, [("triangle", np.array([[0, 1, 2]]))]))
+    np.savetxt(d / "cloud-mm.csv", 1e3 * clouds[0], delimiter=",", header="x,y,z", comments="")
+    np.save(d / "seq0.npy", clouds[0])
+    meshio.write(d / "seq1.vtk", meshio.Mesh(clouds[1], [("vertex", np.arange(len(clouds[1]))
+                                                          [:, None])]))
+    meshio.write(d / "seq2.vtu", meshio.Mesh(clouds[2], [("vertex", np.arange(len(clouds[2]))
+                                                          [:, None])]))
+    np.save(d / "truth.npy", np.array(truth))
+    return {"dir": d, "mesh": mesh, "perm": perm, "T": T, "points": points, "truth": truth}
+
+
+@pytest.fixture(scope="module")
+def run_m(case):
+    """Register in metres from the gmsh file (groups by name and tag), with pictures."""
+    d = case["dir"]
+    # a fresh JIT cache: the compiler runs, and must not be heard
+    proc = liverreg("register", "--mesh", case["mesh"], "--fixed", "tag:2", "--loaded", LOADED,
+                    "--matching", "top", "--cloud", d / "cloud.txt", "--young", 5000,
+                    "--gtol-rel", 1e-6, "--out", d / "m", "--png",
+                    env={"XDG_CACHE_HOME": str(d / "jit-cache")})
+    assert proc.returncode == 0, proc.stderr
+    return proc, lr.read_result(d / "m")
+
+
+def test_register_outputs(case, run_m):
+    proc, res = run_m
+    d, X = case["dir"], case["points"]
+    n = len(X)
+    for name in ("displacement", "positions", "nodal_forces"):
+        assert res[name].shape == (n, 3), name
+    assert np.allclose(res["positions"], X + res["displacement"])
+    rep = res["report"]
+    assert np.allclose(np.sum(res["nodal_forces"], axis=0), rep["force"])
+    err = np.linalg.norm(np.array(rep["force"]) - case["truth"][0]) / np.linalg.norm(
+        case["truth"][0])
+    assert err < 0.1, rep["force"]
+    assert rep["success"] and rep["rms_end"] < 1e-2 * rep["rms_start"]
+    assert rep["inputs"]["cloud"]["sha256"] == results.file_hash(d / "cloud.txt")
+    assert rep["inputs"]["young"] == 5000 and rep["units"]["length"] == "m"
+    m = meshio.read(d / "m" / "result.xdmf")
+    assert np.allclose(m.points, X) and np.allclose(m.point_data["displacement"],
+                                                    res["displacement"])
+    for png in ("registration.png", "convergence.png"):
+        assert (d / "m" / png).stat().st_size > 10_000
+    # what the user sees: a few lines, no blank line, no compiler log
+    lines = proc.stdout.splitlines()
+    assert 3 <= len(lines) <= 8 and all(ln.strip() for ln in lines), proc.stdout
+    assert "|F|" in proc.stdout and "result.xdmf" in proc.stdout
+    assert "gcc" not in proc.stderr and "INFO" not in proc.stderr, proc.stderr[:2000]
+    assert (d / "jit-cache").is_dir()  # the compiler did run
+
+
+def test_permuted_mesh_and_rigid_transform(case, run_m):
+    d, perm, T = case["dir"], case["perm"], case["T"]
+    proc = liverreg("register", "--mesh", d / "permuted.vtu", "--fixed", FIXED, "--loaded",
+                    LOADED, "--matching", MATCHING, "--cloud", d / "moved.ply", "--young", 5000,
+                    "--gtol-rel", 1e-6, "--rigid", d / "rigid.txt", "--out", d / "p", "--quiet")
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout == ""
+    ref, got = run_m[1], lr.read_result(d / "p")
+    expected = ref["positions"][perm] @ T[:3, :3].T + T[:3, 3]
+    assert np.allclose(got["positions"], expected, atol=1e-9)
+    assert np.allclose(got["displacement"], expected - case["points"][perm], atol=1e-9)
+    assert np.allclose(got["nodal_forces"], ref["nodal_forces"][perm], atol=1e-9)
+    assert np.allclose(got["report"]["force"], ref["report"]["force"], atol=1e-9)
+    assert np.allclose(got["report"]["rigid_transform"], T)
+
+
+def test_millimetres_from_a_scene_file(case, run_m):
+    d = case["dir"]
+    (d / "scene.toml").write_text(
+        'mesh = "mm.vtu"\ncloud = "cloud-mm.csv"\nunits = "mm"\n'
+        f'fixed = "{mm(FIXED)}"\nloaded = "{mm(LOADED)}"\nmatching = "{mm(MATCHING)}"\n'
+        'young = 5000\npoisson = 0.45\nmaterial = "linear"\ncontrol = "l2"\n'
+        'gtol-rel = 1e-6\nyoung_typo_check = 1\n')
+    bad = liverreg("register", "--scene", d / "scene.toml", "--out", d / "mm")
+    assert bad.returncode != 0 and "young_typo_check" in bad.stderr
+    assert len(bad.stderr.strip().splitlines()) == 1 and not (d / "mm").exists()
+    text = (d / "scene.toml").read_text().replace("young_typo_check = 1\n", "")
+    (d / "scene.toml").write_text(text)
+    proc = liverreg("register", "--scene", "scene.toml", "--out", "mm", cwd=d)
+    assert proc.returncode == 0, proc.stderr
+    ref, got = run_m[1], lr.read_result(d / "mm")
+    for name in ("displacement", "positions"):
+        assert np.allclose(got[name], 1e3 * ref[name], atol=1e-6), name
+    assert np.allclose(got["nodal_forces"], ref["nodal_forces"], atol=1e-9)
+    assert np.isclose(got["report"]["rms_end"], 1e3 * ref["report"]["rms_end"], rtol=1e-3,
+                      atol=1e-6)
+    assert got["report"]["units"]["length"] == "mm"
+    assert np.allclose(meshio.read(d / "mm" / "result.xdmf").points, 1e3 * case["points"])
+
+
+def test_track(case):
+    d = case["dir"]
+    proc = liverreg("track", "--mesh", case["mesh"], "--fixed", "left", "--loaded", LOADED,
+                    "--matching", "top", "--clouds", d / "seq0.npy", d / "seq1.vtk",
+                    d / "seq2.vtu", "--young", 5000, "--truth", d / "truth.npy",
+                    "--out", d / "t", "--png")
+    assert proc.returncode == 0, proc.stderr
+    t = d / "t"
+    csv = results.read_forces_csv(t / "forces.csv")
+    forces = np.column_stack([csv["fx"], csv["fy"], csv["fz"]])
+    assert list(csv["step"]) == [0, 1, 2] and np.all(csv["converged"] == 1)
+    truth = np.array(case["truth"])
+    assert np.all(np.linalg.norm(forces - truth, axis=1) < 0.3 * np.linalg.norm(truth, axis=1))
+    n = len(case["points"])
+    disp, nf = np.load(t / "displacement.npy"), np.load(t / "nodal_forces.npy")
+    assert disp.shape == nf.shape == (3, n, 3)
+    assert np.allclose(nf.sum(axis=1), forces, rtol=1e-8, atol=1e-12)
+    rep = json.loads((t / "report.json").read_text())
+    assert [s["cloud"] for s in rep["steps"]] == [str(d / f) for f in
+                                                 ("seq0.npy", "seq1.vtk", "seq2.vtu")]
+    assert len(rep["force_error"]) == 3
+    with meshio.xdmf.TimeSeriesReader(t / "result.xdmf") as r:
+        r.read_points_cells()
+        assert r.num_steps == 3
+        _, data, _ = r.read_data(2)
+        assert np.allclose(data["displacement"], disp[2])
+    for png in ("forces.png", "convergence.png"):
+        assert (t / png).stat().st_size > 10_000
+    assert "force error vs truth" in proc.stdout
+
+
+def test_a_failed_run_leaves_out_untouched(case, run_m):
+    d = case["dir"]
+    before = {p.name: results.file_hash(p) for p in (d / "m").iterdir()}
+    (d / "nan.txt").write_text("0 0 0\nnan 0 0\n")
+    proc = liverreg("register", "--mesh", case["mesh"], "--loaded", LOADED, "--fixed", "left",
+                    "--matching", "top", "--cloud", d / "nan.txt", "--young", 5000,
+                    "--out", d / "m", "--force")
+    assert proc.returncode == 1
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and "nan.txt" in lines[0] and "non-finite" in lines[0], proc.stderr
+    assert {p.name: results.file_hash(p) for p in (d / "m").iterdir()} == before
+    assert not [p for p in d.iterdir() if ".partial-" in p.name]
+
+
+def _main(capsys, *args) -> tuple[int, str]:
+    code = cli.main([str(a) for a in args])
+    err = capsys.readouterr().err
+    return code, err
+
+
+def test_error_messages(case, capsys, tmp_path):
+    d, mesh = case["dir"], case["mesh"]
+    base = ["register", "--mesh", mesh, "--loaded", LOADED, "--fixed", "left", "--matching",
+            "top", "--cloud", d / "cloud.txt", "--young", 5000]
+    (tmp_path / "T.txt").write_text("1 0 0 0\n0 2 0 0\n0 0 1 0\n0 0 0 1\n")
+    for args, words in [
+        (base + ["--out", d / "m"], ["exists", "--force"]),
+        (base[:-2] + ["--out", tmp_path / "a"], ["--young"]),
+        (base + ["--out", tmp_path / "a", "--fixed", "lft"], ["lft", "physical group"]),
+        (base + ["--out", tmp_path / "a", "--fixed", "tag:99"], ["tag 99"]),
+        (base + ["--out", tmp_path / "a", "--loaded", "ball:0,0,0,-1"], ["radius"]),
+        (base + ["--out", tmp_path / "a", "--poisson", "0.5"], ["Poisson"]),
+        (base + ["--out", tmp_path / "a", "--rigid", tmp_path / "T.txt"], ["not a rigid"]),
+        (base + ["--out", tmp_path / "a", "--rigid", "nothing"], ["--rigid", "nothing"]),
+        (base + ["--out", tmp_path / "a", "--material", "rubber"], ["invalid choice"]),
+        (base + ["--out", tmp_path / "a", "--petsc-options", "lu"], ["--petsc-options"]),
+        (base + ["--out", tmp_path / "a", "--loaded", "left"], ["fixed zone"]),
+        (["register", "--scene", tmp_path / "none.toml", "--out", tmp_path / "a"], ["none.toml"]),
+        (["demo", "nosuch"], ["unknown demo"]),
+    ]:
+        code, err = _main(capsys, *args)
+        assert code != 0, args
+        assert len(err.strip().splitlines()) == 1, err
+        for w in words:
+            assert w in err, (w, err)
+    assert not (tmp_path / "a").exists()
+    code, err = _main(capsys, *base, "--out", tmp_path / "a", "--fixed", "lft", "--debug")
+    assert code == 1 and "Traceback" in err
+    assert cli.main(["--version"]) == 0 and lr.__version__ in capsys.readouterr().out
+
+
+def test_help_and_mesh_command(capsys, tmp_path):
+    for sub in ("register", "track", "synth", "mesh", "demo"):
+        assert cli.main([sub, "--help"]) == 0
+        out = capsys.readouterr().out
+        assert "example:" in out and f"liverreg {sub}" in out
+    out = tmp_path / "b.msh"
+    args = ["mesh", "box", "--lx", "0.1", "--ly", "0.05", "--lz", "0.05", "--size", "0.025",
+            "--out", out]
+    assert cli.main([str(a) for a in args]) == 0
+    assert "wrote" in capsys.readouterr().out
+    points, tets, groups, _ = lr.read_mesh_file(out)
+    assert len(tets) > 0 and {"left", "top"} <= set(groups)
+    code, err = _main(capsys, *args)
+    assert code == 1 and "--force" in err
+
+
+def test_logging_after_import(tmp_path):
+    # a user's logging.basicConfig after the import works (ffcx's handler is gone) and
+    # a mesh read prints nothing on stdout
+    code = ("import logging, liverreg as lr\nlogging.basicConfig(level=logging.INFO)\n"
+            "logging.getLogger('liverreg').info('hello from liverreg')\n"
+            f"lr.read_mesh_file({str(ROOT / 'meshes' / 'phantom.msh')!r})\n")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert "hello from liverreg" in proc.stderr
+    assert proc.stdout == ""

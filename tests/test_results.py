@@ -1,0 +1,134 @@
+"""Result folders: every file read back, input order, atomic writes; the pictures."""
+
+from __future__ import annotations
+
+import json
+
+import meshio
+import numpy as np
+import pytest
+from mpi4py import MPI
+from scenes import BOX, MATERIALS, make_body, observed_cloud, true_traction
+
+import liverreg as lr
+from liverreg import plots, results
+from liverreg.io import write_xdmf
+
+pytestmark = pytest.mark.skipif(MPI.COMM_WORLD.size > 1, reason="files are checked on rank 0")
+
+
+@pytest.fixture(scope="module")
+def registration(box_mesh):
+    path = box_mesh(*BOX, 0.0125)
+    body = make_body(path)
+    model = lr.ForwardModel(body, MATERIALS["linear"])
+    control = lr.Control(body, "l2")
+    cloud = observed_cloud(body, model, control, true_traction(control, (0.0, 100.0, 200.0)),
+                           n_per_triangle=2)
+    rf = lr.ReducedFunctional(model, control, lr.Misfit(body, cloud))
+    result = lr.minimize(rf, gtol=1e-6)
+    return path, body, control, cloud, result
+
+
+def test_saved_result_reads_back(registration, tmp_path):
+    path, body, control, cloud, result = registration
+    c, s = np.cos(0.3), np.sin(0.3)
+    rigid = np.array([[c, -s, 0, 0.01], [s, c, 0, -0.02], [0, 0, 1, 0.03], [0, 0, 0, 1.0]])
+    out = lr.save_result(tmp_path / "r", result, control, cloud=cloud, rigid=rigid,
+                         length_scale=1e-3, length_unit="mm", inputs={"mesh": str(path)})
+    back = lr.read_result(out)
+    X = body.input_points
+    pos = (X + result.displacement) @ rigid[:3, :3].T + rigid[:3, 3]
+    assert np.allclose(back["positions"], 1e3 * pos)
+    assert np.allclose(back["displacement"], 1e3 * (pos - X))
+    assert np.allclose(back["nodal_forces"], result.nodal_forces)
+    rep = back["report"]
+    assert np.allclose(rep["force"], result.force)
+    assert np.allclose(rep["moment"], control.moment(result.control))
+    assert rep["success"] is result.success and rep["iterations"] == result.iterations
+    assert rep["misfit_start"] > rep["misfit_end"] == pytest.approx(result.misfit)
+    assert rep["rms_end"] < 1e-2 * rep["rms_start"]  # mm, the elastic fit is near exact
+    assert np.allclose(np.array(rep["rigid_transform"])[:3, 3], [10.0, -20.0, 30.0])
+    assert rep["units"]["length"] == "mm" and rep["inputs"]["mesh"]["sha256"] == \
+        results.file_hash(path)
+    assert rep["versions"]["liverreg"] == lr.__version__ and "dolfinx" in rep["versions"]
+    assert len(rep["history"]) == result.iterations + 1
+    # the ParaView file holds the same arrays, in the same (input) order
+    m = meshio.read(out / "result.xdmf")
+    assert np.allclose(m.points, 1e3 * X)
+    assert np.allclose(m.point_data["displacement"], back["displacement"])
+    assert np.allclose(m.point_data["nodal_forces"], result.nodal_forces)
+    t = m.point_data["traction"]
+    assert np.allclose(t[control.nodes], result.control.reshape(-1, 3))
+    zones = m.point_data["zones"]
+    assert np.all(zones[body.zones["fixed"].nodes] & 1) and np.all(zones[control.nodes] & 2)
+    file_tets = lr.read_mesh_file(path)[1]
+    assert sorted(map(tuple, np.sort(m.cells_dict["tetra"], axis=1))) == \
+        sorted(map(tuple, np.sort(file_tets, axis=1)))
+
+
+def test_output_folder_is_atomic(registration, tmp_path):
+    _, _, control, cloud, result = registration
+    out = tmp_path / "r"
+    with pytest.raises(RuntimeError, match="boom"), results.output_dir(out) as tmp:
+        results.save_npy(tmp / "half.npy", np.zeros(3))
+        raise RuntimeError("boom")
+    assert list(tmp_path.iterdir()) == []  # neither the result nor a partial folder
+    lr.save_result(out, result, control)
+    before = json.loads((out / "report.json").read_text())["written"]
+    with pytest.raises(FileExistsError, match="--force"):
+        lr.save_result(out, result, control)
+    with pytest.raises(RuntimeError), results.output_dir(out, force=True):
+        raise RuntimeError("a failed run with --force")
+    assert json.loads((out / "report.json").read_text())["written"] == before
+    (out / "stale.txt").write_text("from an older run")
+    lr.save_result(out, result, control, force=True)
+    assert not (out / "stale.txt").exists()  # replaced as a whole
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["r"]
+
+
+def test_write_xdmf_is_in_input_order(registration, tmp_path):
+    path, body, control, _, result = registration
+    u = body.function(result.displacement, name="displacement")
+    write_xdmf(tmp_path / "u.xdmf", body, u)
+    m = meshio.read(tmp_path / "u.xdmf")
+    assert np.allclose(m.points, body.input_points)
+    assert np.allclose(m.point_data["displacement"], result.displacement)
+
+
+def test_forces_csv_and_series(registration, tmp_path):
+    _, body, _, _, result = registration
+    csv = results.ForcesCSV(tmp_path / "forces.csv")
+    forces = np.array([[1.0, 2.0, 3.0], [4.0, 5.0, 6.0]])
+    for k, f in enumerate(forces):
+        csv.append(k, f, 10 + k, 5 + k, 0.5, 1e-9, k == 0)
+    back = results.read_forces_csv(tmp_path / "forces.csv")
+    assert np.allclose(np.column_stack([back["fx"], back["fy"], back["fz"]]), forces)
+    assert np.allclose(back["norm"], np.linalg.norm(forces, axis=1))
+    assert list(back["converged"]) == [1, 0] and list(back["evaluations"]) == [10, 11]
+    tets = results.input_tetrahedra(body)
+    steps = [{"displacement": k * result.displacement} for k in range(3)]
+    results.write_series_xdmf(tmp_path / "s.xdmf", body.input_points, tets, steps)
+    assert (tmp_path / "s.h5").exists()
+    with meshio.xdmf.TimeSeriesReader(tmp_path / "s.xdmf") as r:
+        points, _ = r.read_points_cells()
+        assert np.allclose(points, body.input_points)
+        for k in range(r.num_steps):
+            t, data, _ = r.read_data(k)
+            assert np.allclose(data["displacement"], t * result.displacement)
+
+
+def test_pictures(registration, tmp_path):
+    path, body, control, cloud, result = registration
+    from liverreg.zones import boundary_triangles
+
+    tets = lr.read_mesh_file(path)[1]
+    for p in (plots.plot_registration(tmp_path / "r.png", body.input_points,
+                                      result.displacement, body.zones["matching"].triangles,
+                                      boundary_triangles(tets)[0], cloud, result.nodal_forces),
+              plots.plot_convergence(tmp_path / "c.png", result.history),
+              plots.plot_forces(tmp_path / "f.png", [result.force, 2 * result.force],
+                                truth=[result.force, result.force])):
+        assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and p.stat().st_size > 10_000
+    with pytest.raises(ValueError, match="rows"):
+        plots.plot_forces(tmp_path / "x.png", [result.force], truth=np.zeros((2, 3)))
