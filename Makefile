@@ -38,8 +38,9 @@ $(VENV)/.installed: pyproject.toml $(PACKAGES) | system-packages
 test: venv
 	$(PYTHON) -m pytest tests $(PYTEST_ARGS)
 
+# The force-estimation and sparse-registration demos (liverreg demo --help for others).
 demo: venv
-	$(PYTHON) demos/forward_phantom.py
+	$(VENV)/bin/liverreg demo --out output
 
 # The test suite under the other supported Debian release, in a chroot.
 test-other-release:

@@ -693,6 +693,10 @@ def cmd_demo(args) -> int:
     unknown = [n for n in names if n not in DEMOS]
     if unknown:
         raise CLIError(f"unknown demo {', '.join(unknown)}; choose from {', '.join(DEMOS)}")
+    if not args.names:  # the default set: say so when a demo is not in this tree
+        for n in [n for n in names if not (ROOT / "demos" / DEMOS[n]).is_file()]:
+            print(f"== demo {n}: demos/{DEMOS[n]} is not in this source tree, skipped")
+            names.remove(n)
     out = Path(args.out).absolute()
     failed = []
     for name in names:

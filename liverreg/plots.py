@@ -30,7 +30,7 @@ def _pyplot():
 def plot_registration(path: str | os.PathLike, points: np.ndarray, displacement: np.ndarray,
                       matching: np.ndarray, boundary: np.ndarray | None = None,
                       cloud: np.ndarray | None = None, nodal_forces: np.ndarray | None = None,
-                      unit: str = "m", title: str | None = None, max_points: int = 3000) -> Path:
+                      unit: str = "m", title: str | None = None, max_points: int = 1500) -> Path:
     """Draw the registered surface, the cloud and the forces.
 
     Args:
@@ -69,8 +69,8 @@ def plot_registration(path: str | os.PathLike, points: np.ndarray, displacement:
         c = np.asarray(cloud, float)
         if len(c) > max_points:
             c = c[np.random.default_rng(0).choice(len(c), max_points, replace=False)]
-        ax.scatter(c[:, 0], c[:, 1], c[:, 2], s=3, c="crimson", depthshade=False,
-                   label="point cloud", zorder=3)
+        ax.scatter(c[:, 0], c[:, 1], c[:, 2], s=1.5, c="crimson", alpha=0.7,
+                   depthshade=False, label="point cloud", zorder=3)
     extent = float(np.ptp(points, axis=0).max()) or 1.0
     if nodal_forces is not None:
         f = np.nan_to_num(np.asarray(nodal_forces, float))

@@ -1,0 +1,35 @@
+"""The demos run, with small settings, through ``liverreg demo`` (what ``make demo`` runs)."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mpi4py import MPI
+
+pytestmark = pytest.mark.skipif(MPI.COMM_WORLD.size > 1, reason="runs the demos in processes")
+
+
+def test_force_demos(tmp_path):
+    exe = Path(sys.executable).with_name("liverreg")
+    cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "liverreg.cli"]
+    proc = subprocess.run(cmd + ["demo", "force", "hyperelastic", "--quick", "--out",
+                                 str(tmp_path)], capture_output=True, text=True,
+                          env=dict(os.environ), timeout=600)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    for name, steps in (("force", 3), ("hyperelastic", 2)):
+        d = tmp_path / name
+        s = json.loads((d / "summary.json").read_text())
+        assert s["steps"] == steps and all(s["converged"])
+        truth, forces = np.array(s["truth"]), np.array(s["forces"])
+        # 0.5 mm of noise: the last (largest) force within 25 %
+        assert np.linalg.norm(forces[-1] - truth[-1]) < 0.25 * np.linalg.norm(truth[-1]), name
+        for f in ("forces.png", "registration.png", "result.xdmf", "result.h5", "forces.csv"):
+            assert (d / f).stat().st_size > 0, (name, f)
+    assert "median force error" in proc.stdout and "neo-Hookean" in proc.stdout
+    assert "pictures and ParaView files" in proc.stdout
