@@ -271,3 +271,27 @@ def test_logging_after_import(tmp_path):
     assert proc.returncode == 0, proc.stderr
     assert "hello from liverreg" in proc.stderr
     assert proc.stdout == ""
+
+
+def test_readme_command_line(data_dir, tmp_path):
+    import re
+
+    text = (ROOT / "README.md").read_text()
+    block = next(b for b in re.findall(r"```sh\n(.*?)```", text, flags=re.S)
+                 if "liverreg register" in b)
+    script = block.replace("D=../shared/data/mestdagh2022/liver", f"D={data_dir / 'liver'}")
+    env = dict(os.environ)
+    env["PATH"] = str(Path(sys.executable).parent) + os.pathsep + env.get("PATH", "")
+    proc = subprocess.run(["bash", "-e", "-c", script], capture_output=True, text=True,
+                          env=env, cwd=tmp_path, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    printed = re.search(r"prints `force \[(.*?)\] N`", text).group(1)
+    rep = json.loads((tmp_path / "output" / "pc10" / "report.json").read_text())
+    assert np.allclose(rep["force"], np.array(printed.split(), float), atol=1e-3)
+    assert f"force [{printed}] N" in proc.stdout
+    csv = results.read_forces_csv(tmp_path / "output" / "s1" / "forces.csv")
+    truth = np.load(data_dir / "liver/sequences/linear/s1/true-forces.npy")
+    forces = np.column_stack([csv["fx"], csv["fy"], csv["fz"]])
+    assert len(forces) == len(truth) == 50
+    assert np.median(np.linalg.norm(forces - truth, axis=1) / np.linalg.norm(truth, axis=1)) \
+        < 0.15
