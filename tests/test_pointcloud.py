@@ -13,6 +13,7 @@ import liverreg as lr
 from liverreg.pointcloud import CloudError, CloudNotFoundError, read_cloud
 
 P = np.random.default_rng(3).normal(size=(11, 3))
+PL = P.tolist()  # Python floats: repr is the shortest exact text (numpy 2 adds np.float64)
 
 
 def _ply(path, fmt, extra_face=False, face_first=False):
@@ -32,7 +33,8 @@ def _ply(path, fmt, extra_face=False, face_first=False):
         if face_first:
             f.write(faces)
         if fmt == "ascii":
-            f.write("\n".join(" ".join(repr(v) for v in row) for row in data).encode() + b"\n")
+            f.write("\n".join(" ".join(repr(v) for v in row) for row in data.tolist()).encode()
+                    + b"\n")
         else:
             f.write(data.astype(order + "f8").tobytes())
         if not face_first:
@@ -47,7 +49,7 @@ def _vtk_legacy(path, binary):
         if binary:
             f.write(P.astype(">f8").tobytes() + b"\n")
         else:
-            f.write("\n".join(" ".join(repr(v) for v in row) for row in P).encode() + b"\n")
+            f.write("\n".join(" ".join(repr(v) for v in row) for row in PL).encode() + b"\n")
         f.write(f"VERTICES {len(P)} {2 * len(P)}\n".encode())
         f.write(("\n".join(f"1 {i}" for i in range(len(P))) + "\n").encode())
 
@@ -57,7 +59,8 @@ def _vtp(path, how):
     raw = P.astype("<f4").tobytes()
     attrs, text, appended, comp = "", "", b"", ""
     if how == "ascii":
-        attrs, text = 'format="ascii"', " ".join(repr(float(v)) for v in P.astype("<f4").ravel())
+        attrs = 'format="ascii"'
+        text = " ".join(repr(v) for v in P.astype("<f4").ravel().tolist())
     elif how == "binary":
         attrs = 'format="binary"'
         text = base64.b64encode(struct.pack("<Q", len(raw)) + raw).decode()
@@ -86,12 +89,12 @@ def test_every_format_reads_back(tmp_path):
 
     cases = {}
     # text: whitespace with a header, commas, semicolons and comments, named columns
-    (tmp_path / "a.txt").write_text("x y z\n" + "\n".join(" ".join(map(repr, r)) for r in P))
-    (tmp_path / "b.csv").write_text("X,Y,Z\n" + "\n".join(",".join(map(repr, r)) for r in P))
+    (tmp_path / "a.txt").write_text("x y z\n" + "\n".join(" ".join(map(repr, r)) for r in PL))
+    (tmp_path / "b.csv").write_text("X,Y,Z\n" + "\n".join(",".join(map(repr, r)) for r in PL))
     (tmp_path / "c.xyz").write_text("# scanner\n\n" + "\n".join("; ".join(map(repr, r))
-                                                              for r in P) + "\n")
+                                                              for r in PL) + "\n")
     (tmp_path / "d.csv").write_text("id,z,x,y,intensity\n" + "\n".join(
-        f"{i},{r[2]!r},{r[0]!r},{r[1]!r},7" for i, r in enumerate(P)))
+        f"{i},{r[2]!r},{r[0]!r},{r[1]!r},7" for i, r in enumerate(PL)))
     np.save(tmp_path / "e.npy", P)
     cases.update({n: 1e-15 for n in ("a.txt", "b.csv", "c.xyz", "d.csv", "e.npy")})
     for fmt in ("ascii", "binary_little_endian", "binary_big_endian"):
