@@ -146,11 +146,29 @@ def build_parser() -> argparse.ArgumentParser:
     _common(ps["track"])
 
     s = ps["synth"]
-    s.add_argument("--mesh", metavar="FILE", help="mesh (default: meshes/phantom.msh)")
+    s.add_argument("--mesh", metavar="FILE", help="the generating mesh, with groups fixed, "
+                   "loaded (hidden face) and matching (seen face) (default: meshes/phantom.msh)")
+    s.add_argument("--material", choices=sorted(MATERIAL_NAMES), default="linear",
+                   help="generating law (default linear)")
+    s.add_argument("--young", type=float, default=4500.0, metavar="PA", help="Young's modulus "
+                   "(Pa, default 4500; the load is scaled to a peak deformation, so only the "
+                   "recorded force depends on it for a linear law)")
+    s.add_argument("--poisson", type=float, default=0.45, metavar="NU",
+                   help="Poisson's ratio (default 0.45)")
     s.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    s.add_argument("--noise", type=float, default=0.0, metavar="SIGMA",
+                   help="Gaussian noise per coordinate, in --units (default 0)")
+    s.add_argument("--coverage", metavar="LO,HI", default="0.28,0.36",
+                   help="band of the fraction of the seen surface's area (default 0.28,0.36)")
+    s.add_argument("--misalign", action="store_true", help="also move the cloud and targets "
+                   "by a random rigid transform (up to 10 degrees and 2 cm)")
     s.add_argument("--units", choices=sorted(UNITS), default="m",
-                   help="length unit written (default m)")
-    _common(s)
+                   help="length unit of the files written (default m)")
+    s.add_argument("--out", metavar="DIR", help="the case folder (required)")
+    s.add_argument("--force", action="store_true", help="replace an existing --out")
+    s.add_argument("--quiet", action="store_true", help="print nothing on success")
+    s.add_argument("--verbose", action="store_true", help="log more")
+    s.add_argument("--debug", action="store_true", help="a traceback with errors")
 
     m = ps["mesh"]
     m.add_argument("kind", choices=("phantom", "box", "cap"), help="what to build")
@@ -338,6 +356,7 @@ class Settings:
             raise CLIError(f"--material {self.material!r}: choose one of "
                            f"{', '.join(sorted(MATERIAL_NAMES))}")
         self.petsc = parse_petsc_options(self.petsc_options)
+        self.rigid_report = None  # what --rigid icp found
         if self.png:
             try:
                 import matplotlib  # noqa: F401
@@ -431,13 +450,13 @@ def resolve_rigid(st: Settings, body, first_cloud_path: str) -> np.ndarray | Non
             from . import rigid as rigid_mod
         except ImportError:
             raise CLIError("--rigid icp: liverreg.rigid is not in this version") from None
-        cloud = read_cloud_model_frame(first_cloud_path, st, None)
+        cloud = read_cloud_model_frame(first_cloud_path, st, None)  # cloud frame, metres
         tris = body.zones["matching"].triangles
         with _context(f"--rigid icp on {first_cloud_path}"):
             res = rigid_mod.icp(cloud, body.input_points, tris)
-        T = np.asarray(res.transform, dtype=float)
-        # icp maps the cloud onto the model; the model-to-cloud transform is its inverse
-        return np.linalg.inv(T)
+        st.rigid_report = {"method": "icp", "rms": res.rms / st.length_scale,
+                           "iterations": res.iterations, "converged": bool(res.converged)}
+        return np.asarray(res.matrix, dtype=float)  # model frame -> cloud frame
     return read_matrix(spec, st.length_scale)
 
 
@@ -481,9 +500,10 @@ def cmd_register(args) -> int:
         finally:
             if bar is not None:
                 bar.close()
+        extra = {"rigid": st.rigid_report} if st.rigid_report else {}
         results.save_result(st.out, result, control, cloud=cloud, rigid=rigid, tets=tets,
                             length_scale=st.length_scale, length_unit=st.units,
-                            inputs=st.inputs(), directory=tmp)
+                            inputs=st.inputs(), extra=extra, directory=tmp)
         if st.png and comm.rank == 0:
             _pictures_register(tmp, body, tets, result, control, cloud, rigid, st)
         comm.barrier()
@@ -632,7 +652,55 @@ def cmd_track(args) -> int:
 
 # -- synth -----------------------------------------------------------------------------
 def cmd_synth(args) -> int:
-    raise CLIError("synth needs liverreg.synthetic, not in this version")
+    """A synthetic sparse case: cloud, interior targets and their truth, misalignment."""
+    from mpi4py import MPI
+
+    import liverreg as lr
+    from liverreg import results
+
+    try:
+        from liverreg import synthetic
+    except ImportError:
+        raise CLIError("synth needs liverreg.synthetic, not in this version") from None
+    if not args.out:
+        raise CLIError("give --out DIR, the case folder")
+    s = UNITS[args.units]
+    mesh = args.mesh or str(ROOT / "meshes" / "phantom.msh")
+    lo, hi = parse_floats(args.coverage, 2, "--coverage")
+    if args.noise < 0:
+        raise CLIError(f"--noise must be >= 0, got {args.noise}")
+    comm = MPI.COMM_WORLD
+    with results.output_dir(args.out, force=args.force) as tmp:
+        with _context(f"--mesh {mesh}"):
+            body = lr.load_mesh(mesh)
+        with _context("--material/--young/--poisson"):
+            mat = lr.material(MATERIAL_NAMES[args.material], args.young, args.poisson)
+        with _context("--coverage/--noise"):
+            case = synthetic.generate_sparse_case(body, mat, args.seed, coverage=(lo, hi),
+                                                  noise=args.noise * s, misalign=args.misalign,
+                                                  source=str(Path(mesh).absolute()))
+        if comm.rank == 0:
+            case.save(tmp / "case.npz")  # metres, as liverreg.synthetic writes it
+            results.atomic_write(tmp / "cloud.xyz", lambda p: np.savetxt(
+                p, case.cloud / s, header="x y z", comments=""))
+            results.save_npy(tmp / "targets.npy", case.targets / s)
+            results.save_npy(tmp / "targets_true.npy", case.targets_true / s)
+            T = np.array(case.misalignment, dtype=float)
+            T[:3, 3] /= s
+            results.atomic_write(tmp / "misalignment.txt", lambda p: np.savetxt(p, T))
+            results.save_json(tmp / "case.json", {
+                "noise": case.noise / s, "coverage": case.coverage, "units": args.units,
+                "points": len(case.cloud), "targets": len(case.targets),
+                "metadata": case.metadata, "versions": results.versions()})
+        comm.barrier()
+    if comm.rank == 0 and not args.quiet:
+        f = case.metadata.get("resultant_force")
+        print(f"mesh {mesh}: case seed {args.seed}, {len(case.cloud)} points on "
+              f"{case.coverage:.0%} of the matching surface, {len(case.targets)} targets"
+              + (f", force {np.round(f, 4)} N" if f is not None else ""))
+        print(f"wrote {args.out}/: cloud.xyz targets.npy targets_true.npy misalignment.txt "
+              f"({args.units}) case.json case.npz (metres; liverreg.synthetic.SparseCase.load)")
+    return 0
 
 
 # -- mesh ------------------------------------------------------------------------------
