@@ -295,3 +295,34 @@ def test_readme_command_line(data_dir, tmp_path):
     assert len(forces) == len(truth) == 50
     assert np.median(np.linalg.norm(forces - truth, axis=1) / np.linalg.norm(truth, axis=1)) \
         < 0.15
+
+
+def test_synth_then_register_with_icp(tmp_path):
+    pytest.importorskip("liverreg.synthetic", reason="liverreg.synthetic (issue 8) not here")
+    from liverreg.synthetic import SparseCase
+
+    proc = liverreg("synth", "--seed", 2, "--noise", 0.5, "--misalign", "--units", "mm",
+                    "--out", tmp_path / "case")
+    assert proc.returncode == 0, proc.stderr
+    case = SparseCase.load(tmp_path / "case" / "case.npz")
+    read = lr.read_cloud(tmp_path / "case" / "cloud.xyz")
+    assert np.allclose(read, 1e3 * case.cloud, atol=1e-9)
+    assert np.allclose(np.load(tmp_path / "case" / "targets_true.npy"), 1e3 * case.targets_true)
+    T = np.loadtxt(tmp_path / "case" / "misalignment.txt")
+    assert np.allclose(T[:3, 3], 1e3 * case.misalignment[:3, 3]) and not np.allclose(T, np.eye(4))
+    assert json.loads((tmp_path / "case" / "case.json").read_text())["noise"] == 0.5
+    proc = liverreg("register", "--mesh", ROOT / "meshes" / "phantom.msh", "--cloud",
+                    tmp_path / "case" / "cloud.xyz", "--units", "mm", "--mesh-units", "m",
+                    "--young", 4500, "--rigid", "icp", "--max-iter", 3, "--out", tmp_path / "r")
+    assert proc.returncode == 0, proc.stderr
+    res = lr.read_result(tmp_path / "r")
+    rep = res["report"]
+    assert rep["rigid"]["method"] == "icp" and rep["rigid"]["rms"] < 5.0  # mm
+    R = np.array(rep["rigid_transform"])
+    X = 1e3 * lr.read_mesh_file(ROOT / "meshes" / "phantom.msh")[0]  # mm
+    u = meshio.read(tmp_path / "r" / "result.xdmf").point_data["elastic_displacement"]
+    # the positions are the elastic ones moved by the rigid transform found (mm)
+    assert np.allclose(res["positions"], (X + u) @ R[:3, :3].T + R[:3, 3])
+    assert np.allclose(R[:3, :3].T @ R[:3, :3], np.eye(3), atol=1e-9)
+    # the rigid stage brought the model onto the cloud: within a few noise levels
+    assert rep["rms_end"] < 3.0
