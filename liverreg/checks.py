@@ -14,6 +14,8 @@ import logging
 import numpy as np
 from scipy.spatial import cKDTree
 
+from .pointcloud import CloudError
+
 log = logging.getLogger("liverreg")
 
 #: a cloud whose extent differs from the matching surface's by more than this
@@ -28,10 +30,6 @@ LARGE_DISPLACEMENT = 0.25
 LINEAR_STRAIN_LIMIT = 0.1
 #: and beyond this, doubtful for any model of soft tissue here
 STRAIN_LIMIT = 0.5
-
-
-class CloudError(ValueError):
-    """A point cloud that cannot be registered onto this body."""
 
 
 def body_size(points: np.ndarray) -> float:
