@@ -30,6 +30,8 @@ LARGE_DISPLACEMENT = 0.25
 LINEAR_STRAIN_LIMIT = 0.1
 #: and beyond this, doubtful for any model of soft tissue here
 STRAIN_LIMIT = 0.5
+#: strains are warned about when this share of the volume exceeds the limit
+STRAINED_SHARE = 0.01
 
 
 def body_size(points: np.ndarray) -> float:
@@ -131,10 +133,14 @@ def deformation_warnings(points: np.ndarray, tets: np.ndarray, displacement: np.
     else:
         strain = 0.5 * (F.transpose(0, 2, 1) @ F - np.eye(3))
         limit, what = STRAIN_LIMIT, "the model"
-    emax = float(np.max(np.abs(np.linalg.eigvalsh(strain))))
-    if emax > limit:
-        out.append(f"the largest principal strain, {emax:.2g}, is beyond what {what} "
-                   f"describes well (about {limit:g})")
+    # by volume: a point load always strains its few cells hard, which says nothing
+    # about the model's validity; a part of the body beyond the limit does
+    e = np.max(np.abs(np.linalg.eigvalsh(strain)), axis=1)
+    vol = np.abs(np.linalg.det(dX))
+    share = float(vol[e > limit].sum() / vol.sum())
+    if share > STRAINED_SHARE:
+        out.append(f"{share:.0%} of the body's volume has a principal strain beyond what "
+                   f"{what} describes well (about {limit:g}; largest {e.max():.2g})")
     for w in out:
         log.warning(w)
     return out

@@ -85,9 +85,17 @@ class Control:
         #: control nodes (input indices) inside the fixed zone: their load is
         #: taken by the support and moves nothing
         self.clamped = self.nodes[fixed]
-        if fixed.any():
-            log.warning("%d of %d nodes of the loaded zone are in the fixed zone: the load "
-                        "there is taken by the support (check the zones)", fixed.sum(), len(fixed))
+        # a traction zone next to the support shares its border nodes with it, as it
+        # should; what deserves a word is load put where only the support feels it
+        if inner_product == "l2" and "fixed" in body.zones:
+            inside = np.isin(zone.triangles, body.zones["fixed"].nodes).all(axis=1)
+            if inside.any():
+                log.warning("%d of %d triangles of the loaded zone lie in the fixed zone: "
+                            "their traction is taken by the support (check the zones)",
+                            inside.sum(), len(inside))
+        elif fixed.any():
+            log.warning("%d of %d nodes of the loaded zone are in the fixed zone: their load "
+                        "is taken by the support (check the zones)", fixed.sum(), len(fixed))
         self.size = 3 * len(self.nodes)
         self._pos = np.full(body.n_input, -1, dtype=np.int64)  # input node -> control node
         self._pos[self.nodes] = np.arange(len(self.nodes))

@@ -52,7 +52,10 @@ def test_implausible_deformations_are_said(scene):
     big = deformation_warnings(X, tets, np.tile([0.1, 0, 0], (len(X), 1)), linear=False)
     assert len(big) == 1 and "largest displacement" in big[0]
     strained = deformation_warnings(X, tets, 0.3 * X, linear=True)
-    assert any("principal strain" in w for w in strained)
+    assert any("100% of the body's volume has a principal strain" in w for w in strained)
+    local = 1e-4 * X
+    local[body.input_cells[0]] += 0.01 * np.eye(4, 3)  # one cell, hard: a point load
+    assert deformation_warnings(X, tets, local, linear=True) == []
     assert not any("principal strain" in w for w in
                    deformation_warnings(X, tets, 0.3 * X, linear=False))
     flipped = X.copy()

@@ -199,6 +199,19 @@ def test_loaded_zone_partly_fixed_is_said(box_mesh, caplog):
     body = lr.load_mesh(box_mesh(*BOX, 0.025), fixed="left",
                         loaded=lr.Box((-1, -1, BOX[2] - 1e-9), (0.06, 1, BOX[2] + 1e-9)))
     with caplog.at_level("WARNING", logger="liverreg"):
-        control = lr.Control(body, "l2")
-    assert len(control.clamped) > 0 and "in the fixed zone" in caplog.text
+        control = lr.Control(body, "nodal")
+    assert len(control.clamped) > 0 and "nodes of the loaded zone are in the fixed" in caplog.text
     assert set(control.clamped) <= set(body.zones["fixed"].nodes)
+    # a traction zone that only borders the support is as it should be
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="liverreg"):
+        lr.Control(body, "l2")
+    assert "fixed zone" not in caplog.text
+    over = lr.load_mesh(box_mesh(*BOX, 0.025), fixed="left",
+                        loaded=lr.Box((-1, -1, -1), (0.06, 1, 1)))  # the left face too
+    with caplog.at_level("WARNING", logger="liverreg"):
+        lr.Control(over, "l2")
+    assert "triangles of the loaded zone lie in the fixed zone" in caplog.text
+    both = lr.load_mesh(box_mesh(*BOX, 0.025), fixed="left", loaded="left")
+    with caplog.at_level("WARNING", logger="liverreg"), pytest.raises(ValueError, match="every"):
+        lr.Control(both, "l2")
