@@ -81,12 +81,12 @@ def case_spec(mesh_index: int, i: int) -> dict:
             "noise": 0.001 if (i // 3) % 2 else 0.0}
 
 
-def run_methods(sr, case, interp, stiffness, misaligned):
+def run_methods(sr, case, interp, stiffness, misaligned, methods=METHODS):
     rigid = True if misaligned else False
     out = {}
     r = sr.rigid_only(case.cloud)
     out["rigid"] = (r, tre(r.map(interp), case.targets_true))
-    if stiffness is not None:
+    if stiffness is not None and "springs" in methods:
         r = sr.spring_baseline(case.cloud, stiffness, rigid=rigid, max_iterations=15, tol=1e-2)
         out["springs"] = (r, tre(r.map(interp), case.targets_true))
     r = sr.register(case.cloud, rigid=rigid)  # noise estimated from the cloud
@@ -118,15 +118,17 @@ def summarise(rows, method) -> dict:
                 [r[method]["time"] for r in rows]))}
 
 
-def run_mesh(name, index, gen, reg, misaligned, log):
+def run_mesh(name, index, gen, reg, misaligned, log, methods=METHODS):
     t = time.perf_counter()
     gm = lr.ForwardModel(gen, MATERIAL)
     sr = SparseRegistration(reg, MATERIAL)
     setup = time.perf_counter() - t
     log(f"[{name}] generating {gen.n_input} nodes, registering {reg.n_input} nodes, "
         f"{sr.control.size} control dofs, set-up {setup:.1f} s")
-    stiffness, scores = tune_springs(gen, gm, sr, misaligned)
-    log(f"[{name}] spring stiffness {stiffness:g} N/m per point (tuned on seeds "
+    stiffness, scores = (tune_springs(gen, gm, sr, misaligned) if "springs" in methods
+                         else (None, {}))
+    if stiffness is not None:
+        log(f"[{name}] spring stiffness {stiffness:g} N/m per point (tuned on seeds "
         f"{TUNING_SEEDS}: " + ", ".join(f"{k:g}: {v * 1e3:.2f} mm" for k, v in scores.items())
         + ")")
     rows = []
@@ -136,7 +138,7 @@ def run_mesh(name, index, gen, reg, misaligned, log):
                                     noise=spec["noise"], misalign=misaligned, model=gm,
                                     source=name)
         interp = TargetInterpolator(reg, case.targets)
-        res = run_methods(sr, case, interp, stiffness, misaligned)
+        res = run_methods(sr, case, interp, stiffness, misaligned, methods)
         row = {"seed": spec["seed"], "band": list(spec["coverage"]), "coverage": case.coverage,
                "noise": spec["noise"], "points": len(case.cloud),
                "peak": case.metadata["peak"],
@@ -152,13 +154,13 @@ def run_mesh(name, index, gen, reg, misaligned, log):
         oc = row["optimal-control"]
         log(f"[{name}] seed {spec['seed']} cover {case.coverage:.2f} noise "
             f"{spec['noise'] * 1e3:.0f} mm (est. {oc['noise_estimate'] * 1e3:.2f}): TRE "
-            + "  ".join(f"{m} {row[m]['mean'] * 1e3:.2f}" for m in METHODS)
+            + "  ".join(f"{m} {row[m]['mean'] * 1e3:.2f}" for m in METHODS if m in row)
             + f" mm; OC {oc['time']:.2f} s, {oc['iterations']} it")
     groups = {}
     for band in COVERAGE_BANDS:
         sel = [r for r in rows if tuple(r["band"]) == band]
-        groups[f"{band[0]:.2f}-{band[1]:.2f}"] = {m: summarise(sel, m) for m in METHODS}
-    groups["overall"] = {m: summarise(rows, m) for m in METHODS}
+        groups[f"{band[0]:.2f}-{band[1]:.2f}"] = {m: summarise(sel, m) for m in methods}
+    groups["overall"] = {m: summarise(rows, m) for m in methods}
     return {"mesh": name, "generating_nodes": gen.n_input, "registering_nodes": reg.n_input,
             "control_dofs": sr.control.size, "setup_time": sr.setup_time,
             "spring_stiffness": stiffness, "spring_tuning": {str(k): v for k, v in scores.items()},
@@ -167,10 +169,11 @@ def run_mesh(name, index, gen, reg, misaligned, log):
 
 def print_table(result, log):
     log(f"\n{result['mesh']}: TRE in mm (mean / std / median), time per case in s")
-    log(f"{'coverage':>10} | " + " | ".join(f"{m:^27}" for m in METHODS))
+    methods = [m for m in METHODS if m in result["groups"]["overall"]]
+    log(f"{'coverage':>10} | " + " | ".join(f"{m:^27}" for m in methods))
     for g, stats in result["groups"].items():
         cells = [f"{s['mean'] * 1e3:5.2f} {s['std'] * 1e3:5.2f} {s['median'] * 1e3:5.2f}"
-                 f" {s['time']:6.2f}s" for s in (stats[m] for m in METHODS)]
+                 f" {s['time']:6.2f}s" for s in (stats[m] for m in methods)]
         log(f"{g:>10} | " + " | ".join(f"{c:^27}" for c in cells))
 
 
@@ -186,7 +189,7 @@ def check_targets(result) -> dict:
         "band_oc_over_rigid": {b: g[b]["optimal-control"]["mean"] / g[b]["rigid"]["mean"]
                                for b in bands},
         "band_oc_over_springs": {b: g[b]["optimal-control"]["mean"] / g[b]["springs"]["mean"]
-                                 for b in bands},
+                                 for b in bands if "springs" in g[b]},
         "cases_worse_than_rigid": worse,
         "oc_time_per_case_max": max(r["optimal-control"]["time"] for r in result["cases"]),
     }
@@ -199,6 +202,8 @@ def main(argv=None) -> int:
                     help="misalign the clouds; every method starts with the ICP")
     ap.add_argument("--meshes", nargs="+", default=["phantom", "liver"],
                     choices=["phantom", "liver"])
+    ap.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS,
+                    help="the methods to run (rigid and optimal-control always are)")
     ap.add_argument("--data", default=os.environ.get(
         "LIVERREG_DATA", str(ROOT.parent / "shared" / "data" / "mestdagh2022")))
     args = ap.parse_args(argv)
@@ -216,7 +221,9 @@ def main(argv=None) -> int:
                 log(f"[liver] published data not found at {data}: skipped")
                 continue
             gen, reg = liver_bodies(data)
-        result = run_mesh(name, index, gen, reg, args.misaligned, log)
+        methods = tuple(m for m in METHODS
+                        if m in args.methods or m in ("rigid", "optimal-control"))
+        result = run_mesh(name, index, gen, reg, args.misaligned, log, methods)
         result["targets"] = check_targets(result)
         print_table(result, log)
         log("targets: " + json.dumps(result["targets"], default=float))

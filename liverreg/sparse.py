@@ -50,6 +50,8 @@ from .synthetic import sample_on_triangles, triangle_areas
 from .targets import TargetInterpolator
 from .zones import boundary_triangles, outward_normals
 
+#: Attributes of a `ReducedFunctional` that hold its precomputed linear response.
+_OPERATOR = ("_u0", "_S", "_ST", "_X", "_u0_owned")
 #: Discrepancy-principle factor: stop at RMS distance <= TAU * sigma.
 TAU = 1.15
 #: Neighbours of the local quadric fits of `estimate_noise`.
@@ -88,6 +90,61 @@ def estimate_noise(cloud: np.ndarray, k: int = NOISE_NEIGHBOURS) -> float:
     dof = k - 6
     s2 = rss / dof
     return float(np.sqrt(np.median(s2) / (chi2.median(dof) / dof)))
+
+
+class PoseProjectedFunctional(ReducedFunctional):
+    """Phi(c) = min over rigid poses T of J(u(c); T^-1 cloud): the pose projected out.
+
+    Variable projection (Golub & Pereyra) of the joint problem in (pose, load):
+    the pose has a flat prior (a misalignment is anything up to a few degrees and
+    centimetres), so it is minimised fully, by ICP of the *deformed* matching
+    surface onto the cloud, warm-started from the last pose, at every
+    evaluation; only the load is regularised (by the early stop). The ICP
+    minimises the same sum of squared closest-point distances as the misfit
+    (no trimming, unless the misfit trims), so by the envelope theorem the
+    derivative of Phi is that of J at the optimal pose: the ordinary adjoint
+    gradient. Each evaluation's pose is kept with it (`pose_of`).
+
+    Args:
+        model, control, misfit: as for `ReducedFunctional`; the misfit's points
+            are replaced at each evaluation by the cloud mapped by the pose.
+        cloud: (m, 3) the cloud in its own frame.
+        pose: 4x4 initial transform model -> cloud (e.g. the rigid stage's ICP).
+        icp_options: passed to `liverreg.rigid.icp` (defaults: no trimming,
+            30 iterations, relative decrease tolerance 1e-10).
+    """
+
+    def __init__(self, model, control, misfit, cloud, pose, icp_options=None, **kw):
+        super().__init__(model, control, misfit, **kw)
+        self.cloud = np.asarray(cloud, dtype=float)
+        self.pose = as_transform(pose)
+        trim = misfit.trim if misfit.loss == "trimmed" else 0.0
+        self.icp_options = {"trim": trim, "max_iterations": 30, "rtol": 1e-10, "tol": 1e-12,
+                            **(icp_options or {})}
+        zone = model.body.zones["matching"]
+        self._nodes = np.unique(zone.triangles)
+        self._tris = np.searchsorted(self._nodes, zone.triangles)
+        self._poses: dict[bytes, tuple[float, np.ndarray, np.ndarray]] = {}
+
+    def evaluate(self, c: np.ndarray) -> tuple[float, np.ndarray]:
+        c = self.control.check(c)
+        key = c.tobytes()
+        if key in self._poses:
+            value, grad, self.pose = self._poses[key]
+            return value, grad.copy()
+        X = self.model.body.input_points[self._nodes] + self.surface_displacement(c)
+        self.pose = icp(self.cloud, X, self._tris, init=self.pose, **self.icp_options).matrix
+        self.set_points(apply_transform(invert(self.pose), self.cloud))
+        value, grad = super().evaluate(c)
+        self._poses[key] = (value, grad.copy(), self.pose.copy())
+        if len(self._poses) > 4 * self._cache_size:
+            self._poses.pop(next(iter(self._poses)))
+        return value, grad
+
+    def pose_of(self, c: np.ndarray) -> np.ndarray:
+        """The optimal pose (4x4, model -> cloud) at control c."""
+        self.evaluate(c)
+        return self.pose.copy()
 
 
 def view_zones(points: np.ndarray, tets: np.ndarray, fixed_nodes: np.ndarray,
@@ -217,7 +274,7 @@ class SparseRegistration:
             rf = ReducedFunctional(self.model, self.control,
                                    Misfit(body, body.input_points[self.surface_nodes[:3]]),
                                    reduced_operator=True)
-            self._operator = (rf._u0, rf._S, rf._ST)
+            self._operator = {k: v for k, v in vars(rf).items() if k in _OPERATOR}
         self.setup_time = time.perf_counter() - t
         self._spring_ksp = None
         self._roughness: dict[float, float] = {}
@@ -273,7 +330,8 @@ class SparseRegistration:
 
     def register(self, cloud, noise: float | None = None, rigid=True, tau: float = TAU,
                  maxiter: int = 500, gtol: float = 1e-6, bounds=None,
-                 icp_options: dict | None = None, **misfit_options) -> SparseResult:
+                 icp_options: dict | None = None, refine_pose: bool | None = None,
+                 **misfit_options) -> SparseResult:
         """Rigid pre-alignment, then optimal control stopped at the noise level.
 
         Args:
@@ -286,6 +344,13 @@ class SparseRegistration:
             maxiter, gtol: L-BFGS-B limits when the noise stop is not reached.
             bounds: admissible set of the traction (see `liverreg.minimize`).
             icp_options: passed to `liverreg.rigid.icp`.
+            refine_pose: estimate the pose jointly with the load
+                (`PoseProjectedFunctional`: the pose re-fitted to the deformed
+                surface at every evaluation) rather than keep the rigid stage's.
+                Default: True when the rigid stage is an ICP (the pose is then
+                unknown, and a rigid fit of the undeformed surface absorbs part
+                of the deformation), False when the cloud is aligned or a
+                transform is given (the pose is known).
             misfit_options: passed to `Misfit` (weights, loss, delta, trim).
         """
         t0 = time.perf_counter()
@@ -303,10 +368,16 @@ class SparseRegistration:
         t2 = time.perf_counter()
         y = apply_transform(invert(T), cloud)
         misfit = Misfit(self.body, y, **misfit_options)
-        rf = ReducedFunctional(self.model, self.control, misfit, reduced_operator=False)
+        if refine_pose is None:
+            refine_pose = rigid is True
+        if refine_pose:
+            rf = PoseProjectedFunctional(self.model, self.control, misfit, cloud, T,
+                                         reduced_operator=False)
+        else:
+            rf = ReducedFunctional(self.model, self.control, misfit, reduced_operator=False)
         if self._operator is not None:  # the shared precomputed response
             rf.dense = True
-            rf._u0, rf._S, rf._ST = self._operator
+            vars(rf).update(self._operator)
         exact = misfit.loss == "l2" and np.all(misfit.weights == 1.0)
         rms_hist: list[float] = []
         target = tau * sigma_eff
@@ -324,6 +395,8 @@ class SparseRegistration:
             return None
 
         res = minimize(rf, bounds=bounds, gtol=gtol, maxiter=maxiter, callback=stop)
+        if refine_pose:
+            T = rf.pose_of(res.control)
         t3 = time.perf_counter()
         return self._result(
             "optimal-control", T, r, res.displacement, noise=sigma, noise_estimated=estimated,
@@ -447,4 +520,4 @@ def _barycentric(p, a, b, c) -> np.ndarray:
     return bary(p, a, b, c)
 
 
-__all__ = ["TAU", "SparseRegistration", "SparseResult", "estimate_noise", "view_zones"]
+__all__ = ["TAU", "PoseProjectedFunctional", "SparseRegistration", "SparseResult", "estimate_noise", "view_zones"]
