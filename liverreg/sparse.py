@@ -331,7 +331,7 @@ class SparseRegistration:
     def register(self, cloud, noise: float | None = None, rigid=True, tau: float = TAU,
                  maxiter: int = 500, gtol: float = 1e-6, bounds=None,
                  icp_options: dict | None = None, refine_pose: bool | None = None,
-                 **misfit_options) -> SparseResult:
+                 rigid_bound: bool = True, **misfit_options) -> SparseResult:
         """Rigid pre-alignment, then optimal control stopped at the noise level.
 
         Args:
@@ -351,6 +351,11 @@ class SparseRegistration:
                 unknown, and a rigid fit of the undeformed surface absorbs part
                 of the deformation), False when the cloud is aligned or a
                 transform is given (the pose is known).
+            rigid_bound: stop no later than at the RMS distance of the rigid-only
+                fit (times sqrt(m / (m - 6)) for its 6 parameters), when that is
+                below tau x the noise: a rigid motion fitting the data better
+                shows that the noise floor is lower than estimated (an ICP is
+                run for it when the rigid stage is skipped).
             misfit_options: passed to `Misfit` (weights, loss, delta, trim).
         """
         t0 = time.perf_counter()
@@ -365,6 +370,15 @@ class SparseRegistration:
             raise ValueError(f"noise must be >= 0, got {noise}")
         delta_h = self.discretisation_error(cloud) if sigma > 0 else 0.0
         sigma_eff = float(np.hypot(sigma, delta_h))
+        target = tau * sigma_eff
+        rigid_rms = None
+        if sigma > 0 and rigid_bound:
+            # the rigid fit's residual bounds the noise floor from above: 6 parameters
+            # fit m points, so E[RMS^2] >= sigma^2 (1 - 6/m); a registration that fits
+            # worse than that has not yet reached the noise
+            fit = r if r is not None else self.align(cloud, True, **(icp_options or {}))[1]
+            rigid_rms = fit.rms_all * np.sqrt(len(cloud) / max(len(cloud) - 6, 1))
+            target = min(target, rigid_rms)
         t2 = time.perf_counter()
         y = apply_transform(invert(T), cloud)
         misfit = Misfit(self.body, y, **misfit_options)
@@ -380,7 +394,6 @@ class SparseRegistration:
             vars(rf).update(self._operator)
         exact = misfit.loss == "l2" and np.all(misfit.weights == 1.0)
         rms_hist: list[float] = []
-        target = tau * sigma_eff
 
         def stop(it) -> str | None:
             # Phi = J = 1/(2m) sum d^2 at the iterate itself: RMS = sqrt(2 Phi)
@@ -388,7 +401,9 @@ class SparseRegistration:
                    else float(np.sqrt(np.mean(misfit.last["distances"] ** 2))))
             rms_hist.append(float(rms))
             if sigma > 0 and rms <= target:
-                return (f"discrepancy principle: RMS distance {rms * 1e3:.3g} mm <= "
+                bound = (f"the rigid fit's {rigid_rms * 1e3:.3g} mm <= " if rigid_rms is not None
+                         and rigid_rms <= tau * sigma_eff else "")
+                return (f"discrepancy principle: RMS distance {rms * 1e3:.3g} mm <= {bound}"
                         f"{tau:g} x {sigma_eff * 1e3:.3g} mm (noise {sigma * 1e3:.3g} mm"
                         + (" estimated" if estimated else "")
                         + f", surface discretisation {delta_h * 1e3:.2g} mm)")
