@@ -6,12 +6,15 @@ T^-1 towards the fixed model surface, so that the closest points and normals are
 those of the model's own triangles (exact point-to-triangle projection, libigl):
 
 * point-to-plane (Chen & Medioni): the linearised rigid step minimising the
-  squared distances along the surface normals, a 6 x 6 least-squares problem;
+  squared distances along the surface normals, a 6 x 6 least-squares problem
+  (for a point whose closest point is on an edge or corner of the surface, the
+  plane normal to its residual: the exact linearisation of its distance);
   it converges fast (quadratically for a zero-residual fit) and lets the cloud
   slide along the surface, as a partial cloud must;
 * point-to-point (Kabsch/Umeyama, scipy's ``Rotation.align_vectors``) as the
   fallback when the point-to-plane system is ill-conditioned (a flat or
-  cylindrical patch leaves a sliding motion undetermined) or does not decrease
+  cylindrical patch leaves a sliding motion undetermined) or when the
+  point-to-plane step, halved up to `STEP_HALVINGS` times, does not decrease
   the trimmed error.
 
 Trimming (Chetverikov's trimmed ICP): at each iteration only the inliers are used,
@@ -145,8 +148,11 @@ def _inliers(d: np.ndarray, trim, floor: float = 0.0) -> np.ndarray:
     return keep
 
 
-def _point_to_plane_step(y, p, n) -> np.ndarray | None:
-    """Linearised rigid step (4x4) moving points y onto the planes (p, n), or None."""
+def _point_to_plane_step(y, p, n, scale: float = 1.0) -> np.ndarray | None:
+    """Linearised rigid step (4x4) moving points y onto the planes (p, n), or None.
+
+    ``scale`` < 1 shortens the step (rotation vector and translation alike).
+    """
     c = y.mean(axis=0)  # rotate about the cloud's centre: better conditioned
     y, p = y - c, p - c
     A = np.hstack([np.cross(y, n), n])
@@ -158,9 +164,13 @@ def _point_to_plane_step(y, p, n) -> np.ndarray | None:
     Hs = D @ H @ D
     if not np.all(np.isfinite(Hs)) or np.linalg.cond(Hs) > MAX_CONDITION:
         return None
-    x = D @ np.linalg.solve(Hs, D @ (A.T @ b))
+    x = scale * (D @ np.linalg.solve(Hs, D @ (A.T @ b)))
     R = Rotation.from_rotvec(x[:3]).as_matrix()
     return compose(R, x[3:] + c - R @ c)
+
+
+#: Halvings of a point-to-plane step that raises the error, before the fallback.
+STEP_HALVINGS = 4
 
 
 def icp(cloud: np.ndarray, vertices: np.ndarray, triangles: np.ndarray, init=None,
@@ -217,13 +227,24 @@ def icp(cloud: np.ndarray, vertices: np.ndarray, triangles: np.ndarray, init=Non
         history.append(err)
         step = None
         if method == "point_to_plane":
-            step = _point_to_plane_step(y[keep], p[keep], normals[tri[keep]])
-            if step is not None:
+            # a Gauss-Newton step, halved while it raises the error of the same inliers
+            # (the linearisation overshoots where the closest triangles change)
+            # the plane of each point is normal to its residual: the triangle's plane for a
+            # projection inside a triangle, and the exact linearisation of the distance
+            # for one on an edge or a corner (a cloud overhanging the surface's border)
+            res = p[keep] - y[keep]
+            dist = np.linalg.norm(res, axis=1, keepdims=True)
+            n_k = np.where(dist > 1e-9 * size, res / np.maximum(dist, 1e-300),
+                           normals[tri[keep]])
+            for k in range(STEP_HALVINGS + 1):
+                step = _point_to_plane_step(y[keep], p[keep], n_k, 0.5**k)
+                if step is None:
+                    break
                 A_try = step @ A
                 y2, d2, tri2, p2 = closest(A_try)
-                # accept only a step that does not raise the error of the same inliers
-                if np.sqrt(np.mean(d2[keep] ** 2)) > err * (1 + 1e-12) + 1e-300:
-                    step = None
+                if np.sqrt(np.mean(d2[keep] ** 2)) <= err * (1 + 1e-12) + 1e-300:
+                    break
+                step = None
         if step is None:
             step = kabsch(y[keep], p[keep])
             A_try = step @ A

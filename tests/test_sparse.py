@@ -8,7 +8,12 @@ import pytest
 from conftest import ROOT
 
 import liverreg as lr
-from liverreg.sparse import SparseRegistration, estimate_noise, view_zones
+from liverreg.sparse import (
+    PoseProjectedFunctional,
+    SparseRegistration,
+    estimate_noise,
+    view_zones,
+)
 from liverreg.synthetic import SparseCase, generate_sparse_case, input_tetrahedra
 from liverreg.targets import TargetInterpolator, tre
 
@@ -51,12 +56,16 @@ def test_noise_aware_stop_ends_before_fitting_the_noise(setting):
     assert stopped.reason.startswith("discrepancy principle"), stopped.reason
     assert stopped.noise_estimated and stopped.noise == pytest.approx(est)
     assert sigma <= stopped.rms <= 1.15 * 1.05 * sigma  # at the noise level, not below
+    # never a worse fit than the rigid-only one (6 parameters: its RMS^2 ~ sigma^2 (1 - 6/m))
+    rigid_only = sr.rigid_only(case.cloud)
+    m = len(case.cloud)
+    assert stopped.rms <= rigid_only.rms * np.sqrt(m / (m - 6))
     # the same run told there is no noise goes on and fits below the noise
     fitted = sr.register(case.cloud, rigid=False, noise=0.0, maxiter=150)
-    assert fitted.rms < min(est, stopped.rms / 1.1), (fitted.rms, est, stopped.rms)
+    assert fitted.rms < sigma <= stopped.rms, (fitted.rms, est, stopped.rms)
     assert fitted.iterations > 3 * stopped.iterations
     interp = TargetInterpolator(sr.body, case.targets)
-    rigid = tre(sr.rigid_only(case.cloud).map(interp), case.targets_true)
+    rigid = tre(rigid_only.map(interp), case.targets_true)
     assert tre(stopped.map(interp), case.targets_true).mean < rigid.mean
 
 
@@ -78,6 +87,48 @@ def test_springs_and_misaligned_case_round_trip(setting, tmp_path):
     springs = sr.spring_baseline(case.cloud, stiffness=3.0, max_iterations=4)
     assert springs.rms < rigid.rms
     assert np.array_equal(springs.transform, rigid.transform)
+
+
+def test_pose_projected_gradient_is_exact(setting):
+    """Taylor test of the variable-projection functional (rate 2): by the envelope
+    theorem its derivative is the adjoint one at the optimal pose."""
+    gen, gm, sr = setting
+    case = generate_sparse_case(gen, MATERIAL, seed=7, coverage=(0.36, 0.44), misalign=True,
+                                model=gm, n_targets=10)
+    T = sr.rigid_only(case.cloud).transform
+    y = lr.rigid.apply_transform(lr.rigid.invert(T), case.cloud)
+    rf = PoseProjectedFunctional(sr.model, sr.control, lr.Misfit(sr.body, y), case.cloud, T,
+                                 reduced_operator=False)
+    rng = np.random.default_rng(3)
+    c = 20.0 * rng.standard_normal(sr.control.size)  # tractions of tens of Pa
+    dc = 20.0 * rng.standard_normal(sr.control.size)
+    f0, g0 = rf.evaluate(c)
+    pose0 = rf.pose_of(c)
+    hs = 0.05 * 0.5 ** np.arange(4)
+    rem = np.array([abs(rf.evaluate(c + h * dc)[0] - f0 - h * (g0 @ dc)) for h in hs])
+    rates = np.log(rem[:-1] / rem[1:]) / np.log(2)
+    assert rates.min() >= 1.8, (rates, rem)
+    # the pose is optimal: the ICP of the deformed surface moves it no further
+    X = sr.body.input_points[sr.surface_nodes] + rf.surface_displacement(c)
+    again = lr.rigid.icp(case.cloud, X, sr.surface_triangles, init=pose0, trim=0.0)
+    assert np.abs(again.matrix - pose0).max() < 1e-7
+
+
+def test_misaligned_clean_case_pose_and_deformation_together(setting):
+    gen, gm, sr = setting
+    case = generate_sparse_case(gen, MATERIAL, seed=8, coverage=(0.36, 0.44), misalign=True,
+                                model=gm)
+    interp = TargetInterpolator(sr.body, case.targets)
+    rigid = sr.rigid_only(case.cloud)
+    res = sr.register(case.cloud, maxiter=150)  # ICP, then the pose projected out
+    assert not np.allclose(res.transform, rigid.transform)  # the pose was re-estimated
+    assert res.rms < rigid.rms
+    e_rigid = tre(rigid.map(interp), case.targets_true).mean
+    assert tre(res.map(interp), case.targets_true).mean < e_rigid
+    kept = sr.register(case.cloud, maxiter=150, refine_pose=False)
+    assert np.array_equal(kept.transform, rigid.transform)
+    assert np.allclose(res.positions, lr.rigid.apply_transform(
+        res.transform, sr.body.input_points + res.displacement))
 
 
 def test_view_zones_split_the_boundary():
