@@ -65,13 +65,16 @@ for name, e in [("no registration", e_none), ("rigid ICP only", e_rigid),
           f"max {e.max * 1e3:5.2f} mm")
 
 # %% [markdown]
-# On a partial cloud the ICP also takes out the part of the deformation that looks
-# like a rigid motion (the organ swinging about its fixed patch), often all the
-# cloud shows of it: the elastic stage, which may not fit below the noise, then
-# has little left to do. When the frames are known to agree (a calibrated,
-# tracked camera) the rigid stage can be skipped (`rigid=False`) and the elastic
-# stage must explain the whole motion itself; which is better depends on the
-# case (see `benchmarks/sparse_registration.py` for a set).
+# On a partial cloud the ICP of the undeformed surface also takes out the part of
+# the deformation that looks like a rigid motion (the organ swinging about its
+# fixed patch). `register` therefore does not freeze that pose: the elastic stage
+# re-aligns the *deformed* surface at every evaluation (the pose projected out),
+# so that pose and load are estimated together; what a rigid motion explains
+# stays pose, and a noisy cloud a rigid motion fits to the noise level is left at
+# that. When the frames are known to agree (a calibrated, tracked camera) the
+# rigid stage can be skipped (`rigid=False`) and the elastic stage explains the
+# whole motion, with the fixed zone where the model has it: usually better (see
+# `benchmarks/sparse_registration.py` for a set).
 
 # %%
 aligned = generate_sparse_case(gen, material, seed=11, coverage=(0.28, 0.36), noise=0.001)

@@ -13,9 +13,30 @@ The pipeline (`SparseRegistration.register`):
    the noise level can only fit the noise; early stopping of a gradient-type
    iteration is itself a regularisation, whose parameter (the iteration count)
    this rule chooses from the data. ``sigma`` is the noise given by the user,
-   or else estimated from the cloud's own roughness (`estimate_noise`); ``tau``
-   = 1.15 > 1, as the principle asks, leaves room for the error of that estimate
-   and for the discretisation of the model's surface.
+   or else estimated from the cloud's own roughness (`estimate_noise`), combined
+   in quadrature with the roughness of the model's own faceted surface
+   (`SparseRegistration.discretisation_error`); ``tau`` = 1.15 > 1, as the
+   principle asks, leaves room for the error of that estimate (a few per cent
+   for a few hundred points) and for the chi-square spread of the RMS.
+   Two refinements:
+
+   * the stop comes no later than at the RMS distance of the rigid-only fit
+     (times sqrt(m / (m - 6)) for its 6 parameters) when that is lower: a rigid
+     motion of the undeformed surface that fits the cloud better than tau x
+     sigma shows the noise floor to be lower than estimated, and an elastic
+     registration that fits worse than it has not yet explained the data (this
+     removed the noisy cases that ended worse than rigid-only by stopping too
+     early);
+   * when the pose is unknown (the rigid stage is an ICP), it is estimated with
+     the load rather than frozen at the ICP of the undeformed surface, which
+     on a partial cloud soaks up part of the deformation (the swing about the
+     small fixed zone) and then leaves the elastic stage a pose to undo:
+     `PoseProjectedFunctional` projects the pose out (variable projection: at
+     every evaluation the deformed surface is re-aligned by ICP, warm-started;
+     the gradient is the adjoint one at the optimal pose by the envelope
+     theorem). The pose has a flat prior and is fitted fully, the load is
+     regularised by the early stop: what a rigid motion explains is pose.
+     With a known pose (``rigid=False`` or a given transform) it stays fixed.
 3. Outputs: registered node positions and displacement in input order (both in
    the cloud frame, the transform composed), traction, resultant force, the
    misfit history; targets are mapped by `SparseResult.map`.
@@ -535,4 +556,5 @@ def _barycentric(p, a, b, c) -> np.ndarray:
     return bary(p, a, b, c)
 
 
-__all__ = ["TAU", "PoseProjectedFunctional", "SparseRegistration", "SparseResult", "estimate_noise", "view_zones"]
+__all__ = ["TAU", "PoseProjectedFunctional", "SparseRegistration", "SparseResult",
+           "estimate_noise", "view_zones"]
