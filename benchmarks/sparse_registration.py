@@ -57,9 +57,16 @@ METHODS = ("rigid", "springs", "optimal-control")
 
 
 def phantom_bodies():
+    import gmsh
     from phantom import build_phantom
 
-    gen = lr.load_mesh(build_phantom(0.006))
+    # a session of our own: gmsh 4.8's state query in meshes/gmshtools.py is only
+    # defined while gmsh is initialised (before, it can make gmsh exit the process)
+    gmsh.initialize()
+    try:
+        gen = lr.load_mesh(build_phantom(0.006))
+    finally:
+        gmsh.finalize()
     reg = lr.load_mesh(ROOT / "meshes" / "phantom.msh")
     return gen, reg
 

@@ -20,12 +20,28 @@ from liverreg.targets import TargetInterpolator, tre
 MATERIAL = lr.LinearElastic(20e3, 0.45)
 
 
-@pytest.fixture(scope="module")
-def setting():
+def built_phantom(size: float) -> lr.Body:
+    """A phantom remeshed at ``size`` by gmsh, inside a gmsh session of our own.
+
+    gmsh 4.8 has no query of its state, and `meshes/gmshtools.py` asks it with an
+    option read, which before `gmsh.initialize` (or after `finalize`) reads freed
+    state and at times makes gmsh exit the process (status 1, no output): opening
+    the session here keeps that query on its defined path.
+    """
+    import gmsh
     from phantom import build_phantom
 
+    gmsh.initialize()
+    try:
+        return lr.load_mesh(build_phantom(size))
+    finally:
+        gmsh.finalize()
+
+
+@pytest.fixture(scope="module")
+def setting():
     gen = lr.load_mesh(ROOT / "meshes" / "phantom.msh")
-    reg = lr.load_mesh(build_phantom(0.011))
+    reg = built_phantom(0.011)
     # direct solves: the precomputed response would cost more than this test's runs
     return gen, lr.ForwardModel(gen, MATERIAL), SparseRegistration(reg, MATERIAL,
                                                                    reduced_operator=False)
