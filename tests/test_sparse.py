@@ -113,17 +113,21 @@ def test_pose_projected_gradient_is_exact(setting):
                                 model=gm, n_targets=10)
     T = sr.rigid_only(case.cloud).transform
     y = lr.rigid.apply_transform(lr.rigid.invert(T), case.cloud)
+    # the pose converged to round-off (the remainders go down to 1e-16 of J ~ 1e-8)
     rf = PoseProjectedFunctional(sr.model, sr.control, lr.Misfit(sr.body, y), case.cloud, T,
+                                 icp_options={"rtol": 0.0, "tol": 1e-15, "max_iterations": 60},
                                  reduced_operator=False)
     rng = np.random.default_rng(3)
     c = 20.0 * rng.standard_normal(sr.control.size)  # tractions of tens of Pa
-    dc = 20.0 * rng.standard_normal(sr.control.size)
+    dc = 1000.0 * rng.standard_normal(sr.control.size)  # second order >> round-off
     f0, g0 = rf.evaluate(c)
     pose0 = rf.pose_of(c)
-    hs = 0.05 * 0.5 ** np.arange(4)
+    hs = 0.1 * 0.5 ** np.arange(4)
     rem = np.array([abs(rf.evaluate(c + h * dc)[0] - f0 - h * (g0 @ dc)) for h in hs])
     rates = np.log(rem[:-1] / rem[1:]) / np.log(2)
-    assert rates.min() >= 1.8, (rates, rem)
+    # a wrong gradient, or a pose that is not the optimum, gives rate 1; closest
+    # triangles changing (large h) and round-off of the solves (small h) blur the 2
+    assert 1.75 <= rates.min() and rates.max() <= 2.5, (rates, rem)
     # the pose is optimal: the ICP of the deformed surface moves it no further
     X = sr.body.input_points[sr.surface_nodes] + rf.surface_displacement(c)
     again = lr.rigid.icp(case.cloud, X, sr.surface_triangles, init=pose0, trim=0.0)
