@@ -13,9 +13,30 @@ The pipeline (`SparseRegistration.register`):
    the noise level can only fit the noise; early stopping of a gradient-type
    iteration is itself a regularisation, whose parameter (the iteration count)
    this rule chooses from the data. ``sigma`` is the noise given by the user,
-   or else estimated from the cloud's own roughness (`estimate_noise`); ``tau``
-   = 1.15 > 1, as the principle asks, leaves room for the error of that estimate
-   and for the discretisation of the model's surface.
+   or else estimated from the cloud's own roughness (`estimate_noise`), combined
+   in quadrature with the roughness of the model's own faceted surface
+   (`SparseRegistration.discretisation_error`); ``tau`` = 1.15 > 1, as the
+   principle asks, leaves room for the error of that estimate (a few per cent
+   for a few hundred points) and for the chi-square spread of the RMS.
+   Two refinements:
+
+   * the stop comes no later than at the RMS distance of the rigid-only fit
+     (times sqrt(m / (m - 6)) for its 6 parameters) when that is lower: a rigid
+     motion of the undeformed surface that fits the cloud better than tau x
+     sigma shows the noise floor to be lower than estimated, and an elastic
+     registration that fits worse than it has not yet explained the data (this
+     removed the noisy cases that ended worse than rigid-only by stopping too
+     early);
+   * when the pose is unknown (the rigid stage is an ICP), it is estimated with
+     the load rather than frozen at the ICP of the undeformed surface, which
+     on a partial cloud soaks up part of the deformation (the swing about the
+     small fixed zone) and then leaves the elastic stage a pose to undo:
+     `PoseProjectedFunctional` projects the pose out (variable projection: at
+     every evaluation the deformed surface is re-aligned by ICP, warm-started;
+     the gradient is the adjoint one at the optimal pose by the envelope
+     theorem). The pose has a flat prior and is fitted fully, the load is
+     regularised by the early stop: what a rigid motion explains is pose.
+     With a known pose (``rigid=False`` or a given transform) it stays fixed.
 3. Outputs: registered node positions and displacement in input order (both in
    the cloud frame, the transform composed), traction, resultant force, the
    misfit history; targets are mapped by `SparseResult.map`.
@@ -50,6 +71,8 @@ from .synthetic import sample_on_triangles, triangle_areas
 from .targets import TargetInterpolator
 from .zones import boundary_triangles, outward_normals
 
+#: Attributes of a `ReducedFunctional` that hold its precomputed linear response.
+_OPERATOR = ("_u0", "_S", "_ST", "_X", "_u0_owned")
 #: Discrepancy-principle factor: stop at RMS distance <= TAU * sigma.
 TAU = 1.15
 #: Neighbours of the local quadric fits of `estimate_noise`.
@@ -88,6 +111,61 @@ def estimate_noise(cloud: np.ndarray, k: int = NOISE_NEIGHBOURS) -> float:
     dof = k - 6
     s2 = rss / dof
     return float(np.sqrt(np.median(s2) / (chi2.median(dof) / dof)))
+
+
+class PoseProjectedFunctional(ReducedFunctional):
+    """Phi(c) = min over rigid poses T of J(u(c); T^-1 cloud): the pose projected out.
+
+    Variable projection (Golub & Pereyra) of the joint problem in (pose, load):
+    the pose has a flat prior (a misalignment is anything up to a few degrees and
+    centimetres), so it is minimised fully, by ICP of the *deformed* matching
+    surface onto the cloud, warm-started from the last pose, at every
+    evaluation; only the load is regularised (by the early stop). The ICP
+    minimises the same sum of squared closest-point distances as the misfit
+    (no trimming, unless the misfit trims), so by the envelope theorem the
+    derivative of Phi is that of J at the optimal pose: the ordinary adjoint
+    gradient. Each evaluation's pose is kept with it (`pose_of`).
+
+    Args:
+        model, control, misfit: as for `ReducedFunctional`; the misfit's points
+            are replaced at each evaluation by the cloud mapped by the pose.
+        cloud: (m, 3) the cloud in its own frame.
+        pose: 4x4 initial transform model -> cloud (e.g. the rigid stage's ICP).
+        icp_options: passed to `liverreg.rigid.icp` (defaults: no trimming,
+            30 iterations, relative decrease tolerance 1e-10).
+    """
+
+    def __init__(self, model, control, misfit, cloud, pose, icp_options=None, **kw):
+        super().__init__(model, control, misfit, **kw)
+        self.cloud = np.asarray(cloud, dtype=float)
+        self.pose = as_transform(pose)
+        trim = misfit.trim if misfit.loss == "trimmed" else 0.0
+        self.icp_options = {"trim": trim, "max_iterations": 30, "rtol": 1e-10, "tol": 1e-12,
+                            **(icp_options or {})}
+        zone = model.body.zones["matching"]
+        self._nodes = np.unique(zone.triangles)
+        self._tris = np.searchsorted(self._nodes, zone.triangles)
+        self._poses: dict[bytes, tuple[float, np.ndarray, np.ndarray]] = {}
+
+    def evaluate(self, c: np.ndarray) -> tuple[float, np.ndarray]:
+        c = self.control.check(c)
+        key = c.tobytes()
+        if key in self._poses:
+            value, grad, self.pose = self._poses[key]
+            return value, grad.copy()
+        X = self.model.body.input_points[self._nodes] + self.surface_displacement(c)
+        self.pose = icp(self.cloud, X, self._tris, init=self.pose, **self.icp_options).matrix
+        self.set_points(apply_transform(invert(self.pose), self.cloud))
+        value, grad = super().evaluate(c)
+        self._poses[key] = (value, grad.copy(), self.pose.copy())
+        if len(self._poses) > 4 * self._cache_size:
+            self._poses.pop(next(iter(self._poses)))
+        return value, grad
+
+    def pose_of(self, c: np.ndarray) -> np.ndarray:
+        """The optimal pose (4x4, model -> cloud) at control c."""
+        self.evaluate(c)
+        return self.pose.copy()
 
 
 def view_zones(points: np.ndarray, tets: np.ndarray, fixed_nodes: np.ndarray,
@@ -217,7 +295,7 @@ class SparseRegistration:
             rf = ReducedFunctional(self.model, self.control,
                                    Misfit(body, body.input_points[self.surface_nodes[:3]]),
                                    reduced_operator=True)
-            self._operator = (rf._u0, rf._S, rf._ST)
+            self._operator = {k: v for k, v in vars(rf).items() if k in _OPERATOR}
         self.setup_time = time.perf_counter() - t
         self._spring_ksp = None
         self._roughness: dict[float, float] = {}
@@ -273,7 +351,8 @@ class SparseRegistration:
 
     def register(self, cloud, noise: float | None = None, rigid=True, tau: float = TAU,
                  maxiter: int = 500, gtol: float = 1e-6, bounds=None,
-                 icp_options: dict | None = None, **misfit_options) -> SparseResult:
+                 icp_options: dict | None = None, refine_pose: bool | None = None,
+                 rigid_bound: bool = True, **misfit_options) -> SparseResult:
         """Rigid pre-alignment, then optimal control stopped at the noise level.
 
         Args:
@@ -286,6 +365,18 @@ class SparseRegistration:
             maxiter, gtol: L-BFGS-B limits when the noise stop is not reached.
             bounds: admissible set of the traction (see `liverreg.minimize`).
             icp_options: passed to `liverreg.rigid.icp`.
+            refine_pose: estimate the pose jointly with the load
+                (`PoseProjectedFunctional`: the pose re-fitted to the deformed
+                surface at every evaluation) rather than keep the rigid stage's.
+                Default: True when the rigid stage is an ICP (the pose is then
+                unknown, and a rigid fit of the undeformed surface absorbs part
+                of the deformation), False when the cloud is aligned or a
+                transform is given (the pose is known).
+            rigid_bound: stop no later than at the RMS distance of the rigid-only
+                fit (times sqrt(m / (m - 6)) for its 6 parameters), when that is
+                below tau x the noise: a rigid motion fitting the data better
+                shows that the noise floor is lower than estimated (an ICP is
+                run for it when the rigid stage is skipped).
             misfit_options: passed to `Misfit` (weights, loss, delta, trim).
         """
         t0 = time.perf_counter()
@@ -300,16 +391,30 @@ class SparseRegistration:
             raise ValueError(f"noise must be >= 0, got {noise}")
         delta_h = self.discretisation_error(cloud) if sigma > 0 else 0.0
         sigma_eff = float(np.hypot(sigma, delta_h))
+        target = tau * sigma_eff
+        rigid_rms = None
+        if sigma > 0 and rigid_bound:
+            # the rigid fit's residual bounds the noise floor from above: 6 parameters
+            # fit m points, so E[RMS^2] >= sigma^2 (1 - 6/m); a registration that fits
+            # worse than that has not yet reached the noise
+            fit = r if r is not None else self.align(cloud, True, **(icp_options or {}))[1]
+            rigid_rms = fit.rms_all * np.sqrt(len(cloud) / max(len(cloud) - 6, 1))
+            target = min(target, rigid_rms)
         t2 = time.perf_counter()
         y = apply_transform(invert(T), cloud)
         misfit = Misfit(self.body, y, **misfit_options)
-        rf = ReducedFunctional(self.model, self.control, misfit, reduced_operator=False)
+        if refine_pose is None:
+            refine_pose = rigid is True
+        if refine_pose:
+            rf = PoseProjectedFunctional(self.model, self.control, misfit, cloud, T,
+                                         reduced_operator=False)
+        else:
+            rf = ReducedFunctional(self.model, self.control, misfit, reduced_operator=False)
         if self._operator is not None:  # the shared precomputed response
             rf.dense = True
-            rf._u0, rf._S, rf._ST = self._operator
+            vars(rf).update(self._operator)
         exact = misfit.loss == "l2" and np.all(misfit.weights == 1.0)
         rms_hist: list[float] = []
-        target = tau * sigma_eff
 
         def stop(it) -> str | None:
             # Phi = J = 1/(2m) sum d^2 at the iterate itself: RMS = sqrt(2 Phi)
@@ -317,13 +422,17 @@ class SparseRegistration:
                    else float(np.sqrt(np.mean(misfit.last["distances"] ** 2))))
             rms_hist.append(float(rms))
             if sigma > 0 and rms <= target:
-                return (f"discrepancy principle: RMS distance {rms * 1e3:.3g} mm <= "
+                bound = (f"the rigid fit's {rigid_rms * 1e3:.3g} mm <= " if rigid_rms is not None
+                         and rigid_rms <= tau * sigma_eff else "")
+                return (f"discrepancy principle: RMS distance {rms * 1e3:.3g} mm <= {bound}"
                         f"{tau:g} x {sigma_eff * 1e3:.3g} mm (noise {sigma * 1e3:.3g} mm"
                         + (" estimated" if estimated else "")
                         + f", surface discretisation {delta_h * 1e3:.2g} mm)")
             return None
 
         res = minimize(rf, bounds=bounds, gtol=gtol, maxiter=maxiter, callback=stop)
+        if refine_pose:
+            T = rf.pose_of(res.control)
         t3 = time.perf_counter()
         return self._result(
             "optimal-control", T, r, res.displacement, noise=sigma, noise_estimated=estimated,
@@ -447,4 +556,5 @@ def _barycentric(p, a, b, c) -> np.ndarray:
     return bary(p, a, b, c)
 
 
-__all__ = ["TAU", "SparseRegistration", "SparseResult", "estimate_noise", "view_zones"]
+__all__ = ["TAU", "PoseProjectedFunctional", "SparseRegistration", "SparseResult",
+           "estimate_noise", "view_zones"]
