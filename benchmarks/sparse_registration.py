@@ -57,16 +57,9 @@ METHODS = ("rigid", "springs", "optimal-control")
 
 
 def phantom_bodies():
-    import gmsh
     from phantom import build_phantom
 
-    # a session of our own: gmsh 4.8's state query in meshes/gmshtools.py is only
-    # defined while gmsh is initialised (before, it can make gmsh exit the process)
-    gmsh.initialize()
-    try:
-        gen = lr.load_mesh(build_phantom(0.006))
-    finally:
-        gmsh.finalize()
+    gen = lr.load_mesh(build_phantom(0.006))
     reg = lr.load_mesh(ROOT / "meshes" / "phantom.msh")
     return gen, reg
 

@@ -17,8 +17,6 @@ import sys
 import time
 from pathlib import Path
 
-import gmsh
-
 import liverreg as lr
 from liverreg.sparse import SparseRegistration
 from liverreg.synthetic import generate_sparse_case
@@ -38,11 +36,7 @@ material = lr.LinearElastic(E=20e3, nu=0.45)
 
 # %%
 t0 = time.perf_counter()
-gmsh.initialize()  # a session of our own: gmsh 4.8's state query needs one open
-try:
-    gen = lr.load_mesh(build_phantom(0.0065))
-finally:
-    gmsh.finalize()
+gen = lr.load_mesh(build_phantom(0.0065))
 body = lr.load_mesh(ROOT / "meshes" / "phantom.msh")
 case = generate_sparse_case(gen, material, seed=11, coverage=(0.28, 0.36), noise=0.001,
                             misalign=True, source="phantom 6.5 mm")

@@ -11,7 +11,6 @@
 from __future__ import annotations
 
 import math
-import os
 from collections.abc import Mapping, Sequence
 
 import gmsh
@@ -33,29 +32,23 @@ BASE_OPTIONS: dict[str, float] = {
 }
 
 
+#: sessions of this module now open (gmsh < 4.10 cannot be asked whether it runs)
+_open_sessions = 0
+
+
 def gmsh_is_initialized() -> bool:
     """Tell whether the gmsh API is initialised in this process.
 
     Returns:
-        True between ``gmsh.initialize()`` and ``gmsh.finalize()``.
+        True between ``gmsh.initialize()`` and ``gmsh.finalize()``. gmsh 4.8
+        (Debian 12) has no such query, and reading an option to find out reads
+        freed memory after a ``finalize()`` (gmsh then sometimes exits the
+        process): there, only the sessions of `GmshSession` are known, so a
+        caller's own gmsh work must be inside one.
     """
     if hasattr(gmsh, "isInitialized"):  # gmsh >= 4.10
         return bool(gmsh.isInitialized())
-    # gmsh 4.8 has no such query. An option read returns the build
-    # information once initialised; before the first initialize() it returns
-    # "", and after finalize() it raises and prints an error on the C
-    # stderr, which is silenced here.
-    saved = os.dup(2)
-    try:
-        with open(os.devnull, "w") as null:
-            os.dup2(null.fileno(), 2)
-            try:
-                return bool(gmsh.option.getString("General.BuildInfo"))
-            except Exception:  # gmsh raises a bare Exception
-                return False
-    finally:
-        os.dup2(saved, 2)
-        os.close(saved)
+    return _open_sessions > 0
 
 
 class GmshSession:
@@ -79,6 +72,7 @@ class GmshSession:
         self._previous_model = ""
 
     def __enter__(self) -> GmshSession:
+        global _open_sessions
         self.owner = not gmsh_is_initialized()
         if self.owner:
             # No config files: a user's gmshrc must not change the mesh.
@@ -89,9 +83,12 @@ class GmshSession:
         for key, value in self.options.items():
             gmsh.option.setNumber(key, value)
         gmsh.model.add(self.name)
+        _open_sessions += 1
         return self
 
     def __exit__(self, *exc: object) -> None:
+        global _open_sessions
+        _open_sessions -= 1
         if self.owner:
             gmsh.finalize()
             return

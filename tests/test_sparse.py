@@ -21,21 +21,10 @@ MATERIAL = lr.LinearElastic(20e3, 0.45)
 
 
 def built_phantom(size: float) -> lr.Body:
-    """A phantom remeshed at ``size`` by gmsh, inside a gmsh session of our own.
-
-    gmsh 4.8 has no query of its state, and `meshes/gmshtools.py` asks it with an
-    option read, which before `gmsh.initialize` (or after `finalize`) reads freed
-    state and at times makes gmsh exit the process (status 1, no output): opening
-    the session here keeps that query on its defined path.
-    """
-    import gmsh
+    """A phantom remeshed at ``size`` by gmsh."""
     from phantom import build_phantom
 
-    gmsh.initialize()
-    try:
-        return lr.load_mesh(build_phantom(size))
-    finally:
-        gmsh.finalize()
+    return lr.load_mesh(build_phantom(size))
 
 
 @pytest.fixture(scope="module")
