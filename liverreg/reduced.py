@@ -21,6 +21,8 @@ from .misfit import Misfit
 
 #: "auto" uses the reduced operator for linear models up to this many control dofs
 DENSE_LIMIT = 600
+#: the arrays of a reduced operator (shared by functionals on one model, see ``share``)
+_OPERATOR = ("_u0", "_S", "_ST", "_X", "_u0_owned")
 
 
 class ReducedFunctional:
@@ -35,6 +37,9 @@ class ReducedFunctional:
             exact linear response of the matching surface to each control dof.
         cache_size: how many recent evaluations are kept; a repeated control
             returns without solving.
+        share: another functional on the same model and control whose reduced
+            operator this one reuses instead of building its own (it depends on
+            the model, the control and the matching zone, not on the cloud).
 
     Attributes:
         evaluations: number of evaluations actually computed (not from the cache).
@@ -43,7 +48,7 @@ class ReducedFunctional:
 
     def __init__(self, model: ForwardModel, control: Control, misfit: Misfit,
                  regularisation: Regularisation | None = None, reduced_operator="auto",
-                 cache_size: int = 8):
+                 cache_size: int = 8, share: ReducedFunctional | None = None):
         if not (model.body is control.body is misfit.body):
             raise ValueError("model, control and misfit must be built on the same body")
         if reduced_operator not in ("auto", True, False):
@@ -60,7 +65,15 @@ class ReducedFunctional:
         self._state = None  # the control the model's state was last solved for
         self.dense = reduced_operator is True or (
             reduced_operator == "auto" and model.material.is_linear and control.size <= DENSE_LIMIT)
-        if self.dense:
+        if share is not None:
+            if share.model is not model or share.control is not control or not share.dense \
+                    or not np.array_equal(share.misfit.nodes, misfit.nodes):
+                raise ValueError("share: a functional with a reduced operator, on the same "
+                                 "model, control and matching zone")
+            self.dense = True
+            for name in _OPERATOR:
+                setattr(self, name, getattr(share, name))
+        elif self.dense:
             t = time.perf_counter()
             self._build_operator()
             self.timings["setup"] += time.perf_counter() - t

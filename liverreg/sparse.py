@@ -72,7 +72,6 @@ from .targets import TargetInterpolator
 from .zones import boundary_triangles, outward_normals
 
 #: Attributes of a `ReducedFunctional` that hold its precomputed linear response.
-_OPERATOR = ("_u0", "_S", "_ST", "_X", "_u0_owned")
 #: Discrepancy-principle factor: stop at RMS distance <= TAU * sigma.
 TAU = 1.15
 #: Neighbours of the local quadric fits of `estimate_noise`.
@@ -295,7 +294,7 @@ class SparseRegistration:
             rf = ReducedFunctional(self.model, self.control,
                                    Misfit(body, body.input_points[self.surface_nodes[:3]]),
                                    reduced_operator=True)
-            self._operator = {k: v for k, v in vars(rf).items() if k in _OPERATOR}
+            self._operator = rf
         self.setup_time = time.perf_counter() - t
         self._spring_ksp = None
         self._roughness: dict[float, float] = {}
@@ -405,14 +404,13 @@ class SparseRegistration:
         misfit = Misfit(self.body, y, **misfit_options)
         if refine_pose is None:
             refine_pose = rigid is True
+        # the precomputed response, when there is one, is shared by every cloud's functional
+        share = {"share": self._operator} if self._operator is not None else {
+            "reduced_operator": False}
         if refine_pose:
-            rf = PoseProjectedFunctional(self.model, self.control, misfit, cloud, T,
-                                         reduced_operator=False)
+            rf = PoseProjectedFunctional(self.model, self.control, misfit, cloud, T, **share)
         else:
-            rf = ReducedFunctional(self.model, self.control, misfit, reduced_operator=False)
-        if self._operator is not None:  # the shared precomputed response
-            rf.dense = True
-            vars(rf).update(self._operator)
+            rf = ReducedFunctional(self.model, self.control, misfit, **share)
         exact = misfit.loss == "l2" and np.all(misfit.weights == 1.0)
         rms_hist: list[float] = []
 

@@ -114,3 +114,17 @@ def test_benchmark_runs_on_three_steps(data_dir, tmp_path):
     assert {"model", "sequence", "ms_per_update", "evaluations_per_update", "error_percent",
             "converged_steps", "setup_s"} <= set(row)
     assert row["error_percent"] < 20
+
+
+def test_a_shared_reduced_operator_gives_the_same_functional(box_mesh):
+    model, control, truths, clouds = _sequence(box_mesh)
+    first = lr.ReducedFunctional(model, control, lr.Misfit(model.body, clouds[0]))
+    shared = lr.ReducedFunctional(model, control, lr.Misfit(model.body, clouds[3]), share=first)
+    own = lr.ReducedFunctional(model, control, lr.Misfit(model.body, clouds[3]))
+    c = control.uniform((1.0, -2.0, 150.0))
+    (v1, g1), (v2, g2) = shared.evaluate(c), own.evaluate(c)
+    assert v1 == pytest.approx(v2, rel=1e-12) and np.allclose(g1, g2, rtol=1e-10, atol=0)
+    assert np.allclose(shared.displacement(c).x.array, own.displacement(c).x.array)
+    with pytest.raises(ValueError, match="share"):
+        lr.ReducedFunctional(model, lr.Control(model.body, "nodal"),
+                             lr.Misfit(model.body, clouds[3]), share=first)
