@@ -153,4 +153,52 @@ def bound_warnings(z: np.ndarray, g: np.ndarray, lo: np.ndarray, hi: np.ndarray)
     return [w]
 
 
-__all__ = ["CloudError", "body_size", "bound_warnings", "check_cloud", "deformation_warnings"]
+def _petsc_library():
+    """The PETSc shared library this process uses (loaded by petsc4py), or None."""
+    import ctypes
+
+    from petsc4py import PETSc  # noqa: F401 - loads the library
+
+    try:
+        with open("/proc/self/maps") as f:
+            paths = sorted({ln.split()[-1] for ln in f if "libpetsc" in ln and ".so" in ln})
+    except OSError:
+        return None
+    for path in paths:
+        try:
+            lib = ctypes.CDLL(path)
+            if hasattr(lib, "PetscOptionsUsed"):
+                return lib
+        except OSError:
+            continue
+    return None
+
+
+def unused_petsc_options(prefix: str, names) -> list[str] | None:
+    """The options among ``names`` (without prefix or dash) that PETSc never queried.
+
+    PETSc's own notion (``PetscOptionsUsed``, what ``-options_left`` prints at exit):
+    an option set but never read by any object is misspelt or not for this solver.
+    Ask after the objects have been set up and used (some are read at the first solve).
+
+    Returns:
+        Option names as the user wrote them (``-name``), or None when the PETSc
+        library cannot be asked (then nothing is said).
+    """
+    import ctypes
+
+    lib = _petsc_library()
+    if lib is None:
+        return None
+    out = []
+    for name in names:
+        used = ctypes.c_int(0)
+        if lib.PetscOptionsUsed(None, (prefix + name).encode(), ctypes.byref(used)) != 0:
+            return None
+        if not used.value:
+            out.append("-" + name)
+    return out
+
+
+__all__ = ["CloudError", "body_size", "bound_warnings", "check_cloud", "deformation_warnings",
+           "unused_petsc_options"]

@@ -92,6 +92,9 @@ def _scene_options(p: argparse.ArgumentParser, track: bool) -> None:
     if track:
         g.add_argument("--clouds", metavar="FILE", nargs="+",
                        help="point clouds in order (.txt .xyz .csv .npy .ply .vtk .vtp .vtu)")
+        g.add_argument("--resume", action="store_true", default=None,
+                       help="continue an interrupted run of the same command from its last "
+                       "completed step (kept in the hidden .OUT.partial-* folder)")
         g.add_argument("--truth", metavar="FILE",
                        help="true forces (k x 3, .npy or text) drawn with --png")
     else:
@@ -122,7 +125,7 @@ def _scene_options(p: argparse.ArgumentParser, track: bool) -> None:
 # max_iter: None leaves the library's default (minimize 200, Tracker 1000)
 DEFAULTS = {"material": "linear", "poisson": 0.45, "control": "l2", "rigid": "none",
             "gtol_rel": 5e-4, "units": "m", "force": False, "png": False,
-            "quiet": False, "verbose": False}
+            "quiet": False, "verbose": False, "resume": False}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -404,19 +407,86 @@ def build_model(st: Settings):
     points = points * st.mesh_scale
     zones = {z: parse_zone(getattr(st, z), f"--{z}", st.length_scale)
              for z in ("fixed", "loaded", "matching")}
-    with _context(f"--mesh {st.mesh}"):
+    try:
         body = lr.create_body(points, tets, groups=groups, group_tags=tags, **zones)
+    except lr.ZoneError as e:  # name the option (and its file) rather than the mesh
+        raise CLIError(_zone_message(st, str(e))) from e
+    except (ValueError, OSError, RuntimeError) as e:
+        raise CLIError(f"--mesh {st.mesh}: {e}") from e
     for z in ("fixed", "loaded", "matching"):
         if z not in body.zones:
             raise CLIError(f"--mesh {st.mesh}: no {z} zone (no physical group {z!r}); "
                            f"give --{z}")
-    with _context("--material/--young/--poisson"):
+    _check_zone_facets(st, body)
+    try:
         mat = lr.material(MATERIAL_NAMES[str(st.material).lower()], st.young, st.poisson)
-    with _context("--petsc-options"):
+    except ValueError as e:
+        msg = str(e)
+        opt = ("--young" if "Young" in msg else "--poisson" if "Poisson" in msg
+               else "--material")
+        val = {"--young": st.young, "--poisson": st.poisson, "--material": st.material}[opt]
+        raise CLIError(f"{opt} {val}: {msg}") from e
+    try:
         model = lr.ForwardModel(body, mat, petsc_options=st.petsc)
+    except Exception as e:
+        if type(e).__name__ == "Error" and type(e).__module__.startswith("petsc4py"):
+            raise CLIError(f"--petsc-options {st.petsc_options!r}: PETSc refused them: "
+                           f"{_petsc_message(e)}") from e
+        raise
     with _context(f"--loaded {st.loaded or 'loaded'}"):
         control = lr.Control(body, st.control)
     return body, tets, model, control
+
+
+def _zone_message(st: Settings, msg: str) -> str:
+    """A zone error as the user reads it: the option, its value (a file) and the problem."""
+    for z in ("fixed", "loaded", "matching"):
+        if msg.startswith(f"{z} zone"):
+            spec = getattr(st, z) or z
+            rest = msg[len(f"{z} zone"):].lstrip(": ")
+            if rest == "is empty":
+                rest = f"selects no boundary facet (triangle) of the mesh {st.mesh}"
+            return f"--{z} {spec}: {rest}"
+    return f"--mesh {st.mesh}: {msg}"
+
+
+def _check_zone_facets(st: Settings, body) -> None:
+    """Zones that select nodes but no boundary facet, where facets are needed."""
+    for z in ("loaded", "matching"):
+        if not len(body.zones[z].triangles):
+            raise CLIError(f"--{z} {getattr(st, z) or z}: selects no boundary facet "
+                           f"(triangle) of the mesh {st.mesh}, only "
+                           f"{len(body.zones[z].nodes)} node(s)")
+    nodes = body.input_points[body.zones["fixed"].nodes]
+    # fewer than 3 non-collinear clamped nodes leave a rigid rotation free
+    if len(nodes) < 3 or np.linalg.matrix_rank(nodes[1:] - nodes[0], tol=1e-9 * max(
+            np.ptp(body.input_points), 1e-300)) < 2:
+        raise CLIError(f"--fixed {st.fixed or 'fixed'}: {len(nodes)} clamped node(s) on a line "
+                       "do not hold the body (a rotation stays free); clamp a surface")
+
+
+def _petsc_message(e: Exception) -> str:
+    """The lines of a petsc4py error that say what is wrong (not the call stack)."""
+    lines = [ln.strip() for ln in str(e).splitlines()]
+    said = [ln.removeprefix("[0]").strip() for ln in lines
+            if ln and "() at " not in ln and not ln.startswith("error code")]
+    code = next((ln for ln in lines if ln.startswith("error code")), "")
+    return " ".join(said) + (f" ({code})" if code else "") or str(e)
+
+
+def petsc_warnings(model, st: Settings) -> list[str]:
+    """A warning naming the --petsc-options PETSc never used (after the run)."""
+    from .checks import unused_petsc_options
+
+    if not st.petsc:
+        return []
+    unused = unused_petsc_options(model.prefix, st.petsc)
+    if not unused:
+        return []
+    w = (f"--petsc-options: PETSc never used {' '.join(unused)} (misspelt, or not an option of "
+         "this solver; what PETSc's -options_left would print)")
+    log.warning(w)
+    return [w]
 
 
 def read_cloud_model_frame(path: str, st: Settings, rigid: np.ndarray | None) -> np.ndarray:
@@ -501,6 +571,10 @@ def cmd_register(args) -> int:
             if bar is not None:
                 bar.close()
         extra = {"rigid": st.rigid_report} if st.rigid_report else {}
+        petsc_warnings(model, st)
+        # every warning of the run: the library's (logged: cloud, material, clamped
+        # nodes, bounds, plausibility) and the result's own
+        extra["warnings"] = list(dict.fromkeys(collected_warnings() + result.warnings))
         results.save_result(st.out, result, control, cloud=cloud, rigid=rigid, tets=tets,
                             length_scale=st.length_scale, length_unit=st.units,
                             inputs=st.inputs(), extra=extra, directory=tmp)
@@ -552,18 +626,44 @@ def _print_register(st, body, control, m, rep) -> None:
 
 
 # -- track -----------------------------------------------------------------------------
+def _jsonified(x):
+    """x as it reads back from JSON (NaN -> None, arrays -> lists)."""
+    import json
+
+    from .results import _jsonable
+
+    return json.loads(json.dumps(_jsonable(x)))
+
+
+def _float(x) -> float:
+    return float("nan") if x is None else float(x)
+
+
 def cmd_track(args) -> int:
+    """Register a sequence; every completed step is kept on disk, --resume continues."""
+    from dataclasses import asdict
+
     from mpi4py import MPI
 
     import liverreg as lr
     from liverreg import results
+    from liverreg.optimize import Iteration
 
     st = Settings(args, track=True)
     comm = MPI.COMM_WORLD
     truth = read_truth(st.truth) if st.truth else None
     if truth is not None and len(truth) != len(st.clouds):
         raise CLIError(f"--truth {st.truth}: {len(truth)} rows for {len(st.clouds)} clouds")
-    with results.output_dir(st.out, force=st.force) as tmp:
+    out = Path(st.out).absolute()
+    partial = comm.bcast(results.find_partial(out) if comm.rank == 0 else None, root=0)
+    if st.resume and partial is None and out.exists() and not st.force:
+        if comm.rank == 0 and not st.quiet:
+            print(f"--resume: {st.out} is complete (no interrupted run of it); nothing to do")
+        return 0
+    if partial is not None and not st.resume and comm.rank == 0 and not st.quiet:
+        print(f"note: an interrupted run of {st.out} is in {partial}; --resume continues it",
+              file=sys.stderr)
+    with results.output_dir(st.out, force=st.force, resume=st.resume) as tmp:
         body, tets, model, control = build_model(st)
         rigid = resolve_rigid(st, body, st.clouds[0])
         clouds = [read_cloud_model_frame(p, st, rigid) for p in st.clouds]
@@ -571,28 +671,47 @@ def cmd_track(args) -> int:
             extra = {"maxiter": st.max_iter} if st.max_iter else {}
             tracker = lr.Tracker(model, control, bounds=st.max_traction, gtol=st.gtol_rel,
                                  **extra)
-        csv = results.ForcesCSV(tmp / "forces.csv")
+        inputs = _jsonified(results.describe_inputs(st.inputs()))
+        checkpoint = results.Checkpoint(tmp)
+        done = _resume(st, checkpoint, inputs, tracker, clouds[0]) if st.resume else []
         s = st.length_scale
         steps, fields = [], []
-        bar = _progress(len(clouds), "track", st)
-        for k, (path, cloud) in enumerate(zip(st.clouds, clouds, strict=True)):
-            with _context(f"--clouds {path}"):
-                step = tracker.update(cloud)
-            csv.append(k, step.force, step.evaluations, step.iterations, step.time,
-                       step.misfit, step.converged)
+
+        def keep(entry: dict, arrays: dict) -> None:
+            steps.append(entry)
             positions = results.apply_transform(rigid, body.input_points
-                                                + np.nan_to_num(step.displacement))
+                                                + np.nan_to_num(arrays["displacement"]))
             fields.append({"displacement": (positions - body.input_points) / s,
                            "positions": positions / s,
-                           "nodal_forces": np.asarray(step.nodal_forces, float),
-                           "traction": results.traction_field(control, step.control)})
-            steps.append({"step": k, "cloud": path, "force": step.force,
-                          "moment": step.moment, "misfit": step.misfit,
-                          "rms": step.rms / s if step.rms is not None else None,
-                          "evaluations": step.evaluations, "iterations": step.iterations,
-                          "time_s": step.time, "reason": step.reason,
-                          "converged": bool(step.converged), "failed": bool(step.failed),
-                          "error": step.error})
+                           "nodal_forces": np.asarray(arrays["nodal_forces"], float),
+                           "traction": results.traction_field(control, arrays["control"])})
+            csv.append(entry["step"], np.array(entry["force"], dtype=float),
+                       entry["evaluations"], entry["iterations"], _float(entry["time_s"]),
+                       _float(entry["misfit"]), entry["converged"])
+
+        csv = results.ForcesCSV(tmp / "forces.csv")  # rewritten from the checkpoint
+        for arrays, entry in done:
+            keep(entry, arrays)
+        bar = _progress(len(clouds) - len(done), "track", st)
+        for k in range(len(done), len(clouds)):
+            path, cloud = st.clouds[k], clouds[k]
+            with _context(f"--clouds {path}"):
+                step = tracker.update(cloud)
+            if k == 0:  # what a restart needs, before the first step is on disk
+                checkpoint.save_state({"inputs": inputs, "tolerance": tracker.tolerance,
+                                       "objective_scale": tracker.objective_scale})
+            entry = _jsonified({
+                "step": k, "cloud": path, "force": step.force, "moment": step.moment,
+                "misfit": step.misfit, "rms": step.rms / s if step.rms is not None else None,
+                "evaluations": step.evaluations, "iterations": step.iterations,
+                "time_s": step.time, "reason": step.reason, "converged": bool(step.converged),
+                "failed": bool(step.failed), "error": step.error,
+                "warnings": list(dict.fromkeys(step.warnings)),
+                "history": [asdict(h) for h in step.history]})
+            arrays = {"control": step.control, "displacement": step.displacement,
+                      "nodal_forces": step.nodal_forces, "current": tracker.current}
+            checkpoint.save_step(k, arrays, entry)  # the step is on disk, whole
+            keep(entry, arrays)
             if bar is not None:
                 bar.update(1)
                 bar.set_postfix_str(f"|F| {np.linalg.norm(step.force):.3g} N")
@@ -601,6 +720,7 @@ def cmd_track(args) -> int:
                          np.linalg.norm(step.force), step.iterations, step.reason)
         if bar is not None:
             bar.close()
+        petsc_warnings(model, st)
         if comm.rank == 0:
             for name in ("displacement", "positions", "nodal_forces"):
                 results.save_npy(tmp / f"{name}.npy", np.stack([f[name] for f in fields]))
@@ -609,13 +729,19 @@ def cmd_track(args) -> int:
             for f in series:
                 f["zones"] = zones
             results.write_series_xdmf(tmp / "result.xdmf", body.input_points / s, tets, series)
-            forces = np.array([st_["force"] for st_ in steps])
-            report = {"steps": steps, "forces": forces,
+            forces = np.array([x["force"] for x in steps], dtype=float)
+            warnings = collected_warnings()
+            for x in steps:
+                warnings += [w for w in x["warnings"] if w not in warnings]
+            report = {"steps": [{k: v for k, v in x.items() if k != "history"} for x in steps],
+                      "forces": forces,
                       "failed_steps": [x["step"] for x in steps if x["failed"]],
+                      "warnings": warnings,
                       "units": {"length": st.units, "force": "N", "moment": "N m",
                                 "traction": "Pa"},
-                      "inputs": results.describe_inputs(st.inputs()),
-                      "versions": results.versions()}
+                      "inputs": inputs, "versions": results.versions()}
+            if done:
+                report["resumed_at_step"] = len(done)
             if truth is not None:
                 err = np.linalg.norm(forces - truth, axis=1)
                 report["force_error"] = err
@@ -623,23 +749,31 @@ def cmd_track(args) -> int:
             if st.png:
                 from liverreg import plots
 
+                last = steps[-1]
                 plots.plot_forces(tmp / "forces.png", forces, truth,
                                   title=f"{len(steps)} steps, {st.material}")
-                plots.plot_convergence(tmp / "convergence.png", tracker.steps[-1].history,
-                                       title=f"last step: {tracker.steps[-1].reason}")
+                plots.plot_convergence(tmp / "convergence.png",
+                                       [Iteration(**h) for h in last["history"]],
+                                       title=f"last step: {last['reason']}")
         comm.barrier()
+    if comm.rank == 0:  # the result is whole: the checkpoint has done its work
+        import shutil
+
+        shutil.rmtree(out / results.CHECKPOINT, ignore_errors=True)
     if comm.rank == 0 and not st.quiet:
-        forces = np.array([x["force"] for x in steps])
+        forces = np.array([x["force"] for x in steps], dtype=float)
         print(f"mesh {st.mesh}: {body.n_input} nodes; {len(st.clouds)} clouds; "
-              f"{sum(x['converged'] for x in steps)} steps converged")
+              f"{sum(x['converged'] for x in steps)} steps converged"
+              + (f" (resumed at step {len(done)})" if done else ""))
         for x in steps[-3:]:
-            f = np.asarray(x["force"])
+            f = np.array(x["force"], dtype=float)
             print(f"  step {x['step']}: force [{f[0]:.4g} {f[1]:.4g} {f[2]:.4g}] N, "
-                  f"{x['iterations']} iterations, {x['time_s']:.2f} s")
+                  f"{x['iterations']} iterations, {_float(x['time_s']):.2f} s")
         if truth is not None:
             rel = np.linalg.norm(forces - truth, axis=1) / np.maximum(
                 np.linalg.norm(truth, axis=1), 1e-300)
-            print(f"  force error vs truth: median {np.median(rel):.1%}, max {rel.max():.1%}")
+            print(f"  force error vs truth: median {np.nanmedian(rel):.1%}, "
+                  f"max {np.nanmax(rel):.1%}")
         print(f"wrote {st.out}/: forces.csv displacement.npy positions.npy nodal_forces.npy "
               "(step, node, xyz) report.json result.xdmf (a time series)"
               + (" forces.png convergence.png" if st.png else ""))
@@ -648,6 +782,37 @@ def cmd_track(args) -> int:
         print(f"liverreg track: warning: steps {failed} failed (see report.json)",
               file=sys.stderr)
     return 0
+
+
+def _resume(st: Settings, checkpoint, inputs: dict, tracker, first_cloud) -> list:
+    """The completed steps of an interrupted run, with the tracker put back as it was."""
+    import liverreg as lr
+
+    state = checkpoint.load_state()
+    if state is None:
+        return []
+    old = {k: v for k, v in state["inputs"].items() if k != "scene"}
+    new = {k: v for k, v in inputs.items() if k != "scene"}
+    if old != new:
+        differ = sorted(k for k in old.keys() | new.keys() if old.get(k) != new.get(k))
+        raise CLIError(f"--resume: the interrupted run in {checkpoint.dir.parent} had other "
+                       f"inputs ({', '.join(differ)} differ); give the same command, or drop "
+                       "--resume to start again")
+    done = checkpoint.load_steps()[:len(st.clouds)]
+    if not done:
+        return []
+    # the tracker as after those steps: its misfit built on the first cloud (as
+    # Tracker.update does), the sequence's threshold and scale, the last good control
+    body = tracker.model.body
+    misfit = lr.Misfit(body, lr.misfit.load_points(first_cloud), **tracker.misfit_options)
+    tracker.rf = lr.ReducedFunctional(tracker.model, tracker.control, misfit,
+                                      tracker.regularisation,
+                                      reduced_operator=tracker.reduced_operator)
+    tracker.rf(np.zeros(tracker.control.size))
+    tracker.tolerance = state["tolerance"]
+    tracker.objective_scale = state["objective_scale"]
+    tracker.current = np.asarray(done[-1][0]["current"], dtype=float)
+    return done
 
 
 # -- synth -----------------------------------------------------------------------------
@@ -793,6 +958,44 @@ COMMANDS = {"register": cmd_register, "track": cmd_track, "synth": cmd_synth,
             "mesh": cmd_mesh, "demo": cmd_demo}
 
 
+class _Warnings(logging.Handler):
+    """Collects the warnings of the ``liverreg`` loggers during a command, for report.json."""
+
+    def __init__(self):
+        super().__init__(level=logging.WARNING)
+        self.messages: list[str] = []
+
+    def emit(self, record):
+        msg = record.getMessage()
+        if msg not in self.messages:
+            self.messages.append(msg)
+
+
+class _Once(logging.Filter):
+    """Print a warning once on stderr (a sequence repeats them every step)."""
+
+    def __init__(self):
+        super().__init__()
+        self.seen: set[str] = set()
+
+    def filter(self, record):
+        if record.levelno < logging.WARNING:
+            return True
+        msg = record.getMessage()
+        if msg in self.seen:
+            return False
+        self.seen.add(msg)
+        return True
+
+
+_collector: _Warnings | None = None
+
+
+def collected_warnings() -> list[str]:
+    """The warnings logged so far by this command (each once, in order)."""
+    return list(_collector.messages) if _collector is not None else []
+
+
 def _setup_logging(verbose: bool) -> None:
     from mpi4py import MPI
 
@@ -804,6 +1007,8 @@ def _setup_logging(verbose: bool) -> None:
     logging.basicConfig(level=level, format="%(name)s: %(message)s", stream=sys.stderr,
                         force=True)
     logging.getLogger("liverreg").setLevel(level)
+    for h in logging.getLogger().handlers:
+        h.addFilter(_Once())
     lr.show_jit_log(verbose)
 
 
@@ -825,7 +1030,14 @@ def main(argv: list[str] | None = None) -> int:
             return 2
         command = f"liverreg {args.command}"
         _setup_logging(bool(getattr(args, "verbose", False)))
-        return COMMANDS[args.command](args)
+        global _collector
+        _collector = _Warnings()
+        logging.getLogger("liverreg").addHandler(_collector)
+        try:
+            return COMMANDS[args.command](args)
+        finally:
+            logging.getLogger("liverreg").removeHandler(_collector)
+            _collector = None
     except KeyboardInterrupt:
         print(f"{command}: interrupted", file=sys.stderr)
         return 130

@@ -33,6 +33,7 @@ import json
 import os
 import platform
 import shutil
+import sys
 import tempfile
 import time
 from collections.abc import Iterator, Sequence
@@ -56,13 +57,18 @@ class OutputExistsError(FileExistsError):
 # -- the folder ------------------------------------------------------------------------
 @contextlib.contextmanager
 def output_dir(path: str | os.PathLike, force: bool = False,
-               comm: MPI.Comm = MPI.COMM_WORLD) -> Iterator[Path]:
+               comm: MPI.Comm = MPI.COMM_WORLD, resume: bool = False) -> Iterator[Path]:
     """Write a result folder atomically: yields a temporary folder, renamed to ``path``.
 
-    On an exception the temporary folder is removed (on KeyboardInterrupt it is
-    kept, named in the message, so that finished steps are not lost) and ``path``
-    is left as it was. Collective: every rank gets the same temporary path, rank 0
-    does the file system work.
+    On an exception the temporary folder is removed and ``path`` is left as it
+    was; but a temporary folder holding completed steps (a non-empty `CHECKPOINT`
+    subfolder) is kept, named on stderr, so that finished steps are never lost
+    (on KeyboardInterrupt too). Collective: every rank gets the same temporary
+    path, rank 0 does the file system work.
+
+    Args:
+        resume: continue in the newest partial folder of ``path`` that holds a
+            checkpoint (`find_partial`), if there is one; else start a new one.
 
     Raises:
         OutputExistsError: ``path`` exists (and is not an empty folder) and
@@ -72,13 +78,18 @@ def output_dir(path: str | os.PathLike, force: bool = False,
     tmp, error = None, None
     if comm.rank == 0:
         try:
-            if path.exists() and not force and not (path.is_dir() and not any(path.iterdir())):
-                raise OutputExistsError(f"{path} exists; replace it with --force "
-                                        "(force=True in Python)")
-            if path.exists() and not path.is_dir():
-                raise OutputExistsError(f"{path} exists and is not a folder")
-            path.parent.mkdir(parents=True, exist_ok=True)
-            tmp = tempfile.mkdtemp(prefix=f".{path.name}.partial-", dir=path.parent)
+            old = find_partial(path) if resume else None
+            if old is not None:
+                tmp = str(old)
+            else:
+                if path.exists() and not force and not (path.is_dir()
+                                                        and not any(path.iterdir())):
+                    raise OutputExistsError(f"{path} exists; replace it with --force "
+                                            "(force=True in Python)")
+                if path.exists() and not path.is_dir():
+                    raise OutputExistsError(f"{path} exists and is not a folder")
+                path.parent.mkdir(parents=True, exist_ok=True)
+                tmp = tempfile.mkdtemp(prefix=f".{path.name}.partial-", dir=path.parent)
         except OSError as e:
             error = e
     error, tmp = comm.bcast((error, tmp), root=0)
@@ -87,13 +98,17 @@ def output_dir(path: str | os.PathLike, force: bool = False,
     tmp = Path(tmp)
     try:
         yield tmp
-    except KeyboardInterrupt:
+    except BaseException as e:
         if comm.rank == 0:
-            print(f"interrupted: what was written is in {tmp}", flush=True)
-        raise
-    except BaseException:
-        if comm.rank == 0:
-            shutil.rmtree(tmp, ignore_errors=True)
+            kept = _has_checkpoint(tmp)
+            if not kept:
+                shutil.rmtree(tmp, ignore_errors=True)
+            elif isinstance(e, KeyboardInterrupt):
+                print(f"interrupted: the completed steps are in {tmp} (--resume continues)",
+                      file=sys.stderr, flush=True)
+            else:
+                print(f"the completed steps are kept in {tmp} (--resume continues)",
+                      file=sys.stderr, flush=True)
         raise
     comm.barrier()
     error = None
@@ -111,6 +126,40 @@ def output_dir(path: str | os.PathLike, force: bool = False,
     error = comm.bcast(error, root=0)
     if error is not None:
         raise error
+
+
+#: the subfolder of a partial result folder that holds the completed steps of a sequence
+CHECKPOINT = "checkpoint"
+
+
+def _has_checkpoint(d: Path) -> bool:
+    c = d / CHECKPOINT
+    return c.is_dir() and any(c.glob("step-*.npz"))
+
+
+def find_partial(path: str | os.PathLike) -> Path | None:
+    """The newest partial folder of ``path`` (``.NAME.partial-*``) with completed steps."""
+    path = Path(path).absolute()
+    found = [p for p in path.parent.glob(f".{path.name}.partial-*") if _has_checkpoint(p)]
+    return max(found, key=lambda p: (p / CHECKPOINT).stat().st_mtime) if found else None
+
+
+def durable_write(path: str | os.PathLike, write) -> Path:
+    """`atomic_write`, with the data and the rename flushed to disk (fsync)."""
+    path = Path(path)
+
+    def flushed(tmp):
+        write(tmp)
+        with open(tmp, "rb+") as f:
+            os.fsync(f.fileno())
+    atomic_write(path, flushed)
+    with contextlib.suppress(OSError):  # the rename itself: fsync the folder
+        fd = os.open(path.parent, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+    return path
 
 
 def atomic_write(path: str | os.PathLike, write) -> Path:
@@ -437,6 +486,54 @@ class ForcesCSV:
             os.fsync(f.fileno())
 
 
+class Checkpoint:
+    """The completed steps of a sequence in a partial result folder, to resume from.
+
+    ``CHECKPOINT/state.json`` holds what a restart needs besides the steps (the
+    inputs, the tracker's sequence threshold and objective scale);
+    ``CHECKPOINT/step-NNNNN.npz`` one step each: its arrays and its report entry
+    (JSON). Each file is written to a temporary name, flushed to disk and renamed:
+    a step is on disk whole or not at all. Rank 0 writes; loading is collective.
+    """
+
+    def __init__(self, folder: str | os.PathLike, comm: MPI.Comm = MPI.COMM_WORLD):
+        self.dir, self.comm = Path(folder) / CHECKPOINT, comm
+        if comm.rank == 0:
+            self.dir.mkdir(exist_ok=True)
+        comm.barrier()
+
+    def save_state(self, state: dict) -> None:
+        if self.comm.rank == 0:
+            durable_write(self.dir / "state.json", lambda p: Path(p).write_text(
+                json.dumps(_jsonable(state), indent=1) + "\n"))
+
+    def load_state(self) -> dict | None:
+        state = None
+        if self.comm.rank == 0 and (self.dir / "state.json").exists():
+            state = json.loads((self.dir / "state.json").read_text())
+        return self.comm.bcast(state, root=0)
+
+    def save_step(self, k: int, arrays: dict[str, np.ndarray], info: dict) -> None:
+        if self.comm.rank != 0:
+            return
+
+        def write(tmp):
+            with open(tmp, "wb") as f:
+                np.savez(f, info=np.array(json.dumps(_jsonable(info))),
+                         **{k: np.asarray(v) for k, v in arrays.items()})
+        durable_write(self.dir / f"step-{k:05d}.npz", write)
+
+    def load_steps(self) -> list[tuple[dict[str, np.ndarray], dict]]:
+        """The completed steps 0, 1, ... (up to the first missing one)."""
+        out = []
+        if self.comm.rank == 0:
+            while (self.dir / f"step-{len(out):05d}.npz").exists():
+                with np.load(self.dir / f"step-{len(out):05d}.npz") as z:
+                    arrays = {k: z[k] for k in z.files if k != "info"}
+                    out.append((arrays, json.loads(str(z["info"]))))
+        return self.comm.bcast(out, root=0)
+
+
 def read_forces_csv(path: str | os.PathLike) -> dict[str, np.ndarray]:
     """forces.csv back as columns (arrays)."""
     with open(path, newline="") as f:
@@ -454,7 +551,8 @@ def read_result(directory: str | os.PathLike) -> dict:
     return out
 
 
-__all__ = ["FORCE_COLUMNS", "ForcesCSV", "OutputExistsError", "atomic_write", "file_hash",
-           "input_tetrahedra", "output_dir", "read_forces_csv", "read_result",
-           "registration_report", "result_fields", "save_json", "save_npy", "save_result",
-           "write_mesh_xdmf", "write_series_xdmf"]
+__all__ = ["CHECKPOINT", "FORCE_COLUMNS", "Checkpoint", "ForcesCSV", "OutputExistsError",
+           "atomic_write", "durable_write", "file_hash", "find_partial", "input_tetrahedra",
+           "output_dir", "read_forces_csv", "read_result", "registration_report",
+           "result_fields", "save_json", "save_npy", "save_result", "write_mesh_xdmf",
+           "write_series_xdmf"]
