@@ -60,6 +60,13 @@ class RegistrationResult:
     warnings: list[str] = field(default_factory=list)
 
 
+#: on a forward failure at a trial point, tell L-BFGS-B the point is bad (a value
+#: above the last iterate's) so that its line search backtracks, rather than stop
+BACKTRACK_ON_FAILURE = True
+#: failed trial points in a row after which the run stops at the last iterate
+MAX_FAILED_TRIALS = 10
+
+
 class _Converged(Exception):
     pass
 
@@ -196,7 +203,7 @@ def minimize(rf: ReducedFunctional, c0: np.ndarray | None = None, bounds=None,
         it = Iteration(len(history), value, gn, rf.evaluations - start_evals,
                        time.perf_counter() - t0)
         history.append(it)
-        state["z"] = np.array(z)
+        state["z"], state["g"] = np.array(z), np.array(g)
         if verbose:
             log.info("it %3d  Phi %.6e  |g| %.3e  evals %d", it.iteration, value, gn,
                      it.evaluations)
@@ -208,6 +215,7 @@ def minimize(rf: ReducedFunctional, c0: np.ndarray | None = None, bounds=None,
     rule = (f"relative projected gradient below {gtol:g}" if gtol_abs is None
             else f"projected gradient below {gtol_abs:.3g}")
     reason, success = "", False
+    trial_warnings: list[str] = []
     if g0 == 0.0:
         reason, success = "the starting point is stationary", True
     elif stop0:
@@ -234,12 +242,28 @@ def minimize(rf: ReducedFunctional, c0: np.ndarray | None = None, bounds=None,
             if gn <= tol:
                 raise _Converged(rule)
 
+        failures = {"count": 0, "in_a_row": 0, "last": "", "points": [], "iterate": 0}
+
         def fun(zeta):
+            z = to_z(zeta)
             try:
-                value, g = rf(to_z(zeta))
-                return objective_scale * value, (objective_scale * sigma) * g
-            except ConvergenceError as e:  # keep the last iterate rather than lose the run
-                raise _Failed(str(e)) from e
+                value, g = rf(z)
+            except ConvergenceError as e:
+                failures["count"] += 1
+                failures["in_a_row"] += 1
+                failures["last"] = str(e)
+                failures["points"].append(np.array(z))
+                failures["iterate"] = len(history)  # during the search from this iterate on
+                if not BACKTRACK_ON_FAILURE or failures["in_a_row"] > MAX_FAILED_TRIALS:
+                    raise _Failed(str(e)) from e
+                # a failed point, for L-BFGS-B: higher than the last accepted iterate,
+                # with its slope, so that the line search shrinks the step (never a
+                # converged state: the callback only records accepted iterates)
+                log.info("forward solve failed at a trial point; backtracking (%s)", e)
+                return (objective_scale * 2.0 * max(history[-1].objective, 1e-300),
+                        (objective_scale * sigma) * state["g"])
+            failures["in_a_row"] = 0
+            return objective_scale * value, (objective_scale * sigma) * g
 
         options = {"maxiter": int(maxiter), "gtol": 0.0, "ftol": factr * np.finfo(float).eps,
                    "maxcor": int(memory)}
@@ -252,13 +276,36 @@ def minimize(rf: ReducedFunctional, c0: np.ndarray | None = None, bounds=None,
             reason = res.message if isinstance(res.message, str) else res.message.decode()
             # L-BFGS-B's own tests (no relative decrease left, factr) are a convergence
             success = reason.startswith("CONVERGENCE")
-            # the last iterate is recorded if L-BFGS-B stopped between callbacks
-            if not np.array_equal(to_z(res.x), state["z"]):
-                record(to_z(res.x))
+            # L-BFGS-B may stop between callbacks (limits, an abnormal line search):
+            # its x is kept when it is a computed state no worse than the last iterate
+            zx = to_z(res.x)
+            if not np.array_equal(zx, state["z"]) and not any(
+                    np.array_equal(zx, f) for f in failures["points"]):
+                try:
+                    value, _ = rf(zx)
+                except ConvergenceError:
+                    value = np.inf
+                if value <= history[-1].objective:
+                    record(zx)
+            if success and failures["count"] and failures["iterate"] >= len(history) - 1:
+                # L-BFGS-B's decrease test right after failed trials: the steps shrank
+                # because the model fails there, not because a minimum was reached
+                success = False
+                reason = (f"stalled: the forward solve failed at trial points of the last "
+                          f"line search, so L-BFGS-B's steps shrank ({reason}); the last "
+                          "iterate is kept")
+            if not success and reason.startswith("ABNORMAL"):
+                reason = (f"L-BFGS-B stopped abnormally ({reason}: its line search found no "
+                          "decrease); the best iterate is kept")
         except _Converged as e:
             reason, success = str(e), True
         except _Failed as e:
             reason = f"stopped at the last iterate: the forward solve failed at a trial point ({e})"
+        if failures["count"]:
+            w = (f"the forward solve failed at {failures['count']} trial point(s) of the line "
+                 f"search, which backtracked from them (last: {failures['last']})")
+            log.warning(w)
+            trial_warnings.append(w)
 
     z = state["z"]
     c = ctl.from_optimizer(z)
@@ -267,7 +314,7 @@ def minimize(rf: ReducedFunctional, c0: np.ndarray | None = None, bounds=None,
     u = rf.displacement(c)
     body = rf.model.body
     displacement = body.to_input_order(u.x.array.reshape(-1, 3))
-    warnings = bound_warnings(ctl.to_optimizer(c), grad / ctl.scale, lo, hi)
+    warnings = trial_warnings + bound_warnings(ctl.to_optimizer(c), grad / ctl.scale, lo, hi)
     if body.input_cells is not None:
         warnings += deformation_warnings(body.input_points, body.input_cells,
                                          np.nan_to_num(displacement), rf.model.material.is_linear)

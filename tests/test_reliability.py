@@ -1,0 +1,182 @@
+"""Reliability: bad inputs, solver faults, interrupted sequences and MPI (issue 9).
+
+The bad inputs are the catalogue of benchmarks/robustness.py, run in-process
+through ``liverreg.cli.main``: each error is one line naming the input, a non-zero
+exit and nothing written; each tolerated input runs and says so in report.json.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import ROOT
+from mpi4py import MPI
+from scenes import make_body, observed_cloud, true_traction
+
+import liverreg as lr
+from liverreg import optimize, results
+
+sys.path.insert(0, str(ROOT / "benchmarks"))
+import robustness  # noqa: E402
+
+pytestmark = pytest.mark.skipif(MPI.COMM_WORLD.size > 1, reason="starts its own processes")
+
+
+def _env() -> dict:
+    env = dict(os.environ)
+    if os.geteuid() == 0:  # OpenMPI refuses root unless told twice (CI, containers)
+        env.setdefault("OMPI_ALLOW_RUN_AS_ROOT", "1")
+        env.setdefault("OMPI_ALLOW_RUN_AS_ROOT_CONFIRM", "1")
+    env.setdefault("OMPI_MCA_rmaps_base_oversubscribe", "1")
+    env.setdefault("PRTE_MCA_rmaps_default_mapping_policy", ":oversubscribe")
+    env["PYTHONPATH"] = os.pathsep.join([str(ROOT), env.get("PYTHONPATH", "")])
+    env.setdefault("OMP_NUM_THREADS", "1")
+    return env
+
+
+# -- bad inputs ----------------------------------------------------------------------------
+def test_every_bad_input(tmp_path):
+    case = robustness.make_case(tmp_path / "case")
+    rows = [robustness.try_bad_input(case, c, tmp_path / f"out{k}")
+            for k, c in enumerate(robustness.bad_input_cases(case))]
+    bad = [(r["what"], r["exit"], r["stderr"], r["warnings"]) for r in rows if not r["ok"]]
+    assert not bad, bad
+    kinds = {r["kind"] for r in rows}
+    assert kinds == {"error", "warning"} and len(rows) >= 30
+    # the errors are errors, the tolerated inputs wrote their result and a warnings list
+    for r in rows:
+        if r["kind"] == "error":
+            assert r["exit"] != 0 and not r["written"] and "error:" in r["stderr"][-1], r
+        else:
+            assert r["exit"] == 0 and isinstance(r["warnings"], list), r
+
+
+# -- solver faults -------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def hyperelastic(box_mesh):
+    body = make_body(box_mesh(0.1, 0.05, 0.05, 0.0125))
+    control = lr.Control(body, "l2")
+    truth = true_traction(control, (0.0, 150.0, 400.0))
+    gen = lr.ForwardModel(body, lr.NeoHookean(5000.0, 0.45))
+    cloud = observed_cloud(body, gen, control, truth)
+    return body, control, truth, cloud
+
+
+def _rf(hyperelastic, **model_options):
+    body, control, truth, cloud = hyperelastic
+    model = lr.ForwardModel(body, lr.NeoHookean(5000.0, 0.45), **model_options)
+    return lr.ReducedFunctional(model, control, lr.Misfit(body, cloud), reduced_operator=False)
+
+
+def test_newton_failure_at_a_trial_point_backtracks(hyperelastic, monkeypatch):
+    body, control, truth, cloud = hyperelastic
+    # no load stepping and a first trial 30 times too long: Newton fails there
+    first = 30 * np.linalg.norm(control.to_optimizer(truth))
+    f_true = control.resultant(truth)
+    res = lr.minimize(_rf(hyperelastic, max_load_steps=1), gtol=1e-6, maxiter=100,
+                      first_step=first)
+    assert res.success, res.reason
+    assert any("failed at" in w and "trial point" in w for w in res.warnings), res.warnings
+    assert np.linalg.norm(res.force - f_true) < 0.02 * np.linalg.norm(f_true)
+    # what it did before: stop at the start, unconverged
+    monkeypatch.setattr(optimize, "BACKTRACK_ON_FAILURE", False)
+    old = lr.minimize(_rf(hyperelastic, max_load_steps=1), gtol=1e-6, maxiter=100,
+                      first_step=first)
+    assert not old.success and old.iterations == 0
+
+
+def test_a_failed_state_is_never_converged(hyperelastic):
+    # no Newton iteration allowed, no load steps: every trial away from zero fails
+    res = lr.minimize(_rf(hyperelastic, max_load_steps=1, petsc_options={"snes_max_it": 0}),
+                      gtol=1e-6, maxiter=50)
+    assert not res.success and "forward solve failed" in res.reason, res.reason
+    assert np.abs(res.force).max() < 1e-6  # it could not move: nothing claimed
+    assert np.all(np.isfinite(res.displacement))
+
+
+# -- interrupted sequences -----------------------------------------------------------------
+def _cmd(args):
+    return robustness._liverreg_cmd() + [str(a) for a in args]
+
+
+def test_track_killed_then_resumed(tmp_path):
+    case, clouds = robustness.make_sequence(tmp_path, 10)
+    ref, out = tmp_path / "ref", tmp_path / "killed"
+    env = _env()
+    p = subprocess.run(_cmd(robustness.track_args(case, clouds, ref)), capture_output=True,
+                       text=True, env=env, timeout=300)
+    assert p.returncode == 0, p.stderr
+    assert not (ref / results.CHECKPOINT).exists()  # a complete result holds no checkpoint
+    args = robustness.track_args(case, clouds, out)
+    p = subprocess.Popen(_cmd(args), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                         env=env)
+    deadline = time.monotonic() + 120
+    while p.poll() is None and robustness._completed_steps(out)[0] < 3 \
+            and time.monotonic() < deadline:
+        time.sleep(0.002)
+    p.send_signal(signal.SIGKILL)
+    p.wait()
+    rows, files = robustness._completed_steps(out)
+    assert 3 <= files < 10 and files >= rows, (rows, files)  # killed mid-run, nothing lost
+    assert not out.exists()
+    # other inputs: refused, and the completed steps stay
+    bad = subprocess.run(_cmd(args[:-1] + ["--resume"]), capture_output=True, text=True,
+                         env=env, timeout=300)
+    assert bad.returncode != 0 and "--resume" in bad.stderr and "clouds" in bad.stderr
+    assert robustness._completed_steps(out)[1] == files
+    p = subprocess.run(_cmd(args + ["--resume"]), capture_output=True, text=True, env=env,
+                       timeout=300)
+    assert p.returncode == 0, p.stderr
+    a, b = results.read_forces_csv(ref / "forces.csv"), results.read_forces_csv(
+        out / "forces.csv")
+    assert list(b["step"]) == list(range(10))
+    for k in ("fx", "fy", "fz", "misfit", "iterations"):
+        assert np.allclose(a[k], b[k], rtol=1e-10, atol=0), k
+    for name in ("displacement", "nodal_forces"):
+        assert np.allclose(np.load(ref / f"{name}.npy"), np.load(out / f"{name}.npy"),
+                           rtol=1e-10, atol=1e-14), name
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["resumed_at_step"] == files and isinstance(rep["warnings"], list)
+    assert [s["step"] for s in rep["steps"]] == list(range(10))
+    assert not list(tmp_path.glob(".killed.partial-*"))
+    before = results.file_hash(out / "report.json")
+    again = subprocess.run(_cmd([a for a in args if a != "--quiet"] + ["--resume"]),
+                           capture_output=True, text=True, env=env, timeout=300)
+    assert again.returncode == 0 and "nothing to do" in again.stdout, again.stderr
+    assert results.file_hash(out / "report.json") == before
+
+
+# -- MPI -----------------------------------------------------------------------------------
+@pytest.mark.mpi
+@pytest.mark.skipif(shutil.which("mpirun") is None, reason="no mpirun on PATH")
+def test_cli_on_two_ranks_gives_the_serial_answer(tmp_path):
+    case, clouds = robustness.make_sequence(tmp_path, 3)
+    env = _env()
+    reg = ["register", "--mesh", case["mesh"], "--fixed", "left", "--loaded",
+           robustness.LOADED_COARSE, "--matching", "top", "--cloud", clouds[2], "--young",
+           5000, "--gtol-rel", 1e-8, "--quiet"]
+    for name, mpi in (("serial", []), ("par", ["mpirun", "-n", "2"])):
+        for args in (reg + ["--out", tmp_path / f"r-{name}"],
+                     robustness.track_args(case, clouds, tmp_path / f"t-{name}")):
+            p = subprocess.run(mpi + _cmd(args), capture_output=True, text=True, env=env,
+                               cwd=tmp_path, timeout=600)
+            assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-3000:]
+            assert p.stdout == ""  # written once, said once (nothing with --quiet)
+    for kind in ("r", "t"):
+        a, b = (results.read_result(tmp_path / f"{kind}-{n}") for n in ("serial", "par"))
+        for name in ("displacement", "nodal_forces"):
+            scale = np.abs(a[name]).max()
+            assert np.abs(a[name] - b[name]).max() < 1e-8 * scale, (kind, name)
+        fa = np.array(a["report"]["forces" if kind == "t" else "force"])
+        fb = np.array(b["report"]["forces" if kind == "t" else "force"])
+        assert np.abs(fa - fb).max() < 1e-8 * np.abs(fa).max(), kind
+    assert not list(tmp_path.glob(".*partial-*"))
