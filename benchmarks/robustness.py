@@ -299,14 +299,15 @@ def _liverreg_cmd() -> list[str]:
     return [str(exe)] if exe.exists() else [sys.executable, "-m", "liverreg.cli"]
 
 
-def make_sequence(work: Path, steps: int) -> tuple[dict, list[Path]]:
+def make_sequence(work: Path, steps: int, per_triangle: int = 1, matching: str = "top",
+                  loaded: str = LOADED_COARSE) -> tuple[dict, list[Path]]:
     """A box pulled by a traction rising then falling, one cloud per step."""
     import liverreg as lr
 
     case = make_case(work / "case", h=0.025, loaded=LOADED_COARSE)
     d = case["dir"]
-    body = lr.load_mesh(case["mesh"], fixed="left", loaded=_patch(LOADED_COARSE),
-                        matching="top")
+    body = lr.load_mesh(case["mesh"], fixed="left", loaded=_patch(loaded),
+                        matching=matching if matching == "top" else _patch(matching))
     model = lr.ForwardModel(body, lr.LinearElastic(5000.0, 0.45))
     control = lr.Control(body, "l2")
     tris = body.zones["matching"].triangles
@@ -316,16 +317,18 @@ def make_sequence(work: Path, steps: int) -> tuple[dict, list[Path]]:
         s = np.sin(np.pi * (k + 1) / (steps + 1))
         model.solve(control.load(control.uniform((0.0, 50.0 * s, 150.0 * s))))
         u = body.to_input_order(model.u.x.array.reshape(-1, 3))
-        w = rng.dirichlet(np.ones(3), size=len(tris))
+        w = rng.dirichlet(np.ones(3), size=(per_triangle, len(tris)))
         p = d / f"seq{k:03d}.npy"
-        np.save(p, np.einsum("ij,ijk->ik", w, (body.input_points + u)[tris]))
+        x = (body.input_points + u)[tris]
+        np.save(p, np.concatenate([np.einsum("ij,ijk->ik", wi, x) for wi in w]))
         paths.append(p)
     return case, paths
 
 
-def track_args(case, clouds, out) -> list[str]:
-    return ["track", "--mesh", str(case["mesh"]), "--fixed", "left", "--loaded", LOADED_COARSE,
-            "--matching", "top", "--young", "5000", "--out", str(out), "--quiet",
+def track_args(case, clouds, out, matching: str = "top",
+               loaded: str = LOADED_COARSE) -> list[str]:
+    return ["track", "--mesh", str(case["mesh"]), "--fixed", "left", "--loaded", loaded,
+            "--matching", matching, "--young", "5000", "--out", str(out), "--quiet",
             "--clouds", *map(str, clouds)]
 
 

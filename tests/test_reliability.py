@@ -159,18 +159,23 @@ def test_track_killed_then_resumed(tmp_path):
 @pytest.mark.mpi
 @pytest.mark.skipif(shutil.which("mpirun") is None, reason="no mpirun on PATH")
 def test_cli_on_two_ranks_gives_the_serial_answer(tmp_path):
-    case, clouds = robustness.make_sequence(tmp_path, 3)
+    # a cloud on every free face: a well-determined problem, whose minimiser does not
+    # depend on round-off (on the top face alone, the tangential traction is barely
+    # seen, and the ranks' other summation order moves the iterate by ~1e-7)
+    seen = "box:0.001,-1,-1,1,1,1"
+    case, clouds = robustness.make_sequence(tmp_path, 3, per_triangle=2, matching=seen)
     env = _env()
     reg = ["register", "--mesh", case["mesh"], "--fixed", "left", "--loaded",
-           robustness.LOADED_COARSE, "--matching", "top", "--cloud", clouds[2], "--young",
+           robustness.LOADED_COARSE, "--matching", seen, "--cloud", clouds[2], "--young",
            5000, "--gtol-rel", 1e-8, "--quiet"]
     for name, mpi in (("serial", []), ("par", ["mpirun", "-n", "2"])):
         for args in (reg + ["--out", tmp_path / f"r-{name}"],
-                     robustness.track_args(case, clouds, tmp_path / f"t-{name}")):
+                     robustness.track_args(case, clouds, tmp_path / f"t-{name}", seen)):
+            args = [a for a in args if a != "--quiet"]
             p = subprocess.run(mpi + _cmd(args), capture_output=True, text=True, env=env,
                                cwd=tmp_path, timeout=600)
             assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-3000:]
-            assert p.stdout == ""  # written once, said once (nothing with --quiet)
+            assert p.stdout.count("wrote ") == 1, p.stdout  # written once, said once
     for kind in ("r", "t"):
         a, b = (results.read_result(tmp_path / f"{kind}-{n}") for n in ("serial", "par"))
         for name in ("displacement", "nodal_forces"):
