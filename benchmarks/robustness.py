@@ -264,12 +264,17 @@ def bad_inputs(work: Path) -> list[dict]:
 # -- stress: a neo-Hookean box under growing forces ----------------------------------------
 def stress(work: Path, factor: float = 1.5, start: float = 200.0, max_steps: int = 30) -> dict:
     """Raise a uniform traction on the box's loaded patch until Newton gives up."""
-    import liverreg as lr
+    import logging
 
+    import liverreg as lr
+    from liverreg.checks import deformation_warnings
+    from liverreg.forward import NEWTON
+
+    logging.getLogger("liverreg").setLevel(logging.ERROR)  # the table says it
     case = make_case(work / "case")
     body = lr.load_mesh(case["mesh"], fixed="left", loaded=_patch(LOADED), matching="top")
     control = lr.Control(body, "l2")
-    rows, best = [], None
+    rows, best, plausible = [], None, None
     value = start
     for _ in range(max_steps):
         model = lr.ForwardModel(body, lr.NeoHookean(5000.0, 0.45))  # from rest each time
@@ -281,16 +286,31 @@ def stress(work: Path, factor: float = 1.5, start: float = 200.0, max_steps: int
         except lr.ConvergenceError as e:
             ok, err = False, str(e)
         u = body.to_input_order(model.u.x.array.reshape(-1, 3))
+        warnings = (deformation_warnings(body.input_points, body.input_cells, u, linear=False)
+                    if ok else [])
+        inverted = _inverted(body.input_points, body.input_cells, u) if ok else None
         row = {"traction_pa": value, "force_n": float(np.linalg.norm(control.resultant(c))),
                "converged": ok, "newton_iterations": model.newton_iterations,
+               # one Newton solve may take snes_max_it = 30 iterations: more is load stepping
+               "load_stepping": model.newton_iterations > NEWTON["snes_max_it"],
                "max_displacement_m": float(np.max(np.linalg.norm(u, axis=1))) if ok else None,
+               "inverted_tets": inverted, "warnings": warnings,
                "time_s": time.perf_counter() - t0, "error": err}
         rows.append(row)
         if not ok:
             break
         best = row
+        if not warnings:
+            plausible = row
         value *= factor
-    return {"rows": rows, "largest": best}
+    return {"rows": rows, "largest": best, "largest_plausible": plausible}
+
+
+def _inverted(points, tets, u) -> int:
+    X = points[tets]
+    dX = (X[:, 1:] - X[:, :1]).transpose(0, 2, 1)
+    du = (u[tets][:, 1:] - u[tets][:, :1]).transpose(0, 2, 1)
+    return int(np.count_nonzero(np.linalg.det(np.eye(3) + du @ np.linalg.inv(dX)) <= 0))
 
 
 # -- a 200-step track, killed and resumed --------------------------------------------------
@@ -414,17 +434,26 @@ def print_tables(res: dict) -> None:
                   f" | {said} | {'yes' if r['ok'] else 'NO'} |")
     if "stress" in res:
         print("\n## stress: neo-Hookean box (E 5000 Pa), uniform traction on the patch")
-        print("| traction (Pa) | force (N) | converged | Newton iterations | max |u| (m) "
-              "| time (s) |")
-        print("|---|---|---|---|---|---|")
+        print("| traction (Pa) | force (N) | converged | Newton iterations | load stepping "
+              "| max \\|u\\| (m) | inverted tets | warnings | time (s) |")
+        print("|---|---|---|---|---|---|---|---|---|")
         for r in res["stress"]["rows"]:
             u = f"{r['max_displacement_m']:.4g}" if r["max_displacement_m"] is not None else "-"
+            w = len(r["warnings"]) if r["converged"] else "-"
+            inv = r["inverted_tets"] if r["converged"] else "-"
             print(f"| {r['traction_pa']:.4g} | {r['force_n']:.4g} | {r['converged']} | "
-                  f"{r['newton_iterations']} | {u} | {r['time_s']:.2f} |")
-        best = res["stress"]["largest"]
+                  f"{r['newton_iterations']} | {'yes' if r['load_stepping'] else 'no'} | {u} | "
+                  f"{inv} | {w} | {r['time_s']:.2f} |")
+        best, ok = res["stress"]["largest"], res["stress"]["largest_plausible"]
         if best:
-            print(f"largest force handled: {best['force_n']:.4g} N "
+            print(f"largest force handled (Newton converged): {best['force_n']:.4g} N "
                   f"(traction {best['traction_pa']:.4g} Pa)")
+        if ok:
+            print(f"largest force with a plausible state (no warning: displacement, strain, "
+                  f"inversion): {ok['force_n']:.4g} N (traction {ok['traction_pa']:.4g} Pa)")
+        failed = [r for r in res["stress"]["rows"] if not r["converged"]]
+        if failed:
+            print(f"first failure: {failed[0]['error']}")
     if "track" in res:
         t = res["track"]
         print(f"\n## track of {t['steps']} steps killed (SIGKILL) and resumed")

@@ -58,6 +58,13 @@ def test_every_bad_input(tmp_path):
             assert r["exit"] != 0 and not r["written"] and "error:" in r["stderr"][-1], r
         else:
             assert r["exit"] == 0 and isinstance(r["warnings"], list), r
+    # a sequence: a bad cloud among good ones is refused before any step is run
+    d = case["dir"]
+    args = robustness.track_args(case, [d / "cloud.txt", d / "nan.txt", d / "cloud.txt"],
+                                 tmp_path / "t", loaded=robustness.LOADED)
+    code, _, err = robustness.run_cli(args)
+    assert code == 1 and len(err.strip().splitlines()) == 1 and "nan.txt" in err, err
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith((".t.", "t"))]
 
 
 # -- solver faults -------------------------------------------------------------------------
@@ -109,7 +116,7 @@ def _cmd(args):
 
 
 def test_track_killed_then_resumed(tmp_path):
-    case, clouds = robustness.make_sequence(tmp_path, 10)
+    case, clouds = robustness.make_sequence(tmp_path, 12)
     ref, out = tmp_path / "ref", tmp_path / "killed"
     env = _env()
     p = subprocess.run(_cmd(robustness.track_args(case, clouds, ref)), capture_output=True,
@@ -126,8 +133,20 @@ def test_track_killed_then_resumed(tmp_path):
     p.send_signal(signal.SIGKILL)
     p.wait()
     rows, files = robustness._completed_steps(out)
-    assert 3 <= files < 10 and files >= rows, (rows, files)  # killed mid-run, nothing lost
+    assert 3 <= files < 12 and files >= rows, (rows, files)  # killed mid-run, nothing lost
     assert not out.exists()
+    # resumed, then interrupted by Ctrl-C (SIGINT): exit 130, the steps kept and named
+    p = subprocess.Popen(_cmd(args + ["--resume"]), stdout=subprocess.DEVNULL,
+                         stderr=subprocess.PIPE, env=env, text=True)
+    while p.poll() is None and robustness._completed_steps(out)[0] < files + 2 \
+            and time.monotonic() < deadline:
+        time.sleep(0.002)
+    p.send_signal(signal.SIGINT)
+    _, err = p.communicate(timeout=120)
+    rows, files = robustness._completed_steps(out)
+    if files < 12:  # (else it had finished before the signal)
+        assert p.returncode == 130 and "--resume" in err, err
+        assert files >= rows and not out.exists()
     # other inputs: refused, and the completed steps stay
     bad = subprocess.run(_cmd(args[:-1] + ["--resume"]), capture_output=True, text=True,
                          env=env, timeout=300)
@@ -138,15 +157,15 @@ def test_track_killed_then_resumed(tmp_path):
     assert p.returncode == 0, p.stderr
     a, b = results.read_forces_csv(ref / "forces.csv"), results.read_forces_csv(
         out / "forces.csv")
-    assert list(b["step"]) == list(range(10))
+    assert list(b["step"]) == list(range(12))
     for k in ("fx", "fy", "fz", "misfit", "iterations"):
         assert np.allclose(a[k], b[k], rtol=1e-10, atol=0), k
     for name in ("displacement", "nodal_forces"):
         assert np.allclose(np.load(ref / f"{name}.npy"), np.load(out / f"{name}.npy"),
                            rtol=1e-10, atol=1e-14), name
     rep = json.loads((out / "report.json").read_text())
-    assert rep["resumed_at_step"] == files and isinstance(rep["warnings"], list)
-    assert [s["step"] for s in rep["steps"]] == list(range(10))
+    assert rep.get("resumed_at_step", 12) == files and isinstance(rep["warnings"], list)
+    assert [s["step"] for s in rep["steps"]] == list(range(12))
     assert not list(tmp_path.glob(".killed.partial-*"))
     before = results.file_hash(out / "report.json")
     again = subprocess.run(_cmd([a for a in args if a != "--quiet"] + ["--resume"]),
