@@ -24,6 +24,7 @@ import contextlib
 import io
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -429,7 +430,7 @@ def print_tables(res: dict) -> None:
         for r in res["bad_inputs"]:
             said = (r["stderr"][-1] if r["kind"] == "error" and r["stderr"]
                     else "; ".join(r["warnings"]) or "(no warning)")
-            said = said.replace("|", "\\|")
+            said = re.sub(r"(/[^\s/:']+)+/", "", said).replace("|", "\\|")  # file names
             print(f"| {r['group']} | {r['what']} | {r['exit']} | {'yes' if r['written'] else 'no'}"
                   f" | {said} | {'yes' if r['ok'] else 'NO'} |")
     if "stress" in res:

@@ -38,7 +38,8 @@ EXAMPLES = {
   liverreg register --scene scene.toml --max-iter 50 --out result --force""",
     "track": """example:
   liverreg track --mesh liver.msh --fixed fixed --loaded loaded --matching matching \\
-      --clouds pc01.txt pc02.txt pc03.txt --young 4500 --out seq --png --truth forces.npy""",
+      --clouds pc01.txt pc02.txt pc03.txt --young 4500 --out seq --png --truth forces.npy
+  # interrupted (Ctrl-C, killed)? the same command with --resume continues it""",
     "synth": """example:
   liverreg synth --mesh meshes/phantom.msh --out case1""",
     "mesh": """example:

@@ -13,7 +13,9 @@ A result folder holds
   the "Xdmf3 Reader (T)"; "Warp By Vector" by ``displacement`` shows the registered
   organ; ``meshio.read`` gives the arrays back in input order);
 * for a sequence, ``forces.csv`` (one row a step, appended and flushed as each
-  step ends) and arrays with a leading step axis.
+  step ends) and arrays with a leading step axis. While it runs, each completed
+  step is also kept whole in the partial folder (`Checkpoint`), from which an
+  interrupted run resumes; the checkpoint is removed once the result is complete.
 
 Every array is in the node order of the input mesh file. Lengths are written in
 the unit the user chose (``length_scale`` is metres per unit); forces stay in N,

@@ -14,7 +14,6 @@ import signal
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -89,9 +88,13 @@ def test_newton_failure_at_a_trial_point_backtracks(hyperelastic, monkeypatch):
     # no load stepping and a first trial 30 times too long: Newton fails there
     first = 30 * np.linalg.norm(control.to_optimizer(truth))
     f_true = control.resultant(truth)
-    res = lr.minimize(_rf(hyperelastic, max_load_steps=1), gtol=1e-6, maxiter=100,
-                      first_step=first)
+    rf = _rf(hyperelastic, max_load_steps=1)
+    res = lr.minimize(rf, gtol=1e-6, maxiter=100, first_step=first)
     assert res.success, res.reason
+    # the state returned is that of the control returned, not a failed one
+    fresh = lr.ForwardModel(body, rf.model.material)
+    expected = fresh.solve(control.load(res.control)).x.array.reshape(-1, 3)
+    assert np.allclose(res.displacement, body.to_input_order(expected), atol=1e-10)
     assert any("failed at" in w and "trial point" in w for w in res.warnings), res.warnings
     assert np.linalg.norm(res.force - f_true) < 0.02 * np.linalg.norm(f_true)
     # what it did before: stop at the start, unconverged
