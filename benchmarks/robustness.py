@@ -1,6 +1,6 @@
 """Robustness of liverreg: bad inputs, solver stress, and interrupted sequences.
 
-Three parts, each a table (and JSON with --json FILE):
+Four parts, each a table (and JSON with --json FILE):
 
 1. every bad input of issue 9 given to ``liverreg register`` (in-process): the
    exit code, the one line on stderr, and whether anything was written; and the
@@ -9,11 +9,15 @@ Three parts, each a table (and JSON with --json FILE):
 2. a stress run: a neo-Hookean box under a force growing by factors of 1.5 until
    the forward solve fails, with the Newton iterations each needed and the
    largest force handled (load stepping included);
-3. a ``liverreg track`` of 200 steps on a small box, killed (SIGKILL) at random
+3. solver faults: L-BFGS-B with over-long first trials where Newton fails, a
+   failed trial stopping the run (the old rule) or reported as a bad point so that
+   the line search backtracks (the rule now);
+4. a ``liverreg track`` of 200 steps on a small box, killed (SIGKILL) at random
    moments and resumed with ``--resume`` until done: steps lost, and the largest
    difference from an uninterrupted run.
 
-Usage: python benchmarks/robustness.py [--json FILE] [--skip-stress] [--skip-track]
+Usage: python benchmarks/robustness.py [--json FILE] [--skip-bad] [--skip-stress]
+       [--skip-faults] [--skip-track]
        [--kills N] [--steps N]
 """
 
@@ -314,6 +318,54 @@ def _inverted(points, tets, u) -> int:
     return int(np.count_nonzero(np.linalg.det(np.eye(3) + du @ np.linalg.inv(dX)) <= 0))
 
 
+# -- solver faults: Newton failing at trial points of L-BFGS-B ---------------------------
+def faults(work: Path) -> list[dict]:
+    """L-BFGS-B from zero with over-long first trials, Newton with or without load steps,
+    a failed trial stopping the run (the old rule) or backtracked from (now)."""
+    import logging
+
+    import liverreg as lr
+    from liverreg import optimize
+
+    logging.getLogger("liverreg").setLevel(logging.ERROR)
+    case = make_case(work / "case")
+    body = lr.load_mesh(case["mesh"], fixed="left", loaded=_patch(LOADED), matching="top")
+    control = lr.Control(body, "l2")
+    truth = control.uniform((0.0, 150.0, 400.0))
+    gen = lr.ForwardModel(body, lr.NeoHookean(5000.0, 0.45))
+    gen.solve(control.load(truth))
+    u = body.to_input_order(gen.u.x.array.reshape(-1, 3))
+    tris = body.zones["matching"].triangles
+    w = np.random.default_rng(0).dirichlet(np.ones(3), size=len(tris))
+    cloud = np.einsum("ij,ijk->ik", w, (body.input_points + u)[tris])
+    f_true = control.resultant(truth)
+    rows = []
+    saved = optimize.BACKTRACK_ON_FAILURE
+    try:
+        for big in (10, 30, 100):
+            for steps in (1, 64):
+                for backtrack in (False, True):
+                    optimize.BACKTRACK_ON_FAILURE = backtrack
+                    model = lr.ForwardModel(body, lr.NeoHookean(5000.0, 0.45),
+                                            max_load_steps=steps)
+                    rf = lr.ReducedFunctional(model, control, lr.Misfit(body, cloud),
+                                              reduced_operator=False)
+                    first = big * np.linalg.norm(control.to_optimizer(truth))
+                    t0 = time.perf_counter()
+                    res = lr.minimize(rf, gtol=1e-6, maxiter=100, first_step=first)
+                    fails = next((w for w in res.warnings if "trial point" in w), "")
+                    rows.append({
+                        "first_trial": big, "max_load_steps": steps, "backtrack": backtrack,
+                        "success": bool(res.success), "iterations": res.iterations,
+                        "force_error": float(np.linalg.norm(res.force - f_true)
+                                             / np.linalg.norm(f_true)),
+                        "failed_trials": int(fails.split(" at ")[1].split()[0]) if fails
+                        else 0, "time_s": time.perf_counter() - t0, "reason": res.reason})
+    finally:
+        optimize.BACKTRACK_ON_FAILURE = saved
+    return rows
+
+
 # -- a 200-step track, killed and resumed --------------------------------------------------
 def _liverreg_cmd() -> list[str]:
     exe = Path(sys.executable).with_name("liverreg")
@@ -430,7 +482,7 @@ def print_tables(res: dict) -> None:
         for r in res["bad_inputs"]:
             said = (r["stderr"][-1] if r["kind"] == "error" and r["stderr"]
                     else "; ".join(r["warnings"]) or "(no warning)")
-            said = re.sub(r"(/[^\s/:']+)+/", "", said).replace("|", "\\|")  # file names
+            said = re.sub(r"/\S*?/case/", "", said).replace("|", "\\|")  # file names
             print(f"| {r['group']} | {r['what']} | {r['exit']} | {'yes' if r['written'] else 'no'}"
                   f" | {said} | {'yes' if r['ok'] else 'NO'} |")
     if "stress" in res:
@@ -455,6 +507,17 @@ def print_tables(res: dict) -> None:
         failed = [r for r in res["stress"]["rows"] if not r["converged"]]
         if failed:
             print(f"first failure: {failed[0]['error']}")
+    if "faults" in res:
+        print("\n## solver faults: neo-Hookean box, L-BFGS-B from zero, first trial N times "
+              "the true control")
+        print("| first trial | max load steps | on a failed trial | success | iterations "
+              "| failed trials | force error | time (s) |")
+        print("|---|---|---|---|---|---|---|---|")
+        for r in res["faults"]:
+            print(f"| {r['first_trial']}x | {r['max_load_steps']} | "
+                  f"{'backtrack' if r['backtrack'] else 'stop'} | {r['success']} | "
+                  f"{r['iterations']} | {r['failed_trials']} | {r['force_error']:.2%} | "
+                  f"{r['time_s']:.1f} |")
     if "track" in res:
         t = res["track"]
         print(f"\n## track of {t['steps']} steps killed (SIGKILL) and resumed")
@@ -474,6 +537,7 @@ def main(argv=None) -> int:
     p.add_argument("--json", metavar="FILE", help="also write the results as JSON")
     p.add_argument("--skip-bad", action="store_true")
     p.add_argument("--skip-stress", action="store_true")
+    p.add_argument("--skip-faults", action="store_true")
     p.add_argument("--skip-track", action="store_true")
     p.add_argument("--steps", type=int, default=200)
     p.add_argument("--kills", type=int, default=5)
@@ -485,6 +549,8 @@ def main(argv=None) -> int:
             res["bad_inputs"] = bad_inputs(work / "bad")
         if not a.skip_stress:
             res["stress"] = stress(work / "stress")
+        if not a.skip_faults:
+            res["faults"] = faults(work / "faults")
         if not a.skip_track:
             res["track"] = killed_track(work / "track", a.steps, a.kills)
     print_tables(res)
