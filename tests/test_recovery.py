@@ -63,7 +63,7 @@ def test_warm_start_from_solution_stays_there(box_mesh):
     assert np.allclose(again.force, first.force, rtol=1e-3)
 
 
-def test_failed_forward_solve_keeps_the_last_iterate(box_mesh):
+def test_failed_forward_solve_at_a_trial_point_is_backtracked(box_mesh):
     rf, _ = registration(box_mesh, "neohookean", "l2")
     model, solve = rf.model, rf.model.solve
     calls = {"n": 0}
@@ -78,8 +78,9 @@ def test_failed_forward_solve_keeps_the_last_iterate(box_mesh):
 
     model.solve = flaky
     res = lr.minimize(rf, gtol=1e-9, maxiter=50)
-    assert not res.success and "forward solve failed" in res.reason
-    assert res.iterations >= 1 and len(res.history) == res.iterations + 1
+    # L-BFGS-B was told the point is bad, backtracked, and went on past it
+    assert calls["n"] > 7 and res.iterations >= 2 and len(res.history) == res.iterations + 1
+    assert any("failed at 1 trial point" in w for w in res.warnings), res.warnings
     model.solve = solve
     fresh = lr.ForwardModel(model.body, model.material)
     expected = fresh.solve(rf.control.load(res.control)).x.array.reshape(-1, 3)
