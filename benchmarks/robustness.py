@@ -201,7 +201,7 @@ def bad_input_cases(case: dict) -> list[dict]:
         dict(group="zone", what="loaded zone inside the fixed zone", kind=E,
              over={"loaded": d / "zone-left.txt"}, words=["zone-left.txt", "fixed zone"]),
         dict(group="zone", what="loaded zone partly inside the fixed zone", kind=W,
-             over={"loaded": f"box:-1,-1,{BOX[2] - EPS},0.03,1,1"}, words=["fixed zone"]),
+             over={"loaded": "box:-1,-1,-1,0.03,1,1"}, words=["fixed zone"]),  # its left face
         # material and options
         dict(group="material", what="nu = 0.5", kind=E, over={"poisson": 0.5},
              words=["--poisson", "[0, 0.5)"]),
