@@ -5,8 +5,11 @@ its derivative again. The external load b is a vector of nodal forces: dead load
 (body force, traction on the loaded zone) assembled once, plus whatever the
 control puts on the loaded nodes, so tractions and plain nodal forces share one
 code path. PETSc does the solving: a factorisation reused for every right-hand
-side and for the adjoint when the model is linear, SNES Newton with line search
-and automatic load stepping otherwise.
+side and for the adjoint when the model is linear; otherwise Newton's method with
+automatic load stepping, by default liverreg's own (see `ForwardModel`): a line
+search on the strain energy, and the Newton and adjoint systems solved by GMRES
+with a lagged factorisation of the tangent as preconditioner and the exact
+tangent applied matrix-free, refactorised only when GMRES slows down.
 """
 
 from __future__ import annotations
@@ -28,9 +31,22 @@ from .mesh import Body
 #: Direct solver defaults: MUMPS Cholesky, overridable through ``petsc_options``.
 LINEAR_SOLVER = {"ksp_type": "preonly", "pc_type": "cholesky",
                  "pc_factor_mat_solver_type": "mumps"}
+#: PETSc SNES defaults of ``nonlinear_solver="snes"`` (the solver of liverreg <= 0.1).
 NEWTON = {"snes_type": "newtonls", "snes_linesearch_type": "bt", "snes_rtol": 1e-10,
           "snes_atol": 0.0, "snes_stol": 0.0, "snes_max_it": 30,
           "ksp_type": "preonly", "pc_type": "lu", "pc_factor_mat_solver_type": "mumps"}
+#: Defaults of liverreg's Newton: the SNES names of its tolerances (same values as
+#: above), and the factorisation used as preconditioner. MUMPS's symmetric
+#: factorisation (LDL^T with pivoting: the tangent may be indefinite away from
+#: equilibrium) costs about 0.75 of its LU on the liver.
+KRYLOV_NEWTON = {"snes_rtol": 1e-10, "snes_atol": 0.0, "snes_max_it": 30,
+                 "ksp_type": "gmres", "ksp_gmres_restart": 100, "pc_type": "cholesky",
+                 "pc_factor_mat_solver_type": "mumps"}
+NONLINEAR_SOLVERS = ("newton", "snes")
+LINE_SEARCHES = ("energy", "basic")
+#: SNES options liverreg's Newton understands; others need ``nonlinear_solver="snes"``
+_NEWTON_SNES_KEYS = {"snes_rtol", "snes_atol", "snes_max_it", "snes_stol", "snes_type",
+                     "snes_monitor", "snes_linesearch_type"}
 
 _prefixes = itertools.count()
 
@@ -49,8 +65,59 @@ def _set_options(prefix: str, options: dict) -> None:
         opts[prefix + k] = "" if v is None else v
 
 
+class _TangentAction:
+    """PETSc Python matrix: y = K(u) x with the tangent at the model's current state.
+
+    The tangent form's action is assembled (about one residual's cost) instead of
+    the matrix (15 times more on the liver, most of it PETSc's insertion); the
+    Dirichlet rows and columns are those of the assembled tangent: identity rows,
+    zero columns, so the operator is symmetric like the matrix it stands for.
+    """
+
+    def __init__(self, model: ForwardModel):
+        self.model = model
+
+    def mult(self, mat, x, y) -> None:
+        m = self.model
+        m._du.x.array[: len(m.free)] = np.where(m.free, x.array_r, 0.0)
+        _compat.ghost_update_forward(m._du_vec)
+        with m._Kd.localForm() as loc:
+            loc.set(0.0)
+        fem_petsc.assemble_vector(m._Kd, m._action)
+        _compat.ghost_update_reverse(m._Kd)
+        y.array[:] = np.where(m.free, m._Kd.array_r, x.array_r)
+        m.tangent_actions += 1
+
+
 class ForwardModel:
     """Static equilibrium of a body under nodal loads, with its adjoint.
+
+    For a nonlinear material, ``nonlinear_solver="newton"`` (the default) is
+    Newton's method on the minimisation of the potential energy:
+
+    * the step length is chosen on the energy (Armijo backtracking, full step
+      first): the energy is what Newton's step decreases for a hyperelastic body,
+      while the residual norm, a poor merit function for a nearly incompressible
+      one, makes a norm-based line search cut good steps to a tenth (19 iterations
+      instead of 5 from zero on the phantom liver);
+    * each Newton system, and the adjoint system, is solved by GMRES (right
+      preconditioned, so on the true residual) with the tangent applied
+      matrix-free at the current state, preconditioned by a factorisation of the
+      tangent at an earlier state (a "lagged" one). Nearby states (successive
+      Newton iterates, the evaluations of a registration, the clouds of a
+      sequence) have nearby tangents, so GMRES needs a few iterations, each a
+      fraction of a factorisation's cost. Once a solve needs more than
+      ``refactor_iterations`` iterations, the tangent is reassembled and
+      refactorised at the state of the next solve;
+    * the Newton systems are solved inexactly, to a relative residual eta =
+      ||F|| / ||load||, which keeps Newton's quadratic convergence, and at most
+      1e-3: with a lagged factorisation GMRES gains about a decade per
+      iteration, so a tighter solve costs an iteration or two while a looser
+      one costs Newton iterations (from zero on the phantom: 9 at 0.1, 7 at
+      1e-3); the adjoint one to ``adjoint_rtol``.
+
+    ``nonlinear_solver="snes"`` is PETSc's SNES Newton with every step's tangent
+    factorised afresh, configured by ``petsc_options`` (`NEWTON` by default).
 
     Args:
         body: the body, with a non-empty ``fixed`` zone.
@@ -59,9 +126,14 @@ class ForwardModel:
         traction: optional dead traction on the ``loaded`` zone (UFL, Pa).
         dirichlet: displacement imposed on the fixed zone: None (clamped), or a
             callable ``x -> (3, n)`` array / `dolfinx.fem.Function` to interpolate.
-        petsc_options: options for PETSc (KSP for a linear material, SNES and its
-            KSP otherwise), without a prefix, e.g. ``{"pc_factor_mat_solver_type":
-            "superlu_dist"}``.
+        petsc_options: options for PETSc, without a prefix. A linear material:
+            its KSP (`LINEAR_SOLVER`). ``"snes"``: SNES and its KSP (`NEWTON`).
+            ``"newton"``: the factorisation (``pc_*``, ``mat_mumps_*``), the
+            Krylov method (``ksp_*``, GMRES by default; ``preonly`` is refused:
+            the adjoint must be exact) and the SNES names of Newton's tolerances
+            ``snes_rtol``, ``snes_atol``, ``snes_max_it`` (`KRYLOV_NEWTON`), plus
+            ``snes_monitor`` (print the residuals) and ``snes_linesearch_type``
+            (``basic``, or ``bt`` read as the energy line search).
         quadrature_degree: of the internal energy; P1 strains are cell-wise
             constant, so 1 is exact for every material here.
         load_quadrature_degree: of the dead loads (UFL would otherwise estimate
@@ -72,22 +144,56 @@ class ForwardModel:
             the norm of the loads (sought and current): a warm start's first
             residual can be so small that ``snes_rtol`` alone would ask for less
             than round-off.
+        nonlinear_solver: ``"newton"`` (default) or ``"snes"``, see above.
+        line_search: of ``"newton"``: ``"energy"`` (default) or ``"basic"``
+            (always the full step; load stepping is then the only safeguard).
+        refactor_iterations: of ``"newton"``: a GMRES solve that needs more
+            iterations than this has the tangent refactorised before the next
+            solve. Default 10: on meshes of a few thousand nodes a fresh
+            factorisation and assembly cost about 20 GMRES iterations (matrix-free
+            action plus back-substitution; 0.19 s against 10 ms on the 3829-node
+            liver), so once the lagged factorisation costs half that per solve,
+            refactorising pays for itself within the next two solves.
+        adjoint_rtol: of ``"newton"``: relative residual of the adjoint solve.
+            Default 1e-10: the gradient is then exact far below what L-BFGS-B or a
+            Taylor test can see, for one or two GMRES iterations more than 1e-6.
 
     Attributes:
         solves: counts the calls that may have changed the state ``u`` (also
             the failed ones), so that a cached state can be recognised.
+        residual_history: residual norms of the last Newton solve (the last
+            load step), the first one at the starting state.
+        newton_iterations, factorisations, krylov_iterations, tangent_actions:
+            running totals (Newton iterations of every attempt, factorisations of
+            the tangent, GMRES iterations, matrix-free tangent applications).
+        newton_reason: why the last Newton solve stopped (a short sentence).
     """
 
     def __init__(self, body: Body, material: Material, body_force=None, traction=None,
                  dirichlet: Callable | fem.Function | None = None,
                  petsc_options: dict | None = None, quadrature_degree: int = 1,
                  load_quadrature_degree: int = 4, max_load_steps: int = 64,
-                 load_rtol: float = 1e-11):
+                 load_rtol: float = 1e-11, nonlinear_solver: str = "newton",
+                 line_search: str = "energy", refactor_iterations: int = 10,
+                 adjoint_rtol: float = 1e-10):
         if "fixed" not in body.zones:
             raise ValueError("the body has no fixed zone: equilibrium would not be unique")
+        if nonlinear_solver not in NONLINEAR_SOLVERS:
+            raise ValueError(f"nonlinear_solver must be one of {NONLINEAR_SOLVERS}, "
+                             f"got {nonlinear_solver!r}")
+        if line_search not in LINE_SEARCHES:
+            raise ValueError(f"line_search must be one of {LINE_SEARCHES}, got {line_search!r}")
+        if int(refactor_iterations) < 1:
+            raise ValueError(f"refactor_iterations must be >= 1, got {refactor_iterations}")
+        if not 0 < adjoint_rtol < 1:
+            raise ValueError(f"adjoint_rtol must be in (0, 1), got {adjoint_rtol}")
         self.body, self.material = body, material
         self.max_load_steps = max_load_steps
         self.load_rtol = load_rtol
+        self.nonlinear_solver = nonlinear_solver
+        self.line_search = line_search
+        self.refactor_iterations = int(refactor_iterations)
+        self.adjoint_rtol = float(adjoint_rtol)
         self.solves = 0
         V = body.V
         self.u = fem.Function(V, name="displacement")
@@ -95,6 +201,7 @@ class ForwardModel:
         dx = ufl.dx(domain=body.mesh, metadata={"quadrature_degree": quadrature_degree})
         Fdef = ufl.Identity(3) + ufl.grad(self.u)
         energy = material.psi(Fdef) * dx
+        self._energy_ufl = energy
         self._residual_ufl = ufl.derivative(energy, self.u, v)
         self._tangent_ufl = ufl.derivative(self._residual_ufl, self.u, du)
         self._residual = _compat.form(self._residual_ufl)
@@ -140,6 +247,10 @@ class ForwardModel:
         self.prefix = f"liverreg_{next(_prefixes)}_"
         self.residual_history: list[float] = []
         self.newton_iterations = 0
+        self.factorisations = 0
+        self.krylov_iterations = 0
+        self.tangent_actions = 0
+        self.newton_reason = ""
         if material.is_linear:
             self._init_linear(petsc_options or {})
         else:
@@ -156,6 +267,7 @@ class ForwardModel:
         self.ksp.setOperators(self._A)
         self.ksp.setFromOptions()
         self.ksp.setUp()  # the factorisation, once
+        self.factorisations = 1
         # Dirichlet values lifted into a load-independent right-hand side
         self._lift = self._x.duplicate()
         self._lift.set(0.0)
@@ -174,20 +286,73 @@ class ForwardModel:
         diag = self._A.getDiagonal()
         self.residual_floor = 1e3 * np.finfo(float).eps * diag.norm() * (volume / cells) ** (1 / 3)
         diag.destroy()
-        _set_options(self.prefix, {**NEWTON, **options})
-        self.snes = PETSc.SNES().create(self.body.comm)
-        self.snes.setOptionsPrefix(self.prefix)
         self._F = self._x.duplicate()
-        self.snes.setFunction(self._eval_residual, self._F)
-        self.snes.setJacobian(self._eval_tangent, self._A)
-        self.snes.setFromOptions()
-        self.ksp = self.snes.getKSP()
         self._load = self._x.duplicate()
+        if self.nonlinear_solver == "snes":
+            _set_options(self.prefix, {**NEWTON, **options})
+            self.snes = PETSc.SNES().create(self.body.comm)
+            self.snes.setOptionsPrefix(self.prefix)
+            self.snes.setFunction(self._eval_residual, self._F)
+            self.snes.setJacobian(self._eval_tangent, self._A)
+            self.snes.setFromOptions()
+            self.ksp = self.snes.getKSP()
+            return
+        opts = {**KRYLOV_NEWTON, **options}
+        unknown = sorted(k for k in opts if k.startswith("snes_") and k not in _NEWTON_SNES_KEYS)
+        if unknown:
+            raise ValueError(f"SNES options {unknown} need nonlinear_solver='snes'")
+        if str(opts.get("snes_type", "newtonls")) != "newtonls":
+            raise ValueError("liverreg's Newton is a line-search Newton; for another SNES "
+                             "type use nonlinear_solver='snes'")
+        ls = opts.pop("snes_linesearch_type", None)
+        if ls is not None:  # the SNES names of the two line searches
+            if ls not in ("basic", "bt"):
+                raise ValueError(f"snes_linesearch_type {ls!r}: liverreg's Newton has "
+                                 "'basic' and 'bt' (the energy line search); use "
+                                 "nonlinear_solver='snes' for PETSc's")
+            self.line_search = "basic" if ls == "basic" else "energy"
+        self._rtol = float(opts.pop("snes_rtol"))
+        self._atol = float(opts.pop("snes_atol"))
+        self._max_it = int(opts.pop("snes_max_it"))
+        self._monitor = "snes_monitor" in opts
+        for k in ("snes_monitor", "snes_stol", "snes_type"):
+            opts.pop(k, None)
+        _set_options(self.prefix, opts)
+        self.ksp = PETSc.KSP().create(body.comm)
+        self.ksp.setOptionsPrefix(self.prefix)
+        self.ksp.setOperators(self._A)
+        self.ksp.setFromOptions()
+        if self.ksp.getType() == PETSc.KSP.Type.PREONLY:
+            raise ValueError("ksp_type preonly would apply the lagged factorisation as if "
+                             "it were the tangent: use a Krylov method, or "
+                             "nonlinear_solver='snes'")
+        # right preconditioning: GMRES minimises the true residual, which the
+        # Newton forcing term and the adjoint tolerance are about
+        self.ksp.setPCSide(PETSc.PC.Side.RIGHT)
+        self.ksp.setNormType(PETSc.KSP.NormType.UNPRECONDITIONED)
+        self._du = fem.Function(body.V)
+        self._du_vec = _compat.petsc_vec(self._du)
+        self._action = _compat.form(ufl.action(self._tangent_ufl, self._du))
+        self._energy = _compat.form(self._energy_ufl)
+        self._Kd = self._x.duplicate()
+        no = 3 * body.n_owned
+        N = self._x.getSize()
+        self._J = PETSc.Mat().createPython(((no, N), (no, N)), _TangentAction(self),
+                                           comm=body.comm)
+        self._J.setUp()
+        self._factored = False  # whether the KSP's PC holds a factorisation of _A
+        self._refactor = False  # a solve was slow: refactorise before the next one
+        self._dx = self._x.duplicate()  # a Newton step
+        self._x0 = self.u.x.array.copy()
 
     # -- callbacks for SNES -------------------------------------------------------
     def _eval_residual(self, snes, x, F) -> None:
         x.copy(self._x)
         _compat.ghost_update_forward(self._x)
+        self._assemble_residual(F)
+
+    def _assemble_residual(self, F) -> None:
+        """F = internal force - load at the state ``self.u`` (ghosts up to date)."""
         with F.localForm() as f:
             f.set(0.0)
         fem_petsc.assemble_vector(F, self._residual)
@@ -205,6 +370,7 @@ class ForwardModel:
         # leaving the matrix untouched keeps its factorisation too
         if self._state_changed():
             self._assemble_tangent()
+            self.factorisations += 1
 
     def _state_changed(self) -> bool:
         """Whether u moved since the tangent was assembled, on any rank (collective)."""
@@ -230,7 +396,8 @@ class ForwardModel:
             The displacement (``self.u``, updated in place and warm-started).
 
         Raises:
-            ConvergenceError: when Newton fails even with load stepping.
+            ConvergenceError: when Newton fails even with load stepping; the
+                state is then the last converged one.
             ValueError: on a load of the wrong shape or with non-finite values.
         """
         total = self.dead_load if load is None else self.dead_load + self._check_owned(load)
@@ -266,6 +433,180 @@ class ForwardModel:
         raise LinearSolveError(f"the direct solve failed twice (KSP reason {reason}{info}); "
                                "try other PETSc options, e.g. mat_mumps_icntl_14: 200")
 
+    # -- liverreg's Newton: lagged factorisation, GMRES, energy line search -------
+    def _factorise(self) -> None:
+        """Assemble the tangent at the current state and factorise it."""
+        self._assemble_tangent()
+        self.ksp.setOperators(self._J, self._A)
+        self.ksp.setUp()
+        self.factorisations += 1
+        self._factored, self._refactor = True, False
+
+    def _krylov(self, b, x, rtol: float) -> bool:
+        """Solve K(u) x = b to a relative residual ``rtol`` (GMRES, lagged factorisation).
+
+        Returns False when GMRES fails even on a fresh factorisation; a slow solve
+        schedules a refactorisation for the next one.
+        """
+        if not self._factored or self._refactor:
+            self._factorise()
+        max_it = 4 * self.refactor_iterations
+        for attempt in range(2):
+            fresh = not self._state_changed()
+            # at the factorisation's own state the assembled matrix is the tangent
+            self.ksp.setOperators(self._A if fresh else self._J, self._A)
+            self.ksp.setTolerances(rtol=rtol, atol=0.0, max_it=max_it)
+            x.set(0.0)
+            self.ksp.solve(b, x)
+            its, reason = self.ksp.getIterationNumber(), self.ksp.getConvergedReason()
+            self.krylov_iterations += its
+            if reason > 0:
+                if its > self.refactor_iterations:
+                    self._refactor = True
+                return True
+            if fresh or attempt == 1:
+                return False
+            self._factorise()  # the lagged factorisation is too far off: a fresh one
+        return False
+
+    def _energy_value(self) -> float:
+        """Potential energy at the current state: internal energy minus the load's work."""
+        e = self.body.comm.allreduce(fem.assemble_scalar(self._energy), op=MPI.SUM)
+        return e - self._load.dot(self._x)
+
+    def _newton(self, load: np.ndarray) -> bool:
+        self._load.array[:] = load
+        # the internal forces are about the load balanced now or the one sought
+        sq = np.array([load @ load, self._state_load @ self._state_load])
+        scale = np.sqrt(self.body.comm.allreduce(sq, op=MPI.SUM).max())
+        if self.nonlinear_solver == "snes":
+            return self._newton_snes(scale)
+        atol = max(self._atol, self.load_rtol * scale, self.residual_floor)
+        F, dx = self._F, self._dx
+        self._assemble_residual(F)
+        fnorm = F.norm()
+        history = [fnorm]
+        tol = max(atol, self._rtol * fnorm)
+        ref = scale if scale > 0 else fnorm  # the size of the internal forces
+        # a state off the Dirichlet values (a first solve with imposed
+        # displacements): the first step, which puts them in place, is taken in full
+        bc_off = self.body.comm.allreduce(
+            bool(np.any(F.array_r[~self.free] != 0.0)), op=MPI.LOR)
+        energy = None
+        its, ok, reason = 0, False, ""
+        while True:
+            if self._monitor:
+                PETSc.Sys.Print(f"  {its:2d} Newton residual {fnorm:.12e}")
+            if not np.isfinite(fnorm):
+                reason = "non-finite residual"
+                break
+            if fnorm <= tol:
+                ok, reason = True, f"residual {fnorm:.3g} below {tol:.3g}"
+                break
+            if its >= self._max_it:
+                reason = f"{its} iterations without reaching {tol:.3g}"
+                break
+            # inexact Newton: a forcing term of the order of the relative residual
+            # keeps quadratic convergence; no finer than the final tolerance needs
+            eta = min(1e-3, max(fnorm / ref, 0.1 * tol / fnorm))
+            F.scale(-1.0)
+            solved = self._krylov(F, dx, eta)
+            F.scale(-1.0)
+            if not solved:
+                reason = f"GMRES failed (KSP reason {self.ksp.getConvergedReason()})"
+                break
+            step = self._line_search(dx, fnorm, energy, full=bc_off)
+            its += 1
+            if step is None:
+                reason = "the line search found no acceptable step"
+                break
+            fnorm, energy = step
+            bc_off = False
+            history.append(fnorm)
+        self.residual_history = history
+        self.newton_iterations += its
+        self.newton_reason = ("converged: " if ok else "diverged: ") + reason
+        return ok
+
+    def _line_search(self, dx, fnorm: float, energy: float | None, full: bool,
+                     max_backtracks: int = 12):
+        """Move u along the Newton step dx; returns (residual norm, energy or None) or None.
+
+        The full step is taken when it decreases the residual norm (Newton's usual
+        test, one residual assembly) or, failing that, the energy enough (Armijo,
+        c = 1e-4): the energy is what a Newton step of a hyperelastic body
+        decreases, while its residual norm, a poor merit for a nearly
+        incompressible one, often grows on a step that is good. Otherwise the
+        step is backtracked on the energy by quadratic interpolation, bounded to
+        [0.1, 0.5] of the previous trial (a non-finite energy, e.g. an inverted
+        element, halves it). When the energy change is below its round-off (near
+        convergence), or when dx does not descend it (an indefinite tangent far
+        from equilibrium), the residual norm decides alone.
+        """
+        F, x = self._F, self._x
+        x0 = self._x0
+        x0[:] = self.u.x.array
+        _compat.ghost_update_forward(dx)
+        with dx.localForm() as d_loc:
+            d = d_loc.array_r.copy()
+        slope = F.dot(dx)  # directional derivative of the energy, at x0
+        self.u.x.array[:] = x0 + d
+        self._assemble_residual(F)
+        fn = F.norm()
+        if full or self.line_search == "basic" or fn < fnorm:
+            return fn, None
+        fn_full = fn
+        self.u.x.array[:] = x0
+        e0 = self._energy_value() if energy is None else energy
+        # the energy is a sum of terms of size |e_int| and |load . u|
+        roundoff = 1e3 * np.finfo(float).eps * (abs(e0) + abs(self._load.dot(x)))
+        lam = 1.0
+        for _ in range(max_backtracks):
+            self.u.x.array[:] = x0 + lam * d
+            fn = fn_full if lam == 1.0 else None
+            e = self._energy_value()
+            if np.isfinite(e):
+                if slope < 0 and e <= e0 + 1e-4 * lam * slope and e - e0 < -roundoff:
+                    if fn is None:
+                        self._assemble_residual(F)
+                        fn = F.norm()
+                    return fn, e
+                if slope >= 0 or abs(e - e0) <= roundoff:
+                    if fn is None:
+                        self._assemble_residual(F)
+                        fn = F.norm()
+                    if fn <= (1 - 1e-4 * lam) * fnorm:
+                        return fn, e
+                if slope < 0:  # e > e0 + slope lam here: the parabola has a minimum
+                    q = -slope * lam**2 / (2 * (e - e0 - slope * lam))
+                    lam = min(max(q, 0.1 * lam), 0.5 * lam)
+                else:
+                    lam *= 0.5
+            else:
+                lam *= 0.5
+        self.u.x.array[:] = x0
+        self._assemble_residual(F)
+        return None
+
+    def _newton_snes(self, scale: float) -> bool:
+        atol = max(float(PETSc.Options().getReal(self.prefix + "snes_atol", 0.0)),
+                   self.load_rtol * scale, self.residual_floor)
+        self.snes.setTolerances(atol=atol)
+        x = self._x.copy()
+        self.snes.setConvergenceHistory(reset=True)
+        self.snes.solve(None, x)
+        reason = self.snes.getConvergedReason()
+        ok = reason > 0
+        res, lin = self.snes.getConvergenceHistory()
+        self.residual_history = list(res)
+        self.newton_iterations += self.snes.getIterationNumber()
+        self.newton_reason = f"{'converged' if ok else 'diverged'}: SNES reason {reason}"
+        if ok:
+            x.copy(self._x)
+            _compat.ghost_update_forward(self._x)
+        x.destroy()
+        return ok
+
     def solve_forces(self, forces: np.ndarray | None) -> fem.Function:
         """Solve under nodal forces (n_input, 3) given in the node order of the input file."""
         forces = np.asarray(forces, dtype=float)
@@ -284,27 +625,6 @@ class ForwardModel:
             raise ValueError("non-finite values in a load or adjoint right-hand side")
         return v
 
-    def _newton(self, load: np.ndarray) -> bool:
-        self._load.array[:] = load
-        # the internal forces are about the load balanced now or the one sought
-        sq = np.array([load @ load, self._state_load @ self._state_load])
-        scale = np.sqrt(self.body.comm.allreduce(sq, op=MPI.SUM).max())
-        atol = max(float(PETSc.Options().getReal(self.prefix + "snes_atol", 0.0)),
-                   self.load_rtol * scale, self.residual_floor)
-        self.snes.setTolerances(atol=atol)
-        x = self._x.copy()
-        self.snes.setConvergenceHistory(reset=True)
-        self.snes.solve(None, x)
-        ok = self.snes.getConvergedReason() > 0
-        res, _ = self.snes.getConvergenceHistory()
-        self.residual_history = list(res)
-        self.newton_iterations += self.snes.getIterationNumber()
-        if ok:
-            x.copy(self._x)
-            _compat.ghost_update_forward(self._x)
-        x.destroy()
-        return ok
-
     def _solve_nonlinear(self, target: np.ndarray) -> None:
         start, done, step = self._state_load.copy(), 0.0, 1.0
         last = self.u.x.array.copy()
@@ -319,8 +639,8 @@ class ForwardModel:
             if step < 1.0 / self.max_load_steps:
                 self._state_load = start + done * (target - start)
                 raise ConvergenceError(
-                    f"Newton did not converge (PETSc reason {self.snes.getConvergedReason()}) "
-                    f"even with load steps of 1/{self.max_load_steps}; the state is left at "
+                    f"Newton did not converge ({self.newton_reason}) even with load steps "
+                    f"of 1/{self.max_load_steps}; the state is left at "
                     f"the last converged one ({done:.3g} of the load). Try a smaller load, "
                     "a stiffer material or other PETSc options.")
 
@@ -336,13 +656,20 @@ class ForwardModel:
         if not self._solved:
             raise RuntimeError("solve() must run before adjoint()")
         rhs = self._check_owned(rhs)
-        if not self.material.is_linear and self._state_changed():
-            # the last Newton tangent was taken one iterate before the solution
-            self._assemble_tangent()
-            self.ksp.setOperators(self._A)
         self._rhs.array[:] = np.where(self.free, rhs, 0.0)
         p = self._rhs.duplicate()
-        self._linear_solve(self._rhs, p, transpose=True)
+        if self.material.is_linear or self.nonlinear_solver == "snes":
+            if not self.material.is_linear and self._state_changed():
+                # the last Newton tangent was taken one iterate before the solution
+                self._assemble_tangent()
+                self.factorisations += 1
+                self.ksp.setOperators(self._A)
+            self._linear_solve(self._rhs, p, transpose=True)
+        elif not self._krylov(self._rhs, p, self.adjoint_rtol):
+            # the tangent of an energy is symmetric: the adjoint system is K p = rhs
+            p.destroy()
+            raise LinearSolveError("the adjoint solve failed even on a fresh factorisation "
+                                   f"(KSP reason {self.ksp.getConvergedReason()})")
         out = p.array.copy()
         p.destroy()
         return out
