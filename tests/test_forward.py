@@ -150,3 +150,76 @@ def test_failed_factorisation_raises_instead_of_returning_inf(beam):
     model = lr.ForwardModel(beam, MATERIALS["linear"], petsc_options=options)
     with pytest.raises(lr.LinearSolveError, match="failed twice"):
         model.solve(_patch_load(beam, (0, 0, 100.0)))
+
+
+@pytest.mark.parametrize("name", ["neohookean", "svk"])
+def test_newton_matches_snes_and_its_adjoint(beam, name):
+    # liverreg's Newton (lagged factorisation, GMRES, energy line search) and
+    # PETSc's SNES with exact factorisations find the same state and adjoint
+    load = _patch_load(beam, (0, 300.0, 1500.0))
+    ours = lr.ForwardModel(beam, MATERIALS[name])
+    ref = lr.ForwardModel(beam, MATERIALS[name], nonlinear_solver="snes")
+    u, u_ref = ours.solve(load).x.array.copy(), ref.solve(load).x.array.copy()
+    own = slice(0, 3 * beam.n_owned)
+    assert _norm(beam.comm, u[own] - u_ref[own]) <= 1e-9 * _norm(beam.comm, u_ref[own])
+    rhs = np.random.default_rng(2).standard_normal(3 * beam.n_owned)
+    p, p_ref = ours.adjoint(rhs), ref.adjoint(rhs)
+    assert _norm(beam.comm, p - p_ref) <= 1e-8 * _norm(beam.comm, p_ref)
+    assert ours.newton_reason.startswith("converged")
+
+
+def test_nearby_solves_reuse_the_factorisation(beam):
+    # warm solves for nearby loads: GMRES on the lagged factorisation, no new one,
+    # and the answer of a model solving from scratch
+    model = lr.ForwardModel(beam, MATERIALS["neohookean"])
+    load, dload = _patch_load(beam, (0, 0, 1500.0)), _patch_load(beam, (0, 300.0, 300.0))
+    for k in (0, 1):  # from zero, then once nearby: factorisations settle
+        model.solve(load + 0.01 * k * dload)
+        model.adjoint(np.ones(3 * beam.n_owned))
+    before = model.factorisations
+    for k in (2, 3, 4):
+        model.solve(load + 0.01 * k * dload)
+        model.adjoint(np.ones(3 * beam.n_owned))
+        assert model.newton_iterations > 0 and model.newton_reason.startswith("converged")
+    assert model.factorisations == before, model.factorisations
+    assert model.krylov_iterations > 0
+    fresh = lr.ForwardModel(beam, MATERIALS["neohookean"])
+    fresh.solve(load + 0.04 * dload)
+    own = slice(0, 3 * beam.n_owned)
+    diff = model.u.x.array[own] - fresh.u.x.array[own]
+    assert _norm(beam.comm, diff) <= 1e-9 * _norm(beam.comm, fresh.u.x.array[own])
+
+
+def test_slow_gmres_triggers_a_refactorisation(beam):
+    # a threshold of one GMRES iteration: any solve on a lagged factorisation is
+    # slow, so the next solve refactorises
+    model = lr.ForwardModel(beam, MATERIALS["neohookean"], refactor_iterations=1)
+    model.solve(_patch_load(beam, (0, 0, 1500.0)))
+    n = model.factorisations
+    model.solve(_patch_load(beam, (0, 0, 1600.0)))
+    assert model.factorisations > n
+
+
+@pytest.mark.parametrize("line_search", ["energy", "basic"])
+def test_line_searches_agree(beam, line_search):
+    load = _patch_load(beam, (0, 0, 3000.0))
+    model = lr.ForwardModel(beam, MATERIALS["neohookean"], line_search=line_search)
+    ref = lr.ForwardModel(beam, MATERIALS["neohookean"], nonlinear_solver="snes")
+    own = slice(0, 3 * beam.n_owned)
+    u = model.solve(load).x.array[own]
+    u_ref = ref.solve(load).x.array[own]
+    assert _norm(beam.comm, u - u_ref) <= 1e-9 * _norm(beam.comm, u_ref)
+
+
+@pytest.mark.parametrize("kwargs,match", [
+    ({"nonlinear_solver": "picard"}, "nonlinear_solver"),
+    ({"line_search": "cp"}, "line_search"),
+    ({"refactor_iterations": 0}, "refactor_iterations"),
+    ({"adjoint_rtol": 0.0}, "adjoint_rtol"),
+    ({"petsc_options": {"ksp_type": "preonly"}}, "preonly"),
+    ({"petsc_options": {"snes_linesearch_type": "cp"}}, "snes_linesearch_type"),
+    ({"petsc_options": {"snes_lag_jacobian": 2}}, "nonlinear_solver='snes'"),
+])
+def test_newton_options_are_checked(beam, kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        lr.ForwardModel(beam, MATERIALS["neohookean"], **kwargs)
