@@ -317,15 +317,15 @@ class ForwardModel:
         self._monitor = "snes_monitor" in opts
         for k in ("snes_monitor", "snes_stol", "snes_type"):
             opts.pop(k, None)
+        if opts.get("ksp_type") == "preonly":
+            raise ValueError("ksp_type preonly would apply the lagged factorisation as if "
+                             "it were the tangent: use a Krylov method, or "
+                             "nonlinear_solver='snes'")
         _set_options(self.prefix, opts)
         self.ksp = PETSc.KSP().create(body.comm)
         self.ksp.setOptionsPrefix(self.prefix)
         self.ksp.setOperators(self._A)
         self.ksp.setFromOptions()
-        if self.ksp.getType() == PETSc.KSP.Type.PREONLY:
-            raise ValueError("ksp_type preonly would apply the lagged factorisation as if "
-                             "it were the tangent: use a Krylov method, or "
-                             "nonlinear_solver='snes'")
         # right preconditioning: GMRES minimises the true residual, which the
         # Newton forcing term and the adjoint tolerance are about
         self.ksp.setPCSide(PETSc.PC.Side.RIGHT)
