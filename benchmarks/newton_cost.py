@@ -14,10 +14,14 @@ iterations, ms per evaluation (forward / adjoint), force error against
 
 ``--baseline`` also runs PETSc's SNES as liverreg 0.1 used it (``bt`` line
 search on the residual norm, a fresh LU per Newton step and for the adjoint),
-so that one run shows before and after.
+so that one run shows before and after. ``--trial-scale S`` also runs the
+sequence with L-BFGS-B's first trial step of each warm update made S times the
+norm of the previous control instead of 1 N (by scaling the optimiser's
+variable; the stopping rule is unchanged in the control): that trial step, five
+times the force sought, costs most of an update's Newton iterations otherwise.
 
 Usage: python benchmarks/newton_cost.py [--data DIR] [--steps N] [--baseline]
-       [--json FILE] [--skip-sequence] [--skip-phantom]
+       [--trial-scale S] [--json FILE] [--skip-sequence] [--skip-phantom]
 """
 
 from __future__ import annotations
@@ -50,7 +54,8 @@ def counters(model, rf=None):
     return out
 
 
-def sequence(data: Path, steps: int, kwargs: dict) -> list[dict]:
+def sequence(data: Path, steps: int, kwargs: dict, trial_scale: float | None = None
+             ) -> list[dict]:
     mesh = data / "liver" / "mesh-remeshed"
     seq = data / "liver" / "sequences" / "neohookean" / "s1"
     body = lr.load_mesh(mesh / "liver.msh", fixed=mesh / "dirichlet-vertices.npy",
@@ -60,14 +65,22 @@ def sequence(data: Path, steps: int, kwargs: dict) -> list[dict]:
     model = lr.ForwardModel(body, lr.NeoHookean(E, NU), **kwargs)
     control = lr.Control(body, "nodal")
     c, gtol_abs, rows = np.zeros(control.size), None, []
+    unit_scale = control.scale.copy()
     for k in range(steps):
         misfit = lr.Misfit(body, seq / "pointclouds" / f"pc{k:02d}.txt")
         rf = lr.ReducedFunctional(model, control, misfit)
         before, t0 = counters(model, rf), time.perf_counter()
         if gtol_abs is None:  # the paper's rule: fixed by the first cloud's gradient at zero
             gtol_abs = 5e-4 * float(np.abs(rf(control.to_optimizer(c))[1]).max())
-        res = lr.minimize(rf, c0=c, gtol_abs=gtol_abs, norm="inf", memory=control.size,
+        s = 1.0
+        if trial_scale is not None and k > 0:
+            # L-BFGS-B's first trial step is 1 in its variable z: with z = c / s it is
+            # s in the control; the gradient rule scales alike (same stop in c)
+            s = trial_scale * float(np.linalg.norm(c))
+            control.scale = unit_scale / s
+        res = lr.minimize(rf, c0=c, gtol_abs=gtol_abs * s, norm="inf", memory=control.size,
                           factr=10)
+        control.scale = unit_scale
         wall = time.perf_counter() - t0
         after = counters(model, rf)
         d = {key: after[key] - before[key] for key in after}
@@ -125,11 +138,17 @@ def main(argv=None):
     p.add_argument("--steps", type=int, default=6)
     p.add_argument("--baseline", action="store_true",
                    help="also run liverreg 0.1's SNES settings (slow: about 45 s per update)")
+    p.add_argument("--trial-scale", type=float, default=None,
+                   help="also run with L-BFGS-B's first trial step of each warm update "
+                   "scaled to this fraction of the control's norm (by scaling its variable)")
     p.add_argument("--json", default=None)
     p.add_argument("--skip-sequence", action="store_true")
     p.add_argument("--skip-phantom", action="store_true")
     args = p.parse_args(argv)
     configs = ["newton"] + (["snes-baseline"] if args.baseline else [])
+    runs = [(name, None) for name in configs]
+    if args.trial_scale is not None:
+        runs.insert(1, ("newton", args.trial_scale))
     out = {"date": time.strftime("%Y-%m-%d"), "sequence": {}, "phantom": {}}
     print(f"# liverreg Newton cost, neo-Hookean E = {E:g} Pa, nu = {NU}; {out['date']}")
     data = Path(args.data)
@@ -138,13 +157,14 @@ def main(argv=None):
             print(f"\npublished data not found at {data} (give --data DIR): "
                   "sequence skipped")
         else:
-            for name in configs:
-                print(f"\n## sequence neohookean/s1, mesh-remeshed, {name}\n")
+            for name, ts in runs:
+                label = name if ts is None else f"{name}, first trial step {ts:g} |c|"
+                print(f"\n## sequence neohookean/s1, mesh-remeshed, {label}\n")
                 print("| cloud | time (s) | evals | Newton its | factorisations | GMRES its | "
                       "forward ms/eval | adjoint ms/eval | error % | converged |")
                 print("|---|---|---|---|---|---|---|---|---|---|")
-                rows = sequence(data, args.steps, CONFIGS[name])
-                out["sequence"][name] = rows
+                rows = sequence(data, args.steps, CONFIGS[name], ts)
+                out["sequence"][label] = rows
                 warm = rows[1:] or rows
                 ev = sum(r["evaluations"] for r in warm)
                 print(f"\nwarm updates (clouds 1-{len(rows) - 1}): "

@@ -154,6 +154,13 @@ class ForwardModel:
             action plus back-substitution; 0.19 s against 10 ms on the 3829-node
             liver), so once the lagged factorisation costs half that per solve,
             refactorising pays for itself within the next two solves.
+        warm_starts: of ``"newton"``: how many recent equilibria (load and state)
+            are remembered; each solve starts from the one whose load is nearest
+            to the load sought (the current state included). An optimiser's
+            trial points jump about: a line search backtracking from a far trial
+            point returns near the last iterate, whose state is a far better
+            start than the far point's. Default 8: more than the evaluations
+            between two iterates of L-BFGS-B, for the memory of 8 states.
         adjoint_rtol: of ``"newton"``: relative residual of the adjoint solve.
             Default 1e-10: the gradient is then exact far below what L-BFGS-B or a
             Taylor test can see, for one or two GMRES iterations more than 1e-6.
@@ -175,7 +182,7 @@ class ForwardModel:
                  load_quadrature_degree: int = 4, max_load_steps: int = 64,
                  load_rtol: float = 1e-11, nonlinear_solver: str = "newton",
                  line_search: str = "energy", refactor_iterations: int = 10,
-                 adjoint_rtol: float = 1e-10):
+                 adjoint_rtol: float = 1e-10, warm_starts: int = 8):
         if "fixed" not in body.zones:
             raise ValueError("the body has no fixed zone: equilibrium would not be unique")
         if nonlinear_solver not in NONLINEAR_SOLVERS:
@@ -194,6 +201,9 @@ class ForwardModel:
         self.line_search = line_search
         self.refactor_iterations = int(refactor_iterations)
         self.adjoint_rtol = float(adjoint_rtol)
+        if int(warm_starts) < 0:
+            raise ValueError(f"warm_starts must be >= 0, got {warm_starts}")
+        self.warm_starts = int(warm_starts)
         self.solves = 0
         V = body.V
         self.u = fem.Function(V, name="displacement")
@@ -256,6 +266,7 @@ class ForwardModel:
         else:
             self._init_newton(petsc_options or {})
         self._state_load = np.zeros(no)  # the load the current state u balances
+        self._equilibria: list[tuple[np.ndarray, np.ndarray]] = []  # (load, u), recent first
         self._solved = False
 
     # -- set-up -------------------------------------------------------------------
@@ -625,7 +636,21 @@ class ForwardModel:
             raise ValueError("non-finite values in a load or adjoint right-hand side")
         return v
 
+    def _nearest_equilibrium(self, target: np.ndarray) -> None:
+        """Move u to the remembered equilibrium whose load is nearest to ``target``."""
+        if not self._equilibria:
+            return
+        d = [target - self._state_load] + [target - load for load, _ in self._equilibria]
+        dist = self.body.comm.allreduce(np.array([v @ v for v in d]), op=MPI.SUM)
+        k = int(np.argmin(dist))  # ties go to the current state, then the most recent
+        if k > 0 and dist[k] < dist[0]:
+            load, u = self._equilibria[k - 1]
+            self.u.x.array[:] = u
+            self._state_load = load.copy()
+
     def _solve_nonlinear(self, target: np.ndarray) -> None:
+        if self.nonlinear_solver == "newton":
+            self._nearest_equilibrium(target)
         start, done, step = self._state_load.copy(), 0.0, 1.0
         last = self.u.x.array.copy()
         while done < 1.0:
@@ -633,6 +658,10 @@ class ForwardModel:
             if self._newton(start + theta * (target - start)):
                 done, step = theta, 1.5 * step  # grow gently after a success
                 last[:] = self.u.x.array
+                if done >= 1.0 and self.warm_starts > 0:
+                    # most recent first; argmin then prefers it on a tie
+                    self._equilibria.insert(0, (target.copy(), last.copy()))
+                    del self._equilibria[self.warm_starts:]
                 continue
             self.u.x.array[:] = last
             step /= 2

@@ -223,3 +223,21 @@ def test_line_searches_agree(beam, line_search):
 def test_newton_options_are_checked(beam, kwargs, match):
     with pytest.raises(ValueError, match=match):
         lr.ForwardModel(beam, MATERIALS["neohookean"], **kwargs)
+
+
+def test_solves_start_from_the_nearest_remembered_equilibrium(beam):
+    # back near an earlier load after a far one: starting from the earlier
+    # equilibrium takes fewer Newton iterations than from the far state, same answer
+    near, far = _patch_load(beam, (0, 0, 1000.0)), _patch_load(beam, (0, 600.0, 3000.0))
+    counts, states = [], []
+    for warm_starts in (8, 0):
+        model = lr.ForwardModel(beam, MATERIALS["neohookean"], warm_starts=warm_starts)
+        model.solve(near)
+        model.solve(far)
+        n = model.newton_iterations
+        states.append(model.solve(1.01 * near).x.array[: 3 * beam.n_owned].copy())
+        counts.append(model.newton_iterations - n)
+    assert counts[0] < counts[1], counts
+    assert _norm(beam.comm, states[0] - states[1]) <= 1e-9 * _norm(beam.comm, states[1])
+    with pytest.raises(ValueError, match="warm_starts"):
+        lr.ForwardModel(beam, MATERIALS["neohookean"], warm_starts=-1)
