@@ -141,10 +141,14 @@ def main(argv=None):
     p.add_argument("--trial-scale", type=float, default=None,
                    help="also run with L-BFGS-B's first trial step of each warm update "
                    "scaled to this fraction of the control's norm (by scaling its variable)")
+    p.add_argument("--refactor-iterations", type=int, default=None,
+                   help="ForwardModel's refactor_iterations for the new solver (default: its own)")
     p.add_argument("--json", default=None)
     p.add_argument("--skip-sequence", action="store_true")
     p.add_argument("--skip-phantom", action="store_true")
     args = p.parse_args(argv)
+    if args.refactor_iterations is not None:
+        CONFIGS["newton"] = {"refactor_iterations": args.refactor_iterations}
     configs = ["newton"] + (["snes-baseline"] if args.baseline else [])
     runs = [(name, None) for name in configs]
     if args.trial_scale is not None:

@@ -149,11 +149,14 @@ class ForwardModel:
             (always the full step; load stepping is then the only safeguard).
         refactor_iterations: of ``"newton"``: a GMRES solve that needs more
             iterations than this has the tangent refactorised before the next
-            solve. Default 10: on meshes of a few thousand nodes a fresh
-            factorisation and assembly cost about 20 GMRES iterations (matrix-free
-            action plus back-substitution; 0.19 s against 10 ms on the 3829-node
-            liver), so once the lagged factorisation costs half that per solve,
-            refactorising pays for itself within the next two solves.
+            solve. Default 5: a solve on a fresh factorisation needs 1 or 2, and a
+            fresh assembly and factorisation cost about 10 to 20 GMRES iterations
+            (matrix-free action plus back-substitution: 0.19 s against 10-20 ms on
+            the 3829-node liver), so with about four solves per evaluation (three
+            Newton steps, one adjoint) a factorisation that costs 3 or more extra
+            iterations per solve is paid back within one or two evaluations.
+            (A check, not the reason: on the neo-Hookean liver sequence 5 gave
+            updates 20 % shorter than 10 or 20.)
         warm_starts: of ``"newton"``: how many recent equilibria (load and state)
             are remembered; each solve starts from the one whose load is nearest
             to the load sought (the current state included). An optimiser's
@@ -181,7 +184,7 @@ class ForwardModel:
                  petsc_options: dict | None = None, quadrature_degree: int = 1,
                  load_quadrature_degree: int = 4, max_load_steps: int = 64,
                  load_rtol: float = 1e-11, nonlinear_solver: str = "newton",
-                 line_search: str = "energy", refactor_iterations: int = 10,
+                 line_search: str = "energy", refactor_iterations: int = 5,
                  adjoint_rtol: float = 1e-10, warm_starts: int = 8):
         if "fixed" not in body.zones:
             raise ValueError("the body has no fixed zone: equilibrium would not be unique")

@@ -171,7 +171,7 @@ def test_newton_matches_snes_and_its_adjoint(beam, name):
 def test_nearby_solves_reuse_the_factorisation(beam):
     # warm solves for nearby loads: GMRES on the lagged factorisation, no new one,
     # and the answer of a model solving from scratch
-    model = lr.ForwardModel(beam, MATERIALS["neohookean"])
+    model = lr.ForwardModel(beam, MATERIALS["neohookean"], refactor_iterations=20)
     load, dload = _patch_load(beam, (0, 0, 1500.0)), _patch_load(beam, (0, 300.0, 300.0))
     for k in (0, 1):  # from zero, then once nearby: factorisations settle
         model.solve(load + 0.01 * k * dload)
