@@ -67,6 +67,7 @@ def run_sequence(data: Path, model_name: str, seq: str, steps: int | None, first
         "setup_s": t_model + tracker.setup_time, "mesh_read_s": t_mesh,
         "first_update_s": out[0].time,
         "reasons": sorted({s.reason for s in out}),
+        "forward_reasons": sorted({s.forward_reason for s in out if s.forward_reason}),
         "misfit_queries": dict(tracker.rf.misfit.queries),
     }
 

@@ -66,6 +66,7 @@ class TrackingStep:
         error: the failure's message, if any.
         history: the L-BFGS-B iterations of this frame.
         warnings: what a careful user should read (cloud, bounds, plausibility).
+        forward_reason: why the last nonlinear solve of the step stopped ("" if linear).
     """
 
     step: int
@@ -86,6 +87,7 @@ class TrackingStep:
     error: str | None = None
     history: list[Iteration] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
+    forward_reason: str = ""
 
     def summary(self) -> dict:
         """The scalars of the step, JSON-friendly."""
@@ -94,7 +96,8 @@ class TrackingStep:
                 "iterations": self.iterations, "newton_iterations": self.newton_iterations,
                 "time_s": self.time, "misfit": self.misfit, "rms": self.rms,
                 "reason": self.reason, "converged": self.converged, "failed": self.failed,
-                "error": self.error, "warnings": list(self.warnings)}
+                "error": self.error, "warnings": list(self.warnings),
+                "forward_reason": self.forward_reason}
 
 
 class Tracker:
@@ -201,6 +204,7 @@ class Tracker:
             log.warning("step %d failed: %s", k, e)
         step.evaluations = rf.evaluations - evals0
         step.newton_iterations = self.model.newton_iterations - newton0
+        step.forward_reason = getattr(self.model, "newton_reason", "") or ""
         self.steps.append(step)
         return step
 
