@@ -101,6 +101,11 @@ def _scene_options(p: argparse.ArgumentParser, track: bool) -> None:
     else:
         g.add_argument("--cloud", metavar="FILE",
                        help="point cloud (.txt .xyz .csv .npy .ply .vtk .vtp .vtu)")
+        g.add_argument("--noise", metavar="auto|SIGMA",
+                       help="a partial, noisy cloud (sparse data): stop the elastic stage at "
+                       "the noise level (discrepancy principle), SIGMA per coordinate in "
+                       "--units or auto (estimated from the cloud); with --rigid icp the pose "
+                       "is refined with the load (see liverreg.sparse)")
     g.add_argument("--units", choices=sorted(UNITS), help="length unit of every file in and "
                    "out (default m); forces stay in N, tractions in Pa")
     g.add_argument("--mesh-units", choices=sorted(UNITS), help="the mesh's unit, if not --units")
@@ -329,7 +334,7 @@ class Settings:
 
         values = {k: v for k, v in vars(args).items()}
         if args.scene:
-            allowed = set(KEYS) - ({"cloud"} if track else {"clouds", "truth"})
+            allowed = set(KEYS) - ({"cloud", "noise"} if track else {"clouds", "truth"})
             for k, v in load_scene(args.scene, allowed).items():
                 if values.get(k) is None:
                     values[k] = v
@@ -354,6 +359,18 @@ class Settings:
             raise CLIError(f"--max-iter must be >= 1, got {self.max_iter}")
         if not self.gtol_rel > 0:
             raise CLIError(f"--gtol-rel must be > 0, got {self.gtol_rel}")
+        self.noise_m = None  # --noise in metres; "auto": estimated
+        if not track and values.get("noise") is not None:
+            text = str(self.noise).strip().lower()
+            if text == "auto":
+                self.noise_m = "auto"
+            else:
+                try:
+                    self.noise_m = float(text) * self.length_scale
+                except ValueError:
+                    raise CLIError(f"--noise {self.noise!r}: give auto or a number") from None
+                if not (np.isfinite(self.noise_m) and self.noise_m >= 0):
+                    raise CLIError(f"--noise {self.noise!r}: must be >= 0")
         if self.max_traction is not None and not self.max_traction > 0:
             raise CLIError(f"--max-traction must be > 0, got {self.max_traction}")
         if str(self.material).lower() not in MATERIAL_NAMES:
@@ -553,6 +570,8 @@ def cmd_register(args) -> int:
     comm = MPI.COMM_WORLD
     with results.output_dir(st.out, force=st.force) as tmp:
         body, tets, model, control = build_model(st)
+        if st.noise_m is not None:
+            return _register_sparse(st, body, tets, model, control, tmp)
         rigid = resolve_rigid(st, body, st.cloud)
         cloud = read_cloud_model_frame(st.cloud, st, rigid)
         with _context(f"--cloud {st.cloud}"):
@@ -589,6 +608,54 @@ def cmd_register(args) -> int:
         if not result.success:
             print(f"liverreg register: warning: not converged ({result.reason}); the last "
                   f"iterate is in {st.out}", file=sys.stderr)
+    return 0
+
+
+def _register_sparse(st, body, tets, model, control, tmp) -> int:
+    """`register --noise`: rigid, then elastic stopped at the noise (liverreg.sparse)."""
+    from mpi4py import MPI
+
+    from liverreg import results
+    from liverreg.rigid import apply_transform, invert
+    from liverreg.sparse import SparseRegistration
+
+    comm = MPI.COMM_WORLD
+    raw = read_cloud_model_frame(st.cloud, st, None)  # the cloud's frame, metres
+    spec = str(st.rigid).lower()
+    rigid = True if spec == "icp" else False if spec == "none" else read_matrix(
+        st.rigid, st.length_scale)
+    with _context(f"--cloud {st.cloud}"):
+        # one cloud: direct solves (a precomputed response pays off over many clouds)
+        sr = SparseRegistration(body, model.material, inner_product=st.control,
+                                petsc_options=st.petsc, reduced_operator=False)
+        sp = sr.register(raw, noise=None if st.noise_m == "auto" else st.noise_m, rigid=rigid,
+                         maxiter=st.max_iter or 500, bounds=st.max_traction)
+    result = sp.registration
+    cloud = apply_transform(invert(sp.transform), raw)  # the model's frame
+    s = st.length_scale
+    extra = {"sparse": {"noise": sp.noise / s if sp.noise is not None else None,
+                        "noise_estimated": bool(sp.noise_estimated),
+                        "discrepancy": sp.discrepancy / s if sp.discrepancy else None,
+                        "rms_history": [r / s for r in sp.rms_history], "reason": sp.reason}}
+    if sp.rigid is not None:
+        extra["rigid"] = {"method": "icp", "rms": sp.rigid.rms / s,
+                          "iterations": sp.rigid.iterations,
+                          "converged": bool(sp.rigid.converged)}
+    petsc_warnings(sr.model, st)
+    extra["warnings"] = list(dict.fromkeys(collected_warnings() + result.warnings))
+    results.save_result(st.out, result, sr.control, cloud=cloud, rigid=sp.transform, tets=tets,
+                        length_scale=s, length_unit=st.units, inputs=st.inputs(), extra=extra,
+                        directory=tmp)
+    if st.png and comm.rank == 0:
+        _pictures_register(tmp, body, tets, result, sr.control, cloud, sp.transform, st)
+    comm.barrier()
+    if comm.rank == 0 and not st.quiet:
+        f = np.asarray(result.force)
+        print(f"mesh {st.mesh}: {body.n_input} nodes; cloud {st.cloud}: {len(raw)} points")
+        print(f"  noise {sp.noise / s:.3g} {st.units}"
+              + (" (estimated)" if sp.noise_estimated else "") + f"; stop: {sp.reason}")
+        print(f"  force [{f[0]:.4g} {f[1]:.4g} {f[2]:.4g}] N, {sp.iterations} iterations, "
+              f"{sp.time:.2f} s; results in {st.out}/")
     return 0
 
 

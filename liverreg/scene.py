@@ -35,6 +35,7 @@ KEYS: dict[str, tuple[type, ...]] = {
     "max_traction": (int, float), "rigid": (str,), "max_iter": (int,),
     "gtol_rel": (int, float), "petsc_options": (str,), "units": (str,), "mesh_units": (str,),
     "out": (str,), "force": (bool,), "png": (bool,), "quiet": (bool,), "verbose": (bool,),
+    "noise": (str, int, float),
 }
 #: keys whose values are paths (resolved from the scene's folder)
 PATH_KEYS = {"mesh", "cloud", "clouds", "truth", "out"}

@@ -326,3 +326,22 @@ def test_synth_then_register_with_icp(tmp_path):
     assert np.allclose(R[:3, :3].T @ R[:3, :3], np.eye(3), atol=1e-9)
     # the rigid stage brought the model onto the cloud: within a few noise levels
     assert rep["rms_end"] < 3.0
+    # the sparse-data pipeline: rigid, then elastic stopped at the estimated noise
+    proc = liverreg("register", "--mesh", ROOT / "meshes" / "phantom.msh", "--cloud",
+                    tmp_path / "case" / "cloud.xyz", "--units", "mm", "--mesh-units", "m",
+                    "--young", 4500, "--rigid", "icp", "--noise", "auto", "--out",
+                    tmp_path / "s")
+    assert proc.returncode == 0, proc.stderr
+    res = lr.read_result(tmp_path / "s")
+    rep = res["report"]
+    assert rep["sparse"]["noise_estimated"] and 0.25 < rep["sparse"]["noise"] < 1.0  # mm
+    assert "discrepancy" in rep["sparse"]["reason"] or "rigid" in rep["sparse"]["reason"]
+    R = np.array(rep["rigid_transform"])
+    u = meshio.read(tmp_path / "s" / "result.xdmf").point_data["elastic_displacement"]
+    assert np.allclose(res["positions"], (X + u) @ R[:3, :3].T + R[:3, 3])
+    # it stops at the noise, not below it
+    assert rep["rms_end"] > 0.5 * rep["sparse"]["noise"]
+    bad = liverreg("register", "--mesh", ROOT / "meshes" / "phantom.msh", "--cloud",
+                   tmp_path / "case" / "cloud.xyz", "--units", "mm", "--young", 4500,
+                   "--noise", "loud", "--out", tmp_path / "t")
+    assert bad.returncode == 1 and "--noise" in bad.stderr and not (tmp_path / "t").exists()
