@@ -42,7 +42,7 @@ def body_size(points: np.ndarray) -> float:
 
 def check_cloud(cloud: np.ndarray, surface_points: np.ndarray, triangles: np.ndarray,
                 body_points: np.ndarray, name: str = "the point cloud",
-                tree: cKDTree | None = None) -> list[str]:
+                tree: cKDTree | None = None, reach: float | None = None) -> list[str]:
     """Refuse a cloud that cannot be registered onto the surface; return warnings.
 
     Args:
@@ -51,6 +51,8 @@ def check_cloud(cloud: np.ndarray, surface_points: np.ndarray, triangles: np.nda
         body_points: the body's nodes, for its size.
         name: how to call the cloud in messages (e.g. its file name).
         tree: a cKDTree of ``surface_points`` if one is at hand.
+        reach: the largest distance of a triangle's point to its nearest node bound
+            (computed when None).
 
     Raises:
         CloudError: fewer than 3 distinct points, units off by a large factor, or
@@ -85,8 +87,9 @@ def check_cloud(cloud: np.ndarray, surface_points: np.ndarray, triangles: np.nda
     # frame: to the nearest surface node, less the largest triangle's reach
     tree = cKDTree(surface_points) if tree is None else tree
     d, _ = tree.query(cloud)
-    t = surface_points[triangles]
-    reach = float(np.max(np.linalg.norm(t - t.mean(axis=1)[:, None], axis=2)))
+    if reach is None:
+        t = surface_points[triangles]
+        reach = float(np.max(np.linalg.norm(t - t.mean(axis=1)[:, None], axis=2)))
     median = float(np.median(np.maximum(d - reach, 0.0)))
     if median > FAR_CLOUD * size:
         raise CloudError(f"{name} is far from the matching surface: median distance over "

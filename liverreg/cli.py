@@ -738,7 +738,7 @@ def cmd_track(args) -> int:
         with _context("--clouds"):
             extra = {"maxiter": st.max_iter} if st.max_iter else {}
             tracker = lr.Tracker(model, control, bounds=st.max_traction, gtol=st.gtol_rel,
-                                 **extra)
+                                 plausibility=True, **extra)
         inputs = _jsonified(results.describe_inputs(st.inputs()))
         checkpoint = results.Checkpoint(tmp)
         done = _resume(st, checkpoint, inputs, tracker, clouds[0]) if st.resume else []

@@ -11,7 +11,7 @@ triangle libigl picks there does not matter.
 Speed: building libigl's tree on the whole surface at every evaluation costs
 more than everything else of a linear evaluation. The query is therefore run on
 the triangles near the cloud only, chosen at an *anchor* state X_a: those whose
-smallest enclosing ball (centre c_T, radius r_T at X_a) comes within R of a cloud
+ball about the centroid (centre c_T, radius r_T at X_a) comes within R of a cloud
 point. Any point of a triangle left out lies, at a state X, within r_T + delta of
 c_T, delta = max_nodes |X - X_a|, so it is farther than R - delta from every cloud
 point. The subset's answer is therefore exact whenever every point's distance is
@@ -47,35 +47,6 @@ def _barycentric(p: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarray) -> 
     l1 = (d11 * d20 - d01 * d21) / den
     l2 = (d00 * d21 - d01 * d20) / den
     return np.column_stack([1 - l1 - l2, l1, l2])
-
-
-def _enclosing_balls(corners: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Smallest balls (centres (k, 3), radii (k,)) containing triangles (k, 3, 3).
-
-    The circumcentre for an acute triangle, else the midpoint of the longest edge;
-    the radius is measured from the centre to the corners, so that the ball holds
-    the triangle whatever the round-off of the centre.
-    """
-    a, b, c = corners[:, 0], corners[:, 1], corners[:, 2]
-    ab, ac = b - a, c - a
-    n = np.cross(ab, ac)
-    nn = np.einsum("ij,ij->i", n, n)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        circ = a + (np.einsum("ij,i->ij", np.cross(n, ab), np.einsum("ij,ij->i", ac, ac))
-                    + np.einsum("ij,i->ij", np.cross(ac, n), np.einsum("ij,ij->i", ab, ab))
-                    ) / (2 * nn[:, None])
-    edges = np.stack([c - b, a - c, b - a], axis=1)  # opposite a, b, c
-    length2 = np.einsum("ijk,ijk->ij", edges, edges)
-    longest = np.argmax(length2, axis=1)
-    rows = np.arange(len(corners))
-    # obtuse (or right) at the corner facing the longest edge: the edge's midpoint
-    other = length2.sum(axis=1) - length2[rows, longest]
-    obtuse = (length2[rows, longest] >= other) | ~np.all(np.isfinite(circ), axis=1)
-    mid = 0.5 * (corners[rows, (longest + 1) % 3] + corners[rows, (longest + 2) % 3])
-    centre = np.where(obtuse[:, None], mid, circ)
-    d = corners - centre[:, None]
-    radius = np.sqrt(np.max(np.einsum("ijk,ijk->ij", d, d), axis=1)) * (1 + 1e-12)
-    return centre, radius
 
 
 def load_points(points) -> np.ndarray:
@@ -125,6 +96,8 @@ class Misfit:
         self.queries = {"subset": 0, "anchor": 0}
         self._radius = None  # first radius tried when a subset is chosen
         self._node_tree = cKDTree(self.reference)
+        t = self.reference[self.triangles]
+        self._reach = float(np.max(np.linalg.norm(t - t.mean(axis=1)[:, None], axis=2)))
         self.set_points(points, weights)
 
     def set_points(self, points, weights=None) -> None:
@@ -144,7 +117,7 @@ class Misfit:
                 raise ValueError(f"weights must be {m} finite values >= 0, not all zero")
         #: warnings on the cloud (duplicated points); bad clouds raise `CloudError`
         self.warnings = check_cloud(pts, self.reference, self.triangles, self.body.input_points,
-                                    tree=self._node_tree)
+                                    tree=self._node_tree, reach=self._reach)
         self.points, self.weights = np.ascontiguousarray(pts), w
         self._cloud_tree = cKDTree(self.points)
         self._near = None  # (anchor state, R, subset, its triangles): chosen at first use
@@ -208,7 +181,10 @@ class Misfit:
         # choose the subset anew at X: start from the last radius, double until proven
         self.queries["anchor"] += 1
         T = self.triangles
-        centre, radius = _enclosing_balls(X[T])
+        corners = X[T]
+        centre = corners.mean(axis=1)
+        radius = np.sqrt(np.max(np.einsum("ijk,ijk->ij", corners - centre[:, None],
+                                          corners - centre[:, None]), axis=1))
         R = self._radius if self._radius is not None else float(radius.mean())
         while True:
             d, _ = self._cloud_tree.query(centre, distance_upper_bound=R + radius.max())

@@ -141,7 +141,7 @@ def minimize(rf: ReducedFunctional, c0: np.ndarray | None = None, bounds=None,
              callback=None, verbose: bool = False, gtol_abs: float | None = None,
              memory: int = 10, factr: float = 1e-15 / np.finfo(float).eps,
              norm: str = "l2", first_step: float | None = None,
-             objective_scale: float = 1.0) -> RegistrationResult:
+             objective_scale: float = 1.0, plausibility: bool = True) -> RegistrationResult:
     """Minimise Phi with L-BFGS-B.
 
     Args:
@@ -168,6 +168,8 @@ def minimize(rf: ReducedFunctional, c0: np.ndarray | None = None, bounds=None,
         objective_scale: L-BFGS-B is given Phi times this (> 0). Only its decrease
             test (``factr``, relative to max(|Phi|, 1)) depends on it: a scale of
             1/Phi(0) makes that test independent of the units (J is in m^2).
+        plausibility: check the displacement and strain of the answer (`checks`;
+            tens of ms on a liver mesh) and put what is doubtful in ``warnings``.
 
     Returns:
         A `RegistrationResult`.
@@ -315,7 +317,7 @@ def minimize(rf: ReducedFunctional, c0: np.ndarray | None = None, bounds=None,
     body = rf.model.body
     displacement = body.to_input_order(u.x.array.reshape(-1, 3))
     warnings = trial_warnings + bound_warnings(ctl.to_optimizer(c), grad / ctl.scale, lo, hi)
-    if body.input_cells is not None:
+    if plausibility and body.input_cells is not None:
         warnings += deformation_warnings(body.input_points, body.input_cells,
                                          np.nan_to_num(displacement), rf.model.material.is_linear)
     return RegistrationResult(

@@ -119,6 +119,9 @@ class Tracker:
         reduced_operator: passed to `ReducedFunctional`.
         loss, delta, trim: the misfit's loss (see `Misfit`).
         moment_point: point the moments are taken about (default: the origin).
+        plausibility: check each step's displacement and strain (`liverreg.checks`,
+            into ``TrackingStep.warnings``): off by default, since on a liver mesh it
+            costs more than a linear update itself; the command line turns it on.
     """
 
     def __init__(self, model: ForwardModel, control: Control, *, bounds=None,
@@ -126,7 +129,7 @@ class Tracker:
                  maxiter: int = 1000, memory: int | None = None, factr: float = 10.0,
                  first_step: str = "gauss-newton", regularisation: Regularisation | None = None,
                  reduced_operator="auto", loss: str = "l2", delta: float | None = None,
-                 trim: float = 0.1, moment_point=(0.0, 0.0, 0.0)):
+                 trim: float = 0.1, moment_point=(0.0, 0.0, 0.0), plausibility: bool = False):
         if model.body is not control.body:
             raise ValueError("model and control must be built on the same body")
         if rule not in RULES:
@@ -144,6 +147,7 @@ class Tracker:
         self.regularisation, self.reduced_operator = regularisation, reduced_operator
         self.misfit_options = {"loss": loss, "delta": delta, "trim": trim}
         self.moment_point = np.asarray(moment_point, dtype=float)
+        self.plausibility = bool(plausibility)
         self.bounds = control_bounds(control, bounds, zone_weights)
         self.rf: ReducedFunctional | None = None
         #: the absolute threshold of the sequence rule (set by the first cloud)
@@ -217,7 +221,8 @@ class Tracker:
             "gtol_abs": self.tolerance, "norm": "inf"}
         res = minimize(rf, c0=c0, bounds=(lo, hi), maxiter=self.maxiter, memory=self.memory,
                        factr=self.factr, first_step=first,
-                       objective_scale=self.objective_scale, **options)
+                       objective_scale=self.objective_scale,
+                       plausibility=self.plausibility, **options)
         failed_trial = res.reason.startswith("stopped at the last iterate")
         self.current = res.control
         rf.evaluate(res.control)  # cached: the misfit's last evaluation is the iterate's

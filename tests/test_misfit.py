@@ -150,16 +150,3 @@ def test_set_points_equals_a_new_misfit(cap):
     with pytest.raises(ValueError, match="weights"):
         mf.set_points(y1, weights=np.ones(3))
 
-
-def test_enclosing_balls_hold_their_triangles():
-    from liverreg.misfit import _enclosing_balls
-
-    rng = np.random.default_rng(5)
-    tri = rng.random((500, 3, 3))
-    tri[:5, 2] = tri[:5, 0] + 1e-3 * (tri[:5, 1] - tri[:5, 0])  # nearly flat ones
-    centre, radius = _enclosing_balls(tri)
-    d = np.linalg.norm(tri - centre[:, None], axis=2)
-    assert np.all(d <= radius[:, None])
-    # never larger than the ball about the centroid, often smaller
-    rc = np.linalg.norm(tri - tri.mean(axis=1)[:, None], axis=2).max(axis=1)
-    assert np.all(radius <= rc * (1 + 1e-9)) and np.mean(radius < 0.99 * rc) > 0.5
