@@ -29,6 +29,8 @@ from liverreg.zones import boundary_triangles
 
 ROOT = Path(__file__).resolve().parents[1]
 MESH = ROOT / "meshes" / "phantom.msh"
+sys.path.insert(0, str(ROOT / "meshes"))
+from phantom import tool_patch  # noqa: E402
 
 # %% [markdown]
 # The scene: the phantom is held on its `fixed` zone; the camera sees the
@@ -39,10 +41,7 @@ MESH = ROOT / "meshes" / "phantom.msh"
 # %%
 def scene(material: lr.Material, mesh=MESH):
     points, tets, groups, _ = lr.read_mesh_file(mesh)
-    anterior = np.unique(groups["matching"])
-    tool = np.array([-0.04, 0.2, 0.0])
-    centre = points[anterior[np.argmin(np.linalg.norm(points[anterior] - tool, axis=1))]]
-    patch = lr.Ball(tuple(centre), 0.02) & lr.NormalCone((0, 1, 0), 60.0)
+    patch, _ = tool_patch(points, groups)
     body = lr.load_mesh(mesh, fixed="fixed", loaded=patch, matching="matching")
     model = lr.ForwardModel(body, material)
     control = lr.Control(body, "l2")

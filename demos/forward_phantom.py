@@ -18,6 +18,9 @@ import liverreg as lr
 from liverreg.io import write_deformed_mesh, write_xdmf
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "meshes"))
+from phantom import tool_patch  # noqa: E402
+
 out = Path(sys.argv[1]) if len(sys.argv) > 1 else ROOT / "output"
 
 # %% [markdown]
@@ -28,10 +31,7 @@ out = Path(sys.argv[1]) if len(sys.argv) > 1 else ROOT / "output"
 # %%
 mesh_file = ROOT / "meshes" / "phantom.msh"
 points, tets, groups, _ = lr.read_mesh_file(mesh_file)
-anterior = np.unique(groups["matching"])
-tool = np.array([-0.04, 0.2, 0.0])
-centre = points[anterior[np.argmin(np.linalg.norm(points[anterior] - tool, axis=1))]]
-patch = lr.Ball(tuple(centre), 0.02) & lr.NormalCone((0, 1, 0), 60.0)
+patch, centre = tool_patch(points, groups)
 body = lr.load_mesh(mesh_file, fixed="fixed", loaded=patch, matching="matching")
 print(f"phantom: {body.n_input} nodes, patch of {len(body.zones['loaded'].nodes)} nodes "
       f"around {np.round(centre, 3)} m")

@@ -215,6 +215,30 @@ def build_phantom(size: float = DEFAULT_SIZE, output: str | None = None, *,
         return mesh_and_write(GROUPS, _build_geometry(), output, verbose)
 
 
+#: where the demos' tool faces the anterior surface (in front of the right lobe, m)
+TOOL = (-0.04, 0.2, 0.0)
+
+
+def tool_patch(points, groups, tool=TOOL, radius: float = 0.02):
+    """The zone a tool in front of the phantom touches: within ``radius`` of the point
+    of the anterior (matching) surface nearest ``tool``, facing +y within 60 degrees.
+
+    Args:
+        points, groups: the mesh's nodes and surface groups (`liverreg.read_mesh_file`).
+
+    Returns:
+        (selector for ``loaded=``, the patch's centre).
+    """
+    import numpy as np
+
+    import liverreg as lr
+
+    anterior = np.unique(groups["matching"])
+    near = anterior[np.argmin(np.linalg.norm(points[anterior] - np.asarray(tool), axis=1))]
+    centre = points[near]
+    return lr.Ball(tuple(centre), radius) & lr.NormalCone((0, 1, 0), 60.0), centre
+
+
 def main(argv: list[str] | None = None) -> None:
     """Command line: build the phantom and print a short summary."""
     here = os.path.dirname(os.path.abspath(__file__))

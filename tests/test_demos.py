@@ -33,3 +33,16 @@ def test_force_demos(tmp_path):
             assert (d / f).stat().st_size > 0, (name, f)
     assert "median force error" in proc.stdout and "neo-Hookean" in proc.stdout
     assert "pictures and ParaView files" in proc.stdout
+
+
+def test_sparse_and_forward_demos(tmp_path):
+    exe = Path(sys.executable).with_name("liverreg")
+    cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "liverreg.cli"]
+    proc = subprocess.run(cmd + ["demo", "sparse", "forward", "--quick", "--out",
+                                 str(tmp_path)], capture_output=True, text=True,
+                          env=dict(os.environ), timeout=600)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    assert "rigid ICP only: TRE" in proc.stdout and "rigid + elastic: TRE" in proc.stdout
+    assert (tmp_path / "sparse" / "sparse_registration.png").stat().st_size > 0
+    u = np.load(tmp_path / "forward" / "phantom_displacement.npy")
+    assert u.ndim == 2 and u.shape[1] == 3 and 1e-3 < np.abs(u).max() < 0.05  # about 1 cm
