@@ -31,22 +31,24 @@ from .mesh import Body
 #: Direct solver defaults: MUMPS Cholesky, overridable through ``petsc_options``.
 LINEAR_SOLVER = {"ksp_type": "preonly", "pc_type": "cholesky",
                  "pc_factor_mat_solver_type": "mumps"}
-#: PETSc SNES defaults of ``nonlinear_solver="snes"`` (the solver of liverreg <= 0.1).
+#: PETSc SNES defaults of ``nonlinear_solver="newton"``: Newton with a
+#: backtracking line search (on the potential energy, set as SNES's objective),
+#: GMRES on the matrix-free tangent preconditioned by a lagged factorisation.
+#: MUMPS's symmetric factorisation (LDL^T with pivoting: the tangent may be
+#: indefinite away from equilibrium) costs about 0.75 of its LU on the liver.
 NEWTON = {"snes_type": "newtonls", "snes_linesearch_type": "bt", "snes_rtol": 1e-10,
           "snes_atol": 0.0, "snes_stol": 0.0, "snes_max_it": 30,
-          "ksp_type": "preonly", "pc_type": "lu", "pc_factor_mat_solver_type": "mumps"}
-#: Defaults of liverreg's Newton: the SNES names of its tolerances (same values as
-#: above), and the factorisation used as preconditioner. MUMPS's symmetric
-#: factorisation (LDL^T with pivoting: the tangent may be indefinite away from
-#: equilibrium) costs about 0.75 of its LU on the liver.
-KRYLOV_NEWTON = {"snes_rtol": 1e-10, "snes_atol": 0.0, "snes_max_it": 30,
-                 "ksp_type": "gmres", "ksp_gmres_restart": 100, "pc_type": "cholesky",
-                 "pc_factor_mat_solver_type": "mumps"}
-NONLINEAR_SOLVERS = ("newton", "snes")
-LINE_SEARCHES = ("energy", "basic")
-#: SNES options liverreg's Newton understands; others need ``nonlinear_solver="snes"``
-_NEWTON_SNES_KEYS = {"snes_rtol", "snes_atol", "snes_max_it", "snes_stol", "snes_type",
-                     "snes_monitor", "snes_linesearch_type"}
+          "snes_divergence_tolerance": -1.0,
+          "ksp_type": "gmres", "ksp_gmres_restart": 100, "pc_type": "cholesky",
+          "pc_factor_mat_solver_type": "mumps"}
+#: PETSc SNES defaults of ``nonlinear_solver="snes-direct"`` (the solver of
+#: liverreg <= 0.1): line search on the residual norm, a fresh LU every step.
+DIRECT_NEWTON = {"snes_type": "newtonls", "snes_linesearch_type": "bt", "snes_rtol": 1e-10,
+                 "snes_atol": 0.0, "snes_stol": 0.0, "snes_max_it": 30,
+                 "ksp_type": "preonly", "pc_type": "lu", "pc_factor_mat_solver_type": "mumps"}
+NONLINEAR_SOLVERS = ("newton", "snes-direct")
+#: ``line_search`` of ``"newton"``: SNES line search types
+LINE_SEARCHES = {"energy": "bt", "basic": "basic"}
 
 _prefixes = itertools.count()
 
@@ -302,48 +304,25 @@ class ForwardModel:
         diag.destroy()
         self._F = self._x.duplicate()
         self._load = self._x.duplicate()
-        if self.nonlinear_solver == "snes":
-            _set_options(self.prefix, {**NEWTON, **options})
-            self.snes = PETSc.SNES().create(self.body.comm)
-            self.snes.setOptionsPrefix(self.prefix)
-            self.snes.setFunction(self._eval_residual, self._F)
+        self._lagged = self.nonlinear_solver == "newton"
+        if self._lagged:
+            opts = {**NEWTON, "snes_linesearch_type": LINE_SEARCHES[self.line_search],
+                    **options}
+            if opts.get("ksp_type") == "preonly":
+                raise ValueError("ksp_type preonly would apply the lagged factorisation as if "
+                                 "it were the tangent: use a Krylov method, or "
+                                 "nonlinear_solver='snes-direct'")
+        else:
+            opts = {**DIRECT_NEWTON, **options}
+        _set_options(self.prefix, opts)
+        self.snes = PETSc.SNES().create(body.comm)
+        self.snes.setOptionsPrefix(self.prefix)
+        self.snes.setFunction(self._eval_residual, self._F)
+        self.ksp = self.snes.getKSP()
+        if not self._lagged:
             self.snes.setJacobian(self._eval_tangent, self._A)
             self.snes.setFromOptions()
-            self.ksp = self.snes.getKSP()
             return
-        opts = {**KRYLOV_NEWTON, **options}
-        unknown = sorted(k for k in opts if k.startswith("snes_") and k not in _NEWTON_SNES_KEYS)
-        if unknown:
-            raise ValueError(f"SNES options {unknown} need nonlinear_solver='snes'")
-        if str(opts.get("snes_type", "newtonls")) != "newtonls":
-            raise ValueError("liverreg's Newton is a line-search Newton; for another SNES "
-                             "type use nonlinear_solver='snes'")
-        ls = opts.pop("snes_linesearch_type", None)
-        if ls is not None:  # the SNES names of the two line searches
-            if ls not in ("basic", "bt"):
-                raise ValueError(f"snes_linesearch_type {ls!r}: liverreg's Newton has "
-                                 "'basic' and 'bt' (the energy line search); use "
-                                 "nonlinear_solver='snes' for PETSc's")
-            self.line_search = "basic" if ls == "basic" else "energy"
-        self._rtol = float(opts.pop("snes_rtol"))
-        self._atol = float(opts.pop("snes_atol"))
-        self._max_it = int(opts.pop("snes_max_it"))
-        self._monitor = "snes_monitor" in opts
-        for k in ("snes_monitor", "snes_stol", "snes_type"):
-            opts.pop(k, None)
-        if opts.get("ksp_type") == "preonly":
-            raise ValueError("ksp_type preonly would apply the lagged factorisation as if "
-                             "it were the tangent: use a Krylov method, or "
-                             "nonlinear_solver='snes'")
-        _set_options(self.prefix, opts)
-        self.ksp = PETSc.KSP().create(body.comm)
-        self.ksp.setOptionsPrefix(self.prefix)
-        self.ksp.setOperators(self._A)
-        self.ksp.setFromOptions()
-        # right preconditioning: GMRES minimises the true residual, which the
-        # Newton forcing term and the adjoint tolerance are about
-        self.ksp.setPCSide(PETSc.PC.Side.RIGHT)
-        self.ksp.setNormType(PETSc.KSP.NormType.UNPRECONDITIONED)
         self._du = fem.Function(body.V)
         self._du_vec = _compat.petsc_vec(self._du)
         self._action = _compat.form(ufl.action(self._tangent_ufl, self._du))
@@ -354,10 +333,23 @@ class ForwardModel:
         self._J = PETSc.Mat().createPython(((no, N), (no, N)), _TangentAction(self),
                                            comm=body.comm)
         self._J.setUp()
-        self._factored = False  # whether the KSP's PC holds a factorisation of _A
-        self._refactor = False  # a solve was slow: refactorise before the next one
-        self._dx = self._x.duplicate()  # a Newton step
-        self._x0 = self.u.x.array.copy()
+        # the energy line search: PETSc's bt fits the objective, when one is set,
+        # with the residual (the energy's gradient) as its slope
+        self.snes.setObjective(self._eval_energy)
+        self.snes.setJacobian(self._eval_lagged_tangent, self._J, self._A)
+        self.snes.setUpdate(self._forcing_term)
+        self.snes.setFromOptions()
+        # right preconditioning: GMRES minimises the true residual, which the
+        # Newton forcing term and the adjoint tolerance are about
+        self.ksp.setPCSide(PETSc.PC.Side.RIGHT)
+        self.ksp.setNormType(PETSc.KSP.NormType.UNPRECONDITIONED)
+        # GMRES stopped after 4 refactor_iterations on a lagged factorisation
+        # (the direction it has is kept) has the next step on a fresh one
+        self.ksp.setTolerances(max_it=4 * self.refactor_iterations)
+        self.snes.setMaxLinearSolveFailures(1 << 30)
+        self._factored = False  # whether the PC holds a factorisation of _A
+        self._refactor = False  # a solve was slow or failed: refactorise for the next one
+        self._eta_ref, self._eta_tol = 1.0, 0.0  # of the forcing term, set per solve
 
     # -- callbacks for SNES -------------------------------------------------------
     def _eval_residual(self, snes, x, F) -> None:
@@ -447,179 +439,96 @@ class ForwardModel:
         raise LinearSolveError(f"the direct solve failed twice (KSP reason {reason}{info}); "
                                "try other PETSc options, e.g. mat_mumps_icntl_14: 200")
 
-    # -- liverreg's Newton: lagged factorisation, GMRES, energy line search -------
-    def _factorise(self) -> None:
-        """Assemble the tangent at the current state and factorise it."""
-        self._assemble_tangent()
-        self.ksp.setOperators(self._J, self._A)
-        self.ksp.setUp()
-        self.factorisations += 1
-        self._factored, self._refactor = True, False
-
-    def _krylov(self, b, x, rtol: float) -> bool:
-        """Solve K(u) x = b to a relative residual ``rtol`` (GMRES, lagged factorisation).
-
-        Returns False when GMRES fails even on a fresh factorisation; a slow solve
-        schedules a refactorisation for the next one.
-        """
-        if not self._factored or self._refactor:
-            self._factorise()
-        max_it = 4 * self.refactor_iterations
-        for attempt in range(2):
-            fresh = not self._state_changed()
-            # at the factorisation's own state the assembled matrix is the tangent
-            self.ksp.setOperators(self._A if fresh else self._J, self._A)
-            self.ksp.setTolerances(rtol=rtol, atol=0.0, max_it=max_it)
-            x.set(0.0)
-            self.ksp.solve(b, x)
-            its, reason = self.ksp.getIterationNumber(), self.ksp.getConvergedReason()
-            self.krylov_iterations += its
-            if reason > 0:
-                if its > self.refactor_iterations:
-                    self._refactor = True
-                return True
-            if fresh or attempt == 1:
-                return False
-            self._factorise()  # the lagged factorisation is too far off: a fresh one
-        return False
-
-    def _energy_value(self) -> float:
-        """Potential energy at the current state: internal energy minus the load's work."""
+    # -- SNES with a lagged factorisation -------------------------------------------
+    def _eval_energy(self, snes, x) -> float:
+        """SNES objective: potential energy, internal energy minus the load's work."""
+        x.copy(self._x)
+        _compat.ghost_update_forward(self._x)
         e = self.body.comm.allreduce(fem.assemble_scalar(self._energy), op=MPI.SUM)
-        return e - self._load.dot(self._x)
+        e -= self._load.dot(self._x)
+        # an inverted element: bt stops on a non-finite objective, while a huge
+        # one makes its fit shrink the step to a tenth
+        return float(e) if np.isfinite(e) else 1e300
+
+    def _eval_lagged_tangent(self, snes, x, J, P) -> None:
+        """SNES Jacobian: the shell J reads u = x; P (the factorised tangent) is
+        reassembled only when the last GMRES solve was slow or failed."""
+        x.copy(self._x)
+        _compat.ghost_update_forward(self._x)
+        self._prepare_preconditioner()
+
+    def _prepare_preconditioner(self) -> None:
+        if self._factored and self.ksp.getIterationNumber() > self.refactor_iterations:
+            self._refactor = True
+        fresh = not self._factored or self._refactor
+        if fresh:
+            self._assemble_tangent()
+            self.factorisations += 1
+            self._factored, self._refactor = True, False
+        self.ksp.getPC().setReusePreconditioner(not fresh)
+
+    def _forcing_term(self, snes, its: int) -> None:
+        """SNES update, before each Newton step: the GMRES tolerance of the step.
+
+        Inexact Newton: a relative residual eta = ||F|| / ||load|| keeps the
+        quadratic convergence, and at most 1e-3: with a lagged factorisation
+        GMRES gains about a decade per iteration, so a tighter solve costs an
+        iteration or two while a looser one costs Newton iterations (from zero
+        on the phantom: 9 at 0.1, 7 at 1e-3). No finer than the final
+        tolerance needs.
+        """
+        fnorm = snes.getFunctionNorm()
+        if its == 0:
+            self._eta_tol = max(self._atol, self._rtol * fnorm)
+        eta = min(1e-3, max(fnorm / self._eta_ref, 0.1 * self._eta_tol / max(fnorm, 1e-300)))
+        self.ksp.setTolerances(rtol=eta, atol=0.0)
 
     def _newton(self, load: np.ndarray) -> bool:
         self._load.array[:] = load
         # the internal forces are about the load balanced now or the one sought
         sq = np.array([load @ load, self._state_load @ self._state_load])
         scale = np.sqrt(self.body.comm.allreduce(sq, op=MPI.SUM).max())
-        if self.nonlinear_solver == "snes":
-            return self._newton_snes(scale)
-        atol = max(self._atol, self.load_rtol * scale, self.residual_floor)
-        F, dx = self._F, self._dx
-        self._assemble_residual(F)
-        fnorm = F.norm()
-        history = [fnorm]
-        tol = max(atol, self._rtol * fnorm)
-        ref = scale if scale > 0 else fnorm  # the size of the internal forces
-        # a state off the Dirichlet values (a first solve with imposed
-        # displacements): the first step, which puts them in place, is taken in full
-        bc_off = self.body.comm.allreduce(
-            bool(np.any(F.array_r[~self.free] != 0.0)), op=MPI.LOR)
-        energy = None
-        its, ok, reason = 0, False, ""
-        while True:
-            if self._monitor:
-                PETSc.Sys.Print(f"  {its:2d} Newton residual {fnorm:.12e}")
-            if not np.isfinite(fnorm):
-                reason = "non-finite residual"
-                break
-            if fnorm <= tol:
-                ok, reason = True, f"residual {fnorm:.3g} below {tol:.3g}"
-                break
-            if its >= self._max_it:
-                reason = f"{its} iterations without reaching {tol:.3g}"
-                break
-            # inexact Newton: a forcing term of the order of the relative residual
-            # keeps quadratic convergence; no finer than the final tolerance needs
-            eta = min(1e-3, max(fnorm / ref, 0.1 * tol / fnorm))
-            F.scale(-1.0)
-            solved = self._krylov(F, dx, eta)
-            F.scale(-1.0)
-            if not solved:
-                reason = f"GMRES failed (KSP reason {self.ksp.getConvergedReason()})"
-                break
-            step = self._line_search(dx, fnorm, energy, full=bc_off)
-            its += 1
-            if step is None:
-                reason = "the line search found no acceptable step"
-                break
-            fnorm, energy = step
-            bc_off = False
-            history.append(fnorm)
-        self.residual_history = history
-        self.newton_iterations += its
-        self.newton_reason = ("converged: " if ok else "diverged: ") + reason
-        return ok
-
-    def _line_search(self, dx, fnorm: float, energy: float | None, full: bool,
-                     max_backtracks: int = 12):
-        """Move u along the Newton step dx; returns (residual norm, energy or None) or None.
-
-        The full step is taken when it decreases the residual norm (Newton's usual
-        test, one residual assembly) or, failing that, the energy enough (Armijo,
-        c = 1e-4): the energy is what a Newton step of a hyperelastic body
-        decreases, while its residual norm, a poor merit for a nearly
-        incompressible one, often grows on a step that is good. Otherwise the
-        step is backtracked on the energy by quadratic interpolation, bounded to
-        [0.1, 0.5] of the previous trial (a non-finite energy, e.g. an inverted
-        element, halves it). When the energy change is below its round-off (near
-        convergence), or when dx does not descend it (an indefinite tangent far
-        from equilibrium), the residual norm decides alone.
-        """
-        F, x = self._F, self._x
-        x0 = self._x0
-        x0[:] = self.u.x.array
-        _compat.ghost_update_forward(dx)
-        with dx.localForm() as d_loc:
-            d = d_loc.array_r.copy()
-        slope = F.dot(dx)  # directional derivative of the energy, at x0
-        self.u.x.array[:] = x0 + d
-        self._assemble_residual(F)
-        fn = F.norm()
-        if full or self.line_search == "basic" or fn < fnorm:
-            return fn, None
-        fn_full = fn
-        self.u.x.array[:] = x0
-        e0 = self._energy_value() if energy is None else energy
-        # the energy is a sum of terms of size |e_int| and |load . u|
-        roundoff = 1e3 * np.finfo(float).eps * (abs(e0) + abs(self._load.dot(x)))
-        lam = 1.0
-        for _ in range(max_backtracks):
-            self.u.x.array[:] = x0 + lam * d
-            fn = fn_full if lam == 1.0 else None
-            e = self._energy_value()
-            if np.isfinite(e):
-                if slope < 0 and e <= e0 + 1e-4 * lam * slope and e - e0 < -roundoff:
-                    if fn is None:
-                        self._assemble_residual(F)
-                        fn = F.norm()
-                    return fn, e
-                if slope >= 0 or abs(e - e0) <= roundoff:
-                    if fn is None:
-                        self._assemble_residual(F)
-                        fn = F.norm()
-                    if fn <= (1 - 1e-4 * lam) * fnorm:
-                        return fn, e
-                if slope < 0:  # e > e0 + slope lam here: the parabola has a minimum
-                    q = -slope * lam**2 / (2 * (e - e0 - slope * lam))
-                    lam = min(max(q, 0.1 * lam), 0.5 * lam)
-                else:
-                    lam *= 0.5
-            else:
-                lam *= 0.5
-        self.u.x.array[:] = x0
-        self._assemble_residual(F)
-        return None
-
-    def _newton_snes(self, scale: float) -> bool:
-        atol = max(float(PETSc.Options().getReal(self.prefix + "snes_atol", 0.0)),
-                   self.load_rtol * scale, self.residual_floor)
-        self.snes.setTolerances(atol=atol)
+        opts = PETSc.Options()
+        self._rtol = float(opts.getReal(self.prefix + "snes_rtol", 1e-10))
+        self._atol = max(float(opts.getReal(self.prefix + "snes_atol", 0.0)),
+                         self.load_rtol * scale, self.residual_floor)
+        self._eta_ref = scale if scale > 0 else 1.0
+        self.snes.setTolerances(atol=self._atol)
         x = self._x.copy()
+        # every iterate satisfies the Dirichlet condition: the Newton steps are
+        # then zero on the fixed dofs and the energy is that of admissible states
+        fem_petsc.set_bc(x, self.bcs)
         self.snes.setConvergenceHistory(reset=True)
         self.snes.solve(None, x)
         reason = self.snes.getConvergedReason()
-        ok = reason > 0
-        res, lin = self.snes.getConvergenceHistory()
-        self.residual_history = list(res)
         self.newton_iterations += self.snes.getIterationNumber()
+        self.krylov_iterations += self.snes.getLinearSolveIterations()
+        ok = reason > 0
+        res, _ = self.snes.getConvergenceHistory()
+        self.residual_history = [float(r) for r in res]
         self.newton_reason = f"{'converged' if ok else 'diverged'}: SNES reason {reason}"
         if ok:
             x.copy(self._x)
             _compat.ghost_update_forward(self._x)
         x.destroy()
         return ok
+
+
+    def _adjoint_lagged(self, b, p) -> None:
+        """K p = b (the tangent of an energy is symmetric) by GMRES on the shell
+        tangent at u with the lagged factorisation, refactorised when slow."""
+        for attempt in range(2):
+            self._prepare_preconditioner()
+            self.ksp.setOperators(self._J, self._A)
+            self.ksp.setTolerances(rtol=self.adjoint_rtol, atol=0.0)
+            p.set(0.0)
+            self.ksp.solve(b, p)
+            self.krylov_iterations += self.ksp.getIterationNumber()
+            if self.ksp.getConvergedReason() > 0:
+                return
+            self._refactor = True
+        raise LinearSolveError("the adjoint solve failed even on a fresh factorisation "
+                               f"(KSP reason {self.ksp.getConvergedReason()})")
 
     def solve_forces(self, forces: np.ndarray | None) -> fem.Function:
         """Solve under nodal forces (n_input, 3) given in the node order of the input file."""
@@ -690,18 +599,19 @@ class ForwardModel:
         rhs = self._check_owned(rhs)
         self._rhs.array[:] = np.where(self.free, rhs, 0.0)
         p = self._rhs.duplicate()
-        if self.material.is_linear or self.nonlinear_solver == "snes":
+        if self.material.is_linear or not self._lagged:
             if not self.material.is_linear and self._state_changed():
                 # the last Newton tangent was taken one iterate before the solution
                 self._assemble_tangent()
                 self.factorisations += 1
                 self.ksp.setOperators(self._A)
             self._linear_solve(self._rhs, p, transpose=True)
-        elif not self._krylov(self._rhs, p, self.adjoint_rtol):
-            # the tangent of an energy is symmetric: the adjoint system is K p = rhs
-            p.destroy()
-            raise LinearSolveError("the adjoint solve failed even on a fresh factorisation "
-                                   f"(KSP reason {self.ksp.getConvergedReason()})")
+        else:
+            try:
+                self._adjoint_lagged(self._rhs, p)
+            except LinearSolveError:
+                p.destroy()
+                raise
         out = p.array.copy()
         p.destroy()
         return out

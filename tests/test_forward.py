@@ -158,7 +158,7 @@ def test_newton_matches_snes_and_its_adjoint(beam, name):
     # PETSc's SNES with exact factorisations find the same state and adjoint
     load = _patch_load(beam, (0, 300.0, 1500.0))
     ours = lr.ForwardModel(beam, MATERIALS[name])
-    ref = lr.ForwardModel(beam, MATERIALS[name], nonlinear_solver="snes")
+    ref = lr.ForwardModel(beam, MATERIALS[name], nonlinear_solver="snes-direct")
     u, u_ref = ours.solve(load).x.array.copy(), ref.solve(load).x.array.copy()
     own = slice(0, 3 * beam.n_owned)
     assert _norm(beam.comm, u[own] - u_ref[own]) <= 1e-9 * _norm(beam.comm, u_ref[own])
@@ -204,7 +204,7 @@ def test_slow_gmres_triggers_a_refactorisation(beam):
 def test_line_searches_agree(beam, line_search):
     load = _patch_load(beam, (0, 0, 3000.0))
     model = lr.ForwardModel(beam, MATERIALS["neohookean"], line_search=line_search)
-    ref = lr.ForwardModel(beam, MATERIALS["neohookean"], nonlinear_solver="snes")
+    ref = lr.ForwardModel(beam, MATERIALS["neohookean"], nonlinear_solver="snes-direct")
     own = slice(0, 3 * beam.n_owned)
     u = model.solve(load).x.array[own]
     u_ref = ref.solve(load).x.array[own]
@@ -217,8 +217,6 @@ def test_line_searches_agree(beam, line_search):
     ({"refactor_iterations": 0}, "refactor_iterations"),
     ({"adjoint_rtol": 0.0}, "adjoint_rtol"),
     ({"petsc_options": {"ksp_type": "preonly"}}, "preonly"),
-    ({"petsc_options": {"snes_linesearch_type": "cp"}}, "snes_linesearch_type"),
-    ({"petsc_options": {"snes_lag_jacobian": 2}}, "nonlinear_solver='snes'"),
 ])
 def test_newton_options_are_checked(beam, kwargs, match):
     with pytest.raises(ValueError, match=match):
