@@ -339,6 +339,8 @@ class ForwardModel:
         self.snes.setJacobian(self._eval_lagged_tangent, self._J, self._A)
         self.snes.setUpdate(self._forcing_term)
         self.snes.setFromOptions()
+        self._x_ref, self._F_ref, self._Fw = (self._x.duplicate() for _ in range(3))
+        self._e_ref = 0.0
         # right preconditioning: GMRES minimises the true residual, which the
         # Newton forcing term and the adjoint tolerance are about
         self.ksp.setPCSide(PETSc.PC.Side.RIGHT)
@@ -440,15 +442,40 @@ class ForwardModel:
                                "try other PETSc options, e.g. mat_mumps_icntl_14: 200")
 
     # -- SNES with a lagged factorisation -------------------------------------------
-    def _eval_energy(self, snes, x) -> float:
-        """SNES objective: potential energy, internal energy minus the load's work."""
+    def _energy_at(self, x) -> float:
+        """Potential energy at x: internal energy minus the load's work (u = x after)."""
         x.copy(self._x)
         _compat.ghost_update_forward(self._x)
         e = self.body.comm.allreduce(fem.assemble_scalar(self._energy), op=MPI.SUM)
-        e -= self._load.dot(self._x)
-        # an inverted element: bt stops on a non-finite objective, while a huge
-        # one makes its fit shrink the step to a tenth
-        return float(e) if np.isfinite(e) else 1e300
+        return float(e - self._load.dot(self._x))
+
+    def _eval_energy(self, snes, x) -> float:
+        """SNES objective: the potential energy, for bt's sufficient decrease test.
+
+        Near convergence a Newton step lowers the energy by far less than the
+        round-off of the energy (the decrease scales with the residual squared),
+        and bt would cut good steps on noise. When the energy differs from the
+        current iterate's by less than 1e3 eps times its terms, the difference
+        is taken instead from the residuals (the energy's gradient) by the
+        trapezoidal rule along the step, exact for a quadratic energy, which the
+        energy is to far below round-off so near its minimum.
+        """
+        e = self._energy_at(x)
+        if not np.isfinite(e):
+            # an inverted element: bt stops on a non-finite objective, while a
+            # huge one makes its fit shrink the step to a tenth
+            return 1e300
+        roundoff = 1e3 * np.finfo(float).eps * (abs(e) + abs(self._load.dot(self._x)))
+        if abs(e - self._e_ref) > roundoff:
+            return e
+        d, F = self._Fw.duplicate(), self._Fw
+        self._assemble_residual(F)
+        F.axpy(1.0, self._F_ref)
+        x.copy(d)
+        d.axpy(-1.0, self._x_ref)
+        de = 0.5 * F.dot(d)
+        d.destroy()
+        return self._e_ref + de
 
     def _eval_lagged_tangent(self, snes, x, J, P) -> None:
         """SNES Jacobian: the shell J reads u = x; P (the factorised tangent) is
@@ -482,6 +509,11 @@ class ForwardModel:
             self._eta_tol = max(self._atol, self._rtol * fnorm)
         eta = min(1e-3, max(fnorm / self._eta_ref, 0.1 * self._eta_tol / max(fnorm, 1e-300)))
         self.ksp.setTolerances(rtol=eta, atol=0.0)
+        # the reference of the objective's round-off-free energy differences
+        x = snes.getSolution()
+        x.copy(self._x_ref)
+        self._F.copy(self._F_ref)
+        self._e_ref = self._energy_at(x)
 
     def _newton(self, load: np.ndarray) -> bool:
         self._load.array[:] = load
@@ -517,7 +549,7 @@ class ForwardModel:
     def _adjoint_lagged(self, b, p) -> None:
         """K p = b (the tangent of an energy is symmetric) by GMRES on the shell
         tangent at u with the lagged factorisation, refactorised when slow."""
-        for attempt in range(2):
+        for _ in range(2):
             self._prepare_preconditioner()
             self.ksp.setOperators(self._J, self._A)
             self.ksp.setTolerances(rtol=self.adjoint_rtol, atol=0.0)

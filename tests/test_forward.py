@@ -239,3 +239,17 @@ def test_solves_start_from_the_nearest_remembered_equilibrium(beam):
     assert _norm(beam.comm, states[0] - states[1]) <= 1e-9 * _norm(beam.comm, states[1])
     with pytest.raises(ValueError, match="warm_starts"):
         lr.ForwardModel(beam, MATERIALS["neohookean"], warm_starts=-1)
+
+
+def test_energy_line_search_survives_round_off(beam):
+    # load changes of 1e-7: Newton's step lowers the energy by ~1e-14 of itself,
+    # below the energy's round-off; the line search must still take the full step
+    # (energy differences from the residuals), not cut it on noise
+    model = lr.ForwardModel(beam, MATERIALS["neohookean"])
+    load, dload = _patch_load(beam, (0, 0, 1500.0)), _patch_load(beam, (0, 300.0, 300.0))
+    model.solve(load)
+    for k in range(1, 9):
+        n = model.newton_iterations
+        model.solve(load + 1e-7 * k * dload)
+        assert model.newton_iterations - n == 1, model.residual_history
+        assert model.residual_history[-1] < 1e-4 * model.residual_history[0]
