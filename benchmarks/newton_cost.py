@@ -41,7 +41,7 @@ E, NU = 4500.0, 0.49
 
 CONFIGS = {
     "newton": {},  # the defaults
-    "snes-baseline": {"nonlinear_solver": "snes"},
+    "snes-direct": {"nonlinear_solver": "snes-direct"},
 }
 
 
@@ -149,7 +149,7 @@ def main(argv=None):
     args = p.parse_args(argv)
     if args.refactor_iterations is not None:
         CONFIGS["newton"] = {"refactor_iterations": args.refactor_iterations}
-    configs = ["newton"] + (["snes-baseline"] if args.baseline else [])
+    configs = ["newton"] + (["snes-direct"] if args.baseline else [])
     runs = [(name, None) for name in configs]
     if args.trial_scale is not None:
         runs.insert(1, ("newton", args.trial_scale))

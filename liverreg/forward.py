@@ -6,10 +6,10 @@ its derivative again. The external load b is a vector of nodal forces: dead load
 control puts on the loaded nodes, so tractions and plain nodal forces share one
 code path. PETSc does the solving: a factorisation reused for every right-hand
 side and for the adjoint when the model is linear; otherwise Newton's method with
-automatic load stepping, by default liverreg's own (see `ForwardModel`): a line
-search on the strain energy, and the Newton and adjoint systems solved by GMRES
-with a lagged factorisation of the tangent as preconditioner and the exact
-tangent applied matrix-free, refactorised only when GMRES slows down.
+automatic load stepping: PETSc's SNES (see `ForwardModel`) with a line search
+on the potential energy, and the Newton and adjoint systems solved by GMRES with
+a lagged factorisation of the tangent as preconditioner and the exact tangent
+applied matrix-free, refactorised only when GMRES slows down.
 """
 
 from __future__ import annotations
@@ -95,31 +95,42 @@ class ForwardModel:
     """Static equilibrium of a body under nodal loads, with its adjoint.
 
     For a nonlinear material, ``nonlinear_solver="newton"`` (the default) is
-    Newton's method on the minimisation of the potential energy:
+    PETSc's SNES (``newtonls``) set up for the minimisation of the potential
+    energy (`NEWTON`):
 
-    * the step length is chosen on the energy (Armijo backtracking, full step
-      first): the energy is what Newton's step decreases for a hyperelastic body,
-      while the residual norm, a poor merit function for a nearly incompressible
-      one, makes a norm-based line search cut good steps to a tenth (19 iterations
-      instead of 5 from zero on the phantom liver);
+    * the step length is chosen by SNES's ``bt`` line search on the energy, set
+      as SNES's objective (Armijo backtracking, full step first, the residual as
+      the energy's slope): the energy is what Newton's step decreases for a
+      hyperelastic body, while the residual norm, a poor merit function for a
+      nearly incompressible one, makes a norm-based line search cut good steps
+      to a tenth (19 iterations instead of 5 from zero on the phantom liver, by
+      measured with exact Newton steps).
+      Among SNES's line searches, measured from zero on the phantom: bt on the
+      energy 7 iterations, ``cp`` 8, ``l2`` 8, ``basic`` 6 (basic has no
+      safeguard but load stepping, so it is not the default);
     * each Newton system, and the adjoint system, is solved by GMRES (right
-      preconditioned, so on the true residual) with the tangent applied
-      matrix-free at the current state, preconditioned by a factorisation of the
-      tangent at an earlier state (a "lagged" one). Nearby states (successive
-      Newton iterates, the evaluations of a registration, the clouds of a
-      sequence) have nearby tangents, so GMRES needs a few iterations, each a
-      fraction of a factorisation's cost. Once a solve needs more than
-      ``refactor_iterations`` iterations, the tangent is reassembled and
+      preconditioned, so on the true residual) on the tangent applied
+      matrix-free at the Newton iterate (a PETSc Python matrix), preconditioned
+      by a factorisation of the tangent at an earlier state (a "lagged" one,
+      kept with ``PC.setReusePreconditioner``). Nearby states (successive Newton
+      iterates, the evaluations of a registration, the clouds of a sequence)
+      have nearby tangents, so GMRES needs a few iterations, each a fraction of
+      a factorisation's cost. Once a solve needs more than
+      ``refactor_iterations`` iterations (or fails within 4 times as many, its
+      last iterate then being the step), the tangent is reassembled and
       refactorised at the state of the next solve;
-    * the Newton systems are solved inexactly, to a relative residual eta =
-      ||F|| / ||load||, which keeps Newton's quadratic convergence, and at most
-      1e-3: with a lagged factorisation GMRES gains about a decade per
-      iteration, so a tighter solve costs an iteration or two while a looser
-      one costs Newton iterations (from zero on the phantom: 9 at 0.1, 7 at
-      1e-3); the adjoint one to ``adjoint_rtol``.
+    * the Newton systems are solved inexactly (set in SNES's update hook), to a
+      relative residual eta = ||F|| / ||load||, which keeps Newton's quadratic
+      convergence, and at most 1e-3: with a lagged factorisation GMRES gains
+      about a decade per iteration, so a tighter solve costs an iteration or two
+      while a looser one costs Newton iterations (from zero on the phantom: 9
+      at 0.1, 7 at 1e-3; SNES's Eisenstat-Walker ``snes_ksp_ew`` instead: 123
+      iterations, load steps included); the adjoint one to ``adjoint_rtol``.
 
-    ``nonlinear_solver="snes"`` is PETSc's SNES Newton with every step's tangent
-    factorised afresh, configured by ``petsc_options`` (`NEWTON` by default).
+    ``nonlinear_solver="snes-direct"`` is liverreg 0.1's SNES: ``bt`` on the
+    residual norm, every step's tangent factorised afresh (`DIRECT_NEWTON`).
+    Both stop on ``snes_rtol`` or on an absolute residual: the largest of
+    ``snes_atol``, ``load_rtol`` times the load, and a round-off floor.
 
     Args:
         body: the body, with a non-empty ``fixed`` zone.
@@ -128,14 +139,11 @@ class ForwardModel:
         traction: optional dead traction on the ``loaded`` zone (UFL, Pa).
         dirichlet: displacement imposed on the fixed zone: None (clamped), or a
             callable ``x -> (3, n)`` array / `dolfinx.fem.Function` to interpolate.
-        petsc_options: options for PETSc, without a prefix. A linear material:
-            its KSP (`LINEAR_SOLVER`). ``"snes"``: SNES and its KSP (`NEWTON`).
-            ``"newton"``: the factorisation (``pc_*``, ``mat_mumps_*``), the
-            Krylov method (``ksp_*``, GMRES by default; ``preonly`` is refused:
-            the adjoint must be exact) and the SNES names of Newton's tolerances
-            ``snes_rtol``, ``snes_atol``, ``snes_max_it`` (`KRYLOV_NEWTON`), plus
-            ``snes_monitor`` (print the residuals) and ``snes_linesearch_type``
-            (``basic``, or ``bt`` read as the energy line search).
+        petsc_options: options for PETSc, without a prefix, passed through to
+            the KSP of a linear material (`LINEAR_SOLVER`), or to SNES, its line
+            search, KSP and PC (`NEWTON`, `DIRECT_NEWTON`); ``ksp_type preonly``
+            is refused by ``"newton"``: it would apply the lagged factorisation
+            as if it were the tangent, and the adjoint must be exact.
         quadrature_degree: of the internal energy; P1 strains are cell-wise
             constant, so 1 is exact for every material here.
         load_quadrature_degree: of the dead loads (UFL would otherwise estimate
@@ -146,9 +154,10 @@ class ForwardModel:
             the norm of the loads (sought and current): a warm start's first
             residual can be so small that ``snes_rtol`` alone would ask for less
             than round-off.
-        nonlinear_solver: ``"newton"`` (default) or ``"snes"``, see above.
-        line_search: of ``"newton"``: ``"energy"`` (default) or ``"basic"``
-            (always the full step; load stepping is then the only safeguard).
+        nonlinear_solver: ``"newton"`` (default) or ``"snes-direct"``, see above.
+        line_search: of ``"newton"``: ``"energy"`` (default: SNES's ``bt`` on the
+            energy) or ``"basic"`` (always the full step; load stepping is then
+            the only safeguard); ``snes_linesearch_type`` overrides it.
         refactor_iterations: of ``"newton"``: a GMRES solve that needs more
             iterations than this has the tangent refactorised before the next
             solve. Default 5: a solve on a fresh factorisation needs 1 or 2, and a

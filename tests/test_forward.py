@@ -153,9 +153,10 @@ def test_failed_factorisation_raises_instead_of_returning_inf(beam):
 
 
 @pytest.mark.parametrize("name", ["neohookean", "svk"])
-def test_newton_matches_snes_and_its_adjoint(beam, name):
-    # liverreg's Newton (lagged factorisation, GMRES, energy line search) and
-    # PETSc's SNES with exact factorisations find the same state and adjoint
+def test_lagged_newton_matches_direct_newton_and_its_adjoint(beam, name):
+    # SNES with a lagged factorisation, GMRES and the energy line search, and
+    # SNES with exact factorisations and bt on the residual norm, find the same
+    # state and adjoint
     load = _patch_load(beam, (0, 300.0, 1500.0))
     ours = lr.ForwardModel(beam, MATERIALS[name])
     ref = lr.ForwardModel(beam, MATERIALS[name], nonlinear_solver="snes-direct")
