@@ -331,6 +331,7 @@ class ForwardModel:
         if not self._lagged:
             self.snes.setJacobian(self._eval_tangent, self._A)
             self.snes.setFromOptions()
+            self._rtol, self._atol_option = self.snes.getTolerances()[:2]
             return
         self._du = fem.Function(body.V)
         self._du_vec = _compat.petsc_vec(self._du)
@@ -348,6 +349,12 @@ class ForwardModel:
         self.snes.setJacobian(self._eval_lagged_tangent, self._J, self._A)
         self.snes.setUpdate(self._forcing_term)
         self.snes.setFromOptions()
+        self._rtol, self._atol_option = self.snes.getTolerances()[:2]
+        # SNES and KSP have read their options: free their slots (PETSc 3.18's
+        # options table is bounded); PC and MUMPS read theirs at factorisation
+        for k in opts:
+            if k.startswith(("snes_", "ksp_")):
+                PETSc.Options().delValue(self.prefix + k)
         self._x_ref, self._F_ref, self._Fw = (self._x.duplicate() for _ in range(3))
         self._e_ref = 0.0
         # right preconditioning: GMRES minimises the true residual, which the
@@ -529,10 +536,7 @@ class ForwardModel:
         # the internal forces are about the load balanced now or the one sought
         sq = np.array([load @ load, self._state_load @ self._state_load])
         scale = np.sqrt(self.body.comm.allreduce(sq, op=MPI.SUM).max())
-        opts = PETSc.Options()
-        self._rtol = float(opts.getReal(self.prefix + "snes_rtol", 1e-10))
-        self._atol = max(float(opts.getReal(self.prefix + "snes_atol", 0.0)),
-                         self.load_rtol * scale, self.residual_floor)
+        self._atol = max(self._atol_option, self.load_rtol * scale, self.residual_floor)
         self._eta_ref = scale if scale > 0 else 1.0
         self.snes.setTolerances(atol=self._atol)
         x = self._x.copy()
