@@ -12,9 +12,28 @@ iterations, ms per evaluation (forward / adjoint), force error against
 ``true-forces.npy``; then a cold Newton solve from zero on the phantom
 (``meshes/phantom.msh``) under a load that moves it by about 1 cm.
 
-``--baseline`` also runs PETSc's SNES as liverreg 0.1 used it (``bt`` line
-search on the residual norm, a fresh LU per Newton step and for the adjoint),
-so that one run shows before and after. ``--trial-scale S`` also runs the
+``--baseline`` also runs PETSc's SNES as liverreg 0.1 used it
+(``nonlinear_solver="snes-direct"``: ``bt`` line search on the residual norm, a
+fresh LU per Newton step and for the adjoint), so that one run shows before and
+after.
+
+Measured 2026-12-15 (``--steps 3``, host, Debian 12, PETSc 3.18; the machine is
+shared, so compare the counts more than the seconds), the Newton of liverreg's
+own loop and line search (before) against the same gains on PETSc SNES (after:
+``bt`` on the energy as SNES objective, shell tangent, lagged Cholesky):
+
+| cloud | evals | Newton its before / after | factorisations | GMRES its | error % |
+|---|---|---|---|---|---|
+| 0 | 36 | 182 / 176 | 75 / 64 | 1242 / 1046 | 9.86 / 9.86 |
+| 1 | 11 | 109 / 64 | 60 / 24 | 1046 / 392 | 6.93 / 6.93 |
+| 2 | 11 | 93 / 85 | 47 / 31 | 787 / 581 | 9.25 / 9.25 |
+
+warm updates: 29.3 s before (the run shared the machine with tests) and 10.8 s
+after per update; cold phantom solve: 7 Newton iterations, 3 factorisations,
+26 GMRES iterations both, 1.72 s before and 1.22 s after. Where the fewer
+iterations after come from is not isolated; the two differ in a GMRES solve
+stopped at its limit (now its step is kept and the next step has a fresh
+factorisation; before it was redone on a fresh one) and in bt's details. ``--trial-scale S`` also runs the
 sequence with L-BFGS-B's first trial step of each warm update made S times the
 norm of the previous control instead of 1 N (by scaling the optimiser's
 variable; the stopping rule is unchanged in the control): that trial step, five
