@@ -367,7 +367,7 @@ class ForwardModel:
         self.snes.setMaxLinearSolveFailures(1 << 30)
         self._factored = False  # whether the PC holds a factorisation of _A
         self._refactor = False  # a solve was slow or failed: refactorise for the next one
-        self._eta_ref, self._eta_tol = 1.0, 0.0  # of the forcing term, set per solve
+        self._eta_ref = self._eta_scale = self._eta_tol = 0.0  # forcing term, set per solve
 
     # -- callbacks for SNES -------------------------------------------------------
     def _eval_residual(self, snes, x, F) -> None:
@@ -523,6 +523,8 @@ class ForwardModel:
         fnorm = snes.getFunctionNorm()
         if its == 0:
             self._eta_tol = max(self._atol, self._rtol * fnorm)
+            if self._eta_scale == 0:  # no load either way: relative to the first residual
+                self._eta_ref = fnorm if fnorm > 0 else 1.0
         eta = min(1e-3, max(fnorm / self._eta_ref, 0.1 * self._eta_tol / max(fnorm, 1e-300)))
         self.ksp.setTolerances(rtol=eta, atol=0.0)
         # the reference of the objective's round-off-free energy differences
@@ -537,7 +539,7 @@ class ForwardModel:
         sq = np.array([load @ load, self._state_load @ self._state_load])
         scale = np.sqrt(self.body.comm.allreduce(sq, op=MPI.SUM).max())
         self._atol = max(self._atol_option, self.load_rtol * scale, self.residual_floor)
-        self._eta_ref = scale if scale > 0 else 1.0
+        self._eta_scale = self._eta_ref = scale
         self.snes.setTolerances(atol=self._atol)
         x = self._x.copy()
         # every iterate satisfies the Dirichlet condition: the Newton steps are
