@@ -153,12 +153,13 @@ def test_failed_factorisation_raises_instead_of_returning_inf(beam):
 
 
 @pytest.mark.parametrize("name", ["neohookean", "svk"])
-def test_newton_matches_snes_and_its_adjoint(beam, name):
-    # liverreg's Newton (lagged factorisation, GMRES, energy line search) and
-    # PETSc's SNES with exact factorisations find the same state and adjoint
+def test_lagged_newton_matches_direct_newton_and_its_adjoint(beam, name):
+    # SNES with a lagged factorisation, GMRES and the energy line search, and
+    # SNES with exact factorisations and bt on the residual norm, find the same
+    # state and adjoint
     load = _patch_load(beam, (0, 300.0, 1500.0))
     ours = lr.ForwardModel(beam, MATERIALS[name])
-    ref = lr.ForwardModel(beam, MATERIALS[name], nonlinear_solver="snes")
+    ref = lr.ForwardModel(beam, MATERIALS[name], nonlinear_solver="snes-direct")
     u, u_ref = ours.solve(load).x.array.copy(), ref.solve(load).x.array.copy()
     own = slice(0, 3 * beam.n_owned)
     assert _norm(beam.comm, u[own] - u_ref[own]) <= 1e-9 * _norm(beam.comm, u_ref[own])
@@ -204,7 +205,7 @@ def test_slow_gmres_triggers_a_refactorisation(beam):
 def test_line_searches_agree(beam, line_search):
     load = _patch_load(beam, (0, 0, 3000.0))
     model = lr.ForwardModel(beam, MATERIALS["neohookean"], line_search=line_search)
-    ref = lr.ForwardModel(beam, MATERIALS["neohookean"], nonlinear_solver="snes")
+    ref = lr.ForwardModel(beam, MATERIALS["neohookean"], nonlinear_solver="snes-direct")
     own = slice(0, 3 * beam.n_owned)
     u = model.solve(load).x.array[own]
     u_ref = ref.solve(load).x.array[own]
@@ -217,8 +218,6 @@ def test_line_searches_agree(beam, line_search):
     ({"refactor_iterations": 0}, "refactor_iterations"),
     ({"adjoint_rtol": 0.0}, "adjoint_rtol"),
     ({"petsc_options": {"ksp_type": "preonly"}}, "preonly"),
-    ({"petsc_options": {"snes_linesearch_type": "cp"}}, "snes_linesearch_type"),
-    ({"petsc_options": {"snes_lag_jacobian": 2}}, "nonlinear_solver='snes'"),
 ])
 def test_newton_options_are_checked(beam, kwargs, match):
     with pytest.raises(ValueError, match=match):
@@ -241,3 +240,17 @@ def test_solves_start_from_the_nearest_remembered_equilibrium(beam):
     assert _norm(beam.comm, states[0] - states[1]) <= 1e-9 * _norm(beam.comm, states[1])
     with pytest.raises(ValueError, match="warm_starts"):
         lr.ForwardModel(beam, MATERIALS["neohookean"], warm_starts=-1)
+
+
+def test_energy_line_search_survives_round_off(beam):
+    # load changes of 1e-7: Newton's step lowers the energy by ~1e-14 of itself,
+    # below the energy's round-off; the line search must still take the full step
+    # (energy differences from the residuals), not cut it on noise
+    model = lr.ForwardModel(beam, MATERIALS["neohookean"])
+    load, dload = _patch_load(beam, (0, 0, 1500.0)), _patch_load(beam, (0, 300.0, 300.0))
+    model.solve(load)
+    for k in range(1, 9):
+        n = model.newton_iterations
+        model.solve(load + 1e-7 * k * dload)
+        assert model.newton_iterations - n == 1, model.residual_history
+        assert model.residual_history[-1] < 1e-4 * model.residual_history[0]
