@@ -33,7 +33,8 @@ after per update; cold phantom solve: 7 Newton iterations, 3 factorisations,
 26 GMRES iterations both, 1.72 s before and 1.22 s after. Where the fewer
 iterations after come from is not isolated; the two differ in a GMRES solve
 stopped at its limit (now its step is kept and the next step has a fresh
-factorisation; before it was redone on a fresh one) and in bt's details. ``--trial-scale S`` also runs the
+factorisation; before it was redone on a fresh one) and in bt's details.
+``--trial-scale S`` also runs the
 sequence with L-BFGS-B's first trial step of each warm update made S times the
 norm of the previous control instead of 1 N (by scaling the optimiser's
 variable; the stopping rule is unchanged in the control): that trial step, five
