@@ -57,6 +57,9 @@ import numpy as np
 import liverreg as lr
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "meshes"))
+from phantom import tool_patch  # noqa: E402
+
 E, NU = 4500.0, 0.49
 
 CONFIGS = {
@@ -131,10 +134,7 @@ def phantom_cold(kwargs: dict, repeat: int = 3) -> dict:
     """Newton from zero on the phantom, a traction on the demo's patch (~1 cm)."""
     mesh_file = ROOT / "meshes" / "phantom.msh"
     points, _, groups, _ = lr.read_mesh_file(mesh_file)
-    anterior = np.unique(groups["matching"])
-    tool = np.array([-0.04, 0.2, 0.0])
-    centre = points[anterior[np.argmin(np.linalg.norm(points[anterior] - tool, axis=1))]]
-    patch = lr.Ball(tuple(centre), 0.02) & lr.NormalCone((0, 1, 0), 60.0)
+    patch, _ = tool_patch(points, groups)
     body = lr.load_mesh(mesh_file, fixed="fixed", loaded=patch, matching="matching")
     control = lr.Control(body, "l2")
     load = control.load(control.uniform((0.0, -225.0, -75.0)))
