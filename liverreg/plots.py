@@ -124,11 +124,7 @@ def plot_convergence(path: str | os.PathLike, history: Sequence, title: str | No
         ax.grid(True, which="both", alpha=0.3)
     if title:
         fig.suptitle(title)
-    fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, path)
 
 
 def plot_forces(path: str | os.PathLike, forces: np.ndarray, truth: np.ndarray | None = None,
@@ -158,6 +154,10 @@ def plot_forces(path: str | os.PathLike, forces: np.ndarray, truth: np.ndarray |
     ax.legend(fontsize=7, ncol=2)
     if title:
         ax.set_title(title)
+    return _save(plt, fig, path)
+
+
+def _save(plt, fig, path: str | os.PathLike) -> Path:
     fig.tight_layout()
     path = Path(path)
     fig.savefig(path, dpi=120)

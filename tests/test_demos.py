@@ -15,13 +15,18 @@ from mpi4py import MPI
 pytestmark = pytest.mark.skipif(MPI.COMM_WORLD.size > 1, reason="runs the demos in processes")
 
 
-def test_force_demos(tmp_path):
+def _demo(tmp_path, *names):
+    """`liverreg demo NAMES --quick` into tmp_path; the finished process."""
     exe = Path(sys.executable).with_name("liverreg")
     cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "liverreg.cli"]
-    proc = subprocess.run(cmd + ["demo", "force", "hyperelastic", "--quick", "--out",
-                                 str(tmp_path)], capture_output=True, text=True,
-                          env=dict(os.environ), timeout=600)
+    proc = subprocess.run(cmd + ["demo", *names, "--quick", "--out", str(tmp_path)],
+                          capture_output=True, text=True, env=dict(os.environ), timeout=600)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    return proc
+
+
+def test_force_demos(tmp_path):
+    proc = _demo(tmp_path, "force", "hyperelastic")
     for name, steps in (("force", 3), ("hyperelastic", 2)):
         d = tmp_path / name
         s = json.loads((d / "summary.json").read_text())
@@ -36,12 +41,7 @@ def test_force_demos(tmp_path):
 
 
 def test_sparse_and_forward_demos(tmp_path):
-    exe = Path(sys.executable).with_name("liverreg")
-    cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "liverreg.cli"]
-    proc = subprocess.run(cmd + ["demo", "sparse", "forward", "--quick", "--out",
-                                 str(tmp_path)], capture_output=True, text=True,
-                          env=dict(os.environ), timeout=600)
-    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    proc = _demo(tmp_path, "sparse", "forward")
     assert "rigid ICP only: TRE" in proc.stdout and "rigid + elastic: TRE" in proc.stdout
     assert (tmp_path / "sparse" / "sparse_registration.png").stat().st_size > 0
     u = np.load(tmp_path / "forward" / "phantom_displacement.npy")
