@@ -155,9 +155,16 @@ class ForwardModel:
             residual can be so small that ``snes_rtol`` alone would ask for less
             than round-off.
         nonlinear_solver: ``"newton"`` (default) or ``"snes-direct"``, see above.
-        line_search: of ``"newton"``: ``"energy"`` (default: SNES's ``bt`` on the
-            energy) or ``"basic"`` (always the full step; load stepping is then
-            the only safeguard); ``snes_linesearch_type`` overrides it.
+        line_search: of ``"newton"``: ``"basic"`` (default: the full Newton step,
+            with load stepping as the safeguard) or ``"energy"`` (SNES's ``bt`` on
+            the energy); ``snes_linesearch_type`` overrides it. Why the full step:
+            from a nearby equilibrium (warm starts, the evaluations of a
+            registration) it is what converges quadratically, and it measured best
+            from rest too (6 iterations on the phantom against 7 for bt on the
+            energy); bt's test of the energy decrease becomes a coin flip on
+            round-off near a solution, and on the published neo-Hookean s3 it
+            failed (SNES reason -6) at 34 trial points in 4 frames, where the full
+            step failed at none.
         refactor_iterations: of ``"newton"``: a GMRES solve that needs more
             iterations than this has the tangent refactorised before the next
             solve. Default 5: a solve on a fresh factorisation needs 1 or 2, and a
@@ -195,7 +202,7 @@ class ForwardModel:
                  petsc_options: dict | None = None, quadrature_degree: int = 1,
                  load_quadrature_degree: int = 4, max_load_steps: int = 64,
                  load_rtol: float = 1e-11, nonlinear_solver: str = "newton",
-                 line_search: str = "energy", refactor_iterations: int = 5,
+                 line_search: str = "basic", refactor_iterations: int = 5,
                  adjoint_rtol: float = 1e-10, warm_starts: int = 8):
         if "fixed" not in body.zones:
             raise ValueError("the body has no fixed zone: equilibrium would not be unique")
