@@ -15,7 +15,7 @@ import numpy as np
 from dolfinx import fem
 
 from .mesh import Body
-from .results import input_tetrahedra, write_mesh_xdmf, zone_field
+from .results import write_mesh_xdmf, zone_field
 
 
 def write_xdmf(path: str | os.PathLike, body: Body, *functions: fem.Function,
@@ -28,10 +28,11 @@ def write_xdmf(path: str | os.PathLike, body: Body, *functions: fem.Function,
 
     Args:
         functions: P1 fields of the body (e.g. `ForwardModel.u`).
-        tets: the input tetrahedra (c, 4); gathered from the mesh when None.
+        tets: the tetrahedra (c, 4) to write; the input file's (`Body.input_cells`)
+            when None.
     """
     path = Path(path)
-    tets = input_tetrahedra(body) if tets is None else np.asarray(tets)
+    tets = body.input_cells if tets is None else np.asarray(tets)
     data = {"zones": zone_field(body)}
     for u in functions:
         bs = u.function_space.dofmap.index_map_bs

@@ -54,7 +54,7 @@ class Body:
     input_points: np.ndarray
     dof_input: np.ndarray
     #: (c, 4) tetrahedra of the input file, in its node numbering (every rank)
-    input_cells: np.ndarray | None = field(repr=False, default=None)
+    input_cells: np.ndarray = field(repr=False, default=None)
     _input_dof: np.ndarray = field(repr=False, default=None)
     _global_input: np.ndarray = field(repr=False, default=None)
 

@@ -256,25 +256,6 @@ def versions() -> dict:
 
 
 # -- geometry --------------------------------------------------------------------------
-def input_tetrahedra(body: Body) -> np.ndarray:
-    """The tetrahedra (c, 4) in input node numbering, gathered from the partition.
-
-    Sorted (by their sorted nodes) so that the answer does not depend on the
-    partition; the CLI passes the file's own tetrahedra instead.
-    """
-    from . import _compat
-
-    msh = body.mesh
-    tdim = msh.topology.dim
-    n_cells = msh.topology.index_map(tdim).size_local
-    node_input = np.asarray(msh.geometry.input_global_indices, dtype=np.int64)
-    tets = node_input[_compat.geometry_dofmap(msh)[:n_cells]]
-    parts = body.comm.allgather(tets)
-    tets = np.concatenate(parts)
-    key = np.sort(tets, axis=1)
-    return tets[np.lexsort(key.T[::-1])]
-
-
 def zone_field(body: Body) -> np.ndarray:
     """Per input node, the bit mask of the zones it is in (`liverreg.mesh.ZONE_BITS`)."""
     out = np.zeros(body.n_input, dtype=np.int32)
@@ -441,7 +422,7 @@ def save_result(out: str | os.PathLike, result, control, *, cloud=None, rigid=No
     """
     body = control.body
     if tets is None:
-        tets = input_tetrahedra(body)
+        tets = body.input_cells
     fields = result_fields(result, control, rigid, length_scale)
     report = registration_report(result, control, cloud, rigid, length_scale, length_unit,
                                  inputs, extra)
@@ -554,7 +535,7 @@ def read_result(directory: str | os.PathLike) -> dict:
 
 
 __all__ = ["CHECKPOINT", "FORCE_COLUMNS", "Checkpoint", "ForcesCSV", "OutputExistsError",
-           "atomic_write", "durable_write", "file_hash", "find_partial", "input_tetrahedra",
-           "output_dir", "read_forces_csv", "read_result", "registration_report",
+           "atomic_write", "durable_write", "file_hash", "find_partial", "output_dir",
+           "read_forces_csv", "read_result", "registration_report",
            "result_fields", "save_json", "save_npy", "save_result", "write_mesh_xdmf",
            "write_series_xdmf"]

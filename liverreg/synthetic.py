@@ -86,7 +86,12 @@ class SparseCase:
 
 
 def input_tetrahedra(body: Body) -> np.ndarray:
-    """The body's tetrahedra in input node numbering, (c, 4), on every rank."""
+    """The body's tetrahedra in input node numbering, (c, 4), on every rank.
+
+    In dolfinx's cell order, rank after rank, not the file's (`Body.input_cells`):
+    the seeded cases of ``benchmarks/sparse_registration.py`` were drawn from this
+    order, so changing it would change them (and it depends on the partition).
+    """
     from . import _compat
 
     msh = body.mesh

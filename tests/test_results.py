@@ -106,7 +106,7 @@ def test_forces_csv_and_series(registration, tmp_path):
     assert np.allclose(np.column_stack([back["fx"], back["fy"], back["fz"]]), forces)
     assert np.allclose(back["norm"], np.linalg.norm(forces, axis=1))
     assert list(back["converged"]) == [1, 0] and list(back["evaluations"]) == [10, 11]
-    tets = results.input_tetrahedra(body)
+    tets = body.input_cells
     steps = [{"displacement": k * result.displacement} for k in range(3)]
     results.write_series_xdmf(tmp_path / "s.xdmf", body.input_points, tets, steps)
     assert (tmp_path / "s.h5").exists()
