@@ -164,7 +164,8 @@ class Misfit:
         idx = f.ravel()
         grad = np.column_stack([np.bincount(idx, weights=contrib[:, d], minlength=len(X))
                                 for d in range(3)])
-        self.last = {"distances": r, "projections": proj, "triangles": tri, "weights": w}
+        self.last = {"distances": r, "projections": proj, "triangles": tri, "weights": w,
+                     "barycentric": lam}
         return value, grad
 
     def _closest(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -217,6 +218,13 @@ class Misfit:
         out = np.zeros((self.body.n_owned, 3))
         out[self._dofs] = g[self._pos]
         return value, out.ravel()
+
+    def rms_of(self, value: float) -> float | None:
+        """The RMS distance from J's value, when J is half the mean squared distance
+        (the l2 loss with unit weights); None for other losses or weights."""
+        if self.loss == "l2" and np.all(self.weights == 1.0):
+            return float(np.sqrt(2.0 * value))
+        return None
 
     def rms(self) -> float:
         """Root mean square distance of the points at the last evaluation (metres)."""

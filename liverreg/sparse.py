@@ -411,13 +411,13 @@ class SparseRegistration:
             rf = PoseProjectedFunctional(self.model, self.control, misfit, cloud, T, **share)
         else:
             rf = ReducedFunctional(self.model, self.control, misfit, **share)
-        exact = misfit.loss == "l2" and np.all(misfit.weights == 1.0)
         rms_hist: list[float] = []
 
         def stop(it) -> str | None:
-            # Phi = J = 1/(2m) sum d^2 at the iterate itself: RMS = sqrt(2 Phi)
-            rms = (np.sqrt(2.0 * it.objective) if exact
-                   else float(np.sqrt(np.mean(misfit.last["distances"] ** 2))))
+            # from Phi = J at the iterate itself where it gives it, else from the last
+            # evaluation (the iterate L-BFGS-B's line search just accepted)
+            rms = misfit.rms_of(it.objective)
+            rms = misfit.rms() if rms is None else rms
             rms_hist.append(float(rms))
             if sigma > 0 and rms <= target:
                 bound = (f"the rigid fit's {rigid_rms * 1e3:.3g} mm <= " if rigid_rms is not None

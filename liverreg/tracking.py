@@ -36,7 +36,7 @@ import numpy as np
 
 from .control import Control, Regularisation
 from .forward import ConvergenceError, ForwardModel, LinearSolveError
-from .misfit import Misfit, _barycentric, load_points
+from .misfit import Misfit, load_points
 from .optimize import Iteration, _projected, control_bounds, minimize
 from .reduced import ReducedFunctional
 
@@ -225,14 +225,17 @@ class Tracker:
                        plausibility=self.plausibility, **options)
         failed_trial = res.reason.startswith("stopped at the last iterate")
         self.current = res.control
-        rf.evaluate(res.control)  # cached: the misfit's last evaluation is the iterate's
-        distances = rf.misfit.last["distances"]
+        rms = rf.misfit.rms_of(res.misfit)
+        if rms is None:  # from the distances at the control (the last evaluation may
+            # have been a line-search trial point)
+            rf.misfit.surface_value_and_gradient(rf.surface_displacement(res.control))
+            rms = rf.misfit.rms()
         return TrackingStep(
             step=k, force=res.force, moment=ctl.moment(res.control, self.moment_point),
             nodal_forces=res.nodal_forces, displacement=res.displacement,
             control=res.control, evaluations=res.evaluations, iterations=res.iterations,
             newton_iterations=0, time=time.perf_counter() - t0, misfit=res.misfit,
-            rms=float(np.sqrt(np.mean(distances ** 2))), reason=res.reason,
+            rms=rms, reason=res.reason,
             converged=res.success and not failed_trial, history=res.history,
             warnings=list(rf.misfit.warnings) + res.warnings)
 
@@ -253,9 +256,7 @@ class Tracker:
         last = mf.last
         du = rf.linearised_surface_response(c0, dc)
         f = mf.triangles[last["triangles"]]
-        X = mf.reference + rf.surface_displacement(c0)
-        lam = _barycentric(last["projections"], X[f[:, 0]], X[f[:, 1]], X[f[:, 2]])
-        du_p = np.einsum("jk,jkd->jd", lam, du[f])  # motion of each projection point
+        du_p = np.einsum("jk,jkd->jd", last["barycentric"], du[f])  # the projections' motion
         res = last["projections"] - mf.points
         r = np.linalg.norm(res, axis=1)
         normal = np.divide(res, r[:, None], out=np.zeros_like(res), where=r[:, None] > 0)
