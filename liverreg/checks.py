@@ -40,6 +40,12 @@ def body_size(points: np.ndarray) -> float:
     return float(np.linalg.norm(points.max(axis=0) - points.min(axis=0)))
 
 
+def triangle_reach(points: np.ndarray, triangles: np.ndarray) -> float:
+    """How far a point of a triangle can be from the triangle's centroid, at most (m)."""
+    t = points[triangles]
+    return float(np.max(np.linalg.norm(t - t.mean(axis=1)[:, None], axis=2)))
+
+
 def check_cloud(cloud: np.ndarray, surface_points: np.ndarray, triangles: np.ndarray,
                 body_points: np.ndarray, name: str = "the point cloud",
                 tree: cKDTree | None = None, reach: float | None = None) -> list[str]:
@@ -88,8 +94,7 @@ def check_cloud(cloud: np.ndarray, surface_points: np.ndarray, triangles: np.nda
     tree = cKDTree(surface_points) if tree is None else tree
     d, _ = tree.query(cloud)
     if reach is None:
-        t = surface_points[triangles]
-        reach = float(np.max(np.linalg.norm(t - t.mean(axis=1)[:, None], axis=2)))
+        reach = triangle_reach(surface_points, triangles)
     median = float(np.median(np.maximum(d - reach, 0.0)))
     if median > FAR_CLOUD * size:
         raise CloudError(f"{name} is far from the matching surface: median distance over "

@@ -28,7 +28,7 @@ import igl
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .checks import check_cloud
+from .checks import check_cloud, triangle_reach
 from .mesh import Body
 from .pointcloud import read_cloud
 
@@ -96,8 +96,7 @@ class Misfit:
         self.queries = {"subset": 0, "anchor": 0}
         self._radius = None  # first radius tried when a subset is chosen
         self._node_tree = cKDTree(self.reference)
-        t = self.reference[self.triangles]
-        self._reach = float(np.max(np.linalg.norm(t - t.mean(axis=1)[:, None], axis=2)))
+        self._reach = triangle_reach(self.reference, self.triangles)
         self.set_points(points, weights)
 
     def set_points(self, points, weights=None) -> None:

@@ -229,7 +229,7 @@ def minimize(rf: ReducedFunctional, c0: np.ndarray | None = None, bounds=None,
         # or, when every variable is boxed, -g itself (length sigma^2 |g_z|)
         sigma = 1.0
         if first_step is not None:
-            gz = np.linalg.norm(_projected(z0, rf(z0)[1], lo, hi))
+            gz = np.linalg.norm(_projected(z0, state["g"], lo, hi))  # recorded at z0
             boxed = bool(np.all(np.isfinite(lo)) and np.all(np.isfinite(hi)))
             sigma = np.sqrt(first_step / gz) if boxed else first_step
         zeta0 = z0 / sigma
