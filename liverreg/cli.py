@@ -291,30 +291,22 @@ def _is_number(w: str) -> bool:
 
 def read_matrix(path: str, length_scale: float) -> np.ndarray:
     """A 4x4 rigid transform (model to cloud frame) from a .npy or text file, in metres."""
-    from .pointcloud import _read_text
+    from .rigid import as_transform
 
     p = Path(path)
     if not p.is_file():
         raise CLIError(f"--rigid {path}: neither icp, none nor an existing file")
     try:
-        T = np.load(p) if p.suffix == ".npy" else _matrix_text(p, _read_text)
+        T = np.load(p) if p.suffix == ".npy" else np.loadtxt(
+            p, delimiter="," if "," in p.read_text() else None, ndmin=2)
     except Exception as e:  # noqa: BLE001 - say which file and why
         raise CLIError(f"--rigid {path}: cannot read a 4x4 matrix ({e})") from None
-    T = np.asarray(T, dtype=float)
-    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
-        raise CLIError(f"--rigid {path}: expected a finite 4x4 matrix, got shape {T.shape}")
-    R = T[:3, :3]
-    if not np.allclose(T[3], [0, 0, 0, 1], atol=1e-9) or \
-            not np.allclose(R.T @ R, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0:
-        raise CLIError(f"--rigid {path}: not a rigid transform (rotation with det +1, last row "
-                       "0 0 0 1)")
-    T = T.copy()
+    try:
+        T = as_transform(T).copy()
+    except ValueError as e:
+        raise CLIError(f"--rigid {path}: {e}") from None
     T[:3, 3] *= length_scale
     return T
-
-
-def _matrix_text(p: Path, _unused) -> np.ndarray:
-    return np.loadtxt(p, delimiter="," if "," in p.read_text() else None, ndmin=2)
 
 
 def read_truth(path: str) -> np.ndarray:
@@ -524,7 +516,9 @@ def read_cloud_model_frame(path: str, st: Settings, rigid: np.ndarray | None) ->
     if isinstance(cloud, Exception):
         raise CLIError(str(cloud))
     if rigid is not None:
-        cloud = (cloud - rigid[:3, 3]) @ rigid[:3, :3]
+        from .rigid import apply_transform, invert
+
+        cloud = apply_transform(invert(rigid), cloud)
     return cloud
 
 

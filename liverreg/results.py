@@ -277,10 +277,9 @@ def rms_distance(points: np.ndarray, cloud: np.ndarray, triangles: np.ndarray) -
 
 def apply_transform(T: np.ndarray | None, x: np.ndarray) -> np.ndarray:
     """x -> R x + t for a 4x4 homogeneous transform (identity when None)."""
-    if T is None:
-        return x
-    T = np.asarray(T, dtype=float)
-    return x @ T[:3, :3].T + T[:3, 3]
+    from .rigid import apply_transform as rigid_apply
+
+    return x if T is None else rigid_apply(np.asarray(T, dtype=float), x)
 
 
 def traction_field(control, c: np.ndarray) -> np.ndarray:
