@@ -27,7 +27,7 @@ from .materials import (  # noqa: E402
     material,
 )
 from .mesh import Body, MeshError, create_body, load_mesh, read_mesh_file  # noqa: E402
-from .misfit import Misfit, load_points  # noqa: E402
+from .misfit import LinearSurface, Misfit, load_points  # noqa: E402
 from .optimize import Iteration, RegistrationResult, control_bounds, minimize  # noqa: E402
 from .pointcloud import CloudError, read_cloud  # noqa: E402
 from .reduced import ReducedFunctional  # noqa: E402
@@ -75,7 +75,8 @@ _tidy_logging()
 
 __all__ = [
     "Ball", "Body", "Box", "CloudError", "Control", "ConvergenceError", "ForwardModel",
-    "Iteration", "LinearElastic", "LinearSolveError", "Material", "MeshError", "Misfit",
+    "Iteration", "LinearElastic", "LinearSolveError", "LinearSurface", "Material", "MeshError",
+    "Misfit",
     "NeoHookean", "NormalCone", "ReducedFunctional", "RegistrationResult", "Regularisation",
     "SaintVenantKirchhoff", "Tracker", "TrackingStep", "ZoneError", "control_bounds",
     "create_body", "load_mesh", "load_points", "material", "minimize", "read_cloud",

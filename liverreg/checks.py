@@ -46,9 +46,24 @@ def triangle_reach(points: np.ndarray, triangles: np.ndarray) -> float:
     return float(np.max(np.linalg.norm(t - t.mean(axis=1)[:, None], axis=2)))
 
 
+#: approximation allowed in the far-cloud test's neighbour search (a bound either way)
+_EPS = 1.0
+
+
+def _distinct(points: np.ndarray) -> np.ndarray:
+    """The distinct rows of points (sorted), by one lexicographic sort."""
+    if len(points) == 0:
+        return points
+    s = points[np.lexsort(points.T[::-1])]
+    keep = np.ones(len(s), dtype=bool)
+    keep[1:] = np.any(s[1:] != s[:-1], axis=1)
+    return s[keep]
+
+
 def check_cloud(cloud: np.ndarray, surface_points: np.ndarray, triangles: np.ndarray,
                 body_points: np.ndarray, name: str = "the point cloud",
-                tree: cKDTree | None = None, reach: float | None = None) -> list[str]:
+                tree: cKDTree | None = None, reach: float | None = None,
+                size: float | None = None) -> list[str]:
     """Refuse a cloud that cannot be registered onto the surface; return warnings.
 
     Args:
@@ -59,13 +74,14 @@ def check_cloud(cloud: np.ndarray, surface_points: np.ndarray, triangles: np.nda
         tree: a cKDTree of ``surface_points`` if one is at hand.
         reach: the largest distance of a triangle's point to its nearest node bound
             (computed when None).
+        size: `body_size` of ``body_points`` if known.
 
     Raises:
         CloudError: fewer than 3 distinct points, units off by a large factor, or
             a cloud far from the surface.
     """
     cloud = np.asarray(cloud, dtype=float)
-    distinct = np.unique(cloud, axis=0)
+    distinct = _distinct(cloud)
     if len(distinct) < 3:
         raise CloudError(f"{name} has {len(distinct)} distinct point(s): at least 3 are "
                          "needed to register anything")
@@ -74,7 +90,7 @@ def check_cloud(cloud: np.ndarray, surface_points: np.ndarray, triangles: np.nda
         warnings.append(f"{name} has {len(cloud) - len(distinct)} duplicated points "
                         "(kept: they weigh twice)")
     extent = np.sqrt(np.mean(np.sum((distinct - distinct.mean(axis=0)) ** 2, axis=1)))
-    used = np.unique(triangles)
+    used = np.flatnonzero(np.bincount(np.ravel(triangles), minlength=len(surface_points)))
     surf = surface_points[used]
     surf_extent = np.sqrt(np.mean(np.sum((surf - surf.mean(axis=0)) ** 2, axis=1)))
     ratio = extent / surf_extent if surf_extent > 0 else np.inf
@@ -88,11 +104,13 @@ def check_cloud(cloud: np.ndarray, surface_points: np.ndarray, triangles: np.nda
             guess = " (is it in metres while the mesh is in millimetres?)"
         raise CloudError(f"{name} is {ratio:.3g} times the size of the matching surface"
                          f"{guess}: the units do not agree")
-    size = body_size(body_points)
+    size = body_size(body_points) if size is None else size
     # a lower bound of each point's distance to the surface, cheap enough for every
-    # frame: to the nearest surface node, less the largest triangle's reach
+    # frame: to the nearest surface node, less the largest triangle's reach (the
+    # k-d tree's approximate neighbour is within (1 + eps) of the nearest)
     tree = cKDTree(surface_points) if tree is None else tree
-    d, _ = tree.query(cloud)
+    d, _ = tree.query(cloud, eps=_EPS)
+    d = d / (1.0 + _EPS)
     if reach is None:
         reach = triangle_reach(surface_points, triangles)
     median = float(np.median(np.maximum(d - reach, 0.0)))

@@ -17,6 +17,19 @@ c_T, delta = max_nodes |X - X_a|, so it is farther than R - delta from every clo
 point. The subset's answer is therefore exact whenever every point's distance is
 at most R - delta; when that check fails the subset is chosen anew at X (with a
 larger R if needed). Nothing is approximate: the result is that of the full tree.
+A new cloud (the next frame) keeps the subset: a new point within e_j of the
+anchor's cloud is farther than R - e_j - delta from every left-out triangle, and
+the check is made point by point with that room. A subset is chosen with room for
+the next cloud to differ from the current one as much as the last one did.
+
+The subset's own tree is not rebuilt at every state either: it is built with each
+triangle's box grown by rho (`TREE_MARGIN` of the mesh size) and queried with the
+triangles' current corners, which its boxes still bound until a node has moved by
+rho; libigl uses the boxes only to prune and the true corners at the leaves.
+For a surface that moves linearly with a control (a linear model,
+`linear_value_and_gradient`), only the subset's rows of the response are
+multiplied at each evaluation; the other nodes' motion is bounded by the norms of
+their rows times the control's change.
 
 In parallel every rank holds the whole deformed matching surface (gathered, it
 is small) and returns the derivative on the dofs it owns.
@@ -28,11 +41,103 @@ import igl
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .checks import check_cloud, triangle_reach
+from .checks import body_size, check_cloud, triangle_reach
 from .mesh import Body
 from .pointcloud import read_cloud
 
 LOSSES = ("l2", "huber", "trimmed")
+#: the near subset's tree has its boxes grown by this fraction of the mean triangle
+#: radius: it is rebuilt only when a node has moved that much (a fraction of the mesh
+#: size, whatever the units) since it was built
+TREE_MARGIN = 0.25
+
+
+def _moved(X: np.ndarray, Xa: np.ndarray) -> float:
+    """How far a node has moved from Xa to X, at most."""
+    d = X - Xa
+    return float(np.sqrt(np.max(np.einsum("ij,ij->i", d, d))))
+
+
+def _proven(near, hit, delta: float) -> bool:
+    """Whether a subset answer is that of the whole surface: each point j is within
+    R - e_j - delta of the subset, so no left-out triangle (farther than R from
+    every point of the anchor's cloud, of which j is within e_j, and moved by at
+    most delta since) can be closer."""
+    if hit is None or delta >= near.R:
+        return False
+    room = near.R - delta - near.slack
+    return bool(np.all(room > 0) and np.all(hit[-1] <= room * room))
+
+
+class LinearSurface:
+    """A matching surface whose displacement is linear in a vector c: u = u0 + S c.
+
+    Args:
+        u0: (n_match, 3) displacement of the matching nodes at c = 0.
+        S: (3 n_match, k) response of their displacement (node-major) to c.
+
+    Attributes:
+        gain: (n_match,) the norm of each node's 3 x k block of S, so that a node
+            moves by at most gain |dc| when c changes by dc.
+    """
+
+    def __init__(self, u0: np.ndarray, S: np.ndarray):
+        self.u0 = np.ascontiguousarray(u0, dtype=float)
+        self.S = np.ascontiguousarray(S, dtype=float)
+        if self.S.ndim != 2 or self.S.shape[0] != 3 * len(self.u0):
+            raise ValueError(f"S must be (3 n, k) with n = {len(self.u0)}, got {self.S.shape}")
+        blocks = self.S.reshape(len(self.u0), 3, -1)
+        G = np.einsum("nik,njk->nij", blocks, blocks)
+        self.gain = np.sqrt(np.maximum(np.linalg.eigvalsh(G)[:, -1], 0.0))
+
+    def displacement(self, c: np.ndarray) -> np.ndarray:
+        """u0 + S c as (n_match, 3)."""
+        return self.u0 + (self.S @ c).reshape(-1, 3)
+
+
+class _Near:
+    """The triangles near the cloud, chosen at an anchor state, with their tree.
+
+    Args:
+        X: (n, 3) the matching nodes at the anchor; R: the radius of the choice.
+        subset: indices of the chosen triangles; triangles: all of them.
+        rho: how far the tree's boxes are grown.
+        surface, c: the linear surface and its control at the anchor, if any.
+    """
+
+    def __init__(self, X, R, subset, triangles, rho, surface=None, c=None):
+        self.Xa, self.R, self.subset, self.rho = X.copy(), R, subset, rho
+        tris = triangles[subset]
+        self.nodes = np.unique(tris)
+        self.local = np.searchsorted(self.nodes, tris)  # corners as indices into nodes
+        self.E = np.arange(3 * len(subset), dtype=np.int64).reshape(-1, 3)
+        self.tree, self.tree_X, self.worst = None, None, np.inf
+        self.surface = surface
+        if surface is not None:
+            k = surface.S.shape[1]
+            self.c = np.array(c, dtype=float)
+            self.rows = np.ascontiguousarray(
+                surface.S.reshape(len(X), 3, k)[self.nodes].reshape(-1, k))
+            # the nodes' positions less their linear part: Xs = Xs0 + rows c
+            self.Xs0 = X[self.nodes] - (self.rows @ self.c).reshape(-1, 3)
+            out = np.ones(len(X), dtype=bool)
+            out[self.nodes] = False
+            self.out_gain = float(surface.gain[out].max()) if out.any() else 0.0
+
+    def build_tree(self, Xs: np.ndarray) -> None:
+        """libigl's tree on the subset at Xs, each triangle's box grown by rho.
+
+        The tree is given, for each triangle, the grown box's two corners and its
+        centre as a stand-in triangle, and queried with the true corners: its
+        boxes bound every triangle that moved by less than rho in each coordinate
+        since, so its pruning, and so its answer, is exact until then.
+        """
+        C = Xs[self.local]
+        boxes = np.stack([C.min(axis=1) - self.rho, C.max(axis=1) + self.rho,
+                          C.mean(axis=1)], axis=1).reshape(-1, 3)
+        self.tree = igl.AABB()
+        self.tree.init(np.ascontiguousarray(boxes), self.E)
+        self.tree_X = Xs.copy()
 
 
 def _barycentric(p: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
@@ -92,11 +197,18 @@ class Misfit:
         self.reference = body.input_points[self.nodes]
         self._pos, self._dofs = body.owned_dofs(self.nodes)
         self._serial = body.comm.size == 1
-        #: counts of closest-point queries: on the near subset, and subset (re)choices
-        self.queries = {"subset": 0, "anchor": 0}
+        #: counts of closest-point queries on the near subset, of subset (re)choices
+        #: and of builds of the subset's tree
+        self.queries = {"subset": 0, "anchor": 0, "tree": 0}
         self._radius = None  # first radius tried when a subset is chosen
+        # how far the last new cloud's points were from the previous one's, at most: a
+        # subset is chosen with that much room, so that it can serve the next cloud
+        self._shift = 0.0
+        self._near = None
+        self._farthest = 0.0  # the largest distance of a point seen with this cloud
         self._node_tree = cKDTree(self.reference)
         self._reach = triangle_reach(self.reference, self.triangles)
+        self._size = body_size(body.input_points)
         self.set_points(points, weights)
 
     def set_points(self, points, weights=None) -> None:
@@ -116,10 +228,23 @@ class Misfit:
                 raise ValueError(f"weights must be {m} finite values >= 0, not all zero")
         #: warnings on the cloud (duplicated points); bad clouds raise `CloudError`
         self.warnings = check_cloud(pts, self.reference, self.triangles, self.body.input_points,
-                                    tree=self._node_tree, reach=self._reach)
+                                    tree=self._node_tree, reach=self._reach, size=self._size)
         self.points, self.weights = np.ascontiguousarray(pts), w
+        near = getattr(self, "_near", None)
+        if near is not None:
+            # the subset was chosen for the anchor's cloud: a new point within e of
+            # one of those is farther than R - e from every left-out triangle
+            e, _ = near.cloud_tree.query(self.points)
+            near.slack = e
+            self._shift = float(e.max())
+            # the room the last cloud needed (its points' distances): a subset more
+            # than twice as wide as that costs more in queries than a new choice
+            self._radius = 2.0 * self._farthest + 0.25 * near.rbar
+            if near.R > 2.0 * (self._radius + self._shift):
+                near = None
+        self._farthest = 0.0
         self._cloud_tree = cKDTree(self.points)
-        self._near = None  # (anchor state, R, subset, its triangles): chosen at first use
+        self._near = near  # the triangles near the cloud, with their tree (chosen at first use)
         self.last = None  # details of the last evaluation, for diagnostics
 
     def surface_displacement(self, u_local: np.ndarray) -> np.ndarray:
@@ -138,8 +263,47 @@ class Misfit:
     def surface_value_and_gradient(self, u_match: np.ndarray) -> tuple[float, np.ndarray]:
         """J and dJ/du on the matching nodes (n_match, 3), given their displacement."""
         X = np.ascontiguousarray(self.reference + u_match)
+        near, hit = self._near, None
+        if near is not None:
+            delta = _moved(X, near.Xa)
+            if delta < near.R:
+                hit = self._query(near, X[near.nodes])
+                hit = hit if _proven(near, hit, delta) else None
+        if hit is None:
+            hit = self._choose(X)
+        value, g, nodes = self._value_and_gradient(*hit[:5])
+        if nodes is None:
+            return value, g
+        out = np.zeros_like(X)
+        out[nodes] = g
+        return value, out
+
+    def linear_value_and_gradient(self, surface: LinearSurface,
+                                  c: np.ndarray) -> tuple[float, np.ndarray]:
+        """J and dJ/dc for a matching surface that moves linearly with c (u = u0 + S c).
+
+        Only the rows of S of the nodes near the cloud are multiplied: the motion of
+        the others since the anchor is bounded by ``surface.gain`` |c - c_anchor|,
+        and computed in full only when that bound is not enough for the proof.
+        """
+        near, hit = self._near, None
+        if near is not None and near.surface is surface:
+            hit = self._query(near, near.Xs0 + (near.rows @ c).reshape(-1, 3))
+            if not _proven(near, hit, near.out_gain * float(np.linalg.norm(c - near.c))):
+                delta = _moved(self.reference + surface.displacement(c), near.Xa)
+                hit = hit if _proven(near, hit, delta) else None
+        if hit is None:
+            X = np.ascontiguousarray(self.reference + surface.displacement(c))
+            hit = self._choose(X, surface, c)
+        value, g, nodes = self._value_and_gradient(*hit[:5])
+        if nodes is None:
+            return value, surface.S.T @ g.ravel()
+        return value, self._near.rows.T @ g.ravel()
+
+    def _value_and_gradient(self, tri, proj, f, Xn, nodes):
+        """J and its derivative on the nodes Xn (their indices ``nodes``, None: all),
+        given each point's closest triangle (global index), point and local corners."""
         y = self.points
-        tri, proj = self._closest(X)
         res = proj - y
         r = np.linalg.norm(res, axis=1)
         w = self.weights.copy()
@@ -156,55 +320,66 @@ class Misfit:
         else:
             rho, scale = r**2 / 2, np.ones_like(r)
         value = float(w @ rho) / m
-        f = self.triangles[tri]
-        lam = _barycentric(proj, X[f[:, 0]], X[f[:, 1]], X[f[:, 2]])
+        self._farthest = max(self._farthest, float(r.max()))
+        lam = _barycentric(proj, Xn[f[:, 0]], Xn[f[:, 1]], Xn[f[:, 2]])
         coef = (w * scale / m)[:, None] * res
         contrib = (lam[:, :, None] * coef[:, None, :]).reshape(-1, 3)
         idx = f.ravel()
-        grad = np.column_stack([np.bincount(idx, weights=contrib[:, d], minlength=len(X))
+        grad = np.column_stack([np.bincount(idx, weights=contrib[:, d], minlength=len(Xn))
                                 for d in range(3)])
         self.last = {"distances": r, "projections": proj, "triangles": tri, "weights": w,
                      "barycentric": lam}
-        return value, grad
+        return value, grad, nodes
 
-    def _closest(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Closest triangle (index into ``triangles``) and point of each cloud point at X."""
-        y = self.points
-        if self._near is not None:
-            Xa, R, subset, tris = self._near
-            delta = float(np.sqrt(np.max(np.einsum("ij,ij->i", X - Xa, X - Xa))))
-            if delta < R:
-                sq, t, p = igl.point_mesh_squared_distance(y, X, tris)
-                self.queries["subset"] += 1
-                if sq.max() <= (R - delta) ** 2:  # no left-out triangle can be closer
-                    return subset[t], p
-        # choose the subset anew at X: start from the last radius, double until proven
+    def _query(self, near: _Near, Xs: np.ndarray):
+        """Each point's closest triangle and point on the near subset, its nodes at Xs."""
+        if near.tree is None or np.max(np.abs(Xs - near.tree_X)) > 0.999 * near.rho:
+            # the tree's boxes, grown by rho, no longer hold the triangles
+            near.build_tree(Xs)
+            self.queries["tree"] += 1
+        corners = np.ascontiguousarray(Xs[near.local].reshape(-1, 3))
+        sq, t, p = near.tree.squared_distance(corners, near.E, self.points)
+        self.queries["subset"] += 1
+        return near.subset[t], p, near.local[t], Xs, near.nodes, sq
+
+    def _choose(self, X: np.ndarray, surface: LinearSurface | None = None,
+                c: np.ndarray | None = None):
+        """Choose the near subset anew at X (anchor) and query it; the whole surface
+        when the subset would be all of it."""
         self.queries["anchor"] += 1
-        T = self.triangles
+        y, T = self.points, self.triangles
         corners = X[T]
         centre = corners.mean(axis=1)
         radius = np.sqrt(np.max(np.einsum("ijk,ijk->ij", corners - centre[:, None],
                                           corners - centre[:, None]), axis=1))
-        R = self._radius if self._radius is not None else float(radius.mean())
+        R = (self._radius if self._radius is not None else float(radius.mean())) + self._shift
+        lo, hi = y.min(axis=0), y.max(axis=0)
         while True:
-            d, _ = self._cloud_tree.query(centre, distance_upper_bound=R + radius.max())
-            subset = np.flatnonzero(d <= R + radius)
+            # triangles whose ball comes within R of a point: a box test first, then
+            # the cloud's k-d tree on what is left
+            reach = (R + radius)[:, None]
+            cand = np.flatnonzero(np.all((centre >= lo - reach) & (centre <= hi + reach),
+                                         axis=1))
+            d, _ = self._cloud_tree.query(centre[cand], distance_upper_bound=R + radius.max())
+            subset = cand[d <= R + radius[cand]]
             if len(subset) == 0:
                 R *= 2.0
                 continue
             if len(subset) == len(T):
                 _, t, p = igl.point_mesh_squared_distance(y, X, T)
                 self._near = None
-                return t, p
-            tris = np.ascontiguousarray(T[subset])
-            sq, t, p = igl.point_mesh_squared_distance(y, X, tris)
-            dmax = float(np.sqrt(sq.max()))
-            if dmax <= R:
+                return t, p, T[t], X, None
+            near = _Near(X, R, subset, T, TREE_MARGIN * float(radius.mean()), surface, c)
+            near.cloud_tree, near.slack = self._cloud_tree, np.zeros(len(y))
+            near.rbar = float(radius.mean())
+            hit = self._query(near, X[near.nodes])
+            dmax = float(np.sqrt(hit[-1].max()))
+            if _proven(near, hit, 0.0):
                 # next time, leave room for the state to move about as far as the
                 # points are off now (a failed check only costs a new choice)
                 self._radius = 2.0 * dmax + 0.25 * float(radius.mean())
-                self._near = (X.copy(), R, subset, tris)
-                return subset[t], p
+                self._near = near
+                return hit[:-1]
             R = max(2.0 * R, 2.0 * dmax)
 
     def value_and_gradient(self, u_local: np.ndarray) -> tuple[float, np.ndarray]:
@@ -232,4 +407,4 @@ class Misfit:
         return float(np.sqrt(np.mean(self.last["distances"] ** 2)))
 
 
-__all__ = ["LOSSES", "Misfit", "load_points"]
+__all__ = ["LOSSES", "TREE_MARGIN", "LinearSurface", "Misfit", "load_points"]

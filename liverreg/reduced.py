@@ -17,12 +17,12 @@ import numpy as np
 
 from .control import Control, Regularisation
 from .forward import ForwardModel
-from .misfit import Misfit
+from .misfit import LinearSurface, Misfit
 
 #: "auto" uses the reduced operator for linear models up to this many control dofs
 DENSE_LIMIT = 600
 #: the arrays of a reduced operator (shared by functionals on one model, see ``share``)
-_OPERATOR = ("_u0", "_S", "_ST", "_X", "_u0_owned")
+_OPERATOR = ("_u0", "_S", "_surface", "_X", "_u0_owned")
 
 
 class ReducedFunctional:
@@ -97,7 +97,7 @@ class ReducedFunctional:
         self._S = S.reshape(-1, self.control.size)
         self._X = X_all  # owned dofs: the whole displacement is a product too
         self._u0_owned = u0.ravel()[: X_all.shape[0]].copy()
-        self._ST = np.ascontiguousarray(self._S.T)
+        self._surface = LinearSurface(self._u0, self._S)
 
     def set_points(self, points, weights=None) -> None:
         """Observe another cloud: the misfit's points change, everything else is kept
@@ -109,7 +109,7 @@ class ReducedFunctional:
         """Displacement (n_match, 3) of the matching nodes at control c, on every rank."""
         c = self.control.check(c)
         if self.dense:
-            return self._u0 + (self._S @ c).reshape(-1, 3)
+            return self._surface.displacement(c)
         return self.misfit.surface_displacement(self.displacement(c).x.array.reshape(-1, 3))
 
     def linearised_surface_response(self, c: np.ndarray, dc: np.ndarray) -> np.ndarray:
@@ -135,11 +135,11 @@ class ReducedFunctional:
             return value, grad.copy()
         t0 = time.perf_counter()
         if self.dense:
-            u_match = self._u0 + (self._S @ c).reshape(-1, 3)
+            # the misfit multiplies only the rows of S near the cloud (forward time
+            # is then part of the misfit's)
             t1 = time.perf_counter()
-            value, g_match = self.misfit.surface_value_and_gradient(u_match)
+            value, grad = self.misfit.linear_value_and_gradient(self._surface, c)
             t2 = time.perf_counter()
-            grad = self._ST @ g_match.ravel()
         else:
             u = self.model.solve(self.control.load(c))
             self._state = (self.model.solves, c.copy())

@@ -243,6 +243,7 @@ class Tracker:
         """Length in z of the Gauss-Newton (point-to-plane) minimiser along -grad."""
         rf, ctl = self.rf, self.control
         z0 = ctl.to_optimizer(c0)
+        computed = rf.evaluations
         _, g = rf(z0)
         lo, hi = (ctl.to_optimizer(b) for b in self.bounds)
         pg = _projected(z0, g, lo, hi)
@@ -252,7 +253,8 @@ class Tracker:
         dz = -pg / gn
         dc = ctl.from_optimizer(dz)
         mf = rf.misfit
-        mf.surface_value_and_gradient(rf.surface_displacement(c0))  # projections at c0
+        if rf.evaluations == computed:  # from the cache: the projections at c0 anew
+            mf.surface_value_and_gradient(rf.surface_displacement(c0))
         last = mf.last
         du = rf.linearised_surface_response(c0, dc)
         f = mf.triangles[last["triangles"]]

@@ -150,3 +150,85 @@ def test_set_points_equals_a_new_misfit(cap):
     with pytest.raises(ValueError, match="weights"):
         mf.set_points(y1, weights=np.ones(3))
 
+
+
+def _partial(cap, rng, m=80, axis=0):
+    y = _cloud(cap, rng, m=m, offset=1e-3)
+    return y[y[:, axis] > 0]  # a partial cloud, so that the subset is a real one
+
+
+@pytest.mark.parametrize("scale", [1e-3, 3e-3])  # motions of about a triangle, and more
+def test_linear_surface_query_is_exact_over_controls_and_clouds(cap, scale):
+    """The linear path (subset rows, grown tree, a kept subset across new clouds)
+    gives libigl's full-surface answer, value and derivative, at every state."""
+    import igl
+
+    rng = np.random.default_rng(5)
+    mf = lr.Misfit(cap, _partial(cap, rng))
+    n, k = len(mf.nodes), 6
+    modes = np.stack([np.sin((20 + 7 * i) * mf.reference[:, [(i + 1) % 3, (i + 2) % 3, i % 3]])
+                      for i in range(k)], axis=-1)  # (n, 3, k) smooth responses
+    S = scale * modes.reshape(3 * n, k)
+    surface = lr.LinearSurface(np.zeros((n, 3)), S)
+    c = np.zeros(k)
+    check = lr.Misfit(cap, mf.points)  # the plain path, for the derivative
+    for step in range(24):
+        c = c + 0.15 * (1 + step % 5) * rng.standard_normal(k)  # small and large moves
+        if step in (8, 16):  # a new frame: new points, partly elsewhere
+            y = _partial(cap, rng, axis=step // 8 - 1)
+            mf.set_points(y)
+            check.set_points(y)
+        value, grad = mf.linear_value_and_gradient(surface, c)
+        X = mf.reference + surface.displacement(c)
+        sq, _, _ = igl.point_mesh_squared_distance(mf.points, X, mf.triangles)
+        assert np.allclose(mf.last["distances"], np.sqrt(sq), rtol=0, atol=1e-12)
+        v2, g2 = check.surface_value_and_gradient(surface.displacement(c))
+        assert value == pytest.approx(v2, rel=1e-10)
+        assert np.allclose(grad, S.T @ g2.ravel(), rtol=0, atol=1e-9 * np.abs(grad).max())
+    q = mf.queries
+    # the grown tree outlived some states, and a subset outlived a new cloud
+    assert q["tree"] < q["subset"] and q["anchor"] < 24, q
+
+
+def test_linear_surface_gain_bounds_the_motion(cap):
+    rng = np.random.default_rng(6)
+    n, k = 30, 5
+    S = rng.standard_normal((3 * n, k))
+    surface = lr.LinearSurface(np.zeros((n, 3)), S)
+    for _ in range(20):
+        dc = rng.standard_normal(k)
+        moved = np.linalg.norm((S @ dc).reshape(n, 3), axis=1)
+        assert np.all(moved <= surface.gain * np.linalg.norm(dc) * (1 + 1e-12))
+    # the bound is attained by some direction: the gain is the block's norm
+    i = 3
+    _, sv, vt = np.linalg.svd(S.reshape(n, 3, k)[i])
+    assert np.linalg.norm((S @ vt[0]).reshape(n, 3)[i]) == pytest.approx(surface.gain[i])
+    with pytest.raises(ValueError, match="S must be"):
+        lr.LinearSurface(np.zeros((n, 3)), S[:-1])
+
+
+def test_linear_surface_nodes_far_from_the_cloud_moving_in(cap):
+    """Triangles left out of the subset that move in front of the cloud are found:
+    their motion (bounded, then computed) voids the subset's proof."""
+    import igl
+
+    rng = np.random.default_rng(7)
+    mf = lr.Misfit(cap, _partial(cap, rng))  # points with x > 0
+    n = len(mf.nodes)
+    ref = mf.reference
+    # one control: the x < 0 half of the cap (symmetric in x) folds onto the x > 0
+    # half, 1 mm above it
+    left = ref[:, 0] < 0
+    mode = np.zeros((n, 3))
+    mode[left, 0] = -2 * ref[left, 0]
+    mode[left, 2] = 1e-3
+    surface = lr.LinearSurface(np.zeros((n, 3)), mode.reshape(3 * n, 1))
+    found_left_out = False
+    for t in np.linspace(0.0, 1.0, 11):
+        c = np.array([t])
+        mf.linear_value_and_gradient(surface, c)
+        X = ref + surface.displacement(c)
+        sq, tri, _ = igl.point_mesh_squared_distance(mf.points, X, mf.triangles)
+        assert np.allclose(mf.last["distances"], np.sqrt(sq), rtol=0, atol=1e-12)
+        found_left_out |= bool(np.any(ref[mf.triangles[tri]][:, :, 0].max(axis=1) < 0))
+    assert found_left_out  # the case happened: some points ended on the moved half
