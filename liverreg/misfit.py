@@ -69,6 +69,19 @@ def _proven(near, hit, delta: float) -> bool:
     return bool(np.all(room > 0) and np.all(hit[-1] <= room * room))
 
 
+def _proven_linear(near, hit, c: np.ndarray) -> bool:
+    """`_proven` for a linear surface at control c: each left-out triangle, at least
+    ``clearance`` from the anchor's cloud there, has moved since by at most its
+    motion at the base control plus its nodes' gain times |c - base|."""
+    if hit is None:
+        return False
+    if len(near.clearance) == 0:
+        return True
+    need = float(np.max(np.sqrt(hit[-1]) + near.slack))
+    step = float(np.linalg.norm(c - near.base_c))
+    return bool(np.min(near.clearance - near.base_moves - near.moves * step) > need)
+
+
 class LinearSurface:
     """A matching surface whose displacement is linear in a vector c: u = u0 + S c.
 
@@ -120,9 +133,6 @@ class _Near:
                 surface.S.reshape(len(X), 3, k)[self.nodes].reshape(-1, k))
             # the nodes' positions less their linear part: Xs = Xs0 + rows c
             self.Xs0 = X[self.nodes] - (self.rows @ self.c).reshape(-1, 3)
-            out = np.ones(len(X), dtype=bool)
-            out[self.nodes] = False
-            self.out_gain = float(surface.gain[out].max()) if out.any() else 0.0
 
     def build_tree(self, Xs: np.ndarray) -> None:
         """libigl's tree on the subset at Xs, each triangle's box grown by rho.
@@ -283,15 +293,18 @@ class Misfit:
         """J and dJ/dc for a matching surface that moves linearly with c (u = u0 + S c).
 
         Only the rows of S of the nodes near the cloud are multiplied: the motion of
-        the others since the anchor is bounded by ``surface.gain`` |c - c_anchor|,
-        and computed in full only when that bound is not enough for the proof.
+        each left-out triangle since the anchor is bounded by its motion at a base
+        control plus ``surface.gain`` times the distance to it, and computed in full
+        (the base then moves there) only when that bound is not enough for the proof.
         """
         near, hit = self._near, None
         if near is not None and near.surface is surface:
             hit = self._query(near, near.Xs0 + (near.rows @ c).reshape(-1, 3))
-            if not _proven(near, hit, near.out_gain * float(np.linalg.norm(c - near.c))):
-                delta = _moved(self.reference + surface.displacement(c), near.Xa)
-                hit = hit if _proven(near, hit, delta) else None
+            if not _proven_linear(near, hit, c):
+                X = self.reference + surface.displacement(c)
+                moved = np.sqrt(np.einsum("ij,ij->i", X - near.Xa, X - near.Xa))
+                near.base_c, near.base_moves = c.copy(), moved[near.left].max(axis=1)
+                hit = hit if _proven_linear(near, hit, c) else None
         if hit is None:
             X = np.ascontiguousarray(self.reference + surface.displacement(c))
             hit = self._choose(X, surface, c)
@@ -372,6 +385,18 @@ class Misfit:
             near = _Near(X, R, subset, T, TREE_MARGIN * float(radius.mean()), surface, c)
             near.cloud_tree, near.slack = self._cloud_tree, np.zeros(len(y))
             near.rbar = float(radius.mean())
+            # how far each left-out triangle was from the cloud at least (from its
+            # centre: to the nearest point, or to the cloud's box), for the proof
+            left = np.ones(len(T), dtype=bool)
+            left[subset] = False
+            gap = np.linalg.norm(np.maximum(np.maximum(lo - centre, centre - hi), 0.0), axis=1)
+            far = np.maximum(gap, R + radius)
+            far[cand] = np.maximum(far[cand], np.minimum(d, R + radius.max()))
+            near.clearance = (far - radius)[left]
+            if surface is not None:
+                near.left = T[left]
+                near.moves = surface.gain[near.left].max(axis=1)  # per unit of |dc|
+                near.base_c, near.base_moves = near.c, np.zeros(len(near.left))
             hit = self._query(near, X[near.nodes])
             dmax = float(np.sqrt(hit[-1].max()))
             if _proven(near, hit, 0.0):
