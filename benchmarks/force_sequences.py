@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import sys
 import time
@@ -50,7 +51,12 @@ def run_sequence(data: Path, model_name: str, seq: str, steps: int | None, first
     clouds = sorted((sdir / "pointclouds").glob("pc*.txt"))[:steps]
     truth = np.load(sdir / "true-forces.npy")[: len(clouds)]
     points = [np.loadtxt(c) for c in clouds]  # file reading is not the tracker's time
-    out = tracker.run(points, progress=False)
+    out = tracker.run(points[:1], progress=False)
+    # CPU seconds of this process as well as wall time: on a shared machine the
+    # wall time of a 20 ms update depends on the other processes
+    cpu0 = time.process_time()
+    out += tracker.run(points[1:], progress=False)
+    cpu = (time.process_time() - cpu0) / max(len(points) - 1, 1)
     err = np.array([np.linalg.norm(s.force - f) / np.linalg.norm(f)
                     for s, f in zip(out, truth, strict=True)])
     upd = out[1:] if len(out) > 1 else out
@@ -58,6 +64,7 @@ def run_sequence(data: Path, model_name: str, seq: str, steps: int | None, first
         "model": model_name, "sequence": seq, "steps": len(out),
         "ms_per_update": 1e3 * float(np.mean([s.time for s in upd])),
         "ms_max_update": 1e3 * float(np.max([s.time for s in upd])),
+        "cpu_ms_per_update": 1e3 * cpu if len(out) > 1 else None,
         "evaluations_per_update": float(np.mean([s.evaluations for s in upd])),
         "newton_per_update": float(np.mean([s.newton_iterations for s in upd])),
         "error_percent": 100 * float(np.nanmean(err[1:] if len(err) > 1 else err)),
@@ -88,9 +95,10 @@ def main(argv=None):
         return 0
     print(f"# liverreg force tracking, mesh-remeshed, nodal control, first step "
           f"{args.first_step}; {time.strftime('%Y-%m-%d')} on {platform.node()}")
-    print("| model | seq | steps | evals/update | ms/update (max) | error % (all steps) | "
-          "converged | set-up s | authors: ms, evals, error % |")
-    print("|---|---|---|---|---|---|---|---|---|")
+    print(f"# load average at the start: {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")
+    print("| model | seq | steps | evals/update | ms/update (max) | CPU ms/update | "
+          "error % (all steps) | converged | set-up s | authors: ms, evals, error % |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     rows = []
     for model_name in args.model:
         for seq in args.sequences:
@@ -101,6 +109,7 @@ def main(argv=None):
             ref = (f"{a['ms'][i]}, {a['evals'][i]}, {a['err'][i]}" if a and 0 <= i < 5 else "-")
             print(f"| {model_name} | {seq} | {r['steps']} | {r['evaluations_per_update']:.1f} | "
                   f"{r['ms_per_update']:.1f} ({r['ms_max_update']:.0f}) | "
+                  f"{r['cpu_ms_per_update'] or float('nan'):.1f} | "
                   f"{r['error_percent']:.2f} ({r['error_percent_all_steps']:.2f}) | "
                   f"{r['converged_steps']}/{r['steps']} | {r['setup_s']:.2f} | {ref} |",
                   flush=True)
@@ -108,9 +117,11 @@ def main(argv=None):
         sel = [r for r in rows if r["model"] == model_name]
         print(f"{model_name}: mean error {np.mean([r['error_percent'] for r in sel]):.2f} %, "
               f"mean update {np.mean([r['ms_per_update'] for r in sel]):.1f} ms")
+    print(f"# load average at the end: {os.getloadavg()[0]:.2f}")
     if args.json:
         Path(args.json).write_text(json.dumps({"sequences": rows, "first_step": args.first_step,
-                                               "date": time.strftime("%Y-%m-%d")}, indent=1))
+                                               "date": time.strftime("%Y-%m-%d"),
+                                               "load_average": os.getloadavg()[0]}, indent=1))
     return 0
 
 
