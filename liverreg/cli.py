@@ -760,8 +760,7 @@ def cmd_track(args) -> int:
             with _context(f"--clouds {path}"):
                 step = tracker.update(cloud)
             if k == 0:  # what a restart needs, before the first step is on disk
-                checkpoint.save_state({"inputs": inputs, "tolerance": tracker.tolerance,
-                                       "objective_scale": tracker.objective_scale})
+                checkpoint.save_state({"inputs": inputs, **tracker.state()})
             entry = _jsonified({
                 "step": k, "cloud": path, "force": step.force, "moment": step.moment,
                 "misfit": step.misfit, "rms": step.rms / s if step.rms is not None else None,
@@ -848,7 +847,6 @@ def cmd_track(args) -> int:
 
 def _resume(st: Settings, checkpoint, inputs: dict, tracker, first_cloud) -> list:
     """The completed steps of an interrupted run, with the tracker put back as it was."""
-    import liverreg as lr
 
     state = checkpoint.load_state()
     if state is None:
@@ -863,17 +861,9 @@ def _resume(st: Settings, checkpoint, inputs: dict, tracker, first_cloud) -> lis
     done = checkpoint.load_steps()[:len(st.clouds)]
     if not done:
         return []
-    # the tracker as after those steps: its misfit built on the first cloud (as
-    # Tracker.update does), the sequence's threshold and scale, the last good control
-    body = tracker.model.body
-    misfit = lr.Misfit(body, lr.misfit.load_points(first_cloud), **tracker.misfit_options)
-    tracker.rf = lr.ReducedFunctional(tracker.model, tracker.control, misfit,
-                                      tracker.regularisation,
-                                      reduced_operator=tracker.reduced_operator)
-    tracker.rf(np.zeros(tracker.control.size))
-    tracker.tolerance = state["tolerance"]
-    tracker.objective_scale = state["objective_scale"]
-    tracker.current = np.asarray(done[-1][0]["current"], dtype=float)
+    # the tracker as after those steps (its functional built on the first cloud)
+    tracker.restore({"tolerance": state["tolerance"], "objective_scale": state["objective_scale"],
+                     "current": done[-1][0]["current"]}, first_cloud)
     return done
 
 

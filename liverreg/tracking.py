@@ -175,12 +175,9 @@ class Tracker:
         points = load_points(cloud)
         ctl = self.control
         if self.rf is None:
-            misfit = Misfit(self.model.body, points, weights=weights, **self.misfit_options)
-            self.rf = ReducedFunctional(self.model, ctl, misfit, self.regularisation,
-                                        reduced_operator=self.reduced_operator)
+            phi0, g = self._setup(points, weights)
             self.setup_time = time.perf_counter() - t0
             z = np.zeros(ctl.size)
-            phi0, g = self.rf(z)
             # L-BFGS-B's decrease test is relative to max(|Phi|, 1): with Phi in m^2
             # it would be an absolute, unit-dependent one without this scale
             self.objective_scale = 1.0 / phi0 if phi0 > 0 else 1.0
@@ -211,6 +208,42 @@ class Tracker:
         step.forward_reason = getattr(self.model, "newton_reason", "") or ""
         self.steps.append(step)
         return step
+
+    def _setup(self, points: np.ndarray, weights=None) -> tuple[float, np.ndarray]:
+        """The functional on the sequence's first cloud; Phi and its gradient at zero."""
+        misfit = Misfit(self.model.body, points, weights=weights, **self.misfit_options)
+        self.rf = ReducedFunctional(self.model, self.control, misfit, self.regularisation,
+                                    reduced_operator=self.reduced_operator)
+        return self.rf(np.zeros(self.control.size))
+
+    # -- checkpoints ------------------------------------------------------------------
+    def state(self) -> dict:
+        """What a restart needs (JSON-friendly): the sequence rule's threshold, the
+        objective's scale and the last good control."""
+        if self.rf is None:
+            raise RuntimeError("no cloud registered yet: nothing to save")
+        return {"tolerance": self.tolerance, "objective_scale": self.objective_scale,
+                "current": self.current.tolist()}
+
+    def restore(self, state: dict, first_cloud, weights=None) -> None:
+        """Put the tracker back as it was after some frames, e.g. to resume a run.
+
+        Args:
+            state: from `state` (``current`` may come from a later step than the rest).
+            first_cloud: the sequence's first cloud, on which the functional is built
+                (as `update` builds it).
+            weights: the first cloud's weights, if any.
+        """
+        missing = {"tolerance", "objective_scale", "current"} - set(state)
+        if missing:
+            raise ValueError(f"state lacks {sorted(missing)}")
+        current = np.asarray(state["current"], dtype=float)
+        if current.shape != (self.control.size,) or not np.all(np.isfinite(current)):
+            raise ValueError(f"state's control must be {self.control.size} finite values")
+        self._setup(load_points(first_cloud), weights)
+        self.tolerance = None if state["tolerance"] is None else float(state["tolerance"])
+        self.objective_scale = float(state["objective_scale"])
+        self.current = current
 
     def _register(self, k: int, t0: float) -> TrackingStep:
         rf, ctl = self.rf, self.control

@@ -128,3 +128,25 @@ def test_a_shared_reduced_operator_gives_the_same_functional(box_mesh):
     with pytest.raises(ValueError, match="share"):
         lr.ReducedFunctional(model, lr.Control(model.body, "nodal"),
                              lr.Misfit(model.body, clouds[3]), share=first)
+
+
+def test_a_restored_tracker_goes_on_as_the_first_would(box_mesh):
+    """state() after some frames, restore() in a new tracker on the same model: the
+    next frames come out as in the uninterrupted run."""
+    model, control, _, clouds = _sequence(box_mesh)
+    first = lr.Tracker(model, control)
+    with pytest.raises(RuntimeError, match="no cloud"):
+        first.state()
+    head = first.run(clouds[:4], progress=False)
+    saved = json.loads(json.dumps(first.state()))  # as a checkpoint file holds it
+    tail = first.run(clouds[4:], progress=False)
+    again = lr.Tracker(model, control)
+    again.restore(saved, clouds[0])
+    assert again.tolerance == first.tolerance and np.array_equal(again.current, head[-1].control)
+    for a, b in zip(again.run(clouds[4:], progress=False), tail, strict=True):
+        assert np.allclose(a.force, b.force, rtol=1e-9, atol=0), (a.force, b.force)
+        assert a.evaluations == b.evaluations
+    for bad, message in [({"tolerance": 1.0}, "lacks"),
+                         ({**saved, "current": saved["current"][:-1]}, "finite values")]:
+        with pytest.raises(ValueError, match=message):
+            lr.Tracker(model, control).restore(bad, clouds[0])
