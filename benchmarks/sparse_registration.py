@@ -26,7 +26,10 @@ log grid; the best mean TRE wins) before the set is run.
 Usage::
 
     .venv/bin/python benchmarks/sparse_registration.py [--json FILE] [--misaligned]
-        [--meshes phantom liver] [--data DIR]
+        [--meshes phantom liver] [--data DIR] [--dev | --seed-offset N]
+
+``--dev`` runs the development set (the same recipe, seeds offset by 100): every
+choice of a default is made there; the seeded set is only run to report it.
 """
 
 from __future__ import annotations
@@ -76,8 +79,14 @@ def liver_bodies(data: Path):
     return liver_body(base / "mesh-default"), liver_body(base / "mesh-remeshed")
 
 
-def case_spec(mesh_index: int, i: int) -> dict:
-    return {"seed": 1000 * (mesh_index + 1) + i, "coverage": COVERAGE_BANDS[i % 3],
+#: --dev: the development set, the same recipe with other seeds (1100-1111 phantom,
+#: 2100-2111 liver). Choices are made on it; the seeded set only reports them.
+DEV_OFFSET = 100
+
+
+def case_spec(mesh_index: int, i: int, seed_offset: int = 0) -> dict:
+    return {"seed": 1000 * (mesh_index + 1) + i + seed_offset,
+            "coverage": COVERAGE_BANDS[i % 3],
             "noise": 0.001 if (i // 3) % 2 else 0.0}
 
 
@@ -118,10 +127,12 @@ def summarise(rows, method) -> dict:
                 [r[method]["time"] for r in rows]))}
 
 
-def run_mesh(name, index, gen, reg, misaligned, log, methods=METHODS):
+def run_mesh(name, index, gen, reg, misaligned, log, methods=METHODS, seed_offset=0,
+             inner_product=None):
     t = time.perf_counter()
     gm = lr.ForwardModel(gen, MATERIAL)
-    sr = SparseRegistration(reg, MATERIAL)
+    sr = SparseRegistration(reg, MATERIAL, **({"inner_product": inner_product}
+                                              if inner_product else {}))
     setup = time.perf_counter() - t
     log(f"[{name}] generating {gen.n_input} nodes, registering {reg.n_input} nodes, "
         f"{sr.control.size} control dofs, set-up {setup:.1f} s")
@@ -133,7 +144,7 @@ def run_mesh(name, index, gen, reg, misaligned, log, methods=METHODS):
         + ")")
     rows = []
     for i in range(CASES):
-        spec = case_spec(index, i)
+        spec = case_spec(index, i, seed_offset)
         case = generate_sparse_case(gen, MATERIAL, spec["seed"], coverage=spec["coverage"],
                                     noise=spec["noise"], misalign=misaligned, model=gm,
                                     source=name)
@@ -162,7 +173,8 @@ def run_mesh(name, index, gen, reg, misaligned, log, methods=METHODS):
         groups[f"{band[0]:.2f}-{band[1]:.2f}"] = {m: summarise(sel, m) for m in methods}
     groups["overall"] = {m: summarise(rows, m) for m in methods}
     return {"mesh": name, "generating_nodes": gen.n_input, "registering_nodes": reg.n_input,
-            "control_dofs": sr.control.size, "setup_time": sr.setup_time,
+            "control_dofs": sr.control.size, "inner_product": sr.control.inner_product,
+            "control_length": sr.control_length, "setup_time": sr.setup_time,
             "spring_stiffness": stiffness, "spring_tuning": {str(k): v for k, v in scores.items()},
             "groups": groups, "cases": rows}
 
@@ -204,10 +216,27 @@ def main(argv=None) -> int:
                     choices=["phantom", "liver"])
     ap.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS,
                     help="the methods to run (rigid and optimal-control always are)")
+    ap.add_argument("--dev", action="store_true",
+                    help=f"the development set: seeds offset by {DEV_OFFSET} (choices are "
+                    "made on it, never on the seeded set)")
+    ap.add_argument("--seed-offset", type=int, default=None,
+                    help="offset the seeds by this (another set made the same way)")
+    ap.add_argument("--inner-product", choices=["l2", "h1", "nodal"], default=None,
+                    help="the optimal control's inner product (default: the package's)")
     ap.add_argument("--data", default=os.environ.get(
         "LIVERREG_DATA", str(ROOT.parent / "shared" / "data" / "mestdagh2022")))
     args = ap.parse_args(argv)
-    out = {"misaligned": args.misaligned, "cases_per_mesh": CASES, "meshes": []}
+    offset = args.seed_offset if args.seed_offset is not None else (
+        DEV_OFFSET if args.dev else 0)
+    seeded = {case_spec(k, i)["seed"] for k in range(2) for i in range(CASES)}
+    drawn = {case_spec(k, i, offset)["seed"] for k in range(2) for i in range(CASES)}
+    if offset and drawn & (seeded | set(TUNING_SEEDS)):
+        ap.error(f"--seed-offset {offset} draws seeds of the seeded set or of the spring "
+                 "tuning; choose another")
+    if min(drawn) < 0:
+        ap.error("--seed-offset gives negative seeds")
+    out = {"misaligned": args.misaligned, "cases_per_mesh": CASES, "seed_offset": offset,
+           "meshes": []}
 
     def log(s):
         print(s, flush=True)
@@ -223,7 +252,8 @@ def main(argv=None) -> int:
             gen, reg = liver_bodies(data)
         methods = tuple(m for m in METHODS
                         if m in args.methods or m in ("rigid", "optimal-control"))
-        result = run_mesh(name, index, gen, reg, args.misaligned, log, methods)
+        result = run_mesh(name, index, gen, reg, args.misaligned, log, methods, offset,
+                          args.inner_product)
         result["targets"] = check_targets(result)
         print_table(result, log)
         log("targets: " + json.dumps(result["targets"], default=float))

@@ -25,6 +25,7 @@ import logging
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.linalg
 import scipy.sparse as sp
 import ufl
 from dolfinx.fem import petsc as fem_petsc
@@ -203,3 +204,64 @@ class Control:
 
     def from_optimizer(self, z: np.ndarray) -> np.ndarray:
         return z / self.scale
+
+    def optimizer_gradient(self, g: np.ndarray) -> np.ndarray:
+        """The gradient in the optimiser's variable z from the derivative g = dPhi/dc."""
+        return g / self.scale
+
+
+class SobolevControl(Control):
+    """A P1 traction on the loaded zone with the H1(loaded surface) inner product.
+
+    The control vector is that of the ``l2`` parametrisation (the traction in Pa
+    at the nodes of the loaded triangles; the same load map B), but its inner
+    product is ``(t, s) = int t.s + length^2 grad_G t : grad_G s`` over the loaded
+    surface (grad_G the tangential gradient), the Gram matrix G = M + length^2 K
+    with the consistent boundary mass M and surface stiffness K. Its Riesz map
+    G^-1 damps a traction mode of wavenumber k by 1 / (1 + length^2 k^2): a
+    gradient method in this inner product builds the smooth loads first, and an
+    early stop keeps details shorter than ``length`` out.
+
+    L-BFGS-B is given z = L^T c (G = L L^T, a dense Cholesky factor: the control
+    lives on one surface, a few thousand dofs at most), whose Euclidean inner
+    product is G's. This is not a diagonal scaling, so simple bounds on c are
+    not simple bounds on z: `to_optimizer` refuses finite bounds. A functional
+    must map its derivative by `optimizer_gradient` (not divide by ``scale``).
+
+    Args:
+        body: the body; needs a ``loaded`` zone with triangles.
+        length: the length scale (m) of the inner product, > 0.
+    """
+
+    def __init__(self, body: Body, length: float):
+        if not (np.isfinite(length) and length > 0):
+            raise ValueError(f"the H1 length scale must be finite and > 0, got {length}")
+        super().__init__(body, "l2")
+        self.inner_product = "h1"
+        self.length = float(length)
+        #: the Gram matrix of the inner product (dense, identical on every rank)
+        self.gram = (self.mass + self.length**2 * self.surface_stiffness).toarray()
+        self._chol = scipy.linalg.cholesky(self.gram, lower=True)
+
+    def to_optimizer(self, c: np.ndarray) -> np.ndarray:
+        c = np.asarray(c, dtype=float)
+        if np.all(np.isinf(c)):  # an absent bound stays absent
+            return c.copy()
+        if not np.all(np.isfinite(c)):
+            raise ValueError("the h1 control takes no bounds (they are not simple bounds "
+                             "in its optimiser's variable)")
+        return self._chol.T @ c
+
+    def from_optimizer(self, z: np.ndarray) -> np.ndarray:
+        z = np.asarray(z, dtype=float)
+        if np.all(np.isinf(z)):
+            return z.copy()
+        return scipy.linalg.solve_triangular(self._chol, z, lower=True, trans="T")
+
+    def optimizer_gradient(self, g: np.ndarray) -> np.ndarray:
+        # Phi(c(z)) with c = L^-T z: dPhi/dz = L^-1 dPhi/dc
+        return scipy.linalg.solve_triangular(self._chol, g, lower=True)
+
+    def riesz(self, g: np.ndarray) -> np.ndarray:
+        """The gradient in the H1 inner product, G^-1 g."""
+        return scipy.linalg.cho_solve((self._chol, True), g)

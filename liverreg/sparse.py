@@ -8,25 +8,38 @@ The pipeline (`SparseRegistration.register`):
 2. Elastic: optimal control of the traction on the loaded (posterior) zone with
    the ``l2`` inner product (L-BFGS-B steps are those of L2(loaded surface): the
    smooth, mesh-independent loads come first), started from zero load, and
-   stopped by the discrepancy principle (Morozov): the first iterate whose RMS
-   point-to-surface distance is at most ``tau * sigma``. Fitting closer than
-   the noise level can only fit the noise; early stopping of a gradient-type
-   iteration is itself a regularisation, whose parameter (the iteration count)
-   this rule chooses from the data. ``sigma`` is the noise given by the user,
-   or else estimated from the cloud's own roughness (`estimate_noise`), combined
-   in quadrature with the roughness of the model's own faceted surface
-   (`SparseRegistration.discretisation_error`); ``tau`` = 1.15 > 1, as the
-   principle asks, leaves room for the error of that estimate (a few per cent
-   for a few hundred points) and for the chi-square spread of the RMS.
-   Two refinements:
+   stopped by the discrepancy principle (Morozov): at the noise level. Fitting
+   closer than the noise can only fit the noise; early stopping of a
+   gradient-type iteration is itself a regularisation, whose parameter (the
+   iteration count) this rule chooses from the data. ``sigma`` is the noise
+   given by the user, or else estimated from the cloud's own roughness
+   (`estimate_noise`), combined in quadrature with the roughness of the model's
+   own faceted surface (`SparseRegistration.discretisation_error`): sigma_eff,
+   the RMS distance the true deformation itself would leave. The rule:
 
-   * the stop comes no later than at the RMS distance of the rigid-only fit
-     (times sqrt(m / (m - 6)) for its 6 parameters) when that is lower: a rigid
+   * the RMS distance is *at* the noise level when it lies in the band
+     [sigma_eff / tau, tau sigma_eff], tau = 1.15: the estimate's own error (a
+     few per cent for a few hundred points) and the chi-square spread of the
+     RMS, both ways;
+   * above the band the iteration goes on; below its lower edge it stops (what
+     is left can only be noise);
+   * inside the band it stops at the first iterate whose residuals are white
+     (`ResidualWhiteness`: Moran's I of the residual vectors on the cloud's
+     8-nearest-neighbour graph not above chance at 2 standard deviations). An
+     RMS near the noise level does not say the deformation is explained: on a
+     partial cloud a load that leaves a smooth misfit of a fraction of a
+     millimetre has the RMS of a good fit, but that misfit correlates
+     neighbouring points, noise does not. (Measured on the development set,
+     the plain upper-edge stop ended noisy cases 2-10 iterations before their
+     best target error, with their residuals' Moran z still 5-15.)
+   * the band's upper edge comes no higher than the RMS distance of the
+     rigid-only fit (times sqrt(m / (m - 6)) for its 6 parameters): a rigid
      motion of the undeformed surface that fits the cloud better than tau x
-     sigma shows the noise floor to be lower than estimated, and an elastic
-     registration that fits worse than it has not yet explained the data (this
-     removed the noisy cases that ended worse than rigid-only by stopping too
-     early);
+     sigma shows the noise floor to be lower than estimated;
+   * `MAX_ITERATIONS` (60) bounds the stage: a time budget (2 s per case), not
+     a criterion; clean clouds, whose residuals are the facets of two meshes
+     and never white, end at the band's lower edge or there.
+
    * when the pose is unknown (the rigid stage is an ICP), it is estimated with
      the load rather than frozen at the ICP of the undeformed surface, which
      on a partial cloud soaks up part of the deformation (the swing about the
@@ -55,11 +68,16 @@ from dataclasses import dataclass, field
 
 import igl
 import numpy as np
+import scipy.sparse as sp
+import ufl
+from dolfinx import fem
+from dolfinx.fem import petsc as fem_petsc
 from petsc4py import PETSc
 from scipy.spatial import cKDTree
 from scipy.stats import chi2
 
-from .control import Control
+from . import _compat
+from .control import Control, SobolevControl
 from .forward import LINEAR_SOLVER, ForwardModel, _set_options
 from .materials import LinearElastic, Material
 from .mesh import Body
@@ -71,11 +89,65 @@ from .synthetic import sample_on_triangles, triangle_areas
 from .targets import TargetInterpolator
 from .zones import boundary_triangles, outward_normals
 
-#: Attributes of a `ReducedFunctional` that hold its precomputed linear response.
 #: Discrepancy-principle factor: stop at RMS distance <= TAU * sigma.
 TAU = 1.15
+#: Iterations of the elastic stage when no stop comes first: the time budget of an
+#: intra-operative registration (2 s per case at about 30 ms per iteration on a
+#: 4k-node liver), not a convergence criterion.
+MAX_ITERATIONS = 60
 #: Neighbours of the local quadric fits of `estimate_noise`.
 NOISE_NEIGHBOURS = 24
+#: Neighbours of each cloud point in the residual-whiteness test (`ResidualWhiteness`).
+WHITENESS_NEIGHBOURS = 8
+#: One-sided significance (in standard deviations) of the whiteness test: residuals are
+#: called white unless their neighbour correlation is this many s.d. above chance.
+WHITENESS_Z = 2.0
+
+
+class ResidualWhiteness:
+    """Is a residual field on a cloud spatially white? Moran's I on the cloud's k-NN graph.
+
+    ``I = (m / S0) sum_ij w_ij r_i . r_j / sum_i |r_i|^2`` with w the symmetric
+    k-nearest-neighbour adjacency of the cloud (S0 = sum w). Residuals that are
+    noise are independent from point to point: I is then about -1/(m - 1), with
+    the standard deviation of Moran's test under normality (S0, S1, S2 of w); a
+    part of the deformation not yet explained is smooth along the surface and
+    correlates neighbours (I near 1). `z` is the standardised statistic.
+
+    Args:
+        cloud: (m, 3) points (any rigid frame: only the graph is kept).
+        k: neighbours per point.
+    """
+
+    def __init__(self, cloud: np.ndarray, k: int = WHITENESS_NEIGHBOURS):
+        cloud = np.asarray(cloud, dtype=float)
+        m = len(cloud)
+        k = min(int(k), m - 1)
+        if k < 1:
+            raise ValueError("the whiteness test needs at least 2 points")
+        _, nbr = cKDTree(cloud).query(cloud, k=k + 1)
+        rows = np.repeat(np.arange(m), k)
+        W = sp.coo_matrix((np.ones(m * k), (rows, nbr[:, 1:].ravel())), shape=(m, m)).tocsr()
+        self.W = ((W + W.T) > 0).astype(float).tocsr()
+        s0 = self.W.sum()
+        s1 = 2.0 * s0  # 1/2 sum (w_ij + w_ji)^2 for a symmetric 0/1 matrix
+        s2 = float(np.sum((2.0 * np.asarray(self.W.sum(axis=1)).ravel()) ** 2))
+        self.m, self.s0 = m, s0
+        self.expected = -1.0 / (m - 1)
+        var = (m * m * s1 - m * s2 + 3 * s0 * s0) / ((m * m - 1) * s0 * s0) - self.expected**2
+        self.std = float(np.sqrt(max(var, 1e-300)))
+
+    def moran(self, residuals: np.ndarray) -> float:
+        """Moran's I of (m, 3) residual vectors (or (m,) scalars)."""
+        r = np.asarray(residuals, dtype=float).reshape(self.m, -1)
+        den = float(np.sum(r * r))
+        if den == 0:
+            return self.expected
+        return float(np.sum(r * (self.W @ r)) / den * self.m / self.s0)
+
+    def z(self, residuals: np.ndarray) -> float:
+        """Standardised Moran's I: (I - E I) / sd I under white residuals."""
+        return (self.moran(residuals) - self.expected) / self.std
 
 
 def estimate_noise(cloud: np.ndarray, k: int = NOISE_NEIGHBOURS) -> float:
@@ -112,7 +184,36 @@ def estimate_noise(cloud: np.ndarray, k: int = NOISE_NEIGHBOURS) -> float:
     return float(np.sqrt(np.median(s2) / (chi2.median(dof) / dof)))
 
 
-class PoseProjectedFunctional(ReducedFunctional):
+class SparseFunctional(ReducedFunctional):
+    """A `ReducedFunctional` whose optimiser variable may be any linear map of the control.
+
+    ``ReducedFunctional.__call__`` divides the derivative by the control's diagonal
+    scale; here it is mapped by ``control.optimizer_gradient``, which is the same
+    for the ``l2`` and ``nodal`` controls and the right map for the non-diagonal
+    `SobolevControl`.
+    """
+
+    def __call__(self, z: np.ndarray) -> tuple[float, np.ndarray]:
+        c = self.control.from_optimizer(np.asarray(z, dtype=float))
+        #: the control of the last call: `minimize` calls at an iterate just before
+        #: handing it to its callback, so a stopping rule reads the iterate here
+        self.last_control = c
+        value, grad = self.evaluate(c)
+        return value, self.control.optimizer_gradient(grad)
+
+    def residuals(self, c: np.ndarray) -> np.ndarray:
+        """Closest-point residuals (m, 3), surface point minus cloud point, at control c."""
+        X = np.ascontiguousarray(self.misfit.reference + self.surface_displacement(c))
+        y = np.ascontiguousarray(self.observed(c))
+        _, _, proj = igl.point_mesh_squared_distance(y, X, self.misfit.triangles)
+        return proj - y
+
+    def observed(self, c: np.ndarray) -> np.ndarray:
+        """The cloud in the model frame at control c (fixed here; see the pose projection)."""
+        return self.misfit.points
+
+
+class PoseProjectedFunctional(SparseFunctional):
     """Phi(c) = min over rigid poses T of J(u(c); T^-1 cloud): the pose projected out.
 
     Variable projection (Golub & Pereyra) of the joint problem in (pose, load):
@@ -166,6 +267,23 @@ class PoseProjectedFunctional(ReducedFunctional):
         self.evaluate(c)
         return self.pose.copy()
 
+    def observed(self, c: np.ndarray) -> np.ndarray:
+        return apply_transform(invert(self.pose_of(c)), self.cloud)
+
+
+def seen_thickness(body: Body) -> float:
+    """The organ's mean thickness under its seen face: volume / area of the matching zone (m).
+
+    For a slab seen from one side this is its thickness; it is the distance
+    through which a load on the hidden face reaches the seen one.
+    """
+    P, tets = body.input_points, body.input_cells
+    p = P[tets]
+    vol = np.abs(np.einsum("ij,ij->i", np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]),
+                           p[:, 3] - p[:, 0])).sum() / 6.0
+    area = triangle_areas(P, body.zones["matching"].triangles).sum()
+    return float(vol / area)
+
 
 def view_zones(points: np.ndarray, tets: np.ndarray, fixed_nodes: np.ndarray,
                view=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -214,7 +332,9 @@ class SparseResult:
         positions: (n_input, 3) registered node positions in the cloud frame.
         noise: the noise level used by the stopping rule (m), and whether it
             was estimated from the cloud (``noise_estimated``).
-        discrepancy: the RMS distance at which the elastic stage stops (m).
+        discrepancy: the upper edge of the noise band (m): the RMS distance below
+            which the elastic stage stops once its residuals are white.
+        whiteness: Moran's z of the residuals at each iterate inside the noise band.
         rms_history: RMS distance of the cloud to the surface per iteration (m).
         reason: why the elastic stage stopped.
         control, traction, nodal_forces, force: the load found (optimal control:
@@ -232,6 +352,7 @@ class SparseResult:
     noise: float | None = None
     noise_estimated: bool = False
     discrepancy: float | None = None
+    whiteness: list[float] = field(default_factory=list)
     rms_history: list[float] = field(default_factory=list)
     reason: str = ""
     control: np.ndarray | None = None
@@ -275,7 +396,7 @@ class SparseRegistration:
 
     def __init__(self, body: Body, material: Material | None = None,
                  inner_product: str = "l2", petsc_options: dict | None = None,
-                 reduced_operator="auto"):
+                 reduced_operator="auto", control_length: float | None = None):
         for z in ("fixed", "loaded", "matching"):
             if z not in body.zones:
                 raise ValueError(f"sparse registration needs a {z} zone on the body")
@@ -283,7 +404,13 @@ class SparseRegistration:
         self.body = body
         self.material = material if material is not None else LinearElastic(20e3, 0.45)
         self.model = ForwardModel(body, self.material, petsc_options=petsc_options)
-        self.control = Control(body, inner_product)
+        if inner_product == "h1":
+            self.control_length = (float(control_length) if control_length is not None
+                                   else seen_thickness(body))
+            self.control = SobolevControl(body, self.control_length)
+        else:
+            self.control_length = None
+            self.control = Control(body, inner_product)
         zone = body.zones["matching"]
         self.surface_nodes = np.unique(zone.triangles)
         self.surface_triangles = np.searchsorted(self.surface_nodes, zone.triangles)
@@ -297,6 +424,7 @@ class SparseRegistration:
             self._operator = rf
         self.setup_time = time.perf_counter() - t
         self._spring_ksp = None
+        self._K = None
         self._roughness: dict[float, float] = {}
 
     def discretisation_error(self, cloud: np.ndarray) -> float:
@@ -349,9 +477,10 @@ class SparseRegistration:
                             timings={"rigid": dt}, reason="rigid only")
 
     def register(self, cloud, noise: float | None = None, rigid=True, tau: float = TAU,
-                 maxiter: int = 500, gtol: float = 1e-6, bounds=None,
+                 maxiter: int = MAX_ITERATIONS, gtol: float = 1e-6, bounds=None,
                  icp_options: dict | None = None, refine_pose: bool | None = None,
-                 rigid_bound: bool = True, **misfit_options) -> SparseResult:
+                 rigid_bound: bool = True, whiteness: bool = True,
+                 whiteness_z: float = WHITENESS_Z, **misfit_options) -> SparseResult:
         """Rigid pre-alignment, then optimal control stopped at the noise level.
 
         Args:
@@ -360,8 +489,10 @@ class SparseRegistration:
                 cloud (`estimate_noise`) when None; 0 disables the noise stop.
             rigid: True (ICP), False (the cloud is aligned already) or a 4x4
                 transform model -> cloud.
-            tau: discrepancy factor (> 1).
-            maxiter, gtol: L-BFGS-B limits when the noise stop is not reached.
+            tau: the width of the noise band (>= 1): the RMS distance is at the noise
+                level sigma_eff when within [sigma_eff / tau, tau sigma_eff].
+            maxiter, gtol: L-BFGS-B limits when the noise stop is not reached
+                (`MAX_ITERATIONS`: a time budget).
             bounds: admissible set of the traction (see `liverreg.minimize`).
             icp_options: passed to `liverreg.rigid.icp`.
             refine_pose: estimate the pose jointly with the load
@@ -376,6 +507,12 @@ class SparseRegistration:
                 below tau x the noise: a rigid motion fitting the data better
                 shows that the noise floor is lower than estimated (an ICP is
                 run for it when the rigid stage is skipped).
+            whiteness: inside the noise band, stop only once the residuals are
+                white (`ResidualWhiteness`): a residual that still correlates
+                neighbouring points is deformation not yet explained, however
+                close its RMS is to the noise level. False: the plain discrepancy
+                principle (stop at the band's upper edge).
+            whiteness_z: the whiteness test's one-sided level (standard deviations).
             misfit_options: passed to `Misfit` (weights, loss, delta, trim).
         """
         t0 = time.perf_counter()
@@ -410,8 +547,11 @@ class SparseRegistration:
         if refine_pose:
             rf = PoseProjectedFunctional(self.model, self.control, misfit, cloud, T, **share)
         else:
-            rf = ReducedFunctional(self.model, self.control, misfit, **share)
+            rf = SparseFunctional(self.model, self.control, misfit, **share)
         rms_hist: list[float] = []
+        lower = sigma_eff / tau  # below the noise band: closer can only fit noise
+        white = ResidualWhiteness(cloud) if sigma > 0 and whiteness else None
+        zs: list[float] = []
 
         def stop(it) -> str | None:
             # from Phi = J at the iterate itself where it gives it, else from the last
@@ -419,13 +559,25 @@ class SparseRegistration:
             rms = misfit.rms_of(it.objective)
             rms = misfit.rms() if rms is None else rms
             rms_hist.append(float(rms))
-            if sigma > 0 and rms <= target:
+            if sigma <= 0 or rms > target:
+                return None
+            level = (f"{tau:g} x {sigma_eff * 1e3:.3g} mm (noise {sigma * 1e3:.3g} mm"
+                     + (" estimated" if estimated else "")
+                     + f", surface discretisation {delta_h * 1e3:.2g} mm)")
+            if white is None:
                 bound = (f"the rigid fit's {rigid_rms * 1e3:.3g} mm <= " if rigid_rms is not None
                          and rigid_rms <= tau * sigma_eff else "")
                 return (f"discrepancy principle: RMS distance {rms * 1e3:.3g} mm <= {bound}"
-                        f"{tau:g} x {sigma_eff * 1e3:.3g} mm (noise {sigma * 1e3:.3g} mm"
-                        + (" estimated" if estimated else "")
-                        + f", surface discretisation {delta_h * 1e3:.2g} mm)")
+                        + level)
+            if rms <= lower:
+                return (f"discrepancy principle: RMS distance {rms * 1e3:.3g} mm <= the noise "
+                        f"band's lower edge {sigma_eff * 1e3:.3g} mm / {tau:g}")
+            z = white.z(rf.residuals(rf.last_control))
+            zs.append(z)
+            if z <= whiteness_z:
+                return (f"discrepancy principle: RMS distance {rms * 1e3:.3g} mm in the noise "
+                        f"band ({target * 1e3:.3g} mm at most: {level}) and white residuals "
+                        f"(Moran z {z:.2f} <= {whiteness_z:g})")
             return None
 
         res = minimize(rf, bounds=bounds, gtol=gtol, maxiter=maxiter, callback=stop)
@@ -434,7 +586,7 @@ class SparseRegistration:
         t3 = time.perf_counter()
         return self._result(
             "optimal-control", T, r, res.displacement, noise=sigma, noise_estimated=estimated,
-            discrepancy=target,
+            discrepancy=target, whiteness=zs,
             rms_history=rms_hist, reason=res.reason, control=res.control,
             nodal_forces=res.nodal_forces, force=res.force, iterations=res.iterations,
             time=t3 - t0, registration=res,
@@ -469,10 +621,13 @@ class SparseRegistration:
         g_of_input = np.empty(body.n_input, dtype=np.int64)  # input node -> global block dof
         g_of_input[body.global_input()] = np.arange(len(body.global_input()))
         u = np.zeros((body.n_input, 3))
-        A = model._A.duplicate(copy=True)  # K with the fixed rows; springs are added to it
+        K = self._stiffness()
+        A = K.duplicate(copy=True)  # K with the fixed rows; the springs are added to it
         A.setOption(PETSc.Mat.Option.NEW_NONZERO_ALLOCATION_ERR, False)
         ksp = self._spring_solver(A)
         b, x = A.createVecRight(), A.createVecRight()
+        x.set(0.0)
+        width = int(g_of_input.max()) + 1
         hist, reason, it = [], f"{max_iterations} closest-point updates", 0
         for it in range(1, max_iterations + 1):  # noqa: B007 - the count is returned
             Xs = np.ascontiguousarray(X0 + u[nodes])
@@ -487,26 +642,35 @@ class SparseRegistration:
             rhs = np.zeros((len(nodes), 3))
             for a in range(3):
                 np.add.at(rhs, f[:, a], stiffness * lam[:, a:a + 1] * gap)
-            model._A.copy(A, structure=PETSc.Mat.Structure.SAME_NONZERO_PATTERN)
+            K.copy(A, structure=PETSc.Mat.Structure.SAME_NONZERO_PATTERN)
             if body.comm.rank == 0:
+                # the springs' stiffness, summed per (row, column) pair into CSR rows of
+                # global dofs: the nodes of a triangle share a tetrahedron, so no new
+                # nonzero appears in K's pattern
                 ii = np.repeat(f, 3, axis=1).ravel()
                 jj = np.tile(f, (1, 3)).ravel()
                 vv = stiffness * (lam[:, :, None] * lam[:, None, :]).ravel()
                 keep = vv != 0
-                gi, gj, vv = g_of_input[nodes[ii[keep]]], g_of_input[nodes[jj[keep]]], vv[keep]
-                pair = gi * (g_of_input.max() + 1) + gj
-                uniq, inv = np.unique(pair, return_inverse=True)
-                vals = np.bincount(inv, weights=vv)
-                ri, rj = uniq // (g_of_input.max() + 1), uniq % (g_of_input.max() + 1)
-                for comp in range(3):
-                    for i_, j_, v_ in zip(3 * ri + comp, 3 * rj + comp, vals, strict=True):
-                        A.setValue(int(i_), int(j_), float(v_), addv=PETSc.InsertMode.ADD_VALUES)
+                gi, gj = g_of_input[nodes[ii[keep]]], g_of_input[nodes[jj[keep]]]
+                uniq, inv = np.unique(gi * width + gj, return_inverse=True)
+                vals = np.bincount(inv, weights=vv[keep])
+                ri, rj = uniq // width, uniq % width
+                rows = (3 * ri[:, None] + np.arange(3)).ravel()  # one entry per component
+                cols = (3 * rj[:, None] + np.arange(3)).ravel()
+                vals = np.repeat(vals, 3)
+                order = np.lexsort((cols, rows))
+                rows, cols, vals = rows[order], cols[order], vals[order]
+                rmap, start = np.unique(rows, return_index=True)
+                indptr = np.append(start, len(rows)).astype(PETSc.IntType)
+                A.setValuesIJV(indptr, cols.astype(PETSc.IntType), vals,
+                               addv=PETSc.InsertMode.ADD_VALUES,
+                               rowmap=rmap.astype(PETSc.IntType))
             A.assemble()
             load = np.zeros((body.n_input, 3))
             load[nodes] = rhs
             owned = body.from_input_order(load)[: body.n_owned].ravel()
             b.array[:] = np.where(model.free, owned, 0.0)
-            ksp.setOperators(A)
+            ksp.setOperators(A)  # same pattern: a numeric refactorisation only
             ksp.solve(b, x)
             if ksp.getConvergedReason() < 0:
                 raise RuntimeError(f"the spring system solve failed ({ksp.getConvergedReason()})")
@@ -536,6 +700,26 @@ class SparseRegistration:
                             force=forces.sum(axis=0),
                             timings={"rigid": t1 - t0, "elastic": t2 - t1})
 
+    def _stiffness(self) -> PETSc.Mat:
+        """The stiffness matrix K of the linear model with its fixed rows, assembled once.
+
+        From the model's public parts (material, Dirichlet conditions): the second
+        derivative of the stored energy at rest, which for P1 elements is exact with
+        one quadrature point per cell, like the model's own.
+        """
+        if self._K is None:
+            V = self.body.V
+            u0 = fem.Function(V)
+            v, du = ufl.TestFunction(V), ufl.TrialFunction(V)
+            dx = ufl.dx(domain=self.body.mesh, metadata={"quadrature_degree": 1})
+            energy = self.material.psi(ufl.Identity(3) + ufl.grad(u0)) * dx
+            a = ufl.derivative(ufl.derivative(energy, u0, v), u0, du)
+            K = fem_petsc.assemble_matrix(_compat.form(a), bcs=self.model.bcs)
+            K.assemble()
+            K.setOption(PETSc.Mat.Option.SPD, True)
+            self._K = K
+        return self._K
+
     def _spring_solver(self, A):
         if self._spring_ksp is None:
             prefix = self.model.prefix + "springs_"
@@ -554,5 +738,6 @@ def _barycentric(p, a, b, c) -> np.ndarray:
     return bary(p, a, b, c)
 
 
-__all__ = ["TAU", "PoseProjectedFunctional", "SparseRegistration", "SparseResult",
-           "estimate_noise", "view_zones"]
+__all__ = ["MAX_ITERATIONS", "TAU", "WHITENESS_Z", "PoseProjectedFunctional",
+           "ResidualWhiteness", "SparseFunctional", "SparseRegistration",
+           "SparseResult", "estimate_noise", "seen_thickness", "view_zones"]

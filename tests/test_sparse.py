@@ -6,12 +6,18 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from conftest import ROOT
+from scenes import BOX, MATERIALS, make_body, observed_cloud
+from test_gradient import taylor_rates
 
 import liverreg as lr
+from liverreg.control import SobolevControl
 from liverreg.sparse import (
     PoseProjectedFunctional,
+    ResidualWhiteness,
+    SparseFunctional,
     SparseRegistration,
     estimate_noise,
+    seen_thickness,
     view_zones,
 )
 from liverreg.synthetic import SparseCase, generate_sparse_case, input_tetrahedra
@@ -60,7 +66,15 @@ def test_noise_aware_stop_ends_before_fitting_the_noise(setting):
     stopped = sr.register(case.cloud, rigid=False)  # noise estimated
     assert stopped.reason.startswith("discrepancy principle"), stopped.reason
     assert stopped.noise_estimated and stopped.noise == pytest.approx(est)
-    assert sigma <= stopped.rms <= 1.15 * 1.05 * sigma  # at the noise level, not below
+    # inside the noise band [sigma_eff / tau, tau sigma_eff] (sigma_eff = the estimate in
+    # quadrature with the model's facets), and there either white residuals or at its
+    # lower edge: at the noise level, not below it
+    sigma_eff = np.hypot(est, sr.discretisation_error(case.cloud))
+    assert sigma_eff / 1.15 * (1 - 1e-12) <= stopped.rms <= 1.15 * sigma_eff
+    assert "white residuals" in stopped.reason or "lower edge" in stopped.reason
+    if "white residuals" in stopped.reason:
+        assert stopped.whiteness[-1] <= 2.0
+    assert all(z > 2.0 for z in stopped.whiteness[:-1])  # none white before the stop
     # never a worse fit than the rigid-only one (6 parameters: its RMS^2 ~ sigma^2 (1 - 6/m))
     rigid_only = sr.rigid_only(case.cloud)
     m = len(case.cloud)
@@ -164,3 +178,82 @@ def test_bad_input_is_refused(setting):
         generate_sparse_case(sr.body, MATERIAL, 0, coverage=(0.5, 0.2))
     with pytest.raises(ValueError, match="10 points"):
         estimate_noise(np.random.default_rng(0).normal(size=(5, 3)))
+
+
+def test_residual_whiteness_tells_noise_from_a_smooth_misfit():
+    rng = np.random.default_rng(11)
+    u, v = rng.uniform(-0.05, 0.05, (2, 400))  # a 10 cm patch of a gently curved surface
+    cloud = np.column_stack([u, v, 2.0 * (u**2 + v**2)])
+    white = ResidualWhiteness(cloud)
+    zs = [white.z(rng.normal(0.0, 1e-3, (400, 3))) for _ in range(20)]
+    # standardised under independence: mean about 0, spread about 1
+    assert abs(np.mean(zs)) < 1.0 and 0.4 < np.std(zs) < 2.0, zs
+    assert np.mean(np.array(zs) > 2.0) < 0.2
+    # a smooth residual (an unexplained bulge) correlates neighbours, even under noise
+    bulge = 1e-3 * np.exp(-(u**2 + v**2) / 0.03**2)[:, None] * np.array([0.0, 0.0, 1.0])
+    assert white.z(bulge + rng.normal(0.0, 3e-4, (400, 3))) > 5.0
+    assert white.moran(bulge) > 0.5
+    with pytest.raises(ValueError, match="2 points"):
+        ResidualWhiteness(cloud[:1])
+
+
+def test_sobolev_control_is_the_h1_inner_product(setting):
+    _, _, sr = setting
+    length = seen_thickness(sr.body)
+    # a slab's thickness: between the smallest extent and the diagonal of the organ
+    extent = np.ptp(sr.body.input_points, axis=0)
+    assert 0.05 * extent.min() < length < extent.min()
+    ctl = SobolevControl(sr.body, length)
+    rng = np.random.default_rng(5)
+    c = rng.standard_normal(ctl.size)
+    z = ctl.to_optimizer(c)
+    # the optimiser's Euclidean product is the H1 one: |z|^2 = c^T (M + l^2 K) c
+    G = ctl.mass + length**2 * ctl.surface_stiffness
+    assert np.isclose(z @ z, c @ (G @ c), rtol=1e-10)
+    assert np.allclose(ctl.from_optimizer(z), c, rtol=1e-8, atol=1e-8 * np.abs(c).max())
+    g = rng.standard_normal(ctl.size)
+    assert np.allclose(G @ ctl.riesz(g), g, atol=1e-8 * np.abs(g).max())
+    # a rough control costs far more in H1 than a smooth one of the same L2 norm
+    x = sr.body.input_points[ctl.nodes]
+    smooth = np.repeat(x[:, 0] - x[:, 0].mean(), 3)
+    rough = np.repeat(rng.standard_normal(len(ctl.nodes)), 3)
+    ratio = lambda c: (c @ (G @ c)) / (c @ (ctl.mass @ c))  # noqa: E731
+    assert ratio(rough) > 5 * ratio(smooth)
+    assert np.isinf(ctl.to_optimizer(np.full(ctl.size, -np.inf))).all()
+    with pytest.raises(ValueError, match="bounds"):
+        ctl.to_optimizer(np.full(ctl.size, 10.0) * np.r_[np.inf, np.ones(ctl.size - 1)])
+    with pytest.raises(ValueError, match="length"):
+        SobolevControl(sr.body, 0.0)
+
+
+@pytest.mark.parametrize("material", sorted(MATERIALS))
+def test_sobolev_functional_gradient_in_the_optimiser_variable(box_mesh, material):
+    """Taylor test (rate 2) of Phi(c(z)) with c = L^-T z and the gradient L^-1 dPhi/dc,
+    in the scene of tests/test_gradient.py."""
+    body = make_body(box_mesh(*BOX, 0.0125))
+    model = lr.ForwardModel(body, MATERIALS[material])
+    ctl = SobolevControl(body, seen_thickness(body))
+    c_true = ctl.uniform((0.0, 100.0, 400.0))  # a traction (Pa), as for l2
+    cloud = observed_cloud(body, model, ctl, c_true)
+    rf = SparseFunctional(model, ctl, lr.Misfit(body, cloud))
+    rng = np.random.default_rng(1)
+    c = 0.5 * c_true + 0.2 * np.abs(c_true).max() * rng.standard_normal(c_true.size)
+    dc = np.abs(c_true).max() * rng.standard_normal(c_true.size)
+    rates, rem = taylor_rates(rf, ctl.to_optimizer(c), ctl.to_optimizer(dc), 4e-3)
+    assert rates.min() >= 1.9, f"rates {rates}, remainders {rem}"
+
+
+def test_spring_stiffness_is_the_models(setting):
+    """The spring baseline's K (assembled from the model's public parts) is the model's:
+    K u = f for the model's solution u of a load f, on the free dofs."""
+    _, _, sr = setting
+    rng = np.random.default_rng(2)
+    f = sr.control.load(sr.control.uniform(rng.normal(size=3) * 50.0))
+    u = sr.model.solve(f).x.array[: f.size]
+    K = sr._stiffness()
+    x, y = K.createVecRight(), K.createVecLeft()
+    x.array[:] = u
+    K.mult(x, y)
+    free = sr.model.free
+    assert np.allclose(y.array[free], f[free], atol=1e-9 * np.abs(f).max())
+    assert np.allclose(u[~free], 0.0)
