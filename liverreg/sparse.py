@@ -219,8 +219,9 @@ class PoseProjectedFunctional(SparseFunctional):
     Variable projection (Golub & Pereyra) of the joint problem in (pose, load):
     the pose has a flat prior (a misalignment is anything up to a few degrees and
     centimetres), so it is minimised fully, by ICP of the *deformed* matching
-    surface onto the cloud, warm-started from the last pose, at every
-    evaluation; only the load is regularised (by the early stop). The ICP
+    surface onto the cloud at every evaluation (always from the initial pose, so
+    that Phi is a function of the control alone); only the load is regularised
+    (by the early stop). The ICP
     minimises the same sum of squared closest-point distances as the misfit
     (no trimming, unless the misfit trims), so by the envelope theorem the
     derivative of Phi is that of J at the optimal pose: the ordinary adjoint
@@ -239,6 +240,7 @@ class PoseProjectedFunctional(SparseFunctional):
         super().__init__(model, control, misfit, **kw)
         self.cloud = np.asarray(cloud, dtype=float)
         self.pose = as_transform(pose)
+        self.initial_pose = self.pose.copy()
         trim = misfit.trim if misfit.loss == "trimmed" else 0.0
         self.icp_options = {"trim": trim, "max_iterations": 30, "rtol": 1e-10, "tol": 1e-12,
                             **(icp_options or {})}
@@ -254,7 +256,12 @@ class PoseProjectedFunctional(SparseFunctional):
             value, grad, self.pose = self._poses[key]
             return value, grad.copy()
         X = self.model.body.input_points[self._nodes] + self.surface_displacement(c)
-        self.pose = icp(self.cloud, X, self._tris, init=self.pose, **self.icp_options).matrix
+        # always from the initial pose, never from the last evaluation's: the ICP stops
+        # at a tolerance, so a warm start from wherever the last evaluation left it made
+        # Phi depend on the order of the evaluations, and L-BFGS-B's line search, seeing
+        # no consistent decrease, quit after 2-3 iterations on clean clouds
+        self.pose = icp(self.cloud, X, self._tris, init=self.initial_pose,
+                        **self.icp_options).matrix
         self.set_points(apply_transform(invert(self.pose), self.cloud))
         value, grad = super().evaluate(c)
         self._poses[key] = (value, grad.copy(), self.pose.copy())

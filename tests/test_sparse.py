@@ -137,6 +137,30 @@ def test_pose_projected_gradient_is_exact(setting):
     assert np.abs(again.matrix - pose0).max() < 1e-7
 
 
+def test_pose_projected_value_does_not_depend_on_the_evaluation_order(setting):
+    """Phi(c) is a function of c: the same whatever was evaluated before (L-BFGS-B's line
+    search compares values of different trial points)."""
+    gen, gm, sr = setting
+    case = generate_sparse_case(gen, MATERIAL, seed=7, coverage=(0.36, 0.44), misalign=True,
+                                model=gm, n_targets=10)
+    T = sr.rigid_only(case.cloud).transform
+    y = lr.rigid.apply_transform(lr.rigid.invert(T), case.cloud)
+
+    def fresh():
+        return PoseProjectedFunctional(sr.model, sr.control, lr.Misfit(sr.body, y),
+                                       case.cloud, T, reduced_operator=False)
+
+    rng = np.random.default_rng(8)
+    c1, c2 = (200.0 * rng.standard_normal(sr.control.size) for _ in range(2))
+    a = fresh()
+    v1, g1 = a.evaluate(c1)
+    b = fresh()
+    b.evaluate(c2)  # another history: a far-away state first
+    w1, h1 = b.evaluate(c1)
+    assert v1 == w1 and np.array_equal(g1, h1)
+    assert np.array_equal(a.pose_of(c1), b.pose_of(c1))
+
+
 def test_misaligned_clean_case_pose_and_deformation_together(setting):
     gen, gm, sr = setting
     case = generate_sparse_case(gen, MATERIAL, seed=8, coverage=(0.36, 0.44), misalign=True,
