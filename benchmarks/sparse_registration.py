@@ -90,7 +90,7 @@ def case_spec(mesh_index: int, i: int, seed_offset: int = 0) -> dict:
             "noise": 0.001 if (i // 3) % 2 else 0.0}
 
 
-def run_methods(sr, case, interp, stiffness, misaligned, methods=METHODS):
+def run_methods(sr, case, interp, stiffness, misaligned, methods=METHODS, whiteness=True):
     rigid = True if misaligned else False
     out = {}
     r = sr.rigid_only(case.cloud)
@@ -98,7 +98,7 @@ def run_methods(sr, case, interp, stiffness, misaligned, methods=METHODS):
     if stiffness is not None and "springs" in methods:
         r = sr.spring_baseline(case.cloud, stiffness, rigid=rigid, max_iterations=15, tol=1e-2)
         out["springs"] = (r, tre(r.map(interp), case.targets_true))
-    r = sr.register(case.cloud, rigid=rigid)  # noise estimated from the cloud
+    r = sr.register(case.cloud, rigid=rigid, whiteness=whiteness)  # noise estimated
     out["optimal-control"] = (r, tre(r.map(interp), case.targets_true))
     return out
 
@@ -128,7 +128,7 @@ def summarise(rows, method) -> dict:
 
 
 def run_mesh(name, index, gen, reg, misaligned, log, methods=METHODS, seed_offset=0,
-             inner_product=None):
+             inner_product=None, whiteness=True):
     t = time.perf_counter()
     gm = lr.ForwardModel(gen, MATERIAL)
     sr = SparseRegistration(reg, MATERIAL, **({"inner_product": inner_product}
@@ -149,7 +149,7 @@ def run_mesh(name, index, gen, reg, misaligned, log, methods=METHODS, seed_offse
                                     noise=spec["noise"], misalign=misaligned, model=gm,
                                     source=name)
         interp = TargetInterpolator(reg, case.targets)
-        res = run_methods(sr, case, interp, stiffness, misaligned, methods)
+        res = run_methods(sr, case, interp, stiffness, misaligned, methods, whiteness)
         row = {"seed": spec["seed"], "band": list(spec["coverage"]), "coverage": case.coverage,
                "noise": spec["noise"], "points": len(case.cloud),
                "peak": case.metadata["peak"],
@@ -223,6 +223,9 @@ def main(argv=None) -> int:
                     help="offset the seeds by this (another set made the same way)")
     ap.add_argument("--inner-product", choices=["l2", "h1", "nodal"], default=None,
                     help="the optimal control's inner product (default: the package's)")
+    ap.add_argument("--stop", choices=["white", "plain"], default="white",
+                    help="the optimal control's stop: the default (white residuals in the "
+                    "noise band) or the plain discrepancy principle (the band's upper edge)")
     ap.add_argument("--data", default=os.environ.get(
         "LIVERREG_DATA", str(ROOT.parent / "shared" / "data" / "mestdagh2022")))
     args = ap.parse_args(argv)
@@ -236,6 +239,7 @@ def main(argv=None) -> int:
     if min(drawn) < 0:
         ap.error("--seed-offset gives negative seeds")
     out = {"misaligned": args.misaligned, "cases_per_mesh": CASES, "seed_offset": offset,
+           "stop": args.stop,
            "meshes": []}
 
     def log(s):
@@ -253,7 +257,7 @@ def main(argv=None) -> int:
         methods = tuple(m for m in METHODS
                         if m in args.methods or m in ("rigid", "optimal-control"))
         result = run_mesh(name, index, gen, reg, args.misaligned, log, methods, offset,
-                          args.inner_product)
+                          args.inner_product, args.stop == "white")
         result["targets"] = check_targets(result)
         print_table(result, log)
         log("targets: " + json.dumps(result["targets"], default=float))
