@@ -57,6 +57,7 @@ CASES = 12
 SPRING_GRID = (0.3, 1.0, 3.0, 10.0, 30.0, 100.0)  # N/m per cloud point
 TUNING_SEEDS = (9001, 9002)
 METHODS = ("rigid", "springs", "optimal-control")
+MESHES = ("phantom", "liver")
 
 
 def phantom_bodies():
@@ -212,8 +213,7 @@ def main(argv=None) -> int:
     ap.add_argument("--json", help="write the figures to this file")
     ap.add_argument("--misaligned", action="store_true",
                     help="misalign the clouds; every method starts with the ICP")
-    ap.add_argument("--meshes", nargs="+", default=["phantom", "liver"],
-                    choices=["phantom", "liver"])
+    ap.add_argument("--meshes", nargs="+", default=list(MESHES), choices=MESHES)
     ap.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS,
                     help="the methods to run (rigid and optimal-control always are)")
     ap.add_argument("--dev", action="store_true",
@@ -245,7 +245,8 @@ def main(argv=None) -> int:
     def log(s):
         print(s, flush=True)
 
-    for index, name in enumerate(args.meshes):
+    for name in args.meshes:
+        index = MESHES.index(name)  # the mesh's own seeds, whichever meshes are run
         if name == "phantom":
             gen, reg = phantom_bodies()
         else:
