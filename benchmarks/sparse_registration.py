@@ -26,7 +26,10 @@ log grid; the best mean TRE wins) before the set is run.
 Usage::
 
     .venv/bin/python benchmarks/sparse_registration.py [--json FILE] [--misaligned]
-        [--meshes phantom liver] [--data DIR]
+        [--meshes phantom liver] [--data DIR] [--dev | --seed-offset N]
+
+``--dev`` runs the development set (the same recipe, seeds offset by 100): every
+choice of a default is made there; the seeded set is only run to report it.
 """
 
 from __future__ import annotations
@@ -54,6 +57,7 @@ CASES = 12
 SPRING_GRID = (0.3, 1.0, 3.0, 10.0, 30.0, 100.0)  # N/m per cloud point
 TUNING_SEEDS = (9001, 9002)
 METHODS = ("rigid", "springs", "optimal-control")
+MESHES = ("phantom", "liver")
 
 
 def phantom_bodies():
@@ -76,12 +80,18 @@ def liver_bodies(data: Path):
     return liver_body(base / "mesh-default"), liver_body(base / "mesh-remeshed")
 
 
-def case_spec(mesh_index: int, i: int) -> dict:
-    return {"seed": 1000 * (mesh_index + 1) + i, "coverage": COVERAGE_BANDS[i % 3],
+#: --dev: the development set, the same recipe with other seeds (1100-1111 phantom,
+#: 2100-2111 liver). Choices are made on it; the seeded set only reports them.
+DEV_OFFSET = 100
+
+
+def case_spec(mesh_index: int, i: int, seed_offset: int = 0) -> dict:
+    return {"seed": 1000 * (mesh_index + 1) + i + seed_offset,
+            "coverage": COVERAGE_BANDS[i % 3],
             "noise": 0.001 if (i // 3) % 2 else 0.0}
 
 
-def run_methods(sr, case, interp, stiffness, misaligned, methods=METHODS):
+def run_methods(sr, case, interp, stiffness, misaligned, methods=METHODS, whiteness=True):
     rigid = True if misaligned else False
     out = {}
     r = sr.rigid_only(case.cloud)
@@ -89,7 +99,7 @@ def run_methods(sr, case, interp, stiffness, misaligned, methods=METHODS):
     if stiffness is not None and "springs" in methods:
         r = sr.spring_baseline(case.cloud, stiffness, rigid=rigid, max_iterations=15, tol=1e-2)
         out["springs"] = (r, tre(r.map(interp), case.targets_true))
-    r = sr.register(case.cloud, rigid=rigid)  # noise estimated from the cloud
+    r = sr.register(case.cloud, rigid=rigid, whiteness=whiteness)  # noise estimated
     out["optimal-control"] = (r, tre(r.map(interp), case.targets_true))
     return out
 
@@ -118,10 +128,12 @@ def summarise(rows, method) -> dict:
                 [r[method]["time"] for r in rows]))}
 
 
-def run_mesh(name, index, gen, reg, misaligned, log, methods=METHODS):
+def run_mesh(name, index, gen, reg, misaligned, log, methods=METHODS, seed_offset=0,
+             inner_product=None, whiteness=True):
     t = time.perf_counter()
     gm = lr.ForwardModel(gen, MATERIAL)
-    sr = SparseRegistration(reg, MATERIAL)
+    sr = SparseRegistration(reg, MATERIAL, **({"inner_product": inner_product}
+                                              if inner_product else {}))
     setup = time.perf_counter() - t
     log(f"[{name}] generating {gen.n_input} nodes, registering {reg.n_input} nodes, "
         f"{sr.control.size} control dofs, set-up {setup:.1f} s")
@@ -133,12 +145,12 @@ def run_mesh(name, index, gen, reg, misaligned, log, methods=METHODS):
         + ")")
     rows = []
     for i in range(CASES):
-        spec = case_spec(index, i)
+        spec = case_spec(index, i, seed_offset)
         case = generate_sparse_case(gen, MATERIAL, spec["seed"], coverage=spec["coverage"],
                                     noise=spec["noise"], misalign=misaligned, model=gm,
                                     source=name)
         interp = TargetInterpolator(reg, case.targets)
-        res = run_methods(sr, case, interp, stiffness, misaligned, methods)
+        res = run_methods(sr, case, interp, stiffness, misaligned, methods, whiteness)
         row = {"seed": spec["seed"], "band": list(spec["coverage"]), "coverage": case.coverage,
                "noise": spec["noise"], "points": len(case.cloud),
                "peak": case.metadata["peak"],
@@ -162,7 +174,8 @@ def run_mesh(name, index, gen, reg, misaligned, log, methods=METHODS):
         groups[f"{band[0]:.2f}-{band[1]:.2f}"] = {m: summarise(sel, m) for m in methods}
     groups["overall"] = {m: summarise(rows, m) for m in methods}
     return {"mesh": name, "generating_nodes": gen.n_input, "registering_nodes": reg.n_input,
-            "control_dofs": sr.control.size, "setup_time": sr.setup_time,
+            "control_dofs": sr.control.size, "inner_product": sr.control.inner_product,
+            "control_length": sr.control_length, "setup_time": sr.setup_time,
             "spring_stiffness": stiffness, "spring_tuning": {str(k): v for k, v in scores.items()},
             "groups": groups, "cases": rows}
 
@@ -200,19 +213,40 @@ def main(argv=None) -> int:
     ap.add_argument("--json", help="write the figures to this file")
     ap.add_argument("--misaligned", action="store_true",
                     help="misalign the clouds; every method starts with the ICP")
-    ap.add_argument("--meshes", nargs="+", default=["phantom", "liver"],
-                    choices=["phantom", "liver"])
+    ap.add_argument("--meshes", nargs="+", default=list(MESHES), choices=MESHES)
     ap.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS,
                     help="the methods to run (rigid and optimal-control always are)")
+    ap.add_argument("--dev", action="store_true",
+                    help=f"the development set: seeds offset by {DEV_OFFSET} (choices are "
+                    "made on it, never on the seeded set)")
+    ap.add_argument("--seed-offset", type=int, default=None,
+                    help="offset the seeds by this (another set made the same way)")
+    ap.add_argument("--inner-product", choices=["l2", "h1", "nodal"], default=None,
+                    help="the optimal control's inner product (default: the package's)")
+    ap.add_argument("--stop", choices=["white", "plain"], default="white",
+                    help="the optimal control's stop: the default (white residuals in the "
+                    "noise band) or the plain discrepancy principle (the band's upper edge)")
     ap.add_argument("--data", default=os.environ.get(
         "LIVERREG_DATA", str(ROOT.parent / "shared" / "data" / "mestdagh2022")))
     args = ap.parse_args(argv)
-    out = {"misaligned": args.misaligned, "cases_per_mesh": CASES, "meshes": []}
+    offset = args.seed_offset if args.seed_offset is not None else (
+        DEV_OFFSET if args.dev else 0)
+    seeded = {case_spec(k, i)["seed"] for k in range(2) for i in range(CASES)}
+    drawn = {case_spec(k, i, offset)["seed"] for k in range(2) for i in range(CASES)}
+    if offset and drawn & (seeded | set(TUNING_SEEDS)):
+        ap.error(f"--seed-offset {offset} draws seeds of the seeded set or of the spring "
+                 "tuning; choose another")
+    if min(drawn) < 0:
+        ap.error("--seed-offset gives negative seeds")
+    out = {"misaligned": args.misaligned, "cases_per_mesh": CASES, "seed_offset": offset,
+           "stop": args.stop,
+           "meshes": []}
 
     def log(s):
         print(s, flush=True)
 
-    for index, name in enumerate(args.meshes):
+    for name in args.meshes:
+        index = MESHES.index(name)  # the mesh's own seeds, whichever meshes are run
         if name == "phantom":
             gen, reg = phantom_bodies()
         else:
@@ -223,7 +257,8 @@ def main(argv=None) -> int:
             gen, reg = liver_bodies(data)
         methods = tuple(m for m in METHODS
                         if m in args.methods or m in ("rigid", "optimal-control"))
-        result = run_mesh(name, index, gen, reg, args.misaligned, log, methods)
+        result = run_mesh(name, index, gen, reg, args.misaligned, log, methods, offset,
+                          args.inner_product, args.stop == "white")
         result["targets"] = check_targets(result)
         print_table(result, log)
         log("targets: " + json.dumps(result["targets"], default=float))
