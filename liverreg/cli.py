@@ -128,7 +128,8 @@ def _scene_options(p: argparse.ArgumentParser, track: bool) -> None:
                    "solver, e.g. \"-pc_factor_mat_solver_type superlu_dist\"")
 
 
-# max_iter: None leaves the library's default (minimize 200, Tracker 1000)
+# max_iter: None leaves the library's default (minimize 200, Tracker 1000, the sparse
+# pipeline's time budget liverreg.sparse.MAX_ITERATIONS)
 DEFAULTS = {"material": "linear", "poisson": 0.45, "control": "l2", "rigid": "none",
             "gtol_rel": 5e-4, "units": "m", "force": False, "png": False,
             "quiet": False, "verbose": False, "resume": False}
@@ -623,7 +624,8 @@ def _register_sparse(st, body, tets, model, control, tmp) -> int:
         sr = SparseRegistration(body, model.material, inner_product=st.control,
                                 petsc_options=st.petsc, reduced_operator=False)
         sp = sr.register(raw, noise=None if st.noise_m == "auto" else st.noise_m, rigid=rigid,
-                         maxiter=st.max_iter or 500, bounds=st.max_traction)
+                         bounds=st.max_traction,
+                         **({"maxiter": st.max_iter} if st.max_iter else {}))
     result = sp.registration
     cloud = apply_transform(invert(sp.transform), raw)  # the model's frame
     s = st.length_scale

@@ -316,7 +316,8 @@ def minimize(rf: ReducedFunctional, c0: np.ndarray | None = None, bounds=None,
     u = rf.displacement(c)
     body = rf.model.body
     displacement = body.to_input_order(u.x.array.reshape(-1, 3))
-    warnings = trial_warnings + bound_warnings(ctl.to_optimizer(c), grad / ctl.scale, lo, hi)
+    warnings = trial_warnings + bound_warnings(ctl.to_optimizer(c), ctl.optimizer_gradient(grad),
+                                               lo, hi)
     if plausibility:
         warnings += deformation_warnings(body.input_points, body.input_cells,
                                          np.nan_to_num(displacement), rf.model.material.is_linear)

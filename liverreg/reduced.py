@@ -165,7 +165,7 @@ class ReducedFunctional:
     def __call__(self, z: np.ndarray) -> tuple[float, np.ndarray]:
         """Phi and its gradient in the variable z = sqrt(w) c that L-BFGS-B sees."""
         value, grad = self.evaluate(self.control.from_optimizer(np.asarray(z, dtype=float)))
-        return value, grad / self.control.scale
+        return value, self.control.optimizer_gradient(grad)
 
     def misfit_value(self, c: np.ndarray) -> float:
         """J alone at c (without the regularisation)."""

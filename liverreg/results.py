@@ -283,11 +283,12 @@ def apply_transform(T: np.ndarray | None, x: np.ndarray) -> np.ndarray:
 
 
 def traction_field(control, c: np.ndarray) -> np.ndarray:
-    """The P1 traction (Pa) of an ``l2`` control per input node, zero off the zone;
-    for a ``nodal`` control, the nodal forces divided by the lumped area of each node."""
+    """The P1 traction (Pa) of an ``l2`` (or ``h1``: the same traction, another inner
+    product) control per input node, zero off the zone; for a ``nodal`` control, the
+    nodal forces divided by the lumped area of each node."""
     out = np.zeros((control.body.n_input, 3))
     c = np.asarray(c, dtype=float).reshape(-1, 3)
-    if control.inner_product == "l2":
+    if control.inner_product in ("l2", "h1"):
         out[control.nodes] = c
         return out
     # nodal: the lumped boundary mass of the loaded zone turns N into Pa where defined
