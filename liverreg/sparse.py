@@ -185,13 +185,8 @@ def estimate_noise(cloud: np.ndarray, k: int = NOISE_NEIGHBOURS) -> float:
 
 
 class SparseFunctional(ReducedFunctional):
-    """A `ReducedFunctional` whose optimiser variable may be any linear map of the control.
-
-    ``ReducedFunctional.__call__`` divides the derivative by the control's diagonal
-    scale; here it is mapped by ``control.optimizer_gradient``, which is the same
-    for the ``l2`` and ``nodal`` controls and the right map for the non-diagonal
-    `SobolevControl`.
-    """
+    """A `ReducedFunctional` that remembers the control of its last call (for the stop)
+    and gives the closest-point residuals there."""
 
     def __call__(self, z: np.ndarray) -> tuple[float, np.ndarray]:
         c = self.control.from_optimizer(np.asarray(z, dtype=float))
