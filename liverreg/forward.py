@@ -15,6 +15,7 @@ applied matrix-free, refactorised only when GMRES slows down.
 from __future__ import annotations
 
 import itertools
+import time
 from collections.abc import Callable
 
 import numpy as np
@@ -47,6 +48,10 @@ DIRECT_NEWTON = {"snes_type": "newtonls", "snes_linesearch_type": "bt", "snes_rt
                  "snes_atol": 0.0, "snes_stol": 0.0, "snes_max_it": 30,
                  "ksp_type": "preonly", "pc_type": "lu", "pc_factor_mat_solver_type": "mumps"}
 NONLINEAR_SOLVERS = ("newton", "snes-direct")
+#: GMRES iterations of one Newton or adjoint solve at most (more when
+#: ``refactor_iterations`` is given and large): past that many, a solve costs
+#: about a factorisation (15-25 iterations on the 3829-node liver)
+GMRES_MAX_IT = 20
 #: ``line_search`` of ``"newton"``: SNES line search types
 LINE_SEARCHES = {"energy": "bt", "basic": "basic"}
 
@@ -115,10 +120,13 @@ class ForwardModel:
       kept with ``PC.setReusePreconditioner``). Nearby states (successive Newton
       iterates, the evaluations of a registration, the clouds of a sequence)
       have nearby tangents, so GMRES needs a few iterations, each a fraction of
-      a factorisation's cost. Once a solve needs more than
-      ``refactor_iterations`` iterations (or fails within 4 times as many, its
-      last iterate then being the step), the tangent is reassembled and
-      refactorised at the state of the next solve;
+      a factorisation's cost. The factorisation is renewed by the rent-or-buy
+      rule (see ``refactor_iterations``): once the GMRES iterations that the
+      lagged factorisation has cost beyond a fresh one's (one per solve) add up
+      to what a factorisation costs, measured as it runs, the tangent is
+      reassembled and refactorised at the state of the next solve (a solve
+      that fails within `GMRES_MAX_IT` iterations has its last iterate as the
+      step, and the next one a fresh factorisation);
     * the Newton systems are solved inexactly (set in SNES's update hook), to a
       relative residual eta = ||F|| / ||load||, which keeps Newton's quadratic
       convergence, and at most 1e-3: with a lagged factorisation GMRES gains
@@ -165,16 +173,20 @@ class ForwardModel:
             round-off near a solution, and on the published neo-Hookean s3 it
             failed (SNES reason -6) at 34 trial points in 4 frames, where the full
             step failed at none.
-        refactor_iterations: of ``"newton"``: a GMRES solve that needs more
-            iterations than this has the tangent refactorised before the next
-            solve. Default 5: a solve on a fresh factorisation needs 1 or 2, and a
-            fresh assembly and factorisation cost about 10 to 20 GMRES iterations
-            (matrix-free action plus back-substitution: 0.19 s against 10-20 ms on
-            the 3829-node liver), so with about four solves per evaluation (three
-            Newton steps, one adjoint) a factorisation that costs 3 or more extra
-            iterations per solve is paid back within one or two evaluations.
-            (A check, not the reason: on the neo-Hookean liver sequence 5 gave
-            updates 20 % shorter than 10 or 20.)
+        refactor_iterations: of ``"newton"``: the tangent is refactorised before
+            the next solve once the GMRES iterations beyond the first of each solve,
+            summed since the last factorisation, reach this number. Default None:
+            the cost of the last assembly and factorisation divided by that of a
+            GMRES iteration (tangent action, back-substitution, orthogonalisation),
+            both timed as the solver runs (about 15-25 on the 3829-node liver).
+            This is the rent-or-buy rule: a solve on a fresh factorisation needs
+            one iteration, so the extra iterations are what the lagged one costs;
+            renewing it once they have cost a factorisation never spends more than
+            twice what the best choice made in hindsight would, whatever the
+            sequence of states. (The rule of liverreg <= 0.1, a refactorisation
+            after any solve of more than 5 iterations, refactorised at nearly every
+            evaluation: the adjoint, solved to 1e-10, needs 6 to 10 on a lagged
+            factorisation.) A number makes the choice reproducible run to run.
         warm_starts: of ``"newton"``: how many recent equilibria (load and state)
             are remembered; each solve starts from the one whose load is nearest
             to the load sought (the current state included). An optimiser's
@@ -202,7 +214,7 @@ class ForwardModel:
                  petsc_options: dict | None = None, quadrature_degree: int = 1,
                  load_quadrature_degree: int = 4, max_load_steps: int = 64,
                  load_rtol: float = 1e-11, nonlinear_solver: str = "newton",
-                 line_search: str = "basic", refactor_iterations: int = 5,
+                 line_search: str = "basic", refactor_iterations: int | None = None,
                  adjoint_rtol: float = 1e-10, warm_starts: int = 8):
         if "fixed" not in body.zones:
             raise ValueError("the body has no fixed zone: equilibrium would not be unique")
@@ -211,8 +223,9 @@ class ForwardModel:
                              f"got {nonlinear_solver!r}")
         if line_search not in LINE_SEARCHES:
             raise ValueError(f"line_search must be one of {LINE_SEARCHES}, got {line_search!r}")
-        if int(refactor_iterations) < 1:
-            raise ValueError(f"refactor_iterations must be >= 1, got {refactor_iterations}")
+        if refactor_iterations is not None and int(refactor_iterations) < 1:
+            raise ValueError(f"refactor_iterations must be >= 1 or None, "
+                             f"got {refactor_iterations}")
         if not 0 < adjoint_rtol < 1:
             raise ValueError(f"adjoint_rtol must be in (0, 1), got {adjoint_rtol}")
         self.body, self.material = body, material
@@ -220,7 +233,8 @@ class ForwardModel:
         self.load_rtol = load_rtol
         self.nonlinear_solver = nonlinear_solver
         self.line_search = line_search
-        self.refactor_iterations = int(refactor_iterations)
+        self.refactor_iterations = (None if refactor_iterations is None
+                                    else int(refactor_iterations))
         self.adjoint_rtol = float(adjoint_rtol)
         if int(warm_starts) < 0:
             raise ValueError(f"warm_starts must be >= 0, got {warm_starts}")
@@ -368,12 +382,20 @@ class ForwardModel:
         # Newton forcing term and the adjoint tolerance are about
         self.ksp.setPCSide(PETSc.PC.Side.RIGHT)
         self.ksp.setNormType(PETSc.KSP.NormType.UNPRECONDITIONED)
-        # GMRES stopped after 4 refactor_iterations on a lagged factorisation
-        # (the direction it has is kept) has the next step on a fresh one
-        self.ksp.setTolerances(max_it=4 * self.refactor_iterations)
+        # GMRES stopped at its limit on a lagged factorisation (the direction it
+        # has is kept) has the next step on a fresh one
+        self.ksp.setTolerances(max_it=max(GMRES_MAX_IT, 4 * (self.refactor_iterations or 0)))
         self.snes.setMaxLinearSolveFailures(1 << 30)
         self._factored = False  # whether the PC holds a factorisation of _A
         self._refactor = False  # a solve was slow or failed: refactorise for the next one
+        # the rent-or-buy rule: GMRES iterations beyond one per solve since the last
+        # factorisation, and the measured costs (s) of a factorisation (assembly
+        # included) and of a GMRES iteration (a running mean)
+        self._excess = 0
+        self._cost_factor = 0.0
+        self._cost_iteration = 0.0
+        self._tick = 0.0
+        self.ksp.setMonitor(self._monitor)
         self._eta_ref = self._eta_scale = self._eta_tol = 0.0  # forcing term, set per solve
 
     # -- callbacks for SNES -------------------------------------------------------
@@ -507,15 +529,42 @@ class ForwardModel:
         _compat.ghost_update_forward(self._x)
         self._prepare_preconditioner()
 
+    def _monitor(self, ksp, its: int, rnorm: float) -> None:
+        """KSP monitor: counts the iterations beyond a solve's first and times them."""
+        now = time.perf_counter()
+        if its >= 1:
+            dt = now - self._tick
+            self._cost_iteration = (dt if self._cost_iteration == 0.0
+                                    else 0.9 * self._cost_iteration + 0.1 * dt)
+        if its >= 2:
+            self._excess += 1
+        self._tick = now
+
+    def refactor_threshold(self) -> float:
+        """Extra GMRES iterations that trigger a refactorisation (collective)."""
+        if self.refactor_iterations is not None:
+            return float(self.refactor_iterations)
+        cost = self.body.comm.allreduce(np.array([self._cost_factor, self._cost_iteration]),
+                                        op=MPI.MAX)
+        if cost[1] <= 0.0:  # nothing timed yet
+            return float(GMRES_MAX_IT)
+        return max(1.0, cost[0] / cost[1])
+
     def _prepare_preconditioner(self) -> None:
-        if self._factored and self.ksp.getIterationNumber() > self.refactor_iterations:
+        if self._factored and self._excess >= self.refactor_threshold():
             self._refactor = True
         fresh = not self._factored or self._refactor
+        pc = self.ksp.getPC()
+        pc.setReusePreconditioner(not fresh)
         if fresh:
+            t = time.perf_counter()
             self._assemble_tangent()
+            # factorise now, to time it; KSPSolve then finds the PC up to date
+            self.ksp.setOperators(self._J, self._A)
+            pc.setUp()
+            self._cost_factor = time.perf_counter() - t
             self.factorisations += 1
-            self._factored, self._refactor = True, False
-        self.ksp.getPC().setReusePreconditioner(not fresh)
+            self._factored, self._refactor, self._excess = True, False, 0
 
     def _forcing_term(self, snes, its: int) -> None:
         """SNES update, before each Newton step: the GMRES tolerance of the step.

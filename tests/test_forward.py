@@ -170,9 +170,9 @@ def test_lagged_newton_matches_direct_newton_and_its_adjoint(beam, name):
 
 
 def test_nearby_solves_reuse_the_factorisation(beam):
-    # warm solves for nearby loads: GMRES on the lagged factorisation, no new one,
-    # and the answer of a model solving from scratch
-    model = lr.ForwardModel(beam, MATERIALS["neohookean"], refactor_iterations=20)
+    # warm solves for nearby loads: GMRES on the lagged factorisation, no new one
+    # under a threshold never reached, and the answer of a model solving from scratch
+    model = lr.ForwardModel(beam, MATERIALS["neohookean"], refactor_iterations=10**6)
     load, dload = _patch_load(beam, (0, 0, 1500.0)), _patch_load(beam, (0, 300.0, 300.0))
     for k in (0, 1):  # from zero, then once nearby: factorisations settle
         model.solve(load + 0.01 * k * dload)
@@ -199,6 +199,31 @@ def test_slow_gmres_triggers_a_refactorisation(beam):
     n = model.factorisations
     model.solve(_patch_load(beam, (0, 0, 1600.0)))
     assert model.factorisations > n
+
+
+def test_refactorisation_follows_the_rent_or_buy_rule(beam):
+    # a lagged factorisation is renewed once the GMRES iterations beyond the first
+    # of each solve add up to the threshold: so at least once over a drifting
+    # sequence, and at most once per threshold's worth of extra iterations
+    ones = np.ones(3 * beam.n_owned)
+    load, dload = _patch_load(beam, (0, 0, 1500.0)), _patch_load(beam, (0, 300.0, 300.0))
+    for threshold in (8, None):
+        model = lr.ForwardModel(beam, MATERIALS["neohookean"], refactor_iterations=threshold)
+        model.solve(load)
+        model.adjoint(ones)
+        k0, f0, n0 = model.krylov_iterations, model.factorisations, model.newton_iterations
+        for k in range(1, 11):
+            model.solve(load + 0.05 * k * dload)
+            model.adjoint(ones)
+        solves = model.newton_iterations - n0 + 10
+        extra = model.krylov_iterations - k0 - solves
+        refactors = model.factorisations - f0
+        limit = model.refactor_threshold()
+        assert 1.0 <= limit < np.inf
+        if threshold is not None:
+            assert 1 <= refactors <= extra / threshold, (refactors, extra)
+        else:  # the measured cost ratio, which varies as it is measured
+            assert 1 <= refactors < solves / 2, (refactors, solves)
 
 
 @pytest.mark.parametrize("line_search", ["energy", "basic"])
