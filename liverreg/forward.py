@@ -34,14 +34,12 @@ LINEAR_SOLVER = {"ksp_type": "preonly", "pc_type": "cholesky",
                  "pc_factor_mat_solver_type": "mumps"}
 #: PETSc SNES defaults of ``nonlinear_solver="newton"``: Newton with a
 #: backtracking line search (on the potential energy, set as SNES's objective),
-#: GMRES on the matrix-free tangent preconditioned by a lagged factorisation.
-#: MUMPS's symmetric factorisation (LDL^T with pivoting: the tangent may be
-#: indefinite away from equilibrium) costs about 0.75 of its LU on the liver.
+#: GMRES on the matrix-free tangent preconditioned by a lagged factorisation,
+#: whose package is `lagged_factor_package`'s unless ``petsc_options`` name one.
 NEWTON = {"snes_type": "newtonls", "snes_linesearch_type": "bt", "snes_rtol": 1e-10,
           "snes_atol": 0.0, "snes_stol": 0.0, "snes_max_it": 30,
           "snes_divergence_tolerance": -1.0,
-          "ksp_type": "gmres", "ksp_gmres_restart": 100, "pc_type": "cholesky",
-          "pc_factor_mat_solver_type": "mumps"}
+          "ksp_type": "gmres", "ksp_gmres_restart": 100, "pc_type": "cholesky"}
 #: PETSc SNES defaults of ``nonlinear_solver="snes-direct"`` (the solver of
 #: liverreg <= 0.1): line search on the residual norm, a fresh LU every step.
 DIRECT_NEWTON = {"snes_type": "newtonls", "snes_linesearch_type": "bt", "snes_rtol": 1e-10,
@@ -56,6 +54,22 @@ GMRES_MAX_IT = 20
 LINE_SEARCHES = {"energy": "bt", "basic": "basic"}
 
 _prefixes = itertools.count()
+
+
+def lagged_factor_package(comm) -> str:
+    """The factorisation package of the lagged preconditioner by default.
+
+    CHOLMOD (SuiteSparse's supernodal Cholesky) on one process when PETSc has it:
+    a factorisation as fast as MUMPS's and back-substitutions, the inner loop of
+    every GMRES iteration, about twice as fast (2.5 against 4.5-6 ms on the
+    3829-node liver, 2.4 M factor entries). It needs a positive definite tangent,
+    which the tangent at a stable equilibrium is; the first time it is not (a
+    state far from equilibrium), the model switches to MUMPS's LDL^T with
+    pivoting for good. MUMPS otherwise (CHOLMOD is serial).
+    """
+    if comm.size == 1 and PETSc.Sys.hasExternalPackage("suitesparse"):
+        return "cholmod"
+    return "mumps"
 
 
 class ConvergenceError(RuntimeError):
@@ -337,7 +351,13 @@ class ForwardModel:
         self._lagged = self.nonlinear_solver == "newton"
         if self._lagged:
             opts = {**NEWTON, "snes_linesearch_type": LINE_SEARCHES[self.line_search],
-                    **options}
+                    "pc_factor_mat_solver_type": lagged_factor_package(body.comm), **options}
+            #: whether a failed CHOLMOD factorisation falls back to MUMPS
+            self._fallback = (opts["pc_factor_mat_solver_type"] == "cholmod"
+                              and "pc_factor_mat_solver_type" not in options)
+            if opts["pc_factor_mat_solver_type"] == "cholmod":
+                # the failure of an indefinite tangent is handled, not printed
+                opts.setdefault("mat_cholmod_print", 0)
             if opts.get("ksp_type") == "preonly":
                 raise ValueError("ksp_type preonly would apply the lagged factorisation as if "
                                  "it were the tangent: use a Krylov method, or "
@@ -551,8 +571,9 @@ class ForwardModel:
         return max(1.0, cost[0] / cost[1])
 
     def _prepare_preconditioner(self) -> None:
-        if self._factored and self._excess >= self.refactor_threshold():
-            self._refactor = True
+        if self._factored and (self._excess >= self.refactor_threshold()
+                               or self.ksp.getConvergedReason() < 0):
+            self._refactor = True  # the rent-or-buy rule, or a failed solve
         fresh = not self._factored or self._refactor
         pc = self.ksp.getPC()
         pc.setReusePreconditioner(not fresh)
@@ -561,10 +582,27 @@ class ForwardModel:
             self._assemble_tangent()
             # factorise now, to time it; KSPSolve then finds the PC up to date
             self.ksp.setOperators(self._J, self._A)
-            pc.setUp()
+            try:
+                pc.setUp()
+            except PETSc.Error:
+                if not self._fallback:
+                    raise
+                self._switch_to_mumps()
+                pc.setUp()
             self._cost_factor = time.perf_counter() - t
             self.factorisations += 1
             self._factored, self._refactor, self._excess = True, False, 0
+
+    def _switch_to_mumps(self) -> None:
+        """CHOLMOD found the tangent indefinite: MUMPS's LDL^T from now on."""
+        self._fallback = False
+        PETSc.Options()[self.prefix + "pc_factor_mat_solver_type"] = "mumps"
+        pc = self.ksp.getPC()
+        pc.reset()  # the package cannot change on a set-up PC
+        pc.setType("cholesky")
+        pc.setFactorSolverType("mumps")
+        pc.setReusePreconditioner(False)
+        self.ksp.setOperators(self._J, self._A)
 
     def _forcing_term(self, snes, its: int) -> None:
         """SNES update, before each Newton step: the GMRES tolerance of the step.

@@ -226,6 +226,30 @@ def test_refactorisation_follows_the_rent_or_buy_rule(beam):
             assert 1 <= refactors < solves / 2, (refactors, solves)
 
 
+def test_an_indefinite_tangent_switches_cholmod_to_mumps(beam):
+    # CHOLMOD needs a positive definite tangent: a factorisation it refuses (here a
+    # tangent made indefinite on purpose) is redone by MUMPS, which the model keeps
+    if lr.forward.lagged_factor_package(beam.comm) != "cholmod":
+        pytest.skip("CHOLMOD is the default only in serial with PETSc's SuiteSparse")
+    model = lr.ForwardModel(beam, MATERIALS["neohookean"])
+    assemble, calls = model._assemble_tangent, []
+
+    def indefinite_once():
+        assemble()
+        if not calls:
+            model._A.shift(-10 * model._A.norm(lr.forward.PETSc.NormType.INFINITY))
+        calls.append(1)
+
+    model._assemble_tangent = indefinite_once
+    load = _patch_load(beam, (0, 300.0, 1500.0))
+    u = model.solve(load).x.array[: 3 * beam.n_owned]
+    assert model.ksp.getPC().getFactorSolverType() == "mumps"
+    assert len(calls) > 1 and model.newton_reason.startswith("converged")
+    ref = lr.ForwardModel(beam, MATERIALS["neohookean"], nonlinear_solver="snes-direct")
+    u_ref = ref.solve(load).x.array[: 3 * beam.n_owned]
+    assert _norm(beam.comm, u - u_ref) <= 1e-9 * _norm(beam.comm, u_ref)
+
+
 @pytest.mark.parametrize("line_search", ["energy", "basic"])
 def test_line_searches_agree(beam, line_search):
     load = _patch_load(beam, (0, 0, 3000.0))
