@@ -398,6 +398,8 @@ class ForwardModel:
                 PETSc.Options().delValue(self.prefix + k)
         self._x_ref, self._F_ref, self._Fw = (self._x.duplicate() for _ in range(3))
         self._e_ref = 0.0
+        # the full step never asks for the energy: no reference to compute for it
+        self._objective_used = opts.get("snes_linesearch_type") != "basic"
         # right preconditioning: GMRES minimises the true residual, which the
         # Newton forcing term and the adjoint tolerance are about
         self.ksp.setPCSide(PETSc.PC.Side.RIGHT)
@@ -621,11 +623,12 @@ class ForwardModel:
                 self._eta_ref = fnorm if fnorm > 0 else 1.0
         eta = min(1e-3, max(fnorm / self._eta_ref, 0.1 * self._eta_tol / max(fnorm, 1e-300)))
         self.ksp.setTolerances(rtol=eta, atol=0.0)
-        # the reference of the objective's round-off-free energy differences
-        x = snes.getSolution()
-        x.copy(self._x_ref)
-        self._F.copy(self._F_ref)
-        self._e_ref = self._energy_at(x)
+        if self._objective_used:
+            # the reference of the objective's round-off-free energy differences
+            x = snes.getSolution()
+            x.copy(self._x_ref)
+            self._F.copy(self._F_ref)
+            self._e_ref = self._energy_at(x)
 
     def _newton(self, load: np.ndarray) -> bool:
         self._load.array[:] = load
