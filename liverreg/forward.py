@@ -6,10 +6,11 @@ its derivative again. The external load b is a vector of nodal forces: dead load
 control puts on the loaded nodes, so tractions and plain nodal forces share one
 code path. PETSc does the solving: a factorisation reused for every right-hand
 side and for the adjoint when the model is linear; otherwise Newton's method with
-automatic load stepping: PETSc's SNES (see `ForwardModel`) with a line search
-on the potential energy, and the Newton and adjoint systems solved by GMRES with
-a lagged factorisation of the tangent as preconditioner and the exact tangent
-applied matrix-free, refactorised only when GMRES slows down.
+automatic load stepping: PETSc's SNES (see `ForwardModel`) with full Newton
+steps (or a line search on the potential energy), and the Newton and adjoint
+systems solved by GMRES with a lagged factorisation of the tangent as
+preconditioner and the exact tangent applied matrix-free, refactorised when the
+extra GMRES iterations have cost as much as a factorisation.
 """
 
 from __future__ import annotations
@@ -34,12 +35,16 @@ LINEAR_SOLVER = {"ksp_type": "preonly", "pc_type": "cholesky",
                  "pc_factor_mat_solver_type": "mumps"}
 #: PETSc SNES defaults of ``nonlinear_solver="newton"``: Newton with a
 #: backtracking line search (on the potential energy, set as SNES's objective),
-#: GMRES on the matrix-free tangent preconditioned by a lagged factorisation,
-#: whose package is `lagged_factor_package`'s unless ``petsc_options`` name one.
+#: GMRES on the matrix-free tangent preconditioned by a lagged factorisation.
+#: MUMPS's symmetric factorisation (LDL^T with pivoting: the tangent may be
+#: indefinite away from equilibrium) costs about 0.75 of its LU on the liver.
+#: (CHOLMOD's Cholesky back-substitutes faster, 2.5 against 4.5 ms on the liver,
+#: but needs a positive definite tangent, and the update time measured no shorter.)
 NEWTON = {"snes_type": "newtonls", "snes_linesearch_type": "bt", "snes_rtol": 1e-10,
           "snes_atol": 0.0, "snes_stol": 0.0, "snes_max_it": 30,
           "snes_divergence_tolerance": -1.0,
-          "ksp_type": "gmres", "ksp_gmres_restart": 100, "pc_type": "cholesky"}
+          "ksp_type": "gmres", "ksp_gmres_restart": 100, "pc_type": "cholesky",
+          "pc_factor_mat_solver_type": "mumps"}
 #: PETSc SNES defaults of ``nonlinear_solver="snes-direct"`` (the solver of
 #: liverreg <= 0.1): line search on the residual norm, a fresh LU every step.
 DIRECT_NEWTON = {"snes_type": "newtonls", "snes_linesearch_type": "bt", "snes_rtol": 1e-10,
@@ -54,22 +59,6 @@ GMRES_MAX_IT = 20
 LINE_SEARCHES = {"energy": "bt", "basic": "basic"}
 
 _prefixes = itertools.count()
-
-
-def lagged_factor_package(comm) -> str:
-    """The factorisation package of the lagged preconditioner by default.
-
-    CHOLMOD (SuiteSparse's supernodal Cholesky) on one process when PETSc has it:
-    a factorisation as fast as MUMPS's and back-substitutions, the inner loop of
-    every GMRES iteration, about twice as fast (2.5 against 4.5-6 ms on the
-    3829-node liver, 2.4 M factor entries). It needs a positive definite tangent,
-    which the tangent at a stable equilibrium is; the first time it is not (a
-    state far from equilibrium), the model switches to MUMPS's LDL^T with
-    pivoting for good. MUMPS otherwise (CHOLMOD is serial).
-    """
-    if comm.size == 1 and PETSc.Sys.hasExternalPackage("suitesparse"):
-        return "cholmod"
-    return "mumps"
 
 
 class ConvergenceError(RuntimeError):
@@ -117,7 +106,9 @@ class ForwardModel:
     PETSc's SNES (``newtonls``) set up for the minimisation of the potential
     energy (`NEWTON`):
 
-    * the step length is chosen by SNES's ``bt`` line search on the energy, set
+    * the full Newton step by default (``line_search="basic"``, see there), with
+      load stepping as the safeguard; or, with ``line_search="energy"``, SNES's
+      ``bt`` line search on the energy, set
       as SNES's objective (Armijo backtracking, full step first, the residual as
       the energy's slope): the energy is what Newton's step decreases for a
       hyperelastic body, while the residual norm, a poor merit function for a
@@ -125,8 +116,7 @@ class ForwardModel:
       to a tenth (19 iterations instead of 5 from zero on the phantom liver, by
       measured with exact Newton steps).
       Among SNES's line searches, measured from zero on the phantom: bt on the
-      energy 7 iterations, ``cp`` 8, ``l2`` 8, ``basic`` 6 (basic has no
-      safeguard but load stepping, so it is not the default);
+      energy 7 iterations, ``cp`` 8, ``l2`` 8, ``basic`` 6;
     * each Newton system, and the adjoint system, is solved by GMRES (right
       preconditioned, so on the true residual) on the tangent applied
       matrix-free at the Newton iterate (a PETSc Python matrix), preconditioned
@@ -317,6 +307,9 @@ class ForwardModel:
         self._state_load = np.zeros(no)  # the load the current state u balances
         self._equilibria: list[tuple[np.ndarray, np.ndarray]] = []  # (load, u), recent first
         self._solved = False
+        #: whether a solve may start from the secant predictor (see `_secant_prediction`)
+        self.secant_predictor = True
+        self.predictions = 0  # solves started from the secant predictor
 
     # -- set-up -------------------------------------------------------------------
     def _init_linear(self, options: dict) -> None:
@@ -351,13 +344,7 @@ class ForwardModel:
         self._lagged = self.nonlinear_solver == "newton"
         if self._lagged:
             opts = {**NEWTON, "snes_linesearch_type": LINE_SEARCHES[self.line_search],
-                    "pc_factor_mat_solver_type": lagged_factor_package(body.comm), **options}
-            #: whether a failed CHOLMOD factorisation falls back to MUMPS
-            self._fallback = (opts["pc_factor_mat_solver_type"] == "cholmod"
-                              and "pc_factor_mat_solver_type" not in options)
-            if opts["pc_factor_mat_solver_type"] == "cholmod":
-                # the failure of an indefinite tangent is handled, not printed
-                opts.setdefault("mat_cholmod_print", 0)
+                    **options}
             if opts.get("ksp_type") == "preonly":
                 raise ValueError("ksp_type preonly would apply the lagged factorisation as if "
                                  "it were the tangent: use a Krylov method, or "
@@ -584,27 +571,10 @@ class ForwardModel:
             self._assemble_tangent()
             # factorise now, to time it; KSPSolve then finds the PC up to date
             self.ksp.setOperators(self._J, self._A)
-            try:
-                pc.setUp()
-            except PETSc.Error:
-                if not self._fallback:
-                    raise
-                self._switch_to_mumps()
-                pc.setUp()
+            pc.setUp()
             self._cost_factor = time.perf_counter() - t
             self.factorisations += 1
             self._factored, self._refactor, self._excess = True, False, 0
-
-    def _switch_to_mumps(self) -> None:
-        """CHOLMOD found the tangent indefinite: MUMPS's LDL^T from now on."""
-        self._fallback = False
-        PETSc.Options()[self.prefix + "pc_factor_mat_solver_type"] = "mumps"
-        pc = self.ksp.getPC()
-        pc.reset()  # the package cannot change on a set-up PC
-        pc.setType("cholesky")
-        pc.setFactorSolverType("mumps")
-        pc.setReusePreconditioner(False)
-        self.ksp.setOperators(self._J, self._A)
 
     def _forcing_term(self, snes, its: int) -> None:
         """SNES update, before each Newton step: the GMRES tolerance of the step.
@@ -704,9 +674,69 @@ class ForwardModel:
             self.u.x.array[:] = u
             self._state_load = load.copy()
 
+    def _secant_prediction(self, target: np.ndarray) -> bool:
+        """Move u from the nearest equilibrium to the secant predictor, if better.
+
+        The load sought is fitted (least squares) by the nearest equilibrium's load
+        plus a combination of the other remembered loads' differences from it; the
+        same combination of their states' differences is added to the state. It is
+        exact along the remembered directions to first order and takes in their
+        nonlinear response, which the tangent (Newton's first step) lacks. Kept
+        only when its residual is below the nearest equilibrium's (one residual
+        assembly, a fraction of a Newton iteration); u is unchanged otherwise.
+        """
+        if self.secant_predictor is False or len(self._equilibria) < 2:
+            return False
+        comm = self.body.comm
+        base_load, base_u = self._state_load, self.u.x.array.copy()
+        pairs = [(load - base_load, u - base_u) for load, u in self._equilibria]
+        D = np.array([dl for dl, _ in pairs]).T  # (3 n_owned, m)
+        r = target - base_load
+        G = comm.allreduce(D.T @ D, op=MPI.SUM)
+        h = comm.allreduce(D.T @ r, op=MPI.SUM)
+        # the nearest equilibria first; one whose load difference is (nearly) in the
+        # span of those kept adds nothing but a blend of states along one direction
+        keep: list[int] = []
+        for j in np.argsort(np.diag(G)):
+            if G[j, j] <= 0:
+                continue
+            if keep:
+                S = np.ix_(keep, keep)
+                proj = G[j, keep] @ np.linalg.solve(G[S], G[keep, j])
+                if G[j, j] - proj <= 1e-8 * G[j, j]:
+                    continue
+            keep.append(int(j))
+        if not keep:
+            return False
+        beta = np.zeros(len(pairs))
+        beta[keep] = np.linalg.solve(G[np.ix_(keep, keep)], h[keep])
+        step = sum(b * du for b, (_, du) in zip(beta, pairs, strict=True) if b)
+        self.u.x.array[:] = base_u + step
+        self._load.array[:] = target
+        self._assemble_residual(self._F)
+        res = self._F.norm()
+        rf = np.where(self.free, r, 0.0)
+        if np.isfinite(res) and res < np.sqrt(comm.allreduce(rf @ rf, op=MPI.SUM)):
+            self.predictions += 1
+            return True
+        self.u.x.array[:] = base_u
+        return False
+
+    def _remember(self, target: np.ndarray) -> None:
+        if self.warm_starts > 0:
+            # most recent first; argmin then prefers it on a tie
+            self._equilibria.insert(0, (target.copy(), self.u.x.array.copy()))
+            del self._equilibria[self.warm_starts:]
+
     def _solve_nonlinear(self, target: np.ndarray) -> None:
         if self.nonlinear_solver == "newton":
             self._nearest_equilibrium(target)
+            base = self.u.x.array.copy()
+            if self._secant_prediction(target):
+                if self._newton(target):
+                    self._remember(target)
+                    return
+                self.u.x.array[:] = base  # load stepping from the equilibrium instead
         start, done, step = self._state_load.copy(), 0.0, 1.0
         last = self.u.x.array.copy()
         while done < 1.0:
@@ -714,10 +744,8 @@ class ForwardModel:
             if self._newton(start + theta * (target - start)):
                 done, step = theta, 1.5 * step  # grow gently after a success
                 last[:] = self.u.x.array
-                if done >= 1.0 and self.warm_starts > 0:
-                    # most recent first; argmin then prefers it on a tie
-                    self._equilibria.insert(0, (target.copy(), last.copy()))
-                    del self._equilibria[self.warm_starts:]
+                if done >= 1.0:
+                    self._remember(target)
                 continue
             self.u.x.array[:] = last
             step /= 2

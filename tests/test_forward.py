@@ -38,8 +38,10 @@ def newton_step_residuals(model, load, dload, deltas):
 @pytest.mark.parametrize("name", ["neohookean", "svk"])
 def test_newton_converges_quadratically(beam, name):
     # near a solution one Newton step squares the residual: halving the
-    # perturbation divides the next residual by 4 (by 2 with an inexact tangent)
+    # perturbation divides the next residual by 4 (by 2 with an inexact tangent);
+    # from the equilibrium itself, not from a secant prediction
     model = lr.ForwardModel(beam, MATERIALS[name])
+    model.secant_predictor = False
     load, dload = _patch_load(beam, (0, 0, 1500.0)), _patch_load(beam, (0, 300.0, 300.0))
     r = newton_step_residuals(model, load, dload, [0.08, 0.04, 0.02])
     assert np.allclose(r[:-1, 0] / r[1:, 0], 2.0, rtol=0.05)
@@ -226,30 +228,6 @@ def test_refactorisation_follows_the_rent_or_buy_rule(beam):
             assert 1 <= refactors < solves / 2, (refactors, solves)
 
 
-def test_an_indefinite_tangent_switches_cholmod_to_mumps(beam):
-    # CHOLMOD needs a positive definite tangent: a factorisation it refuses (here a
-    # tangent made indefinite on purpose) is redone by MUMPS, which the model keeps
-    if lr.forward.lagged_factor_package(beam.comm) != "cholmod":
-        pytest.skip("CHOLMOD is the default only in serial with PETSc's SuiteSparse")
-    model = lr.ForwardModel(beam, MATERIALS["neohookean"])
-    assemble, calls = model._assemble_tangent, []
-
-    def indefinite_once():
-        assemble()
-        if not calls:
-            model._A.shift(-10 * model._A.norm(lr.forward.PETSc.NormType.INFINITY))
-        calls.append(1)
-
-    model._assemble_tangent = indefinite_once
-    load = _patch_load(beam, (0, 300.0, 1500.0))
-    u = model.solve(load).x.array[: 3 * beam.n_owned]
-    assert model.ksp.getPC().getFactorSolverType() == "mumps"
-    assert len(calls) > 1 and model.newton_reason.startswith("converged")
-    ref = lr.ForwardModel(beam, MATERIALS["neohookean"], nonlinear_solver="snes-direct")
-    u_ref = ref.solve(load).x.array[: 3 * beam.n_owned]
-    assert _norm(beam.comm, u - u_ref) <= 1e-9 * _norm(beam.comm, u_ref)
-
-
 @pytest.mark.parametrize("line_search", ["energy", "basic"])
 def test_line_searches_agree(beam, line_search):
     load = _patch_load(beam, (0, 0, 3000.0))
@@ -291,11 +269,32 @@ def test_solves_start_from_the_nearest_remembered_equilibrium(beam):
         lr.ForwardModel(beam, MATERIALS["neohookean"], warm_starts=-1)
 
 
+def test_secant_predictor_saves_newton_iterations(beam):
+    # loads along a line: the secant predictor through the remembered equilibria
+    # starts Newton nearer than the nearest equilibrium does; the same answer
+    load, dload = _patch_load(beam, (0, 0, 1500.0)), _patch_load(beam, (0, 300.0, 300.0))
+    counts, states, predictions = [], [], []
+    for predictor in (True, False):
+        model = lr.ForwardModel(beam, MATERIALS["neohookean"])
+        model.secant_predictor = predictor
+        for k in range(3):
+            model.solve(load + 0.1 * k * dload)
+        n, p = model.newton_iterations, model.predictions
+        states.append(model.solve(load + 0.3 * dload).x.array[: 3 * beam.n_owned].copy())
+        counts.append(model.newton_iterations - n)
+        predictions.append(model.predictions - p)
+    assert predictions == [1, 0], predictions
+    assert counts[0] < counts[1], counts
+    assert _norm(beam.comm, states[0] - states[1]) <= 1e-9 * _norm(beam.comm, states[1])
+
+
 def test_energy_line_search_survives_round_off(beam):
     # load changes of 1e-7: Newton's step lowers the energy by ~1e-14 of itself,
     # below the energy's round-off; the line search must still take the full step
-    # (energy differences from the residuals), not cut it on noise
+    # (energy differences from the residuals), not cut it on noise; from the
+    # equilibrium, not a secant prediction (which would need no step at all here)
     model = lr.ForwardModel(beam, MATERIALS["neohookean"])
+    model.secant_predictor = False
     load, dload = _patch_load(beam, (0, 0, 1500.0)), _patch_load(beam, (0, 300.0, 300.0))
     model.solve(load)
     for k in range(1, 9):
