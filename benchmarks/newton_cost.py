@@ -40,14 +40,22 @@ norm of the previous control instead of 1 N (by scaling the optimiser's
 variable; the stopping rule is unchanged in the control): that trial step, five
 times the force sought, costs most of an update's Newton iterations otherwise.
 
+``--profile`` profiles the warm updates (cProfile) and prints the functions
+that take the most time of their own: where an evaluation's time goes
+(factorisations are PC.setUp, back-substitutions are inside SNES.solve and
+KSP.solve, tangent actions and residuals are assemble_vector).
+
 Usage: python benchmarks/newton_cost.py [--data DIR] [--steps N] [--baseline]
-       [--trial-scale S] [--json FILE] [--skip-sequence] [--skip-phantom]
+       [--trial-scale S] [--refactor-iterations N] [--profile] [--json FILE]
+       [--skip-sequence] [--skip-phantom]
 """
 
 from __future__ import annotations
 
 import argparse
+import cProfile
 import json
+import pstats
 import sys
 import time
 from pathlib import Path
@@ -77,8 +85,8 @@ def counters(model, rf=None):
     return out
 
 
-def sequence(data: Path, steps: int, kwargs: dict, trial_scale: float | None = None
-             ) -> list[dict]:
+def sequence(data: Path, steps: int, kwargs: dict, trial_scale: float | None = None,
+             profile: bool = False) -> list[dict]:
     mesh = data / "liver" / "mesh-remeshed"
     seq = data / "liver" / "sequences" / "neohookean" / "s1"
     body = lr.load_mesh(mesh / "liver.msh", fixed=mesh / "dirichlet-vertices.npy",
@@ -89,7 +97,10 @@ def sequence(data: Path, steps: int, kwargs: dict, trial_scale: float | None = N
     control = lr.Control(body, "nodal")
     c, gtol_abs, rows = np.zeros(control.size), None, []
     unit_scale = control.scale.copy()
+    prof = cProfile.Profile() if profile else None
     for k in range(steps):
+        if prof is not None and k == 1:  # the warm updates only
+            prof.enable()
         misfit = lr.Misfit(body, seq / "pointclouds" / f"pc{k:02d}.txt")
         rf = lr.ReducedFunctional(model, control, misfit)
         before, t0 = counters(model, rf), time.perf_counter()
@@ -119,6 +130,12 @@ def sequence(data: Path, steps: int, kwargs: dict, trial_scale: float | None = N
                      "reason": res.reason})
         c = res.control
         print_row(rows[-1])
+    print(f"\nlagged factorisation: {model.ksp.getPC().getFactorSolverType()}, "
+          f"refactorisation after {model.refactor_threshold():.1f} extra GMRES iterations")
+    if prof is not None:
+        prof.disable()
+        print("\nprofile of the warm updates (cProfile, by own time):\n")
+        pstats.Stats(prof, stream=sys.stdout).sort_stats("tottime").print_stats(12)
     return rows
 
 
@@ -162,7 +179,9 @@ def main(argv=None):
                    help="also run with L-BFGS-B's first trial step of each warm update "
                    "scaled to this fraction of the control's norm (by scaling its variable)")
     p.add_argument("--refactor-iterations", type=int, default=None,
-                   help="ForwardModel's refactor_iterations for the new solver (default: its own)")
+                   help="ForwardModel's refactor_iterations for the new solver (default: its "
+                   "own, the rent-or-buy rule on measured costs)")
+    p.add_argument("--profile", action="store_true", help="cProfile the warm updates")
     p.add_argument("--json", default=None)
     p.add_argument("--skip-sequence", action="store_true")
     p.add_argument("--skip-phantom", action="store_true")
@@ -187,7 +206,7 @@ def main(argv=None):
                 print("| cloud | time (s) | evals | Newton its | factorisations | GMRES its | "
                       "forward ms/eval | adjoint ms/eval | error % | converged |")
                 print("|---|---|---|---|---|---|---|---|---|---|")
-                rows = sequence(data, args.steps, CONFIGS[name], ts)
+                rows = sequence(data, args.steps, CONFIGS[name], ts, args.profile)
                 out["sequence"][label] = rows
                 warm = rows[1:] or rows
                 ev = sum(r["evaluations"] for r in warm)
