@@ -553,11 +553,12 @@ class ForwardModel:
         """Extra GMRES iterations that trigger a refactorisation (collective)."""
         if self.refactor_iterations is not None:
             return float(self.refactor_iterations)
-        cost = self.body.comm.allreduce(np.array([self._cost_factor, self._cost_iteration]),
-                                        op=MPI.MAX)
-        if cost[1] <= 0.0:  # nothing timed yet
+        comm = self.body.comm  # every rank must decide alike: the slowest rank's costs
+        factor = comm.allreduce(self._cost_factor, op=MPI.MAX)
+        iteration = comm.allreduce(self._cost_iteration, op=MPI.MAX)
+        if iteration <= 0.0:  # nothing timed yet
             return float(GMRES_MAX_IT)
-        return max(1.0, cost[0] / cost[1])
+        return max(1.0, factor / iteration)
 
     def _prepare_preconditioner(self) -> None:
         if self._factored and (self._excess >= self.refactor_threshold()
