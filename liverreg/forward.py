@@ -198,6 +198,13 @@ class ForwardModel:
             point returns near the last iterate, whose state is a far better
             start than the far point's. Default 8: more than the evaluations
             between two iterates of L-BFGS-B, for the memory of 8 states.
+        secant_predictor: of ``"newton"``: start Newton, when it is better, from the
+            secant predictor through the remembered equilibria instead of the nearest
+            one (see `_secant_prediction`): an optimiser's trial points lie partly
+            along its earlier steps, along which the predictor has the nonlinear
+            response that the tangent lacks (on the published neo-Hookean s1,
+            2.55 instead of 2.80 Newton iterations per evaluation). When Newton fails
+            from it, the solve goes on from the nearest equilibrium with load stepping.
         adjoint_rtol: of ``"newton"``: relative residual of the adjoint solve.
             Default 1e-10: the gradient is then exact far below what L-BFGS-B or a
             Taylor test can see, for one or two GMRES iterations more than 1e-6.
@@ -219,7 +226,8 @@ class ForwardModel:
                  load_quadrature_degree: int = 4, max_load_steps: int = 64,
                  load_rtol: float = 1e-11, nonlinear_solver: str = "newton",
                  line_search: str = "basic", refactor_iterations: int | None = None,
-                 adjoint_rtol: float = 1e-10, warm_starts: int = 8):
+                 adjoint_rtol: float = 1e-10, warm_starts: int = 8,
+                 secant_predictor: bool = True):
         if "fixed" not in body.zones:
             raise ValueError("the body has no fixed zone: equilibrium would not be unique")
         if nonlinear_solver not in NONLINEAR_SOLVERS:
@@ -308,7 +316,7 @@ class ForwardModel:
         self._equilibria: list[tuple[np.ndarray, np.ndarray]] = []  # (load, u), recent first
         self._solved = False
         #: whether a solve may start from the secant predictor (see `_secant_prediction`)
-        self.secant_predictor = True
+        self.secant_predictor = bool(secant_predictor)
         self.predictions = 0  # solves started from the secant predictor
 
     # -- set-up -------------------------------------------------------------------
@@ -686,7 +694,7 @@ class ForwardModel:
         only when its residual is below the nearest equilibrium's (one residual
         assembly, a fraction of a Newton iteration); u is unchanged otherwise.
         """
-        if self.secant_predictor is False or len(self._equilibria) < 2:
+        if not self.secant_predictor or len(self._equilibria) < 2:
             return False
         comm = self.body.comm
         base_load, base_u = self._state_load, self.u.x.array.copy()

@@ -40,8 +40,7 @@ def test_newton_converges_quadratically(beam, name):
     # near a solution one Newton step squares the residual: halving the
     # perturbation divides the next residual by 4 (by 2 with an inexact tangent);
     # from the equilibrium itself, not from a secant prediction
-    model = lr.ForwardModel(beam, MATERIALS[name])
-    model.secant_predictor = False
+    model = lr.ForwardModel(beam, MATERIALS[name], secant_predictor=False)
     load, dload = _patch_load(beam, (0, 0, 1500.0)), _patch_load(beam, (0, 300.0, 300.0))
     r = newton_step_residuals(model, load, dload, [0.08, 0.04, 0.02])
     assert np.allclose(r[:-1, 0] / r[1:, 0], 2.0, rtol=0.05)
@@ -275,8 +274,7 @@ def test_secant_predictor_saves_newton_iterations(beam):
     load, dload = _patch_load(beam, (0, 0, 1500.0)), _patch_load(beam, (0, 300.0, 300.0))
     counts, states, predictions = [], [], []
     for predictor in (True, False):
-        model = lr.ForwardModel(beam, MATERIALS["neohookean"])
-        model.secant_predictor = predictor
+        model = lr.ForwardModel(beam, MATERIALS["neohookean"], secant_predictor=predictor)
         for k in range(3):
             model.solve(load + 0.1 * k * dload)
         n, p = model.newton_iterations, model.predictions
@@ -293,8 +291,7 @@ def test_energy_line_search_survives_round_off(beam):
     # below the energy's round-off; the line search must still take the full step
     # (energy differences from the residuals), not cut it on noise; from the
     # equilibrium, not a secant prediction (which would need no step at all here)
-    model = lr.ForwardModel(beam, MATERIALS["neohookean"])
-    model.secant_predictor = False
+    model = lr.ForwardModel(beam, MATERIALS["neohookean"], secant_predictor=False)
     load, dload = _patch_load(beam, (0, 0, 1500.0)), _patch_load(beam, (0, 300.0, 300.0))
     model.solve(load)
     for k in range(1, 9):
