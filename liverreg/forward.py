@@ -6,15 +6,17 @@ its derivative again. The external load b is a vector of nodal forces: dead load
 control puts on the loaded nodes, so tractions and plain nodal forces share one
 code path. PETSc does the solving: a factorisation reused for every right-hand
 side and for the adjoint when the model is linear; otherwise Newton's method with
-automatic load stepping: PETSc's SNES (see `ForwardModel`) with a line search
-on the potential energy, and the Newton and adjoint systems solved by GMRES with
-a lagged factorisation of the tangent as preconditioner and the exact tangent
-applied matrix-free, refactorised only when GMRES slows down.
+automatic load stepping: PETSc's SNES (see `ForwardModel`) with full Newton
+steps (or a line search on the potential energy), and the Newton and adjoint
+systems solved by GMRES with a lagged factorisation of the tangent as
+preconditioner and the exact tangent applied matrix-free, refactorised when the
+extra GMRES iterations have cost as much as a factorisation.
 """
 
 from __future__ import annotations
 
 import itertools
+import time
 from collections.abc import Callable
 
 import numpy as np
@@ -36,6 +38,8 @@ LINEAR_SOLVER = {"ksp_type": "preonly", "pc_type": "cholesky",
 #: GMRES on the matrix-free tangent preconditioned by a lagged factorisation.
 #: MUMPS's symmetric factorisation (LDL^T with pivoting: the tangent may be
 #: indefinite away from equilibrium) costs about 0.75 of its LU on the liver.
+#: (CHOLMOD's Cholesky back-substitutes faster, 2.5 against 4.5 ms on the liver,
+#: but needs a positive definite tangent, and the update time measured no shorter.)
 NEWTON = {"snes_type": "newtonls", "snes_linesearch_type": "bt", "snes_rtol": 1e-10,
           "snes_atol": 0.0, "snes_stol": 0.0, "snes_max_it": 30,
           "snes_divergence_tolerance": -1.0,
@@ -47,6 +51,10 @@ DIRECT_NEWTON = {"snes_type": "newtonls", "snes_linesearch_type": "bt", "snes_rt
                  "snes_atol": 0.0, "snes_stol": 0.0, "snes_max_it": 30,
                  "ksp_type": "preonly", "pc_type": "lu", "pc_factor_mat_solver_type": "mumps"}
 NONLINEAR_SOLVERS = ("newton", "snes-direct")
+#: GMRES iterations of one Newton or adjoint solve at most (more when
+#: ``refactor_iterations`` is given and large): past that many, a solve costs
+#: about a factorisation (15-25 iterations on the 3829-node liver)
+GMRES_MAX_IT = 20
 #: ``line_search`` of ``"newton"``: SNES line search types
 LINE_SEARCHES = {"energy": "bt", "basic": "basic"}
 
@@ -98,7 +106,9 @@ class ForwardModel:
     PETSc's SNES (``newtonls``) set up for the minimisation of the potential
     energy (`NEWTON`):
 
-    * the step length is chosen by SNES's ``bt`` line search on the energy, set
+    * the full Newton step by default (``line_search="basic"``, see there), with
+      load stepping as the safeguard; or, with ``line_search="energy"``, SNES's
+      ``bt`` line search on the energy, set
       as SNES's objective (Armijo backtracking, full step first, the residual as
       the energy's slope): the energy is what Newton's step decreases for a
       hyperelastic body, while the residual norm, a poor merit function for a
@@ -106,8 +116,7 @@ class ForwardModel:
       to a tenth (19 iterations instead of 5 from zero on the phantom liver, by
       measured with exact Newton steps).
       Among SNES's line searches, measured from zero on the phantom: bt on the
-      energy 7 iterations, ``cp`` 8, ``l2`` 8, ``basic`` 6 (basic has no
-      safeguard but load stepping, so it is not the default);
+      energy 7 iterations, ``cp`` 8, ``l2`` 8, ``basic`` 6;
     * each Newton system, and the adjoint system, is solved by GMRES (right
       preconditioned, so on the true residual) on the tangent applied
       matrix-free at the Newton iterate (a PETSc Python matrix), preconditioned
@@ -115,10 +124,13 @@ class ForwardModel:
       kept with ``PC.setReusePreconditioner``). Nearby states (successive Newton
       iterates, the evaluations of a registration, the clouds of a sequence)
       have nearby tangents, so GMRES needs a few iterations, each a fraction of
-      a factorisation's cost. Once a solve needs more than
-      ``refactor_iterations`` iterations (or fails within 4 times as many, its
-      last iterate then being the step), the tangent is reassembled and
-      refactorised at the state of the next solve;
+      a factorisation's cost. The factorisation is renewed by the rent-or-buy
+      rule (see ``refactor_iterations``): once the GMRES iterations that the
+      lagged factorisation has cost beyond a fresh one's (one per solve) add up
+      to what a factorisation costs, measured as it runs, the tangent is
+      reassembled and refactorised at the state of the next solve (a solve
+      that fails within `GMRES_MAX_IT` iterations has its last iterate as the
+      step, and the next one a fresh factorisation);
     * the Newton systems are solved inexactly (set in SNES's update hook), to a
       relative residual eta = ||F|| / ||load||, which keeps Newton's quadratic
       convergence, and at most 1e-3: with a lagged factorisation GMRES gains
@@ -165,16 +177,20 @@ class ForwardModel:
             round-off near a solution, and on the published neo-Hookean s3 it
             failed (SNES reason -6) at 34 trial points in 4 frames, where the full
             step failed at none.
-        refactor_iterations: of ``"newton"``: a GMRES solve that needs more
-            iterations than this has the tangent refactorised before the next
-            solve. Default 5: a solve on a fresh factorisation needs 1 or 2, and a
-            fresh assembly and factorisation cost about 10 to 20 GMRES iterations
-            (matrix-free action plus back-substitution: 0.19 s against 10-20 ms on
-            the 3829-node liver), so with about four solves per evaluation (three
-            Newton steps, one adjoint) a factorisation that costs 3 or more extra
-            iterations per solve is paid back within one or two evaluations.
-            (A check, not the reason: on the neo-Hookean liver sequence 5 gave
-            updates 20 % shorter than 10 or 20.)
+        refactor_iterations: of ``"newton"``: the tangent is refactorised before
+            the next solve once the GMRES iterations beyond the first of each solve,
+            summed since the last factorisation, reach this number. Default None:
+            the cost of the last assembly and factorisation divided by that of a
+            GMRES iteration (tangent action, back-substitution, orthogonalisation),
+            both timed as the solver runs (about 15-25 on the 3829-node liver).
+            This is the rent-or-buy rule: a solve on a fresh factorisation needs
+            one iteration, so the extra iterations are what the lagged one costs;
+            renewing it once they have cost a factorisation never spends more than
+            twice what the best choice made in hindsight would, whatever the
+            sequence of states. (The rule of liverreg <= 0.1, a refactorisation
+            after any solve of more than 5 iterations, refactorised at nearly every
+            evaluation: the adjoint, solved to 1e-10, needs 6 to 10 on a lagged
+            factorisation.) A number makes the choice reproducible run to run.
         warm_starts: of ``"newton"``: how many recent equilibria (load and state)
             are remembered; each solve starts from the one whose load is nearest
             to the load sought (the current state included). An optimiser's
@@ -182,6 +198,13 @@ class ForwardModel:
             point returns near the last iterate, whose state is a far better
             start than the far point's. Default 8: more than the evaluations
             between two iterates of L-BFGS-B, for the memory of 8 states.
+        secant_predictor: of ``"newton"``: start Newton, when it is better, from the
+            secant predictor through the remembered equilibria instead of the nearest
+            one (see `_secant_prediction`): an optimiser's trial points lie partly
+            along its earlier steps, along which the predictor has the nonlinear
+            response that the tangent lacks (on the published neo-Hookean s1,
+            2.55 instead of 2.80 Newton iterations per evaluation). When Newton fails
+            from it, the solve goes on from the nearest equilibrium with load stepping.
         adjoint_rtol: of ``"newton"``: relative residual of the adjoint solve.
             Default 1e-10: the gradient is then exact far below what L-BFGS-B or a
             Taylor test can see, for one or two GMRES iterations more than 1e-6.
@@ -202,8 +225,9 @@ class ForwardModel:
                  petsc_options: dict | None = None, quadrature_degree: int = 1,
                  load_quadrature_degree: int = 4, max_load_steps: int = 64,
                  load_rtol: float = 1e-11, nonlinear_solver: str = "newton",
-                 line_search: str = "basic", refactor_iterations: int = 5,
-                 adjoint_rtol: float = 1e-10, warm_starts: int = 8):
+                 line_search: str = "basic", refactor_iterations: int | None = None,
+                 adjoint_rtol: float = 1e-10, warm_starts: int = 8,
+                 secant_predictor: bool = True):
         if "fixed" not in body.zones:
             raise ValueError("the body has no fixed zone: equilibrium would not be unique")
         if nonlinear_solver not in NONLINEAR_SOLVERS:
@@ -211,8 +235,9 @@ class ForwardModel:
                              f"got {nonlinear_solver!r}")
         if line_search not in LINE_SEARCHES:
             raise ValueError(f"line_search must be one of {LINE_SEARCHES}, got {line_search!r}")
-        if int(refactor_iterations) < 1:
-            raise ValueError(f"refactor_iterations must be >= 1, got {refactor_iterations}")
+        if refactor_iterations is not None and int(refactor_iterations) < 1:
+            raise ValueError(f"refactor_iterations must be >= 1 or None, "
+                             f"got {refactor_iterations}")
         if not 0 < adjoint_rtol < 1:
             raise ValueError(f"adjoint_rtol must be in (0, 1), got {adjoint_rtol}")
         self.body, self.material = body, material
@@ -220,7 +245,8 @@ class ForwardModel:
         self.load_rtol = load_rtol
         self.nonlinear_solver = nonlinear_solver
         self.line_search = line_search
-        self.refactor_iterations = int(refactor_iterations)
+        self.refactor_iterations = (None if refactor_iterations is None
+                                    else int(refactor_iterations))
         self.adjoint_rtol = float(adjoint_rtol)
         if int(warm_starts) < 0:
             raise ValueError(f"warm_starts must be >= 0, got {warm_starts}")
@@ -289,6 +315,9 @@ class ForwardModel:
         self._state_load = np.zeros(no)  # the load the current state u balances
         self._equilibria: list[tuple[np.ndarray, np.ndarray]] = []  # (load, u), recent first
         self._solved = False
+        #: whether a solve may start from the secant predictor (see `_secant_prediction`)
+        self.secant_predictor = bool(secant_predictor)
+        self.predictions = 0  # solves started from the secant predictor
 
     # -- set-up -------------------------------------------------------------------
     def _init_linear(self, options: dict) -> None:
@@ -364,16 +393,26 @@ class ForwardModel:
                 PETSc.Options().delValue(self.prefix + k)
         self._x_ref, self._F_ref, self._Fw = (self._x.duplicate() for _ in range(3))
         self._e_ref = 0.0
+        # the full step never asks for the energy: no reference to compute for it
+        self._objective_used = opts.get("snes_linesearch_type") != "basic"
         # right preconditioning: GMRES minimises the true residual, which the
         # Newton forcing term and the adjoint tolerance are about
         self.ksp.setPCSide(PETSc.PC.Side.RIGHT)
         self.ksp.setNormType(PETSc.KSP.NormType.UNPRECONDITIONED)
-        # GMRES stopped after 4 refactor_iterations on a lagged factorisation
-        # (the direction it has is kept) has the next step on a fresh one
-        self.ksp.setTolerances(max_it=4 * self.refactor_iterations)
+        # GMRES stopped at its limit on a lagged factorisation (the direction it
+        # has is kept) has the next step on a fresh one
+        self.ksp.setTolerances(max_it=max(GMRES_MAX_IT, 4 * (self.refactor_iterations or 0)))
         self.snes.setMaxLinearSolveFailures(1 << 30)
         self._factored = False  # whether the PC holds a factorisation of _A
         self._refactor = False  # a solve was slow or failed: refactorise for the next one
+        # the rent-or-buy rule: GMRES iterations beyond one per solve since the last
+        # factorisation, and the measured costs (s) of a factorisation (assembly
+        # included) and of a GMRES iteration (a running mean)
+        self._excess = 0
+        self._cost_factor = 0.0
+        self._cost_iteration = 0.0
+        self._tick = 0.0
+        self.ksp.setMonitor(self._monitor)
         self._eta_ref = self._eta_scale = self._eta_tol = 0.0  # forcing term, set per solve
 
     # -- callbacks for SNES -------------------------------------------------------
@@ -507,15 +546,44 @@ class ForwardModel:
         _compat.ghost_update_forward(self._x)
         self._prepare_preconditioner()
 
+    def _monitor(self, ksp, its: int, rnorm: float) -> None:
+        """KSP monitor: counts the iterations beyond a solve's first and times them."""
+        now = time.perf_counter()
+        if its >= 1:
+            dt = now - self._tick
+            self._cost_iteration = (dt if self._cost_iteration == 0.0
+                                    else 0.9 * self._cost_iteration + 0.1 * dt)
+        if its >= 2:
+            self._excess += 1
+        self._tick = now
+
+    def refactor_threshold(self) -> float:
+        """Extra GMRES iterations that trigger a refactorisation (collective)."""
+        if self.refactor_iterations is not None:
+            return float(self.refactor_iterations)
+        comm = self.body.comm  # every rank must decide alike: the slowest rank's costs
+        factor = comm.allreduce(self._cost_factor, op=MPI.MAX)
+        iteration = comm.allreduce(self._cost_iteration, op=MPI.MAX)
+        if iteration <= 0.0:  # nothing timed yet
+            return float(GMRES_MAX_IT)
+        return max(1.0, factor / iteration)
+
     def _prepare_preconditioner(self) -> None:
-        if self._factored and self.ksp.getIterationNumber() > self.refactor_iterations:
-            self._refactor = True
+        if self._factored and (self._excess >= self.refactor_threshold()
+                               or self.ksp.getConvergedReason() < 0):
+            self._refactor = True  # the rent-or-buy rule, or a failed solve
         fresh = not self._factored or self._refactor
+        pc = self.ksp.getPC()
+        pc.setReusePreconditioner(not fresh)
         if fresh:
+            t = time.perf_counter()
             self._assemble_tangent()
+            # factorise now, to time it; KSPSolve then finds the PC up to date
+            self.ksp.setOperators(self._J, self._A)
+            pc.setUp()
+            self._cost_factor = time.perf_counter() - t
             self.factorisations += 1
-            self._factored, self._refactor = True, False
-        self.ksp.getPC().setReusePreconditioner(not fresh)
+            self._factored, self._refactor, self._excess = True, False, 0
 
     def _forcing_term(self, snes, its: int) -> None:
         """SNES update, before each Newton step: the GMRES tolerance of the step.
@@ -534,11 +602,12 @@ class ForwardModel:
                 self._eta_ref = fnorm if fnorm > 0 else 1.0
         eta = min(1e-3, max(fnorm / self._eta_ref, 0.1 * self._eta_tol / max(fnorm, 1e-300)))
         self.ksp.setTolerances(rtol=eta, atol=0.0)
-        # the reference of the objective's round-off-free energy differences
-        x = snes.getSolution()
-        x.copy(self._x_ref)
-        self._F.copy(self._F_ref)
-        self._e_ref = self._energy_at(x)
+        if self._objective_used:
+            # the reference of the objective's round-off-free energy differences
+            x = snes.getSolution()
+            x.copy(self._x_ref)
+            self._F.copy(self._F_ref)
+            self._e_ref = self._energy_at(x)
 
     def _newton(self, load: np.ndarray) -> bool:
         self._load.array[:] = load
@@ -614,9 +683,69 @@ class ForwardModel:
             self.u.x.array[:] = u
             self._state_load = load.copy()
 
+    def _secant_prediction(self, target: np.ndarray) -> bool:
+        """Move u from the nearest equilibrium to the secant predictor, if better.
+
+        The load sought is fitted (least squares) by the nearest equilibrium's load
+        plus a combination of the other remembered loads' differences from it; the
+        same combination of their states' differences is added to the state. It is
+        exact along the remembered directions to first order and takes in their
+        nonlinear response, which the tangent (Newton's first step) lacks. Kept
+        only when its residual is below the nearest equilibrium's (one residual
+        assembly, a fraction of a Newton iteration); u is unchanged otherwise.
+        """
+        if not self.secant_predictor or len(self._equilibria) < 2:
+            return False
+        comm = self.body.comm
+        base_load, base_u = self._state_load, self.u.x.array.copy()
+        pairs = [(load - base_load, u - base_u) for load, u in self._equilibria]
+        D = np.array([dl for dl, _ in pairs]).T  # (3 n_owned, m)
+        r = target - base_load
+        G = comm.allreduce(D.T @ D, op=MPI.SUM)
+        h = comm.allreduce(D.T @ r, op=MPI.SUM)
+        # the nearest equilibria first; one whose load difference is (nearly) in the
+        # span of those kept adds nothing but a blend of states along one direction
+        keep: list[int] = []
+        for j in np.argsort(np.diag(G)):
+            if G[j, j] <= 0:
+                continue
+            if keep:
+                S = np.ix_(keep, keep)
+                proj = G[j, keep] @ np.linalg.solve(G[S], G[keep, j])
+                if G[j, j] - proj <= 1e-8 * G[j, j]:
+                    continue
+            keep.append(int(j))
+        if not keep:
+            return False
+        beta = np.zeros(len(pairs))
+        beta[keep] = np.linalg.solve(G[np.ix_(keep, keep)], h[keep])
+        step = sum(b * du for b, (_, du) in zip(beta, pairs, strict=True) if b)
+        self.u.x.array[:] = base_u + step
+        self._load.array[:] = target
+        self._assemble_residual(self._F)
+        res = self._F.norm()
+        rf = np.where(self.free, r, 0.0)
+        if np.isfinite(res) and res < np.sqrt(comm.allreduce(rf @ rf, op=MPI.SUM)):
+            self.predictions += 1
+            return True
+        self.u.x.array[:] = base_u
+        return False
+
+    def _remember(self, target: np.ndarray) -> None:
+        if self.warm_starts > 0:
+            # most recent first; argmin then prefers it on a tie
+            self._equilibria.insert(0, (target.copy(), self.u.x.array.copy()))
+            del self._equilibria[self.warm_starts:]
+
     def _solve_nonlinear(self, target: np.ndarray) -> None:
         if self.nonlinear_solver == "newton":
             self._nearest_equilibrium(target)
+            base = self.u.x.array.copy()
+            if self._secant_prediction(target):
+                if self._newton(target):
+                    self._remember(target)
+                    return
+                self.u.x.array[:] = base  # load stepping from the equilibrium instead
         start, done, step = self._state_load.copy(), 0.0, 1.0
         last = self.u.x.array.copy()
         while done < 1.0:
@@ -624,10 +753,8 @@ class ForwardModel:
             if self._newton(start + theta * (target - start)):
                 done, step = theta, 1.5 * step  # grow gently after a success
                 last[:] = self.u.x.array
-                if done >= 1.0 and self.warm_starts > 0:
-                    # most recent first; argmin then prefers it on a tie
-                    self._equilibria.insert(0, (target.copy(), last.copy()))
-                    del self._equilibria[self.warm_starts:]
+                if done >= 1.0:
+                    self._remember(target)
                 continue
             self.u.x.array[:] = last
             step /= 2

@@ -38,8 +38,9 @@ def newton_step_residuals(model, load, dload, deltas):
 @pytest.mark.parametrize("name", ["neohookean", "svk"])
 def test_newton_converges_quadratically(beam, name):
     # near a solution one Newton step squares the residual: halving the
-    # perturbation divides the next residual by 4 (by 2 with an inexact tangent)
-    model = lr.ForwardModel(beam, MATERIALS[name])
+    # perturbation divides the next residual by 4 (by 2 with an inexact tangent);
+    # from the equilibrium itself, not from a secant prediction
+    model = lr.ForwardModel(beam, MATERIALS[name], secant_predictor=False)
     load, dload = _patch_load(beam, (0, 0, 1500.0)), _patch_load(beam, (0, 300.0, 300.0))
     r = newton_step_residuals(model, load, dload, [0.08, 0.04, 0.02])
     assert np.allclose(r[:-1, 0] / r[1:, 0], 2.0, rtol=0.05)
@@ -170,9 +171,9 @@ def test_lagged_newton_matches_direct_newton_and_its_adjoint(beam, name):
 
 
 def test_nearby_solves_reuse_the_factorisation(beam):
-    # warm solves for nearby loads: GMRES on the lagged factorisation, no new one,
-    # and the answer of a model solving from scratch
-    model = lr.ForwardModel(beam, MATERIALS["neohookean"], refactor_iterations=20)
+    # warm solves for nearby loads: GMRES on the lagged factorisation, no new one
+    # under a threshold never reached, and the answer of a model solving from scratch
+    model = lr.ForwardModel(beam, MATERIALS["neohookean"], refactor_iterations=10**6)
     load, dload = _patch_load(beam, (0, 0, 1500.0)), _patch_load(beam, (0, 300.0, 300.0))
     for k in (0, 1):  # from zero, then once nearby: factorisations settle
         model.solve(load + 0.01 * k * dload)
@@ -199,6 +200,31 @@ def test_slow_gmres_triggers_a_refactorisation(beam):
     n = model.factorisations
     model.solve(_patch_load(beam, (0, 0, 1600.0)))
     assert model.factorisations > n
+
+
+def test_refactorisation_follows_the_rent_or_buy_rule(beam):
+    # a lagged factorisation is renewed once the GMRES iterations beyond the first
+    # of each solve add up to the threshold: so at least once over a drifting
+    # sequence, and at most once per threshold's worth of extra iterations
+    ones = np.ones(3 * beam.n_owned)
+    load, dload = _patch_load(beam, (0, 0, 1500.0)), _patch_load(beam, (0, 300.0, 300.0))
+    for threshold in (8, None):
+        model = lr.ForwardModel(beam, MATERIALS["neohookean"], refactor_iterations=threshold)
+        model.solve(load)
+        model.adjoint(ones)
+        k0, f0, n0 = model.krylov_iterations, model.factorisations, model.newton_iterations
+        for k in range(1, 11):
+            model.solve(load + 0.05 * k * dload)
+            model.adjoint(ones)
+        solves = model.newton_iterations - n0 + 10
+        extra = model.krylov_iterations - k0 - solves
+        refactors = model.factorisations - f0
+        limit = model.refactor_threshold()
+        assert 1.0 <= limit < np.inf
+        if threshold is not None:
+            assert 1 <= refactors <= extra / threshold, (refactors, extra)
+        else:  # the measured cost ratio, which varies as it is measured
+            assert 1 <= refactors < solves / 2, (refactors, solves)
 
 
 @pytest.mark.parametrize("line_search", ["energy", "basic"])
@@ -242,11 +268,35 @@ def test_solves_start_from_the_nearest_remembered_equilibrium(beam):
         lr.ForwardModel(beam, MATERIALS["neohookean"], warm_starts=-1)
 
 
+def test_secant_predictor_saves_newton_iterations(beam):
+    # loads along a line: the secant predictor through the remembered equilibria
+    # starts Newton nearer than the nearest equilibrium does (its first step lands
+    # orders of magnitude closer, the tangent step lacking the nonlinear response);
+    # no more iterations, and the same answer
+    load, dload = _patch_load(beam, (0, 0, 1500.0)), _patch_load(beam, (0, 300.0, 300.0))
+    counts, states, predictions, first_step = [], [], [], []
+    for predictor in (True, False):
+        model = lr.ForwardModel(beam, MATERIALS["neohookean"], secant_predictor=predictor,
+                                refactor_iterations=5)
+        for k in range(3):
+            model.solve(load + 0.1 * k * dload)
+        n, p = model.newton_iterations, model.predictions
+        states.append(model.solve(load + 0.3 * dload).x.array[: 3 * beam.n_owned].copy())
+        counts.append(model.newton_iterations - n)
+        predictions.append(model.predictions - p)
+        first_step.append(model.residual_history[1])
+    assert predictions == [1, 0], predictions
+    assert first_step[0] < 1e-2 * first_step[1], first_step
+    assert counts[0] <= counts[1], counts
+    assert _norm(beam.comm, states[0] - states[1]) <= 1e-9 * _norm(beam.comm, states[1])
+
+
 def test_energy_line_search_survives_round_off(beam):
     # load changes of 1e-7: Newton's step lowers the energy by ~1e-14 of itself,
     # below the energy's round-off; the line search must still take the full step
-    # (energy differences from the residuals), not cut it on noise
-    model = lr.ForwardModel(beam, MATERIALS["neohookean"])
+    # (energy differences from the residuals), not cut it on noise; from the
+    # equilibrium, not a secant prediction (which would need no step at all here)
+    model = lr.ForwardModel(beam, MATERIALS["neohookean"], secant_predictor=False)
     load, dload = _patch_load(beam, (0, 0, 1500.0)), _patch_load(beam, (0, 300.0, 300.0))
     model.solve(load)
     for k in range(1, 9):
