@@ -16,6 +16,7 @@ extra GMRES iterations have cost as much as a factorisation.
 from __future__ import annotations
 
 import itertools
+import logging
 import time
 from collections.abc import Callable
 
@@ -30,6 +31,11 @@ from . import _compat
 from .materials import Material
 from .mesh import Body
 
+log = logging.getLogger("liverreg")
+
+#: MUMPS's INFOG(1) codes of a workspace that its analysis estimated too small
+#: (real, integer, solve-phase and out-of-core workspaces)
+MUMPS_WORKSPACE_ERRORS = (-8, -9, -11, -12, -14, -15)
 #: Direct solver defaults: MUMPS Cholesky, overridable through ``petsc_options``.
 LINEAR_SOLVER = {"ksp_type": "preonly", "pc_type": "cholesky",
                  "pc_factor_mat_solver_type": "mumps"}
@@ -484,21 +490,31 @@ class ForwardModel:
 
     def _linear_solve(self, b, x, transpose: bool = False) -> None:
         """One solve with the current factorisation; a failed one is retried once
-        on a fresh factorisation, then raises rather than leave inf in x."""
+        on a fresh factorisation (with MUMPS, four times its workspace relaxation
+        ICNTL(14) after a workspace error: its estimate depends on the parallel
+        ordering and can fall short), then raises rather than leave inf in x."""
         for attempt in range(2):
             (self.ksp.solveTranspose if transpose else self.ksp.solve)(b, x)
             reason = self.ksp.getConvergedReason()
             if reason >= 0:
                 return
-            info = ""
+            info, relax = "", None
             try:
                 F = self.ksp.getPC().getFactorMatrix()
-                info = f", MUMPS INFOG(1) = {F.getMumpsInfog(1)}"
+                code = F.getMumpsInfog(1)
+                info = f", MUMPS INFOG(1) = {code}"
+                if code in MUMPS_WORKSPACE_ERRORS:
+                    relax = 4 * max(int(F.getMumpsIcntl(14)), 20)
             except Exception:  # noqa: BLE001 - not MUMPS, or no factor yet
                 pass
             if attempt == 0:
                 self.ksp.reset()  # drop the factorisation; set it up anew
                 self.ksp.setOperators(self._A)
+                if relax is not None:
+                    prefix = self.ksp.getOptionsPrefix() or ""
+                    PETSc.Options()[f"{prefix}mat_mumps_icntl_14"] = relax
+                    log.info("MUMPS workspace error %s: refactorising with ICNTL(14) = %d",
+                             info, relax)
                 self.ksp.setFromOptions()
         raise LinearSolveError(f"the direct solve failed twice (KSP reason {reason}{info}); "
                                "try other PETSc options, e.g. mat_mumps_icntl_14: 200")

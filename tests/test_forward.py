@@ -153,6 +153,16 @@ def test_failed_factorisation_raises_instead_of_returning_inf(beam):
         model.solve(_patch_load(beam, (0, 0, 100.0)))
 
 
+def test_a_mumps_workspace_error_is_retried_with_more_room(beam):
+    # a workspace relaxation below MUMPS's own estimate: its factorisation fails with
+    # INFOG(1) = -9, and the retry with a larger ICNTL(14) solves (the same answer)
+    tight = lr.ForwardModel(beam, MATERIALS["linear"], petsc_options={"mat_mumps_icntl_14": -100})
+    load = _patch_load(beam, (0, 0, 100.0))
+    u = tight.solve(load).x.array.copy()
+    ref = lr.ForwardModel(beam, MATERIALS["linear"]).solve(load).x.array
+    assert np.allclose(u, ref, rtol=1e-10, atol=1e-14 * np.abs(ref).max())
+
+
 @pytest.mark.parametrize("name", ["neohookean", "svk"])
 def test_lagged_newton_matches_direct_newton_and_its_adjoint(beam, name):
     # SNES with a lagged factorisation, GMRES and the energy line search, and
