@@ -223,9 +223,9 @@ def main(argv=None) -> int:
                     help="offset the seeds by this (another set made the same way)")
     ap.add_argument("--inner-product", choices=["l2", "h1", "nodal"], default=None,
                     help="the optimal control's inner product (default: the package's)")
-    ap.add_argument("--stop", choices=["white", "plain"], default="white",
-                    help="the optimal control's stop: the default (white residuals in the "
-                    "noise band) or the plain discrepancy principle (the band's upper edge)")
+    ap.add_argument("--stop", choices=["white", "plain"], default="plain",
+                    help="the optimal control's stop: the plain discrepancy principle (the "
+                    "default: the band's upper edge) or white residuals in the noise band")
     ap.add_argument("--data", default=os.environ.get(
         "LIVERREG_DATA", str(ROOT.parent / "shared" / "data" / "mestdagh2022")))
     args = ap.parse_args(argv)

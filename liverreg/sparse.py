@@ -17,28 +17,25 @@ The pipeline (`SparseRegistration.register`):
    own faceted surface (`SparseRegistration.discretisation_error`): sigma_eff,
    the RMS distance the true deformation itself would leave. The rule:
 
-   * the RMS distance is *at* the noise level when it lies in the band
-     [sigma_eff / tau, tau sigma_eff], tau = 1.15: the estimate's own error (a
-     few per cent for a few hundred points) and the chi-square spread of the
-     RMS, both ways;
-   * above the band the iteration goes on; below its lower edge it stops (what
-     is left can only be noise);
-   * inside the band it stops at the first iterate whose residuals are white
-     (`ResidualWhiteness`: Moran's I of the residual vectors on the cloud's
-     8-nearest-neighbour graph not above chance at 2 standard deviations). An
-     RMS near the noise level does not say the deformation is explained: on a
-     partial cloud a load that leaves a smooth misfit of a fraction of a
-     millimetre has the RMS of a good fit, but that misfit correlates
-     neighbouring points, noise does not. (Measured on the development set,
-     the plain upper-edge stop ended noisy cases 2-10 iterations before their
-     best target error, with their residuals' Moran z still 5-15.)
-   * the band's upper edge comes no higher than the RMS distance of the
-     rigid-only fit (times sqrt(m / (m - 6)) for its 6 parameters): a rigid
-     motion of the undeformed surface that fits the cloud better than tau x
-     sigma shows the noise floor to be lower than estimated;
+   * stop at the first iterate whose RMS distance is at most tau sigma_eff,
+     tau = 1.15 (the estimate's own error, a few per cent for a few hundred
+     points, and the chi-square spread of the RMS);
+   * that bound comes no higher than the RMS distance of the rigid-only fit
+     (times sqrt(m / (m - 6)) for its 6 parameters): a rigid motion of the
+     undeformed surface that fits the cloud better than tau x sigma shows the
+     noise floor to be lower than estimated;
    * `MAX_ITERATIONS` (60) bounds the stage: a time budget (2 s per case), not
-     a criterion; clean clouds, whose residuals are the facets of two meshes
-     and never white, end at the band's lower edge or there.
+     a criterion;
+   * optionally (``whiteness=True``), inside the band [sigma_eff / tau, tau
+     sigma_eff] the stop waits for white residuals (`ResidualWhiteness`:
+     Moran's I of the residual vectors on the cloud's 8-nearest-neighbour graph
+     not above chance at 2 standard deviations), below the band it stops: a
+     load that leaves a smooth misfit of a fraction of a millimetre has the RMS
+     of a good fit, but that misfit correlates neighbouring points, noise does
+     not. Not the default: the residuals of a faceted model are correlated too,
+     so on clean clouds the test never passes and the time budget decides
+     (measured mixed: better on the phantom and on the aligned liver
+     development sets, worse on the seeded liver sets; see the README).
 
    * when the pose is unknown (the rigid stage is an ICP), it is estimated with
      the load rather than frozen at the ICP of the undeformed surface, which
@@ -481,7 +478,7 @@ class SparseRegistration:
     def register(self, cloud, noise: float | None = None, rigid=True, tau: float = TAU,
                  maxiter: int = MAX_ITERATIONS, gtol: float = 1e-6, bounds=None,
                  icp_options: dict | None = None, refine_pose: bool | None = None,
-                 rigid_bound: bool = True, whiteness: bool = True,
+                 rigid_bound: bool = True, whiteness: bool = False,
                  whiteness_z: float = WHITENESS_Z, **misfit_options) -> SparseResult:
         """Rigid pre-alignment, then optimal control stopped at the noise level.
 
@@ -512,8 +509,8 @@ class SparseRegistration:
             whiteness: inside the noise band, stop only once the residuals are
                 white (`ResidualWhiteness`): a residual that still correlates
                 neighbouring points is deformation not yet explained, however
-                close its RMS is to the noise level. False: the plain discrepancy
-                principle (stop at the band's upper edge).
+                close its RMS is to the noise level. False (default): the plain
+                discrepancy principle (stop at the band's upper edge).
             whiteness_z: the whiteness test's one-sided level (standard deviations).
             misfit_options: passed to `Misfit` (weights, loss, delta, trim).
         """

@@ -56,25 +56,33 @@ def test_optimal_control_beats_rigid_on_a_clean_case(setting):
     assert np.allclose(res.nodal_forces.sum(axis=0), res.force)
 
 
-def test_noise_aware_stop_ends_before_fitting_the_noise(setting):
+@pytest.mark.parametrize("whiteness", [False, True])
+def test_noise_aware_stop_ends_before_fitting_the_noise(setting, whiteness):
     gen, gm, sr = setting
     sigma = 0.001
     case = generate_sparse_case(gen, MATERIAL, seed=5, coverage=(0.28, 0.36), noise=sigma,
                                 model=gm)
     est = estimate_noise(case.cloud)
     assert abs(est - sigma) < 0.15 * sigma, est
-    stopped = sr.register(case.cloud, rigid=False)  # noise estimated
+    stopped = sr.register(case.cloud, rigid=False, whiteness=whiteness)  # noise estimated
     assert stopped.reason.startswith("discrepancy principle"), stopped.reason
     assert stopped.noise_estimated and stopped.noise == pytest.approx(est)
-    # inside the noise band [sigma_eff / tau, tau sigma_eff] (sigma_eff = the estimate in
-    # quadrature with the model's facets), and there either white residuals or at its
-    # lower edge: at the noise level, not below it
     sigma_eff = np.hypot(est, sr.discretisation_error(case.cloud))
-    assert sigma_eff / 1.15 * (1 - 1e-12) <= stopped.rms <= 1.15 * sigma_eff
-    assert "white residuals" in stopped.reason or "lower edge" in stopped.reason
-    if "white residuals" in stopped.reason:
-        assert stopped.whiteness[-1] <= 2.0
-    assert all(z > 2.0 for z in stopped.whiteness[:-1])  # none white before the stop
+    if not whiteness:
+        # the first iterate at the noise level (tau sigma_eff, or the rigid fit's bound)
+        assert stopped.discrepancy <= 1.15 * sigma_eff * (1 + 1e-12)
+        assert stopped.rms_history[-1] <= stopped.discrepancy
+        assert all(r > stopped.discrepancy for r in stopped.rms_history[:-1])
+        assert not stopped.whiteness
+    else:
+        # inside the noise band [sigma_eff / tau, tau sigma_eff] (sigma_eff = the estimate
+        # in quadrature with the model's facets), and there either white residuals or at
+        # its lower edge: at the noise level, not below it
+        assert sigma_eff / 1.15 * (1 - 1e-12) <= stopped.rms <= 1.15 * sigma_eff
+        assert "white residuals" in stopped.reason or "lower edge" in stopped.reason
+        if "white residuals" in stopped.reason:
+            assert stopped.whiteness[-1] <= 2.0
+        assert all(z > 2.0 for z in stopped.whiteness[:-1])  # none white before the stop
     # never a worse fit than the rigid-only one (6 parameters: its RMS^2 ~ sigma^2 (1 - 6/m))
     rigid_only = sr.rigid_only(case.cloud)
     m = len(case.cloud)
