@@ -108,23 +108,36 @@ class LinearSurface:
         return self.u0 + (self.S @ c).reshape(-1, 3)
 
 
+def _room(farthest: float, rbar: float) -> float:
+    """The radius a subset is chosen with: room for the state to move about as far as
+    the points are off now (a failed proof only costs a new choice)."""
+    return 2.0 * farthest + 0.25 * rbar
+
+
 class _Near:
     """The triangles near the cloud, chosen at an anchor state, with their tree.
 
     Args:
         X: (n, 3) the matching nodes at the anchor; R: the radius of the choice.
         subset: indices of the chosen triangles; triangles: all of them.
-        rho: how far the tree's boxes are grown.
+        rbar: the triangles' mean radius at the anchor (the tree's boxes are grown
+            by `TREE_MARGIN` of it).
+        cloud_tree: the k-d tree of the cloud the subset was chosen for.
+        clearance: how far each left-out triangle was from that cloud at least.
         surface, c: the linear surface and its control at the anchor, if any.
     """
 
-    def __init__(self, X, R, subset, triangles, rho, surface=None, c=None):
-        self.Xa, self.R, self.subset, self.rho = X.copy(), R, subset, rho
+    def __init__(self, X, R, subset, triangles, rbar, cloud_tree, clearance,
+                 surface=None, c=None):
+        self.Xa, self.R, self.subset, self.rbar = X.copy(), R, subset, rbar
+        self.rho = TREE_MARGIN * rbar
+        self.cloud_tree, self.clearance = cloud_tree, clearance
+        self.slack = np.zeros(cloud_tree.n)  # each point's distance to that cloud
         tris = triangles[subset]
         self.nodes = np.unique(tris)
         self.local = np.searchsorted(self.nodes, tris)  # corners as indices into nodes
         self.E = np.arange(3 * len(subset), dtype=np.int64).reshape(-1, 3)
-        self.tree, self.tree_X, self.worst = None, None, np.inf
+        self.tree, self.tree_X = None, None
         self.surface = surface
         if surface is not None:
             k = surface.S.shape[1]
@@ -133,6 +146,12 @@ class _Near:
                 surface.S.reshape(len(X), 3, k)[self.nodes].reshape(-1, k))
             # the nodes' positions less their linear part: Xs = Xs0 + rows c
             self.Xs0 = X[self.nodes] - (self.rows @ self.c).reshape(-1, 3)
+            left = np.ones(len(triangles), dtype=bool)
+            left[subset] = False
+            self.left = triangles[left]
+            self.moves = surface.gain[self.left].max(axis=1)  # per unit of |dc|
+            # the left-out triangles' motion is bounded from a base control
+            self.base_c, self.base_moves = self.c, np.zeros(len(self.left))
 
     def build_tree(self, Xs: np.ndarray) -> None:
         """libigl's tree on the subset at Xs, each triangle's box grown by rho.
@@ -240,7 +259,7 @@ class Misfit:
         self.warnings = check_cloud(pts, self.reference, self.triangles, self.body.input_points,
                                     tree=self._node_tree, reach=self._reach, size=self._size)
         self.points, self.weights = np.ascontiguousarray(pts), w
-        near = getattr(self, "_near", None)
+        near = self._near
         if near is not None:
             # the subset was chosen for the anchor's cloud: a new point within e of
             # one of those is farther than R - e from every left-out triangle
@@ -249,7 +268,7 @@ class Misfit:
             self._shift = float(e.max())
             # the room the last cloud needed (its points' distances): a subset more
             # than twice as wide as that costs more in queries than a new choice
-            self._radius = 2.0 * self._farthest + 0.25 * near.rbar
+            self._radius = _room(self._farthest, near.rbar)
             if near.R > 2.0 * (self._radius + self._shift):
                 near = None
         self._farthest = 0.0
@@ -382,9 +401,6 @@ class Misfit:
                 _, t, p = igl.point_mesh_squared_distance(y, X, T)
                 self._near = None
                 return t, p, T[t], X, None
-            near = _Near(X, R, subset, T, TREE_MARGIN * float(radius.mean()), surface, c)
-            near.cloud_tree, near.slack = self._cloud_tree, np.zeros(len(y))
-            near.rbar = float(radius.mean())
             # how far each left-out triangle was from the cloud at least (from its
             # centre: to the nearest point, or to the cloud's box), for the proof
             left = np.ones(len(T), dtype=bool)
@@ -392,17 +408,13 @@ class Misfit:
             gap = np.linalg.norm(np.maximum(np.maximum(lo - centre, centre - hi), 0.0), axis=1)
             far = np.maximum(gap, R + radius)
             far[cand] = np.maximum(far[cand], np.minimum(d, R + radius.max()))
-            near.clearance = (far - radius)[left]
-            if surface is not None:
-                near.left = T[left]
-                near.moves = surface.gain[near.left].max(axis=1)  # per unit of |dc|
-                near.base_c, near.base_moves = near.c, np.zeros(len(near.left))
+            rbar = float(radius.mean())
+            near = _Near(X, R, subset, T, rbar, self._cloud_tree, (far - radius)[left],
+                         surface, c)
             hit = self._query(near, X[near.nodes])
             dmax = float(np.sqrt(hit[-1].max()))
             if _proven(near, hit, 0.0):
-                # next time, leave room for the state to move about as far as the
-                # points are off now (a failed check only costs a new choice)
-                self._radius = 2.0 * dmax + 0.25 * float(radius.mean())
+                self._radius = _room(dmax, rbar)  # for the next choice
                 self._near = near
                 return hit[:-1]
             R = max(2.0 * R, 2.0 * dmax)
