@@ -22,7 +22,7 @@ from .misfit import LinearSurface, Misfit
 #: "auto" uses the reduced operator for linear models up to this many control dofs
 DENSE_LIMIT = 600
 #: the arrays of a reduced operator (shared by functionals on one model, see ``share``)
-_OPERATOR = ("_u0", "_S", "_surface", "_X", "_u0_owned")
+_OPERATOR = ("_u0", "_surface", "_X", "_u0_owned")
 
 
 class ReducedFunctional:
@@ -94,10 +94,9 @@ class ReducedFunctional:
             for pos, val in parts:
                 S[pos, :, cols] = val
             X_all[:, cols] = X
-        self._S = S.reshape(-1, self.control.size)
         self._X = X_all  # owned dofs: the whole displacement is a product too
         self._u0_owned = u0.ravel()[: X_all.shape[0]].copy()
-        self._surface = LinearSurface(self._u0, self._S)
+        self._surface = LinearSurface(self._u0, S.reshape(-1, self.control.size))
 
     def set_points(self, points, weights=None) -> None:
         """Observe another cloud: the misfit's points change, everything else is kept
@@ -118,7 +117,7 @@ class ReducedFunctional:
         the tangent at the state of c (symmetric for a hyperelastic energy)."""
         dc = self.control.check(dc)
         if self.dense:
-            return (self._S @ dc).reshape(-1, 3)
+            return (self._surface.S @ dc).reshape(-1, 3)
         self.displacement(c)
         du = self.model.adjoint(self.control.load(dc))  # K^T = K: the tangent response
         local = np.zeros_like(self.model.u.x.array)
