@@ -813,6 +813,19 @@ class ForwardModel:
         p.destroy()
         return out
 
+    def stiffness(self) -> PETSc.Mat:
+        """The stiffness matrix K: the tangent at the reference state (u = 0), with the
+        fixed rows, as a new assembled matrix (the model's own form and quadrature;
+        the model's state is left as it was)."""
+        state = self.u.x.array.copy()
+        self.u.x.array[:] = 0.0
+        try:
+            K = fem_petsc.assemble_matrix(self._tangent, bcs=self.bcs)
+            K.assemble()
+        finally:
+            self.u.x.array[:] = state
+        return K
+
     def sensitivity(self, loads: np.ndarray) -> np.ndarray:
         """Response K^{-1} B of a linear model to several loads at once.
 

@@ -66,14 +66,10 @@ from dataclasses import dataclass, field
 import igl
 import numpy as np
 import scipy.sparse as sp
-import ufl
-from dolfinx import fem
-from dolfinx.fem import petsc as fem_petsc
 from petsc4py import PETSc
 from scipy.spatial import cKDTree
 from scipy.stats import chi2
 
-from . import _compat
 from .control import Control, SobolevControl
 from .forward import LINEAR_SOLVER, ForwardModel, _set_options
 from .materials import LinearElastic, Material
@@ -700,23 +696,11 @@ class SparseRegistration:
                             timings={"rigid": t1 - t0, "elastic": t2 - t1})
 
     def _stiffness(self) -> PETSc.Mat:
-        """The stiffness matrix K of the linear model with its fixed rows, assembled once.
-
-        From the model's public parts (material, Dirichlet conditions): the second
-        derivative of the stored energy at rest, which for P1 elements is exact with
-        one quadrature point per cell, like the model's own.
-        """
+        """The model's stiffness matrix K with its fixed rows (`ForwardModel.stiffness`),
+        assembled once."""
         if self._K is None:
-            V = self.body.V
-            u0 = fem.Function(V)
-            v, du = ufl.TestFunction(V), ufl.TrialFunction(V)
-            dx = ufl.dx(domain=self.body.mesh, metadata={"quadrature_degree": 1})
-            energy = self.material.psi(ufl.Identity(3) + ufl.grad(u0)) * dx
-            a = ufl.derivative(ufl.derivative(energy, u0, v), u0, du)
-            K = fem_petsc.assemble_matrix(_compat.form(a), bcs=self.model.bcs)
-            K.assemble()
-            K.setOption(PETSc.Mat.Option.SPD, True)
-            self._K = K
+            self._K = self.model.stiffness()
+            self._K.setOption(PETSc.Mat.Option.SPD, True)
         return self._K
 
     def _spring_solver(self, A):
