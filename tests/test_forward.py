@@ -318,20 +318,25 @@ def test_energy_line_search_survives_round_off(beam):
 
 def test_stiffness_is_the_tangent_at_rest_and_leaves_the_state(beam):
     # a neo-Hookean body linearises at rest to linear elasticity with the same E, nu
+    comm = beam.comm
+
+    def biggest(a):  # over every rank: a rank may hold no loaded or free dof
+        return comm.allreduce(float(np.abs(a).max(initial=0.0)), op=MPI.MAX)
+
     nh = lr.ForwardModel(beam, MATERIALS["neohookean"])
     u = nh.solve(_patch_load(beam, (0, 0, 20.0))).x.array.copy()
-    assert np.abs(u).max() > 0
+    assert biggest(u) > 0
     K = nh.stiffness()
     assert np.array_equal(nh.u.x.array, u)  # the state is kept
     lin = lr.ForwardModel(beam, MATERIALS["linear"])
     KL = lin.stiffness()
     x, y, z = K.createVecRight(), K.createVecLeft(), K.createVecLeft()
-    x.array[:] = np.random.default_rng(0).standard_normal(x.getLocalSize())
+    x.array[:] = np.random.default_rng(comm.rank).standard_normal(x.getLocalSize())
     K.mult(x, y)
     KL.mult(x, z)
-    assert np.allclose(y.array, z.array, rtol=0, atol=1e-10 * np.abs(z.array).max())
+    assert np.allclose(y.array, z.array, rtol=0, atol=1e-10 * biggest(z.array))
     # and, for the linear model, K u = f on the free dofs
     f = _patch_load(beam, (0, 0, 20.0))
     x.array[:] = lin.solve(f).x.array[: f.size]
     KL.mult(x, z)
-    assert np.allclose(z.array[lin.free], f[lin.free], atol=1e-9 * np.abs(f).max())
+    assert np.allclose(z.array[lin.free], f[lin.free], atol=1e-9 * biggest(f))
