@@ -498,26 +498,31 @@ class ForwardModel:
             reason = self.ksp.getConvergedReason()
             if reason >= 0:
                 return
-            info, relax = "", None
-            try:
-                F = self.ksp.getPC().getFactorMatrix()
-                code = F.getMumpsInfog(1)
-                info = f", MUMPS INFOG(1) = {code}"
-                if code in MUMPS_WORKSPACE_ERRORS:
-                    relax = 4 * max(int(F.getMumpsIcntl(14)), 20)
-            except Exception:  # noqa: BLE001 - not MUMPS, or no factor yet
-                pass
+            info, relax = self._factor_failure()
             if attempt == 0:
                 self.ksp.reset()  # drop the factorisation; set it up anew
                 self.ksp.setOperators(self._A)
-                if relax is not None:
-                    prefix = self.ksp.getOptionsPrefix() or ""
-                    PETSc.Options()[f"{prefix}mat_mumps_icntl_14"] = relax
-                    log.info("MUMPS workspace error %s: refactorising with ICNTL(14) = %d",
-                             info, relax)
+                self._relax_workspace(relax, info)
                 self.ksp.setFromOptions()
         raise LinearSolveError(f"the direct solve failed twice (KSP reason {reason}{info}); "
                                "try other PETSc options, e.g. mat_mumps_icntl_14: 200")
+
+    def _factor_failure(self) -> tuple[str, int | None]:
+        """MUMPS's error code as text, and the workspace relaxation ICNTL(14) to retry
+        with when the error is a workspace one (None otherwise, or not MUMPS)."""
+        try:
+            F = self.ksp.getPC().getFactorMatrix()
+            code = F.getMumpsInfog(1)
+        except Exception:  # noqa: BLE001 - not MUMPS, or no factor yet
+            return "", None
+        relax = 4 * max(int(F.getMumpsIcntl(14)), 20) if code in MUMPS_WORKSPACE_ERRORS else None
+        return f", MUMPS INFOG(1) = {code}", relax
+
+    def _relax_workspace(self, relax: int | None, info: str) -> None:
+        if relax is not None:
+            prefix = self.ksp.getOptionsPrefix() or ""
+            PETSc.Options()[f"{prefix}mat_mumps_icntl_14"] = relax
+            log.info("MUMPS workspace error%s: refactorising with ICNTL(14) = %d", info, relax)
 
     # -- SNES with a lagged factorisation -------------------------------------------
     def _energy_at(self, x) -> float:
@@ -597,6 +602,20 @@ class ForwardModel:
             # factorise now, to time it; KSPSolve then finds the PC up to date
             self.ksp.setOperators(self._J, self._A)
             pc.setUp()
+            info, relax = self._factor_failure()
+            if relax is not None:
+                # a failed factorisation gives inf steps (SNES reason -4 at every
+                # load step): refactorise at once with more room, as `_linear_solve`
+                pc.reset()
+                self._relax_workspace(relax, info)
+                pc.setFromOptions()
+                self.ksp.setOperators(self._J, self._A)
+                pc.setUp()
+                info, relax = self._factor_failure()
+                if relax is not None:
+                    raise LinearSolveError(f"the factorisation of the tangent failed twice "
+                                           f"({info[2:]}); try other PETSc options, e.g. "
+                                           "mat_mumps_icntl_14: 200")
             self._cost_factor = time.perf_counter() - t
             self.factorisations += 1
             self._factored, self._refactor, self._excess = True, False, 0

@@ -153,14 +153,22 @@ def test_failed_factorisation_raises_instead_of_returning_inf(beam):
         model.solve(_patch_load(beam, (0, 0, 100.0)))
 
 
-def test_a_mumps_workspace_error_is_retried_with_more_room(beam):
+@pytest.mark.parametrize("name", ["linear", "neohookean"])
+def test_a_mumps_workspace_error_is_retried_with_more_room(beam, name):
     # a workspace relaxation below MUMPS's own estimate: its factorisation fails with
-    # INFOG(1) = -9, and the retry with a larger ICNTL(14) solves (the same answer)
-    tight = lr.ForwardModel(beam, MATERIALS["linear"], petsc_options={"mat_mumps_icntl_14": -100})
+    # INFOG(1) = -9, and the retry with a larger ICNTL(14) solves (the same answer),
+    # in the direct solve of a linear model and in the lagged factorisation of Newton
+    # (where a failed factorisation used to give inf steps, and Newton diverged at
+    # every load step); the adjoint too
+    tight = lr.ForwardModel(beam, MATERIALS[name], petsc_options={"mat_mumps_icntl_14": -100})
+    ref_model = lr.ForwardModel(beam, MATERIALS[name])
     load = _patch_load(beam, (0, 0, 100.0))
     u = tight.solve(load).x.array.copy()
-    ref = lr.ForwardModel(beam, MATERIALS["linear"]).solve(load).x.array
-    assert np.allclose(u, ref, rtol=1e-10, atol=1e-14 * np.abs(ref).max())
+    ref = ref_model.solve(load).x.array
+    assert np.allclose(u, ref, rtol=1e-8, atol=1e-10 * np.abs(ref).max())
+    rhs = np.linspace(-1.0, 1.0, 3 * beam.n_owned)
+    p, p_ref = tight.adjoint(rhs), ref_model.adjoint(rhs)
+    assert np.allclose(p, p_ref, rtol=1e-7, atol=1e-9 * np.abs(p_ref).max())
 
 
 @pytest.mark.parametrize("name", ["neohookean", "svk"])
