@@ -137,6 +137,9 @@ class _Near:
         self.nodes = np.unique(tris)
         self.local = np.searchsorted(self.nodes, tris)  # corners as indices into nodes
         self.E = np.arange(3 * len(subset), dtype=np.int64).reshape(-1, 3)
+        k = len(subset)  # the stand-ins' corners: all low corners, all high, all centres
+        self.E_boxes = np.arange(3 * k, dtype=np.int64).reshape(3, k).T.copy()
+        self.corner = [np.ascontiguousarray(self.local[:, i]) for i in range(3)]
         self.tree, self.tree_X = None, None
         self.surface = surface
         if surface is not None:
@@ -161,11 +164,19 @@ class _Near:
         boxes bound every triangle that moved by less than rho in each coordinate
         since, so its pruning, and so its answer, is exact until then.
         """
-        C = Xs[self.local]
-        boxes = np.stack([C.min(axis=1) - self.rho, C.max(axis=1) + self.rho,
-                          C.mean(axis=1)], axis=1).reshape(-1, 3)
+        a, b, c = (Xs[i] for i in self.corner)
+        k = len(a)
+        boxes = np.empty((3 * k, 3))  # written in place: about 6 times faster than
+        lo, hi, centre = boxes[:k], boxes[k:2 * k], boxes[2 * k:]  # reducing (k, 3, 3)
+        np.minimum(np.minimum(a, b, out=lo), c, out=lo)
+        lo -= self.rho
+        np.maximum(np.maximum(a, b, out=hi), c, out=hi)
+        hi += self.rho
+        np.add(a, b, out=centre)
+        centre += c
+        centre /= 3.0
         self.tree = igl.AABB()
-        self.tree.init(np.ascontiguousarray(boxes), self.E)
+        self.tree.init(boxes, self.E_boxes)
         self.tree_X = Xs.copy()
 
 
