@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import igl
 import numpy as np
+from mpi4py import MPI
 from scipy.spatial import cKDTree
 
 from .checks import body_size, check_cloud, triangle_reach
@@ -239,7 +240,7 @@ class Misfit:
         self._serial = body.comm.size == 1
         #: counts of closest-point queries on the near subset, of subset (re)choices
         #: and of builds of the subset's tree
-        self.queries = {"subset": 0, "anchor": 0, "tree": 0}
+        self.queries = {"subset": 0, "anchor": 0, "tree": 0, "points": 0}
         self._radius = None  # first radius tried when a subset is chosen
         # how far the last new cloud's points were from the previous one's, at most: a
         # subset is chosen with that much room, so that it can serve the next cloud
@@ -284,6 +285,12 @@ class Misfit:
                 near = None
         self._farthest = 0.0
         self._cloud_tree = cKDTree(self.points)
+        # each rank queries a contiguous share of the points (see `_closest`)
+        size, rank = self.body.comm.size, self.body.comm.rank
+        counts = np.full(size, m // size) + (np.arange(size) < m % size)
+        starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+        self._share = slice(int(starts[rank]), int(starts[rank] + counts[rank]))
+        self._gather = (5 * counts, 5 * starts)
         self._near = near  # the triangles near the cloud, with their tree (chosen at first use)
         self.last = None  # details of the last evaluation, for diagnostics
 
@@ -381,9 +388,28 @@ class Misfit:
             near.build_tree(Xs)
             self.queries["tree"] += 1
         corners = np.ascontiguousarray(Xs[near.local].reshape(-1, 3))
-        sq, t, p = near.tree.squared_distance(corners, near.E, self.points)
+        sq, t, p = self._closest(lambda y: near.tree.squared_distance(corners, near.E, y))
         self.queries["subset"] += 1
         return near.subset[t], p, near.local[t], Xs, near.nodes, sq
+
+    def _closest(self, query):
+        """``query(points) -> (squared distances, triangles, closest points)`` for the
+        whole cloud. On several ranks each queries its share of the points and the
+        answers are gathered: the same arrays on every rank as the serial query (the
+        rest of an evaluation is repeated on each rank, which hold the same data)."""
+        if self._serial:
+            self.queries["points"] += len(self.points)
+            return query(self.points)
+        y = np.ascontiguousarray(self.points[self._share])
+        mine = np.empty((len(y), 5))
+        if len(y):  # (fewer points than ranks leaves some with none)
+            sq, t, p = query(y)
+            mine[:, 0], mine[:, 1], mine[:, 2:] = np.ravel(sq), np.ravel(t), p
+        self.queries["points"] += len(y)
+        whole = np.empty((len(self.points), 5))
+        self.body.comm.Allgatherv(mine, [whole, *self._gather, MPI.DOUBLE])
+        # triangle indices are exact in a double
+        return whole[:, 0], whole[:, 1].astype(np.int64), np.ascontiguousarray(whole[:, 2:])
 
     def _choose(self, X: np.ndarray, surface: LinearSurface | None = None,
                 c: np.ndarray | None = None):
@@ -409,7 +435,7 @@ class Misfit:
                 R *= 2.0
                 continue
             if len(subset) == len(T):
-                _, t, p = igl.point_mesh_squared_distance(y, X, T)
+                _, t, p = self._closest(lambda y: igl.point_mesh_squared_distance(y, X, T))
                 self._near = None
                 return t, p, T[t], X, None
             # how far each left-out triangle was from the cloud at least (from its

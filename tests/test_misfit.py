@@ -44,6 +44,34 @@ def test_projection_is_exact(cap):
     assert np.isclose(value, np.mean(mf.last["distances"] ** 2) / 2)
 
 
+def test_each_rank_queries_its_share_of_the_points(cap):
+    # on several ranks the closest-point queries are divided among them and gathered:
+    # every rank has the whole, exact answer, and queried about m / size points
+    import igl
+
+    comm = cap.comm
+    rng = np.random.default_rng(7)
+    y = _cloud(cap, rng, m=61)
+    mf = lr.Misfit(cap, y)
+    n = len(mf.nodes)
+    calls, closest = [0], mf._closest
+
+    def counted(query):
+        calls[0] += 1
+        return closest(query)
+
+    mf._closest = counted
+    for scale in (0.0, 1e-3, 4e-3):
+        u = scale * np.sin(np.arange(3 * n)).reshape(n, 3)
+        mf.surface_value_and_gradient(u)
+        sq, _, p = igl.point_mesh_squared_distance(mf.points, mf.reference + u, mf.triangles)
+        assert np.allclose(mf.last["distances"], np.sqrt(sq), rtol=0, atol=1e-12)
+        assert np.allclose(mf.last["projections"], p, rtol=0, atol=1e-12)
+    share, total = mf.queries["points"], comm.allreduce(mf.queries["points"])
+    assert calls[0] >= 3 and total == calls[0] * len(y), (share, total, calls)
+    assert share <= calls[0] * -(-len(y) // comm.size), (share, calls)
+
+
 @pytest.mark.parametrize("loss,kw", [("l2", {}), ("huber", {"delta": 2e-3}),
                                      ("trimmed", {"trim": 0.2})])
 def test_gradient_matches_finite_differences_with_moving_surface(cap, loss, kw):
