@@ -11,6 +11,10 @@ every step), converged steps and the set-up time.
 Usage:
     python benchmarks/force_sequences.py [--data DIR] [--model linear neohookean]
         [--sequences s1 s2 ...] [--steps N] [--first-step gauss-newton|unit] [--json FILE]
+
+On several cores: ``mpirun -n 2 python benchmarks/force_sequences.py ...`` (the mesh
+distributed, PETSc's solves and the closest-point queries divided among the ranks);
+rank 0 prints and writes, the CPU time is summed over the ranks.
 """
 
 from __future__ import annotations
@@ -24,10 +28,12 @@ import time
 from pathlib import Path
 
 import numpy as np
+from mpi4py import MPI
 
 import liverreg as lr
 
 ROOT = Path(__file__).resolve().parents[1]
+COMM = MPI.COMM_WORLD
 MATERIALS = {"linear": lambda: lr.LinearElastic(20000.0, 0.45),
              "neohookean": lambda: lr.NeoHookean(4500.0, 0.49)}
 #: what the authors' code gives on this machine kind (s1..s5), from the data's README
@@ -56,7 +62,7 @@ def run_sequence(data: Path, model_name: str, seq: str, steps: int | None, first
     # wall time of a 20 ms update depends on the other processes
     cpu0 = time.process_time()
     out += tracker.run(points[1:], progress=False)
-    cpu = (time.process_time() - cpu0) / max(len(points) - 1, 1)
+    cpu = COMM.allreduce(time.process_time() - cpu0) / max(len(points) - 1, 1)
     err = np.array([np.linalg.norm(s.force - f) / np.linalg.norm(f)
                     for s, f in zip(out, truth, strict=True)])
     upd = out[1:] if len(out) > 1 else out
@@ -71,7 +77,7 @@ def run_sequence(data: Path, model_name: str, seq: str, steps: int | None, first
         "error_percent_all_steps": 100 * float(np.nanmean(err)),
         "converged_steps": int(sum(s.converged for s in out)),
         "failed_steps": int(sum(s.failed for s in out)),
-        "setup_s": t_model + tracker.setup_time, "mesh_read_s": t_mesh,
+        "setup_s": t_model + tracker.setup_time, "mesh_read_s": t_mesh, "ranks": COMM.size,
         "first_update_s": out[0].time,
         "reasons": sorted({s.reason for s in out}),
         "forward_reasons": sorted({s.forward_reason for s in out if s.forward_reason}),
@@ -89,16 +95,18 @@ def main(argv=None):
     p.add_argument("--first-step", default="gauss-newton", choices=lr.tracking.FIRST_STEPS)
     p.add_argument("--json", default=None, help="write the figures to this file")
     args = p.parse_args(argv)
+    say = print if COMM.rank == 0 else (lambda *a, **k: None)
     data = Path(args.data)
     if not (data / "liver" / "mesh-remeshed").is_dir():
-        print(f"published data not found at {data} (give --data DIR): nothing measured")
+        say(f"published data not found at {data} (give --data DIR): nothing measured")
         return 0
-    print(f"# liverreg force tracking, mesh-remeshed, nodal control, first step "
+    say(f"# liverreg force tracking, mesh-remeshed, nodal control, first step "
           f"{args.first_step}; {time.strftime('%Y-%m-%d')} on {platform.node()}")
-    print(f"# load average at the start: {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")
-    print("| model | seq | steps | evals/update | ms/update (max) | CPU ms/update | "
+    say(f"# load average at the start: {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores; "
+        f"{COMM.size} MPI rank(s)")
+    say("| model | seq | steps | evals/update | ms/update (max) | CPU ms/update | "
           "error % (all steps) | converged | set-up s | authors: ms, evals, error % |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+    say("|---|---|---|---|---|---|---|---|---|---|")
     rows = []
     for model_name in args.model:
         for seq in args.sequences:
@@ -107,7 +115,7 @@ def main(argv=None):
             a = AUTHORS.get(model_name)
             i = int(seq[1:]) - 1
             ref = (f"{a['ms'][i]}, {a['evals'][i]}, {a['err'][i]}" if a and 0 <= i < 5 else "-")
-            print(f"| {model_name} | {seq} | {r['steps']} | {r['evaluations_per_update']:.1f} | "
+            say(f"| {model_name} | {seq} | {r['steps']} | {r['evaluations_per_update']:.1f} | "
                   f"{r['ms_per_update']:.1f} ({r['ms_max_update']:.0f}) | "
                   f"{r['cpu_ms_per_update'] or float('nan'):.1f} | "
                   f"{r['error_percent']:.2f} ({r['error_percent_all_steps']:.2f}) | "
@@ -115,10 +123,10 @@ def main(argv=None):
                   flush=True)
     for model_name in args.model:
         sel = [r for r in rows if r["model"] == model_name]
-        print(f"{model_name}: mean error {np.mean([r['error_percent'] for r in sel]):.2f} %, "
+        say(f"{model_name}: mean error {np.mean([r['error_percent'] for r in sel]):.2f} %, "
               f"mean update {np.mean([r['ms_per_update'] for r in sel]):.1f} ms")
-    print(f"# load average at the end: {os.getloadavg()[0]:.2f}")
-    if args.json:
+    say(f"# load average at the end: {os.getloadavg()[0]:.2f}")
+    if args.json and COMM.rank == 0:
         Path(args.json).write_text(json.dumps({"sequences": rows, "first_step": args.first_step,
                                                "date": time.strftime("%Y-%m-%d"),
                                                "load_average": os.getloadavg()[0]}, indent=1))
