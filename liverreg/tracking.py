@@ -21,6 +21,17 @@ step of each run has unit length in its variable whatever the problem's scale (a
 of Newton iterations. The tracker sets it instead to the minimiser, along the
 steepest descent direction, of the Gauss-Newton point-to-plane model of the
 misfit: one linearised solve per frame, exact for a linear model.
+
+Accuracy of the solves (``solve_accuracy``, a nonlinear model under the sequence
+rule): the Newton and adjoint solves of an evaluation need only be accurate
+enough that the error they put in the gradient is far below the stopping
+threshold. A residual r of either solve changes the gradient by about
+|r| / |rhs| relative to the gradient's own scale, and the threshold is ``gtol``
+times the gradient at zero control: so Newton stops at a residual of
+``solve_accuracy * gtol`` times the load, and the adjoint at that relative
+residual (5e-6 with the defaults, against the model's own 1e-11 and 1e-10,
+chosen for a model used alone). The error then left in the gradient is about a
+hundredth of the threshold, which the tests check against exact solves.
 """
 
 from __future__ import annotations
@@ -43,6 +54,9 @@ from .reduced import ReducedFunctional
 log = logging.getLogger("liverreg")
 
 RULES = ("sequence", "relative")
+#: default ``solve_accuracy``: the gradient error of the solves, relative to the
+#: stopping threshold (see the module)
+SOLVE_ACCURACY = 1e-2
 FIRST_STEPS = ("gauss-newton", "unit")
 
 
@@ -122,6 +136,11 @@ class Tracker:
         plausibility: check each step's displacement and strain (`liverreg.checks`,
             into ``TrackingStep.warnings``): off by default, since on a liver mesh it
             costs more than a linear update itself; the command line turns it on.
+        solve_accuracy: for a nonlinear model under the sequence rule, the model's
+            ``load_rtol`` and ``adjoint_rtol`` are loosened (never tightened) to
+            ``solve_accuracy * gtol`` when the first cloud arrives, so that the
+            solves are as accurate as the stopping rule needs (see the module);
+            None leaves the model's tolerances alone.
     """
 
     def __init__(self, model: ForwardModel, control: Control, *, bounds=None,
@@ -129,7 +148,8 @@ class Tracker:
                  maxiter: int = 1000, memory: int | None = None, factr: float = 10.0,
                  first_step: str = "gauss-newton", regularisation: Regularisation | None = None,
                  reduced_operator="auto", loss: str = "l2", delta: float | None = None,
-                 trim: float = 0.1, moment_point=(0.0, 0.0, 0.0), plausibility: bool = False):
+                 trim: float = 0.1, moment_point=(0.0, 0.0, 0.0), plausibility: bool = False,
+                 solve_accuracy: float | None = SOLVE_ACCURACY):
         if model.body is not control.body:
             raise ValueError("model and control must be built on the same body")
         if rule not in RULES:
@@ -140,6 +160,9 @@ class Tracker:
             raise ValueError(f"gtol must be > 0, got {gtol}")
         if int(maxiter) < 1:
             raise ValueError(f"maxiter must be >= 1, got {maxiter}")
+        if solve_accuracy is not None and not 0 < solve_accuracy < 1:
+            raise ValueError(f"solve_accuracy must be in (0, 1) or None, got {solve_accuracy}")
+        self.solve_accuracy = solve_accuracy
         self.model, self.control = model, control
         self.rule, self.gtol, self.maxiter = rule, gtol, int(maxiter)
         self.memory = control.size if memory is None else int(memory)
@@ -184,6 +207,7 @@ class Tracker:
             if self.rule == "sequence":
                 lo, hi = (ctl.to_optimizer(b) for b in self.bounds)
                 self.tolerance = self.gtol * float(np.max(np.abs(_projected(z, g, lo, hi))))
+                self._set_solve_accuracy()
         else:
             self.rf.set_points(points, weights)
         rf, k = self.rf, len(self.steps)
@@ -216,6 +240,16 @@ class Tracker:
                                     reduced_operator=self.reduced_operator)
         return self.rf(np.zeros(self.control.size))
 
+    def _set_solve_accuracy(self) -> None:
+        """Loosen the nonlinear model's Newton and adjoint tolerances to what the
+        sequence rule needs (see the module)."""
+        m = self.model
+        if self.solve_accuracy is None or m.material.is_linear:
+            return
+        rel = min(self.solve_accuracy * self.gtol, 1e-3)
+        m.load_rtol = max(m.load_rtol, rel)
+        m.adjoint_rtol = max(m.adjoint_rtol, rel)
+
     # -- checkpoints ------------------------------------------------------------------
     def state(self) -> dict:
         """What a restart needs (JSON-friendly): the sequence rule's threshold, the
@@ -242,6 +276,8 @@ class Tracker:
             raise ValueError(f"state's control must be {self.control.size} finite values")
         self._setup(load_points(first_cloud), weights)
         self.tolerance = None if state["tolerance"] is None else float(state["tolerance"])
+        if self.rule == "sequence":
+            self._set_solve_accuracy()
         self.objective_scale = float(state["objective_scale"])
         self.current = current
 
@@ -342,4 +378,4 @@ def track(model: ForwardModel, control: Control, clouds: Iterable, progress: boo
     return Tracker(model, control, **options).run(clouds, progress=progress)
 
 
-__all__ = ["FIRST_STEPS", "RULES", "Tracker", "TrackingStep", "track"]
+__all__ = ["FIRST_STEPS", "RULES", "SOLVE_ACCURACY", "Tracker", "TrackingStep", "track"]

@@ -51,6 +51,31 @@ def test_tracking_recovers_every_step(box_mesh, material):
         assert sum(s.newton_iterations for s in steps) > 0
 
 
+def test_solves_are_as_accurate_as_the_stopping_rule_needs(box_mesh):
+    """A neo-Hookean tracker loosens its model's Newton and adjoint tolerances to
+    solve_accuracy * gtol; the gradient it then computes differs from that of tight
+    solves by far less than the stopping threshold."""
+    model, control, _, clouds = _sequence(box_mesh, "neohookean")
+    accuracy = 1e-2
+    tracker = lr.Tracker(model, control, solve_accuracy=accuracy)
+    steps = tracker.run(clouds[:3], progress=False)
+    assert model.load_rtol == model.adjoint_rtol == pytest.approx(accuracy * tracker.gtol)
+    tight = lr.ForwardModel(model.body, model.material)
+    exact = lr.ReducedFunctional(tight, control, lr.Misfit(model.body, clouds[2]))
+    for s in steps[1:]:
+        tracker.rf.set_points(clouds[s.step])
+        exact.set_points(clouds[s.step])
+        _, g = tracker.rf.evaluate(s.control)
+        _, g_exact = exact.evaluate(s.control)
+        assert np.max(np.abs(g - g_exact)) < 0.1 * tracker.tolerance, s.step
+    # a model used alone, or a tracker told so, keeps its own tolerances
+    alone = lr.ForwardModel(model.body, model.material)
+    lr.Tracker(alone, control, solve_accuracy=None).run(clouds[:1], progress=False)
+    assert (alone.load_rtol, alone.adjoint_rtol) == (1e-11, 1e-10)
+    with pytest.raises(ValueError, match="solve_accuracy"):
+        lr.Tracker(alone, control, solve_accuracy=2.0)
+
+
 def test_warm_starts_need_far_fewer_evaluations(box_mesh):
     model, control, truths, clouds = _sequence(box_mesh)
     tracker = lr.Tracker(model, control)
