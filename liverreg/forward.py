@@ -61,6 +61,10 @@ NONLINEAR_SOLVERS = ("newton", "snes-direct")
 #: ``refactor_iterations`` is given and large): past that many, a solve costs
 #: about a factorisation (15-25 iterations on the 3829-node liver)
 GMRES_MAX_IT = 20
+#: a Newton attempt of ``"newton"`` that starts within this relative residual of
+#: equilibrium (the residual over the load) is abandoned as soon as its residual
+#: exceeds the starting one (see `ForwardModel`, ``"newton"``)
+WARM_START_RESIDUAL = 0.1
 #: ``line_search`` of ``"newton"``: SNES line search types
 LINE_SEARCHES = {"energy": "bt", "basic": "basic"}
 
@@ -144,6 +148,21 @@ class ForwardModel:
       while a looser one costs Newton iterations (from zero on the phantom: 9
       at 0.1, 7 at 1e-3; SNES's Eisenstat-Walker ``snes_ksp_ew`` instead: 123
       iterations, load steps included); the adjoint one to ``adjoint_rtol``.
+
+    * an attempt that starts near equilibrium (residual at most
+      `WARM_START_RESIDUAL` of the load: a remembered equilibrium or the secant
+      predictor for a nearby load) is abandoned (SNES reason -9, diverged) as
+      soon as its residual exceeds the starting one, and load stepping, or the
+      optimiser's backtracking, takes over: from such a start, full Newton steps
+      that converge decrease the residual, while at loads near a stability limit
+      of the body (the tangent indefinite, MUMPS reporting a negative pivot) they
+      cycle, the residual going up and down for all ``snes_max_it`` iterations.
+      Measured on two such trial points of the published neo-Hookean s4 (load
+      differences of 0.7 and 5.6 % from an equilibrium): 246 and 283 Newton
+      iterations (18 and 28 s) to fail before, 38 and 41 (3 and 4 s) with the
+      test. From rest (a residual equal to the load) the test is off: there a
+      first full step often overshoots and the next ones converge (6 iterations
+      on the phantom liver; 117 with the test applied).
 
     ``nonlinear_solver="snes-direct"`` is liverreg 0.1's SNES: ``bt`` on the
     residual norm, every step's tangent factorised afresh (`DIRECT_NEWTON`).
@@ -392,6 +411,8 @@ class ForwardModel:
         self.snes.setUpdate(self._forcing_term)
         self.snes.setFromOptions()
         self._rtol, self._atol_option = self.snes.getTolerances()[:2]
+        self._fnorm0, self._warm = 0.0, False  # the attempt's first residual; near start
+        self.snes.setConvergenceTest(self._converged)
         # SNES and KSP have read their options: free their slots (PETSc 3.18's
         # options table is bounded); PC and MUMPS read theirs at factorisation
         for k in opts:
@@ -619,6 +640,25 @@ class ForwardModel:
             self._cost_factor = time.perf_counter() - t
             self.factorisations += 1
             self._factored, self._refactor, self._excess = True, False, 0
+
+    def _converged(self, snes, its: int, norms) -> int:
+        """SNES convergence test: PETSc's default (absolute and relative residual
+        tolerances, a NaN residual), and a warm attempt abandoned when its residual
+        exceeds the starting one (see `WARM_START_RESIDUAL`)."""
+        fnorm = norms[2]
+        reason = PETSc.SNES.ConvergedReason
+        if its == 0:
+            self._fnorm0 = fnorm
+            self._warm = fnorm <= WARM_START_RESIDUAL * self._eta_scale
+        if not np.isfinite(fnorm):
+            return reason.DIVERGED_FNORM_NAN
+        if fnorm < self._atol:
+            return reason.CONVERGED_FNORM_ABS
+        if its > 0 and fnorm <= self._rtol * self._fnorm0:
+            return reason.CONVERGED_FNORM_RELATIVE
+        if its > 0 and self._warm and fnorm > self._fnorm0:
+            return reason.DIVERGED_DTOL
+        return reason.CONVERGED_ITERATING
 
     def _forcing_term(self, snes, its: int) -> None:
         """SNES update, before each Newton step: the GMRES tolerance of the step.

@@ -24,14 +24,21 @@ misfit: one linearised solve per frame, exact for a linear model.
 
 Accuracy of the solves (``solve_accuracy``, a nonlinear model under the sequence
 rule): the Newton and adjoint solves of an evaluation need only be accurate
-enough that the error they put in the gradient is far below the stopping
-threshold. A residual r of either solve changes the gradient by about
-|r| / |rhs| relative to the gradient's own scale, and the threshold is ``gtol``
-times the gradient at zero control: so Newton stops at a residual of
-``solve_accuracy * gtol`` times the load, and the adjoint at that relative
-residual (5e-6 with the defaults, against the model's own 1e-11 and 1e-10,
-chosen for a model used alone). The error then left in the gradient is about a
-hundredth of the threshold, which the tests check against exact solves.
+enough that the errors they put in the gradient and in Phi are far below what
+the stopping rule and the line search resolve. An adjoint residual r changes the
+gradient by about |r| / |rhs| relative to the gradient's own scale, and the
+threshold is ``gtol`` times the gradient at zero control: so the adjoint is
+solved to a relative residual ``solve_accuracy * gtol`` (5e-6 with the defaults,
+against the model's own 1e-10, chosen for a model used alone). Phi is more
+sensitive: a relative state error e moves the surface by about e U (U the
+displacement, about the cloud's RMS distance rms0 at zero control) and changes
+J = rms^2 / 2 by about rms e U, a relative change of 2 e rms0 / rms, where rms
+is the fit's (the first frame's). So Newton stops, from the second frame on, at
+a residual of ``solve_accuracy * gtol * rms / (2 rms0)`` times the load (about
+1e-7 on the published liver sequences, against the model's 1e-11). Loosening
+Newton as far as the adjoint instead made L-BFGS-B's line search fail to find a
+decrease near the stopping point (measured). The tests check the gradient
+against exact solves.
 """
 
 from __future__ import annotations
@@ -137,10 +144,9 @@ class Tracker:
             into ``TrackingStep.warnings``): off by default, since on a liver mesh it
             costs more than a linear update itself; the command line turns it on.
         solve_accuracy: for a nonlinear model under the sequence rule, the model's
-            ``load_rtol`` and ``adjoint_rtol`` are loosened (never tightened) to
-            ``solve_accuracy * gtol`` when the first cloud arrives, so that the
-            solves are as accurate as the stopping rule needs (see the module);
-            None leaves the model's tolerances alone.
+            ``adjoint_rtol`` (at the first cloud) and ``load_rtol`` (after the first
+            frame) are loosened, never tightened, to what the stopping rule and the
+            line search need (see the module); None leaves them alone.
     """
 
     def __init__(self, model: ForwardModel, control: Control, *, bounds=None,
@@ -179,6 +185,7 @@ class Tracker:
         self.steps: list[TrackingStep] = []
         self.setup_time = 0.0
         self.objective_scale = 1.0
+        self.rms0 = 0.0  # RMS distance of the first cloud at zero control
 
     # -- one frame ------------------------------------------------------------------
     def update(self, cloud, weights=None) -> TrackingStep:
@@ -204,6 +211,7 @@ class Tracker:
             # L-BFGS-B's decrease test is relative to max(|Phi|, 1): with Phi in m^2
             # it would be an absolute, unit-dependent one without this scale
             self.objective_scale = 1.0 / phi0 if phi0 > 0 else 1.0
+            self.rms0 = float(np.sqrt(2.0 * phi0))  # J = rms^2 / 2 (l2, unit weights)
             if self.rule == "sequence":
                 lo, hi = (ctl.to_optimizer(b) for b in self.bounds)
                 self.tolerance = self.gtol * float(np.max(np.abs(_projected(z, g, lo, hi))))
@@ -230,6 +238,8 @@ class Tracker:
         step.evaluations = rf.evaluations - evals0
         step.newton_iterations = self.model.newton_iterations - newton0
         step.forward_reason = getattr(self.model, "newton_reason", "") or ""
+        if k == 0 and not step.failed:
+            self._set_solve_accuracy(step.rms)
         self.steps.append(step)
         return step
 
@@ -240,15 +250,16 @@ class Tracker:
                                     reduced_operator=self.reduced_operator)
         return self.rf(np.zeros(self.control.size))
 
-    def _set_solve_accuracy(self) -> None:
-        """Loosen the nonlinear model's Newton and adjoint tolerances to what the
-        sequence rule needs (see the module)."""
+    def _set_solve_accuracy(self, rms: float | None = None) -> None:
+        """Loosen the nonlinear model's adjoint tolerance (and, given the fit's RMS
+        distance, Newton's) to what the sequence rule needs (see the module)."""
         m = self.model
-        if self.solve_accuracy is None or m.material.is_linear:
+        if self.solve_accuracy is None or m.material.is_linear or self.rule != "sequence":
             return
         rel = min(self.solve_accuracy * self.gtol, 1e-3)
-        m.load_rtol = max(m.load_rtol, rel)
         m.adjoint_rtol = max(m.adjoint_rtol, rel)
+        if rms is not None and np.isfinite(rms) and self.rms0 > 0:
+            m.load_rtol = max(m.load_rtol, rel * min(1.0, rms / (2.0 * self.rms0)))
 
     # -- checkpoints ------------------------------------------------------------------
     def state(self) -> dict:
@@ -257,7 +268,8 @@ class Tracker:
         if self.rf is None:
             raise RuntimeError("no cloud registered yet: nothing to save")
         return {"tolerance": self.tolerance, "objective_scale": self.objective_scale,
-                "current": self.current.tolist()}
+                "current": self.current.tolist(),
+                "first_rms": self.steps[0].rms if self.steps else None}
 
     def restore(self, state: dict, first_cloud, weights=None) -> None:
         """Put the tracker back as it was after some frames, e.g. to resume a run.
@@ -274,10 +286,10 @@ class Tracker:
         current = np.asarray(state["current"], dtype=float)
         if current.shape != (self.control.size,) or not np.all(np.isfinite(current)):
             raise ValueError(f"state's control must be {self.control.size} finite values")
-        self._setup(load_points(first_cloud), weights)
+        phi0, _ = self._setup(load_points(first_cloud), weights)
+        self.rms0 = float(np.sqrt(2.0 * phi0))
         self.tolerance = None if state["tolerance"] is None else float(state["tolerance"])
-        if self.rule == "sequence":
-            self._set_solve_accuracy()
+        self._set_solve_accuracy(state.get("first_rms"))
         self.objective_scale = float(state["objective_scale"])
         self.current = current
 

@@ -52,14 +52,18 @@ def test_tracking_recovers_every_step(box_mesh, material):
 
 
 def test_solves_are_as_accurate_as_the_stopping_rule_needs(box_mesh):
-    """A neo-Hookean tracker loosens its model's Newton and adjoint tolerances to
-    solve_accuracy * gtol; the gradient it then computes differs from that of tight
-    solves by far less than the stopping threshold."""
+    """A neo-Hookean tracker loosens its model's adjoint tolerance to solve_accuracy *
+    gtol and, after the first frame, Newton's to that times rms / (2 rms0); the
+    gradient it then computes differs from that of tight solves by far less than the
+    stopping threshold."""
     model, control, _, clouds = _sequence(box_mesh, "neohookean")
     accuracy = 1e-2
     tracker = lr.Tracker(model, control, solve_accuracy=accuracy)
     steps = tracker.run(clouds[:3], progress=False)
-    assert model.load_rtol == model.adjoint_rtol == pytest.approx(accuracy * tracker.gtol)
+    assert model.adjoint_rtol == pytest.approx(accuracy * tracker.gtol)
+    ratio = steps[0].rms / (2 * tracker.rms0)
+    assert 0 < ratio < 1 and model.load_rtol == pytest.approx(accuracy * tracker.gtol * ratio)
+    assert tracker.state()["first_rms"] == steps[0].rms
     tight = lr.ForwardModel(model.body, model.material)
     exact = lr.ReducedFunctional(tight, control, lr.Misfit(model.body, clouds[2]))
     for s in steps[1:]:
