@@ -348,3 +348,37 @@ def test_stiffness_is_the_tangent_at_rest_and_leaves_the_state(beam):
     x.array[:] = lin.solve(f).x.array[: f.size]
     KL.mult(x, z)
     assert np.allclose(z.array[lin.free], f[lin.free], atol=1e-9 * biggest(f))
+
+
+def test_a_warm_newton_attempt_is_abandoned_when_its_residual_grows(beam):
+    """SNES's convergence test: PETSc's tolerances, and an attempt that starts near
+    equilibrium (residual <= WARM_START_RESIDUAL of the load) stopped as diverged once
+    its residual exceeds the starting one; from far (rest) a growing residual is let be."""
+    from liverreg.forward import WARM_START_RESIDUAL
+    from petsc4py import PETSc
+
+    model = lr.ForwardModel(beam, MATERIALS["neohookean"])
+    load = _patch_load(beam, (0, 0, 1500.0))
+    model.solve(load)
+    reason = PETSc.SNES.ConvergedReason
+    scale, atol = model._eta_scale, model._atol
+    assert scale > 0 and atol < 1e-6 * scale
+    test = model._converged
+
+    def run(norms):
+        return [test(model.snes, k, (0.0, 0.0, f * scale)) for k, f in enumerate(norms)]
+
+    near = 0.5 * WARM_START_RESIDUAL
+    assert run([near, 0.5 * near, 0.6 * near]) == [reason.ITERATING] * 3  # still below the start
+    assert run([near, 0.5 * near, 1.01 * near])[-1] == reason.DIVERGED_DTOL
+    far = 2.0 * WARM_START_RESIDUAL
+    assert run([far, 5.0 * far, 0.1 * far]) == [reason.ITERATING] * 3
+    assert run([far, 1e-3 * atol / scale])[-1] == reason.CONVERGED_FNORM_ABS
+    assert run([far, float("nan")])[-1] == reason.DIVERGED_FNORM_NAN
+    # a warm solve that converges is not disturbed: from the equilibrium under a
+    # nearby load, the residual falls at every step
+    model.solve(1.02 * load)
+    r = model.residual_history
+    assert r[0] <= WARM_START_RESIDUAL * np.sqrt(beam.comm.allreduce(
+        float(load @ load), MPI.SUM)) * 1.02 and np.all(np.diff(r) < 0), r
+    assert "converged" in model.newton_reason
