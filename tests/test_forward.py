@@ -5,9 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from mpi4py import MPI
+from petsc4py import PETSc
 from scenes import BOX, MATERIALS, PATCH
 
 import liverreg as lr
+from liverreg.forward import WARM_START_RESIDUAL
 
 
 @pytest.fixture(scope="module")
@@ -354,9 +356,6 @@ def test_a_warm_newton_attempt_is_abandoned_when_its_residual_grows(beam):
     """SNES's convergence test: PETSc's tolerances, and an attempt that starts near
     equilibrium (residual <= WARM_START_RESIDUAL of the load) stopped as diverged once
     its residual exceeds the starting one; from far (rest) a growing residual is let be."""
-    from liverreg.forward import WARM_START_RESIDUAL
-    from petsc4py import PETSc
-
     model = lr.ForwardModel(beam, MATERIALS["neohookean"])
     load = _patch_load(beam, (0, 0, 1500.0))
     model.solve(load)
