@@ -96,9 +96,10 @@ def main(argv=None):
     print(f"# liverreg force tracking, mesh-remeshed, nodal control, first step "
           f"{args.first_step}; {time.strftime('%Y-%m-%d')} on {platform.node()}")
     print(f"# load average at the start: {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")
-    print("| model | seq | steps | evals/update | ms/update (max) | CPU ms/update | "
-          "error % (all steps) | converged | set-up s | authors: ms, evals, error % |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+    print("| model | seq | steps | evals/update | Newton its/update | ms/update (max) | "
+          "CPU ms/update | error % (all steps) | converged | set-up s | "
+          "authors: ms, evals, error % |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     rows = []
     for model_name in args.model:
         for seq in args.sequences:
@@ -108,6 +109,7 @@ def main(argv=None):
             i = int(seq[1:]) - 1
             ref = (f"{a['ms'][i]}, {a['evals'][i]}, {a['err'][i]}" if a and 0 <= i < 5 else "-")
             print(f"| {model_name} | {seq} | {r['steps']} | {r['evaluations_per_update']:.1f} | "
+                  f"{r['newton_per_update']:.1f} | "
                   f"{r['ms_per_update']:.1f} ({r['ms_max_update']:.0f}) | "
                   f"{r['cpu_ms_per_update'] or float('nan'):.1f} | "
                   f"{r['error_percent']:.2f} ({r['error_percent_all_steps']:.2f}) | "
