@@ -35,7 +35,7 @@ displacement, about the cloud's RMS distance rms0 at zero control) and changes
 J = rms^2 / 2 by about rms e U, a relative change of 2 e rms0 / rms, where rms
 is the fit's (the first frame's). So Newton stops, from the second frame on, at
 a residual of ``solve_accuracy * gtol * rms / (2 rms0)`` times the load (about
-1e-7 on the published liver sequences, against the model's 1e-11). Loosening
+5e-8 on the published s2, against the model's 1e-11). Loosening
 Newton as far as the adjoint instead made L-BFGS-B's line search fail to find a
 decrease near the stopping point (measured). The tests check the gradient
 against exact solves.
