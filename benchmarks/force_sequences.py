@@ -101,12 +101,13 @@ def main(argv=None):
         say(f"published data not found at {data} (give --data DIR): nothing measured")
         return 0
     say(f"# liverreg force tracking, mesh-remeshed, nodal control, first step "
-          f"{args.first_step}; {time.strftime('%Y-%m-%d')} on {platform.node()}")
+        f"{args.first_step}; {time.strftime('%Y-%m-%d')} on {platform.node()}")
     say(f"# load average at the start: {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores; "
         f"{COMM.size} MPI rank(s)")
-    say("| model | seq | steps | evals/update | ms/update (max) | CPU ms/update | "
-          "error % (all steps) | converged | set-up s | authors: ms, evals, error % |")
-    say("|---|---|---|---|---|---|---|---|---|---|")
+    say("| model | seq | steps | evals/update | Newton its/update | ms/update (max) | "
+        "CPU ms/update | error % (all steps) | converged | set-up s | "
+        "authors: ms, evals, error % |")
+    say("|---|---|---|---|---|---|---|---|---|---|---|")
     rows = []
     for model_name in args.model:
         for seq in args.sequences:
@@ -116,15 +117,16 @@ def main(argv=None):
             i = int(seq[1:]) - 1
             ref = (f"{a['ms'][i]}, {a['evals'][i]}, {a['err'][i]}" if a and 0 <= i < 5 else "-")
             say(f"| {model_name} | {seq} | {r['steps']} | {r['evaluations_per_update']:.1f} | "
-                  f"{r['ms_per_update']:.1f} ({r['ms_max_update']:.0f}) | "
-                  f"{r['cpu_ms_per_update'] or float('nan'):.1f} | "
-                  f"{r['error_percent']:.2f} ({r['error_percent_all_steps']:.2f}) | "
-                  f"{r['converged_steps']}/{r['steps']} | {r['setup_s']:.2f} | {ref} |",
-                  flush=True)
+                f"{r['newton_per_update']:.1f} | "
+                f"{r['ms_per_update']:.1f} ({r['ms_max_update']:.0f}) | "
+                f"{r['cpu_ms_per_update'] or float('nan'):.1f} | "
+                f"{r['error_percent']:.2f} ({r['error_percent_all_steps']:.2f}) | "
+                f"{r['converged_steps']}/{r['steps']} | {r['setup_s']:.2f} | {ref} |",
+                flush=True)
     for model_name in args.model:
         sel = [r for r in rows if r["model"] == model_name]
         say(f"{model_name}: mean error {np.mean([r['error_percent'] for r in sel]):.2f} %, "
-              f"mean update {np.mean([r['ms_per_update'] for r in sel]):.1f} ms")
+            f"mean update {np.mean([r['ms_per_update'] for r in sel]):.1f} ms")
     say(f"# load average at the end: {os.getloadavg()[0]:.2f}")
     if args.json and COMM.rank == 0:
         Path(args.json).write_text(json.dumps({"sequences": rows, "first_step": args.first_step,
