@@ -326,6 +326,7 @@ class ForwardModel:
         self._A = fem_petsc.assemble_matrix(self._tangent, bcs=self.bcs)
         self._A.assemble()
         self._A_at = self.u.x.array.copy()  # the state the tangent was assembled at
+        self._pc_ready = False  # whether the KSP's PC holds a factorisation of _A
         self.prefix = f"liverreg_{next(_prefixes)}_"
         self.residual_history: list[float] = []
         self.newton_iterations = 0
@@ -468,6 +469,8 @@ class ForwardModel:
         if self._state_changed():
             self._assemble_tangent()
             self.factorisations += 1
+        if not self._pc_ready:  # factorised here, where a failure is caught and retried
+            self._factorise(self._A)
 
     def _state_changed(self) -> bool:
         """Whether u moved since the tangent was assembled, on any rank (collective)."""
@@ -475,6 +478,7 @@ class ForwardModel:
         return self.body.comm.allreduce(moved, op=MPI.LOR)
 
     def _assemble_tangent(self) -> None:
+        self._pc_ready = False
         self._A.zeroEntries()
         fem_petsc.assemble_matrix(self._A, self._tangent, bcs=self.bcs)
         self._A.assemble()
@@ -518,6 +522,7 @@ class ForwardModel:
             (self.ksp.solveTranspose if transpose else self.ksp.solve)(b, x)
             reason = self.ksp.getConvergedReason()
             if reason >= 0:
+                self._pc_ready = True
                 return
             info, relax = self._factor_failure()
             if attempt == 0:
@@ -621,25 +626,33 @@ class ForwardModel:
             t = time.perf_counter()
             self._assemble_tangent()
             # factorise now, to time it; KSPSolve then finds the PC up to date
-            self.ksp.setOperators(self._J, self._A)
-            pc.setUp()
-            info, relax = self._factor_failure()
-            if relax is not None:
-                # a failed factorisation gives inf steps (SNES reason -4 at every
-                # load step): refactorise at once with more room, as `_linear_solve`
-                pc.reset()
-                self._relax_workspace(relax, info)
-                pc.setFromOptions()
-                self.ksp.setOperators(self._J, self._A)
-                pc.setUp()
-                info, relax = self._factor_failure()
-                if relax is not None:
-                    raise LinearSolveError(f"the factorisation of the tangent failed twice "
-                                           f"({info[2:]}); try other PETSc options, e.g. "
-                                           "mat_mumps_icntl_14: 200")
+            self._factorise(self._J, self._A)
             self._cost_factor = time.perf_counter() - t
             self.factorisations += 1
             self._factored, self._refactor, self._excess = True, False, 0
+
+    def _factorise(self, *operators) -> None:
+        """Set the KSP's operators and factorise now (KSPSolve then finds the PC up to
+        date). A failed factorisation would give inf steps (SNES reason -4 at every
+        load step): after a MUMPS workspace error it is redone at once with four
+        times ICNTL(14), as in `_linear_solve`."""
+        pc = self.ksp.getPC()
+        self.ksp.setOperators(*operators)
+        pc.setUp()
+        info, relax = self._factor_failure()
+        self._pc_ready = relax is None
+        if relax is None:
+            return
+        pc.reset()
+        self._relax_workspace(relax, info)
+        pc.setFromOptions()
+        self.ksp.setOperators(*operators)
+        pc.setUp()
+        info, relax = self._factor_failure()
+        self._pc_ready = relax is None
+        if relax is not None:
+            raise LinearSolveError(f"the factorisation of the tangent failed twice ({info[2:]});"
+                                   " try other PETSc options, e.g. mat_mumps_icntl_14: 200")
 
     def _converged(self, snes, its: int, norms) -> int:
         """SNES convergence test: PETSc's default (absolute and relative residual

@@ -155,15 +155,17 @@ def test_failed_factorisation_raises_instead_of_returning_inf(beam):
         model.solve(_patch_load(beam, (0, 0, 100.0)))
 
 
-@pytest.mark.parametrize("name", ["linear", "neohookean"])
-def test_a_mumps_workspace_error_is_retried_with_more_room(beam, name):
+@pytest.mark.parametrize("name,solver", [("linear", "newton"), ("neohookean", "newton"),
+                                         ("neohookean", "snes-direct")])
+def test_a_mumps_workspace_error_is_retried_with_more_room(beam, name, solver):
     # a workspace relaxation below MUMPS's own estimate: its factorisation fails with
     # INFOG(1) = -9, and the retry with a larger ICNTL(14) solves (the same answer),
-    # in the direct solve of a linear model and in the lagged factorisation of Newton
-    # (where a failed factorisation used to give inf steps, and Newton diverged at
-    # every load step); the adjoint too
-    tight = lr.ForwardModel(beam, MATERIALS[name], petsc_options={"mat_mumps_icntl_14": -100})
-    ref_model = lr.ForwardModel(beam, MATERIALS[name])
+    # in the direct solve of a linear model and in the factorisations of Newton, lagged
+    # or not (where a failed factorisation used to give inf steps, and Newton diverged
+    # at every load step); the adjoint too
+    tight = lr.ForwardModel(beam, MATERIALS[name], petsc_options={"mat_mumps_icntl_14": -100},
+                            nonlinear_solver=solver)
+    ref_model = lr.ForwardModel(beam, MATERIALS[name], nonlinear_solver=solver)
     load = _patch_load(beam, (0, 0, 100.0))
     u = tight.solve(load).x.array.copy()
     ref = ref_model.solve(load).x.array
