@@ -637,22 +637,19 @@ class ForwardModel:
         load step): after a MUMPS workspace error it is redone at once with four
         times ICNTL(14), as in `_linear_solve`."""
         pc = self.ksp.getPC()
-        self.ksp.setOperators(*operators)
-        pc.setUp()
-        info, relax = self._factor_failure()
-        self._pc_ready = relax is None
-        if relax is None:
-            return
-        pc.reset()
-        self._relax_workspace(relax, info)
-        pc.setFromOptions()
-        self.ksp.setOperators(*operators)
-        pc.setUp()
-        info, relax = self._factor_failure()
-        self._pc_ready = relax is None
-        if relax is not None:
-            raise LinearSolveError(f"the factorisation of the tangent failed twice ({info[2:]});"
-                                   " try other PETSc options, e.g. mat_mumps_icntl_14: 200")
+        for attempt in range(2):
+            self.ksp.setOperators(*operators)
+            pc.setUp()
+            info, relax = self._factor_failure()
+            self._pc_ready = relax is None
+            if relax is None:
+                return
+            if attempt == 0:
+                pc.reset()
+                self._relax_workspace(relax, info)
+                pc.setFromOptions()
+        raise LinearSolveError(f"the factorisation of the tangent failed twice ({info[2:]});"
+                               " try other PETSc options, e.g. mat_mumps_icntl_14: 200")
 
     def _converged(self, snes, its: int, norms) -> int:
         """SNES convergence test: PETSc's default (absolute and relative residual
