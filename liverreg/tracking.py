@@ -211,7 +211,6 @@ class Tracker:
             # L-BFGS-B's decrease test is relative to max(|Phi|, 1): with Phi in m^2
             # it would be an absolute, unit-dependent one without this scale
             self.objective_scale = 1.0 / phi0 if phi0 > 0 else 1.0
-            self.rms0 = float(np.sqrt(2.0 * phi0))  # J = rms^2 / 2 (l2, unit weights)
             if self.rule == "sequence":
                 lo, hi = (ctl.to_optimizer(b) for b in self.bounds)
                 self.tolerance = self.gtol * float(np.max(np.abs(_projected(z, g, lo, hi))))
@@ -244,11 +243,14 @@ class Tracker:
         return step
 
     def _setup(self, points: np.ndarray, weights=None) -> tuple[float, np.ndarray]:
-        """The functional on the sequence's first cloud; Phi and its gradient at zero."""
+        """The functional on the sequence's first cloud (and its RMS distance at zero
+        control); Phi and its gradient at zero."""
         misfit = Misfit(self.model.body, points, weights=weights, **self.misfit_options)
         self.rf = ReducedFunctional(self.model, self.control, misfit, self.regularisation,
                                     reduced_operator=self.reduced_operator)
-        return self.rf(np.zeros(self.control.size))
+        phi0, g = self.rf(np.zeros(self.control.size))
+        self.rms0 = float(np.sqrt(2.0 * phi0))  # J = rms^2 / 2 (l2, unit weights)
+        return phi0, g
 
     def _set_solve_accuracy(self, rms: float | None = None) -> None:
         """Loosen the nonlinear model's adjoint tolerance (and, given the fit's RMS
@@ -286,8 +288,7 @@ class Tracker:
         current = np.asarray(state["current"], dtype=float)
         if current.shape != (self.control.size,) or not np.all(np.isfinite(current)):
             raise ValueError(f"state's control must be {self.control.size} finite values")
-        phi0, _ = self._setup(load_points(first_cloud), weights)
-        self.rms0 = float(np.sqrt(2.0 * phi0))
+        self._setup(load_points(first_cloud), weights)
         self.tolerance = None if state["tolerance"] is None else float(state["tolerance"])
         self._set_solve_accuracy(state.get("first_rms"))
         self.objective_scale = float(state["objective_scale"])
