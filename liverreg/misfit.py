@@ -238,8 +238,8 @@ class Misfit:
         self.reference = body.input_points[self.nodes]
         self._pos, self._dofs = body.owned_dofs(self.nodes)
         self._serial = body.comm.size == 1
-        #: counts of closest-point queries on the near subset, of subset (re)choices
-        #: and of builds of the subset's tree
+        #: counts of closest-point queries on the near subset, of subset (re)choices,
+        #: of builds of the subset's tree, and of the points this rank queried
         self.queries = {"subset": 0, "anchor": 0, "tree": 0, "points": 0}
         self._radius = None  # first radius tried when a subset is chosen
         # how far the last new cloud's points were from the previous one's, at most: a
