@@ -21,6 +21,7 @@ import time
 from collections.abc import Callable
 
 import numpy as np
+import scipy.sparse as sp
 import ufl
 from dolfinx import fem
 from dolfinx.fem import petsc as fem_petsc
@@ -62,8 +63,8 @@ NONLINEAR_SOLVERS = ("newton", "snes-direct")
 #: about a factorisation (15-25 iterations on the 3829-node liver)
 GMRES_MAX_IT = 20
 #: a Newton attempt of ``"newton"`` that starts within this relative residual of
-#: equilibrium (the residual over the load) is abandoned as soon as its residual
-#: exceeds the starting one (see `ForwardModel`, ``"newton"``)
+#: equilibrium (the residual over the load) is abandoned when its residual exceeds
+#: the starting one after the first step (see `ForwardModel`, ``"newton"``)
 WARM_START_RESIDUAL = 0.1
 #: ``line_search`` of ``"newton"``: SNES line search types
 LINE_SEARCHES = {"energy": "bt", "basic": "basic"}
@@ -151,10 +152,13 @@ class ForwardModel:
 
     * an attempt that starts near equilibrium (residual at most
       `WARM_START_RESIDUAL` of the load: a remembered equilibrium or the secant
-      predictor for a nearby load) is abandoned (SNES reason -9, diverged) as
-      soon as its residual exceeds the starting one, and load stepping, or the
-      optimiser's backtracking, takes over: from such a start, full Newton steps
-      that converge decrease the residual, while at loads near a stability limit
+      predictor for a nearby load) is abandoned (SNES reason -9, diverged) when
+      its residual exceeds the starting one after the first step, and load
+      stepping, or the optimiser's backtracking, takes over: from such a start,
+      full Newton steps that converge decrease the residual from the second on (the
+      first may raise it while the energy falls: a warm solve of the liver went
+      0.01 -> 0.014 -> 4e-6 -> 1e-9 N, which the test at the first step had turned
+      into 7 load-stepped iterations instead of 3), while at loads near a stability limit
       of the body (the tangent indefinite, MUMPS reporting a negative pivot) they
       cycle, the residual going up and down for all ``snes_max_it`` iterations.
       Measured on two such trial points of the published neo-Hookean s4 (load
@@ -239,9 +243,11 @@ class ForwardModel:
             the failed ones), so that a cached state can be recognised.
         residual_history: residual norms of the last Newton solve (the last
             load step), the first one at the starting state.
-        newton_iterations, factorisations, krylov_iterations, tangent_actions:
+        newton_iterations, factorisations, krylov_iterations, tangent_actions,
+        newton_attempts:
             running totals (Newton iterations of every attempt, factorisations of
-            the tangent, GMRES iterations, matrix-free tangent applications).
+            the tangent, GMRES iterations, matrix-free tangent applications, Newton
+            attempts: more than one per solve when it needed load steps).
         newton_reason: why the last Newton solve stopped (a short sentence).
     """
 
@@ -330,6 +336,7 @@ class ForwardModel:
         self.prefix = f"liverreg_{next(_prefixes)}_"
         self.residual_history: list[float] = []
         self.newton_iterations = 0
+        self.newton_attempts = 0
         self.factorisations = 0
         self.krylov_iterations = 0
         self.tangent_actions = 0
@@ -666,7 +673,7 @@ class ForwardModel:
             return reason.CONVERGED_FNORM_ABS
         if its > 0 and fnorm <= self._rtol * self._fnorm0:
             return reason.CONVERGED_FNORM_RELATIVE
-        if its > 0 and self._warm and fnorm > self._fnorm0:
+        if its > 1 and self._warm and fnorm > self._fnorm0:
             return reason.DIVERGED_DTOL
         return reason.CONVERGED_ITERATING
 
@@ -707,6 +714,7 @@ class ForwardModel:
         # then zero on the fixed dofs and the energy is that of admissible states
         fem_petsc.set_bc(x, self.bcs)
         self.snes.setConvergenceHistory(reset=True)
+        self.newton_attempts += 1
         self.snes.solve(None, x)
         reason = self.snes.getConvergedReason()
         self.newton_iterations += self.snes.getIterationNumber()
@@ -737,6 +745,23 @@ class ForwardModel:
             self._refactor = True
         raise LinearSolveError("the adjoint solve failed even on a fresh factorisation "
                                f"(KSP reason {self.ksp.getConvergedReason()})")
+
+    def start_from(self, u: np.ndarray, load: np.ndarray | None) -> None:
+        """Make a known equilibrium the current state, for the next solve to start from.
+
+        Args:
+            u: the displacement's local array (``u.x.array``, ghosts included) of an
+                equilibrium solved earlier.
+            load: the load it balances, as given to `solve` (None: the dead loads).
+        """
+        u = np.asarray(u, dtype=float)
+        if u.shape != self.u.x.array.shape or not np.all(np.isfinite(u)):
+            raise ValueError(f"u must be {self.u.x.array.shape} finite values")
+        total = self.dead_load if load is None else self.dead_load + self._check_owned(load)
+        self.u.x.array[:] = u
+        self._state_load = total.copy()
+        self._solved = True
+        self.solves += 1  # the state changed: a cached one is not this
 
     def solve_forces(self, forces: np.ndarray | None) -> fem.Function:
         """Solve under nodal forces (n_input, 3) given in the node order of the input file."""
@@ -916,3 +941,93 @@ class ForwardModel:
         b.destroy()
         x.destroy()
         return out
+
+    def tangent_stable(self) -> bool | None:
+        """Whether the last factorised tangent is positive definite: at an equilibrium
+        (after `tangent_response`), whether it is a stable one.
+
+        From MUMPS's count of negative pivots (INFOG(12)) in its symmetric
+        factorisation; None when the factorisation does not tell (an LU, or not
+        MUMPS). A linear model is always stable.
+        """
+        if self.material.is_linear:
+            return True
+        pc = self.ksp.getPC()
+        if pc.getType() != "cholesky" or not self._pc_ready:
+            return None
+        try:
+            return pc.getFactorMatrix().getMumpsInfog(12) == 0
+        except Exception:  # noqa: BLE001 - not MUMPS
+            return None
+
+    def tangent_response(self, loads: np.ndarray) -> np.ndarray:
+        """First-order response K(u)^{-1} L of the state at the current equilibrium u
+        to several load changes L at once (`sensitivity` for a linear model).
+
+        A nonlinear model factorises its tangent at u unless the factorisation it
+        holds is already of that tangent, and keeps it as Newton's lagged one; the
+        columns are then solved together (one multi-right-hand-side solve, about a
+        fifth of the cost of as many single ones).
+
+        Args:
+            loads: owned nodal loads, (3 n_owned, k).
+
+        Returns:
+            Owned displacement entries (3 n_owned, k), zero on the fixed dofs.
+        """
+        no = 3 * self.body.n_owned
+        if not sp.issparse(loads):
+            loads = np.asarray(loads, dtype=float)
+        if loads.ndim != 2 or loads.shape[0] != no:
+            raise ValueError(f"loads must have {no} rows (owned dofs), got shape {loads.shape}")
+        if self.material.is_linear:
+            return self.sensitivity(loads.toarray() if sp.issparse(loads) else loads)
+        if not self._solved:
+            raise RuntimeError("solve() must run before tangent_response()")
+        # (sparse loads stay sparse: a tool's nodal loads are one entry per column)
+        loads = (sp.diags(self.free.astype(float)) @ loads).tocoo() if sp.issparse(loads) \
+            else sp.coo_matrix(np.where(self.free[:, None], np.asarray(loads, dtype=float), 0))
+        if self._state_changed():
+            self._pc_ready = False
+        if self._lagged:
+            if not self._pc_ready:
+                self._refactor = True
+            self._prepare_preconditioner()
+        elif not self._pc_ready:
+            self._assemble_tangent()
+            self.factorisations += 1
+            self._factorise(self._A)
+        k = loads.shape[1]
+        if k == 0:
+            return np.zeros((no, 0))
+        N = self._x.getSize()
+        comm = self.body.comm
+        if comm.size == 1:
+            # the loads as a sparse transposed matrix: MUMPS then skips the elimination
+            # of the zero blocks of each column (ICNTL(20)), 0.2 s against 0.3 s dense
+            # for the 141 nodal loads of a tool's zone on the liver
+            Bt = PETSc.Mat().createAIJ(((None, k), (no, N)), comm=comm)
+            Bt.setPreallocationNNZ((k, k))  # generous: rows are short and few
+            Bt.setOption(PETSc.Mat.Option.NEW_NONZERO_ALLOCATION_ERR, False)
+            for i, j, v in zip(loads.row, loads.col, loads.data, strict=True):
+                Bt.setValue(int(j), int(i), v, addv=PETSc.InsertMode.ADD_VALUES)
+            Bt.assemble()
+            B = PETSc.Mat().createTranspose(Bt)
+        else:  # (PETSc 3.18's distributed sparse right-hand sides fail: MUMPS -27)
+            Bt = None
+            B = PETSc.Mat().createDense(((no, N), (None, k)),
+                                        array=np.asfortranarray(loads.toarray()), comm=comm)
+            B.assemble()
+        X = PETSc.Mat().createDense(((no, N), (None, k)), comm=comm)
+        X.setUp()
+        X.assemble()
+        try:
+            self.ksp.getPC().getFactorMatrix().matSolve(B, X)
+            out = np.array(X.getDenseArray(), copy=True)
+        finally:
+            for m in (B, Bt, X):
+                if m is not None:
+                    m.destroy()
+        if not np.all(np.isfinite(out)):
+            raise LinearSolveError("the tangent response is not finite (a singular tangent?)")
+        return np.where(self.free[:, None], out, 0.0)

@@ -357,7 +357,8 @@ def test_stiffness_is_the_tangent_at_rest_and_leaves_the_state(beam):
 def test_a_warm_newton_attempt_is_abandoned_when_its_residual_grows(beam):
     """SNES's convergence test: PETSc's tolerances, and an attempt that starts near
     equilibrium (residual <= WARM_START_RESIDUAL of the load) stopped as diverged once
-    its residual exceeds the starting one; from far (rest) a growing residual is let be."""
+    its residual exceeds the starting one after the first step; from far (rest) a growing
+    residual is let be."""
     model = lr.ForwardModel(beam, MATERIALS["neohookean"])
     load = _patch_load(beam, (0, 0, 1500.0))
     model.solve(load)
@@ -372,6 +373,9 @@ def test_a_warm_newton_attempt_is_abandoned_when_its_residual_grows(beam):
     near = 0.5 * WARM_START_RESIDUAL
     assert run([near, 0.5 * near, 0.6 * near]) == [reason.ITERATING] * 3  # still below the start
     assert run([near, 0.5 * near, 1.01 * near])[-1] == reason.DIVERGED_DTOL
+    # the first step may raise the residual (the energy falls): not yet a divergence
+    assert run([near, 1.5 * near, 0.1 * near]) == [reason.ITERATING] * 3
+    assert run([near, 1.5 * near, 1.2 * near])[-1] == reason.DIVERGED_DTOL
     far = 2.0 * WARM_START_RESIDUAL
     assert run([far, 5.0 * far, 0.1 * far]) == [reason.ITERATING] * 3
     assert run([far, 1e-3 * atol / scale])[-1] == reason.CONVERGED_FNORM_ABS
