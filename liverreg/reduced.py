@@ -81,22 +81,49 @@ class ReducedFunctional:
     def _build_operator(self, block: int = 32) -> None:
         u0 = self.model.solve(None).x.array.reshape(-1, 3).copy()
         self._u0 = self.misfit.surface_displacement(u0)
-        body, mf, B = self.model.body, self.misfit, self.control.B.tocsc()
-        S = np.empty((len(mf.nodes), 3, self.control.size))
+        body, B = self.model.body, self.control.B.tocsc()
+        S = np.empty((len(self.misfit.nodes), 3, self.control.size))
         X_all = np.empty((3 * body.n_owned, self.control.size))
         # a block of columns at a time, keeping only the matching-surface rows
         for k in range(0, self.control.size, block):
             cols = slice(k, min(k + block, self.control.size))
             X = self.model.sensitivity(B[:, cols].toarray())  # (3 n_owned, block)
-            local = X.reshape(body.n_owned, 3, -1)[mf._dofs]
-            parts = (body.comm.allgather((mf._pos, local)) if body.comm.size > 1
-                     else [(mf._pos, local)])
-            for pos, val in parts:
-                S[pos, :, cols] = val
+            S[:, :, cols] = self._surface_rows(X)
             X_all[:, cols] = X
         self._X = X_all  # owned dofs: the whole displacement is a product too
         self._u0_owned = u0.ravel()[: X_all.shape[0]].copy()
         self._surface = LinearSurface(self._u0, S.reshape(-1, self.control.size))
+
+    def _surface_rows(self, X: np.ndarray) -> np.ndarray:
+        """The matching nodes' rows (n_match, 3, k), on every rank, of owned dof
+        columns X (3 n_owned, k)."""
+        body, mf = self.model.body, self.misfit
+        S = np.empty((len(mf.nodes), 3, X.shape[1]))
+        local = X.reshape(body.n_owned, 3, -1)[mf._dofs]
+        parts = (body.comm.allgather((mf._pos, local)) if body.comm.size > 1
+                 else [(mf._pos, local)])
+        for pos, val in parts:
+            S[pos] = val
+        return S
+
+    def tangent_operator(self, c: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The state at c and its first-order response to the control.
+
+        Returns:
+            The matching nodes' displacement (n_match, 3) and its derivative
+            S = d(displacement)/dc (3 n_match, k), node-major, on every rank; the
+            derivative of the owned displacement entries X (3 n_owned, k). Exact
+            for a linear model; otherwise the tangent's response at the state of c
+            (one factorisation and a multi-right-hand-side solve, see
+            `ForwardModel.tangent_response`).
+        """
+        c = self.control.check(c)
+        if self.dense:
+            return self._surface.displacement(c), self._surface.S, self._X
+        u = self.displacement(c)
+        s = self.misfit.surface_displacement(u.x.array.reshape(-1, 3))
+        X = self.model.tangent_response(self.control.B)
+        return s, self._surface_rows(X).reshape(-1, self.control.size), X
 
     def set_points(self, points, weights=None) -> None:
         """Observe another cloud: the misfit's points change, everything else is kept
