@@ -34,6 +34,7 @@ from .reduced import ReducedFunctional  # noqa: E402
 from .results import read_result, save_result  # noqa: E402
 from .rigid import RigidResult, icp  # noqa: E402 - the sparse-data layer, above the core
 from .sparse import SparseRegistration, SparseResult, estimate_noise, view_zones  # noqa: E402
+from .surrogate import LinearisedFunctional  # noqa: E402 - the tracker's linearisations
 from .synthetic import SparseCase, generate_sparse_case  # noqa: E402
 from .targets import TargetInterpolator, TREStats, tre  # noqa: E402
 from .tracking import Tracker, TrackingStep, track  # noqa: E402
@@ -75,7 +76,8 @@ _tidy_logging()
 
 __all__ = [
     "Ball", "Body", "Box", "CloudError", "Control", "ConvergenceError", "ForwardModel",
-    "Iteration", "LinearElastic", "LinearSolveError", "LinearSurface", "Material", "MeshError",
+    "Iteration", "LinearElastic", "LinearSolveError", "LinearSurface", "LinearisedFunctional",
+    "Material", "MeshError",
     "Misfit",
     "NeoHookean", "NormalCone", "ReducedFunctional", "RegistrationResult", "Regularisation",
     "SaintVenantKirchhoff", "Tracker", "TrackingStep", "ZoneError", "control_bounds",

@@ -141,7 +141,8 @@ def minimize(rf: ReducedFunctional, c0: np.ndarray | None = None, bounds=None,
              callback=None, verbose: bool = False, gtol_abs: float | None = None,
              memory: int = 10, factr: float = 1e-15 / np.finfo(float).eps,
              norm: str = "l2", first_step: float | None = None,
-             objective_scale: float = 1.0, plausibility: bool = True) -> RegistrationResult:
+             objective_scale: float = 1.0, plausibility: bool = True,
+             bound_checks: bool = True) -> RegistrationResult:
     """Minimise Phi with L-BFGS-B.
 
     Args:
@@ -170,6 +171,8 @@ def minimize(rf: ReducedFunctional, c0: np.ndarray | None = None, bounds=None,
             1/Phi(0) makes that test independent of the units (J is in m^2).
         plausibility: check the displacement and strain of the answer (`checks`;
             tens of ms on a liver mesh) and put what is doubtful in ``warnings``.
+        bound_checks: warn when bounds are active at the answer (off for a run whose
+            bounds are a solver's own, e.g. a trust region).
 
     Returns:
         A `RegistrationResult`.
@@ -316,8 +319,8 @@ def minimize(rf: ReducedFunctional, c0: np.ndarray | None = None, bounds=None,
     u = rf.displacement(c)
     body = rf.model.body
     displacement = body.to_input_order(u.x.array.reshape(-1, 3))
-    warnings = trial_warnings + bound_warnings(ctl.to_optimizer(c), ctl.optimizer_gradient(grad),
-                                               lo, hi)
+    warnings = trial_warnings + (bound_warnings(
+        ctl.to_optimizer(c), ctl.optimizer_gradient(grad), lo, hi) if bound_checks else [])
     if plausibility:
         warnings += deformation_warnings(body.input_points, body.input_cells,
                                          np.nan_to_num(displacement), rf.model.material.is_linear)

@@ -15,6 +15,37 @@ would ask a warm start, whose first gradient is already small, for ever smaller
 gradients and run it to the iteration limit. Stopping early is also what keeps
 this ill-posed problem from fitting the noise of each frame.
 
+Linearised steps (``linearised``, by default for a nonlinear material with a control
+of up to `DENSE_LIMIT` values): an evaluation of Phi for a hyperelastic model is a
+Newton solve and an adjoint solve (0.3 s on the liver), and L-BFGS-B asks for 5 to 45
+of them per frame. Each frame is minimised instead on linearisations of Phi
+(`liverreg.surrogate`): at the current control c, the exact derivative S of the
+matching surface's displacement with respect to the control (one factorisation of
+the tangent and one multi-right-hand-side solve) gives Phi_lin(c') = J(s(c) +
+S (c' - c)) + R(c'), which has Phi's value and gradient at c and costs a product and
+a closest-point query. L-BFGS-B runs on it from c with the frame's stopping rule,
+memory and first step, and its answer c* is a trial point, where one Newton solve
+gives Phi(c*). The trial is taken when Phi fell by at least `ACCEPT_RATIO` of the
+decrease Phi_lin predicted and the state there is a stable equilibrium (the
+factorisation at c*, which the next linearisation needs anyway, has no negative
+pivot; an unstable state is not one a body shows). Otherwise the next trial stays
+within a trust radius, a quarter of the rejected step (a box about c, which L-BFGS-B
+takes as bounds); the radius doubles after a good prediction up to it, shrinks to
+half the step when Newton needed load steps to reach the trial, and is carried from
+frame to frame. Each trial's solve starts from the current control's own state.
+A factorisation costs as much as a few Newton iterations, so S is carried to a
+taken trial point when Phi's gradient there (an adjoint solve) differs from the
+linearisation's by less than the stopping threshold: the linearisation is moved to
+the new state and corrected to first order (`LinearisedFunctional.rebased`). It is
+computed anew otherwise, and, before the trust region shrinks, at a current control
+reached with a carried S; if that control's state proves unstable the frame goes back
+to the last state known to be stable. The frame ends when Phi's projected gradient at
+the current control meets the stopping rule: the test L-BFGS-B on Phi itself would
+apply, so the early stopping that regularises the problem is kept. For a linear
+model Phi_lin is Phi, which is why the mode is for nonlinear ones. A frame that
+needs more than `MAX_TRIALS` trial points, or whose linearisation offers no decrease
+that round-off resolves, is finished by L-BFGS-B on Phi itself.
+
 First trial step (``first_step="gauss-newton"``, the default): L-BFGS-B's first
 step of each run has unit length in its variable whatever the problem's scale (a
 1 N trial for a 0.5 N force), which a hyperelastic model pays for with hundreds
@@ -52,11 +83,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .checks import bound_warnings, deformation_warnings
 from .control import Control, Regularisation
 from .forward import ConvergenceError, ForwardModel, LinearSolveError
 from .misfit import Misfit, load_points
-from .optimize import Iteration, _projected, control_bounds, minimize
-from .reduced import ReducedFunctional
+from .optimize import MAX_FAILED_TRIALS, Iteration, _projected, control_bounds, minimize
+from .reduced import DENSE_LIMIT, ReducedFunctional
+from .surrogate import LinearisedFunctional
 
 log = logging.getLogger("liverreg")
 
@@ -65,6 +98,12 @@ RULES = ("sequence", "relative")
 #: stopping threshold (see the module)
 SOLVE_ACCURACY = 1e-2
 FIRST_STEPS = ("gauss-newton", "unit")
+#: trial points of a frame at most (``linearised`` mode): typical frames need 1-3;
+#: a frame that needs more is finished by L-BFGS-B on Phi itself
+MAX_TRIALS = 10
+#: a trial point is accepted when Phi fell by at least this fraction of the decrease
+#: its linearisation predicted (a trust-region test, see the module)
+ACCEPT_RATIO = 0.1
 
 
 @dataclass
@@ -88,6 +127,10 @@ class TrackingStep:
         history: the L-BFGS-B iterations of this frame.
         warnings: what a careful user should read (cloud, bounds, plausibility).
         forward_reason: why the last nonlinear solve of the step stopped ("" if linear).
+        linearisations, linearised_evaluations: in ``linearised`` mode, the
+            linearisations built in this frame (factorisations) and the evaluations
+            of linearised functionals (cheap ones); ``evaluations`` counts those of
+            Phi (a nonlinear solve and an adjoint each) either way.
     """
 
     step: int
@@ -109,6 +152,8 @@ class TrackingStep:
     history: list[Iteration] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
     forward_reason: str = ""
+    linearisations: int = 0
+    linearised_evaluations: int = 0
 
     def summary(self) -> dict:
         """The scalars of the step, JSON-friendly."""
@@ -118,7 +163,9 @@ class TrackingStep:
                 "time_s": self.time, "misfit": self.misfit, "rms": self.rms,
                 "reason": self.reason, "converged": self.converged, "failed": self.failed,
                 "error": self.error, "warnings": list(self.warnings),
-                "forward_reason": self.forward_reason}
+                "forward_reason": self.forward_reason,
+                "linearisations": self.linearisations,
+                "linearised_evaluations": self.linearised_evaluations}
 
 
 class Tracker:
@@ -147,6 +194,10 @@ class Tracker:
             ``adjoint_rtol`` (at the first cloud) and ``load_rtol`` (after the first
             frame) are loosened, never tightened, to what the stopping rule and the
             line search need (see the module); None leaves them alone.
+        linearised: minimise each frame on linearisations of Phi at solved states,
+            one nonlinear solve per linearisation (see the module); ``"auto"``: for
+            a nonlinear material with a control of at most `DENSE_LIMIT` values (a
+            linear model's reduced operator is already exact).
     """
 
     def __init__(self, model: ForwardModel, control: Control, *, bounds=None,
@@ -155,7 +206,7 @@ class Tracker:
                  first_step: str = "gauss-newton", regularisation: Regularisation | None = None,
                  reduced_operator="auto", loss: str = "l2", delta: float | None = None,
                  trim: float = 0.1, moment_point=(0.0, 0.0, 0.0), plausibility: bool = False,
-                 solve_accuracy: float | None = SOLVE_ACCURACY):
+                 solve_accuracy: float | None = SOLVE_ACCURACY, linearised="auto"):
         if model.body is not control.body:
             raise ValueError("model and control must be built on the same body")
         if rule not in RULES:
@@ -168,7 +219,15 @@ class Tracker:
             raise ValueError(f"maxiter must be >= 1, got {maxiter}")
         if solve_accuracy is not None and not 0 < solve_accuracy < 1:
             raise ValueError(f"solve_accuracy must be in (0, 1) or None, got {solve_accuracy}")
+        if linearised not in ("auto", True, False):
+            raise ValueError(f"linearised must be 'auto', True or False, got {linearised!r}")
         self.solve_accuracy = solve_accuracy
+        self.linearised = (not model.material.is_linear and control.size <= DENSE_LIMIT
+                           if linearised == "auto" else bool(linearised))
+        self._lin: LinearisedFunctional | None = None  # at the last good control
+        self._radius = np.inf  # the trust radius of linearised steps (control units)
+        self._verified: LinearisedFunctional | None = None  # the last one built
+        self._carry = True  # whether S may be carried to a trial point (see the module)
         self.model, self.control = model, control
         self.rule, self.gtol, self.maxiter = rule, gtol, int(maxiter)
         self.memory = control.size if memory is None else int(memory)
@@ -220,7 +279,8 @@ class Tracker:
         rf, k = self.rf, len(self.steps)
         evals0, newton0 = rf.evaluations, self.model.newton_iterations
         try:
-            step = self._register(k, t0)
+            step = (self._register_linearised(k, t0) if self.linearised
+                    else self._register(k, t0))
         except (ConvergenceError, LinearSolveError) as e:
             # the model's state is a converged one (or is solved anew at the next
             # frame); the next frame starts from the last good control
@@ -266,15 +326,21 @@ class Tracker:
     # -- checkpoints ------------------------------------------------------------------
     def state(self) -> dict:
         """What a restart needs (JSON-friendly): the sequence rule's threshold, the
-        objective's scale and the last good control."""
+        objective's scale, the last good control and the trust radius of linearised
+        steps."""
         if self.rf is None:
             raise RuntimeError("no cloud registered yet: nothing to save")
         return {"tolerance": self.tolerance, "objective_scale": self.objective_scale,
                 "current": self.current.tolist(),
-                "first_rms": self.steps[0].rms if self.steps else None}
+                "first_rms": self.steps[0].rms if self.steps else None,
+                "radius": None if not np.isfinite(self._radius) else self._radius}
 
     def restore(self, state: dict, first_cloud, weights=None) -> None:
         """Put the tracker back as it was after some frames, e.g. to resume a run.
+
+        With linearised steps the next frame linearises anew at the restored control,
+        where the uninterrupted run may have carried its derivative: the two then agree
+        to the stopping rule's accuracy, not to round-off.
 
         Args:
             state: from `state` (``current`` may come from a later step than the rest).
@@ -293,6 +359,10 @@ class Tracker:
         self._set_solve_accuracy(state.get("first_rms"))
         self.objective_scale = float(state["objective_scale"])
         self.current = current
+        # linearised steps: the next frame linearises at the restored control
+        self._lin = self._verified = None
+        radius = state.get("radius")
+        self._radius = np.inf if radius is None else float(radius)
 
     def _register(self, k: int, t0: float) -> TrackingStep:
         rf, ctl = self.rf, self.control
@@ -321,13 +391,193 @@ class Tracker:
             converged=res.success and not failed_trial, history=res.history,
             warnings=list(rf.misfit.warnings) + res.warnings)
 
-    def _first_step(self, c0: np.ndarray) -> float | None:
-        """Length in z of the Gauss-Newton (point-to-plane) minimiser along -grad."""
+    def _register_linearised(self, k: int, t0: float) -> TrackingStep:
+        """A frame by trust-region steps on linearisations of Phi (see the module)."""
         rf, ctl = self.rf, self.control
+        lo, hi = self.bounds
+        zlo, zhi = (ctl.to_optimizer(b) for b in (lo, hi))
+        comm = self.model.body.comm
+        solves0 = self.model.solves
+        c = np.clip(self.current, lo, hi)
+        lin = self._lin
+        # the linearisations built in this frame, and the one carried from the last
+        reused = lin if lin is not None and np.array_equal(lin.c0, c) else None
+        used, e_start = [], reused.evaluations if reused is not None else 0
+        if reused is None:
+            lin = self._lin = LinearisedFunctional(rf, c)
+            used.append(lin)
+        elif not lin.exact:  # a carried S: Phi's gradient for this cloud corrects it
+            lin = self._lin = lin.rebased(c, rf.evaluate(c)[1])
+            used.append(lin)
+
+        def gradient_norm(c, g):
+            pg = _projected(ctl.to_optimizer(c), ctl.optimizer_gradient(g), zlo, zhi)
+            return float(np.max(np.abs(pg)))
+
+        # the last linearisation built (not carried): its state is known to be stable
+        verified = lin if lin.exact else self._verified
+        phi, g = lin.evaluate(c)  # Phi and its gradient at c (exact to first order)
+        gn = gradient_norm(c, g)
+        tol = self.tolerance if self.rule == "sequence" else self.gtol * gn
+        rule = f"projected gradient below {tol:.3g}"
+        history = [Iteration(0, phi, gn, 0, time.perf_counter() - t0)]
+        radius = self._radius  # the trust radius, carried from frame to frame
+        reason, converged, iterations, trials = "", False, 0, 0
+        failed = []  # the errors of the solves that failed in a row
+        while True:
+            if gn <= tol:
+                reason, converged = rule + (" at the start" if trials == 0 else ""), True
+                break
+            if trials >= MAX_TRIALS:
+                c, reason, converged, extra = self._finish_on_phi(c, tol)
+                iterations += extra
+                if not np.array_equal(c, lin.c0):
+                    lin = self._lin = LinearisedFunctional(rf, c)
+                    used.append(lin)
+                    verified = lin
+                reason = f"{reason} (finished on Phi after {MAX_TRIALS} trial points)"
+                radius = np.inf  # the next frame starts afresh
+                break
+            # L-BFGS-B on the linearisation, within the trust radius (a box about c)
+            blo, bhi = np.maximum(lo, c - radius), np.minimum(hi, c + radius)
+            first = (self._first_step(c, lin, (blo, bhi))
+                     if self.first_step == "gauss-newton" else None)
+            res = minimize(lin, c0=c, bounds=(blo, bhi), maxiter=self.maxiter,
+                           memory=self.memory, factr=self.factr, first_step=first,
+                           objective_scale=self.objective_scale, plausibility=False,
+                           bound_checks=False, gtol_abs=tol, norm="inf")
+            iterations += res.iterations
+            trial, predicted = res.control, phi - res.objective
+            if not predicted > 0:
+                # no decrease the linearisation resolves (Phi near its round-off floor,
+                # or a kink of the misfit): L-BFGS-B on Phi itself finishes the frame
+                log.debug("step %d: no decrease on the linearisation (%s); on Phi", k,
+                          res.reason)
+                c, reason, converged, extra = self._finish_on_phi(c, tol)
+                iterations += extra
+                if not np.array_equal(c, lin.c0):
+                    lin = self._lin = LinearisedFunctional(rf, c)
+                    used.append(lin)
+                    verified = lin
+                reason = f"{reason} (finished on Phi: the linearisation gave no decrease)"
+                break
+            trials += 1
+            step = float(np.max(np.abs(trial - c)))
+            attempts = self.model.newton_attempts
+            _, g_lin = lin.evaluate(trial)
+            new, why = None, ""
+            try:
+                # from c's own state: the model's memory may hold states nearer by
+                # load but not by path
+                self.model.start_from(lin.state, ctl.load(c))
+                value, g_new = rf.evaluate(trial)  # a nonlinear solve and an adjoint
+                failed.clear()
+                if not phi - value >= ACCEPT_RATIO * predicted:
+                    pass
+                elif self._carry and gradient_norm(trial, g_new - g_lin) <= tol:
+                    # S still gives the gradient to within what the stopping rule
+                    # resolves: it is carried to the trial (no factorisation)
+                    new, why = lin, " (S carried)"
+                else:  # the derivative at the trial, and whether its state is stable
+                    new = LinearisedFunctional(rf, trial)
+                    if new.stable is False:
+                        new, why = None, " (an unstable equilibrium: rejected)"
+            except ConvergenceError as e:
+                log.info("step %d: the solve failed at a trial point (%s)", k, e)
+                value, why = np.inf, " (the solve failed)"
+                failed.append(str(e))
+                if len(failed) > MAX_FAILED_TRIALS:
+                    reason = (f"stopped at the last iterate: the forward solve failed at "
+                              f"{len(failed)} trial points in a row ({failed[-1]})")
+                    break
+            log.debug("step %d, trial %d: %d iterations, predicted decrease %.3g, actual "
+                      "%.3g, step %.3g (radius %.3g)%s", k, trials, res.iterations,
+                      predicted, phi - value, step, radius, why)
+            if new is None and not lin.exact:
+                # first the derivative at c itself (and c's stability), then a trial
+                exact = LinearisedFunctional(rf, c)
+                used.append(exact)
+                if exact.stable is not False:
+                    lin = self._lin = exact
+                    phi, g = lin.evaluate(c)
+                    gn = gradient_norm(c, g)
+                    continue
+                # c, reached with a carried S, is unstable: back to the last verified
+                # state, with a radius that excludes c
+                log.debug("step %d: unstable state with a carried S; back", k)
+                radius = 0.25 * float(np.max(np.abs(c - verified.c0)))
+                c, lin = verified.c0.copy(), verified
+                self._lin = lin
+                phi, g = lin.evaluate(c)
+                gn = gradient_norm(c, g)
+                continue
+            if new is None:
+                # a poor prediction, a failed solve or an unstable state: the next step
+                # stays within a quarter of this one
+                radius = 0.25 * step
+                if radius <= 1e-12 * max(float(np.max(np.abs(c))), 1e-300):
+                    trials = MAX_TRIALS  # no step left: L-BFGS-B on Phi finishes
+                continue
+            if self.model.newton_attempts - attempts > 1:
+                # Newton needed load steps: the step went beyond where the state is
+                # predicted well enough to be reached directly
+                radius = 0.5 * step
+            elif phi - value >= 0.75 * predicted and step >= 0.99 * radius:
+                radius *= 2.0  # a good prediction up to the trust radius: room to grow
+            new = lin.rebased(trial, g_new) if new is lin else new
+            used.append(new)
+            lin = self._lin = new
+            if lin.exact:
+                verified = lin
+            c = trial
+            phi, g = lin.evaluate(c)
+            gn = gradient_norm(c, g)
+            history.append(Iteration(len(history), phi, gn, self.model.solves - solves0,
+                                     time.perf_counter() - t0))
+        self.current, self._radius, self._verified = c, radius, verified
+        value, grad = lin.evaluate(c)  # also the projections at c, for the RMS distance
+        mf = rf.misfit
+        rms = mf.rms()
+        if comm.size > 1:
+            rms = comm.bcast(rms, root=0)
+        lin_evals = sum(f.evaluations for f in used) + (
+            reused.evaluations - e_start if reused is not None else 0)
+        body = self.model.body
+        displacement = body.to_input_order(lin.state.reshape(-1, 3))
+        warnings = list(mf.warnings) + bound_warnings(
+            ctl.to_optimizer(c), ctl.optimizer_gradient(grad), zlo, zhi)
+        if self.plausibility:
+            warnings += deformation_warnings(body.input_points, body.input_cells,
+                                             np.nan_to_num(displacement), False)
+        r, _ = ctl.regularisation(self.regularisation, c)
+        return TrackingStep(
+            step=k, force=ctl.resultant(c), moment=ctl.moment(c, self.moment_point),
+            nodal_forces=ctl.nodal_forces(c), displacement=displacement, control=c.copy(),
+            evaluations=0, iterations=iterations, newton_iterations=0,
+            time=time.perf_counter() - t0, misfit=value - r, rms=rms, reason=reason,
+            converged=converged, history=history, warnings=warnings,
+            linearisations=sum(f.exact for f in used), linearised_evaluations=lin_evals)
+
+    def _finish_on_phi(self, c: np.ndarray, tol: float) -> tuple[np.ndarray, str, bool, int]:
+        """L-BFGS-B on Phi from c down to the frame's threshold: (control, reason,
+        converged, iterations)."""
+        lo, hi = self.bounds
+        res = minimize(self.rf, c0=c, bounds=(lo, hi), maxiter=self.maxiter,
+                       memory=self.memory, factr=self.factr,
+                       objective_scale=self.objective_scale, plausibility=False,
+                       bound_checks=False, gtol_abs=tol, norm="inf")
+        failed_trial = res.reason.startswith("stopped at the last iterate")
+        return res.control, res.reason, res.success and not failed_trial, res.iterations
+
+    def _first_step(self, c0: np.ndarray, rf=None, bounds=None) -> float | None:
+        """Length in z of the Gauss-Newton (point-to-plane) minimiser along -grad of
+        ``rf`` (default: the tracker's functional), within ``bounds``."""
+        rf = self.rf if rf is None else rf
+        ctl = self.control
         z0 = ctl.to_optimizer(c0)
         computed = rf.evaluations
         _, g = rf(z0)
-        lo, hi = (ctl.to_optimizer(b) for b in self.bounds)
+        lo, hi = (ctl.to_optimizer(b) for b in (self.bounds if bounds is None else bounds))
         pg = _projected(z0, g, lo, hi)
         gn = np.linalg.norm(pg)
         if gn == 0:

@@ -21,6 +21,7 @@ pytestmark = [
 
 #: the files whose tests also run on two ranks
 PARALLEL_FILES = ["test_gradient.py", "test_forward.py", "test_forward_mms.py", "test_misfit.py",
+                  "test_surrogate.py",
                   "test_mesh.py", "test_recovery.py", "test_tracking.py",
                   "test_checks.py"]
 

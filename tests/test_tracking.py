@@ -120,6 +120,89 @@ def test_a_failed_step_is_reported_and_the_next_recovers(box_mesh, monkeypatch):
     assert len(tracker.steps) == 6
 
 
+def test_linearised_tracking_needs_fewer_solves_for_the_same_forces(box_mesh):
+    """A neo-Hookean tracker minimises on linearisations between nonlinear solves
+    ("auto"); told not to, it runs L-BFGS-B on Phi itself. Both stop by the same rule on
+    Phi's gradient and recover every step; the linearised one solves far fewer times."""
+    model, control, truths, clouds = _sequence(box_mesh, "neohookean")
+    n = 4
+    lin = lr.Tracker(model, control, gtol=1e-6)
+    assert lin.linearised
+    a = lin.run(clouds[:n], progress=False)
+    plain_model = lr.ForwardModel(model.body, model.material)
+    plain = lr.Tracker(plain_model, control, gtol=1e-6, linearised=False)
+    b = plain.run(clouds[:n], progress=False)
+    assert lin.tolerance == pytest.approx(plain.tolerance, rel=1e-6)
+    for s, t, f in zip(a, b, truths, strict=False):
+        assert s.converged and t.converged, (s.reason, t.reason)
+        for step in (s, t):
+            err = np.linalg.norm(step.force - f) / np.linalg.norm(f)
+            assert err < 0.03, (step.step, err, step.reason)
+        # the reported state is the model's at the control, not a linearised one
+        plain_model.solve(control.load(s.control))
+        u = model.body.to_input_order(plain_model.u.x.array.reshape(-1, 3))
+        assert np.allclose(s.displacement, u, rtol=0, atol=1e-6 * np.abs(u).max())
+        assert s.linearised_evaluations > 0 and t.linearised_evaluations == 0
+    assert a[0].linearisations >= 1
+    solves = sum(s.evaluations for s in a[1:])
+    evals = sum(s.evaluations for s in b[1:])
+    print("nonlinear solves per update, linearised", solves / (n - 1), "plain", evals / (n - 1))
+    assert solves < 0.5 * evals, (solves, evals)
+    with pytest.raises(ValueError, match="linearised"):
+        lr.Tracker(model, control, linearised="yes")
+    assert not lr.Tracker(lr.ForwardModel(model.body, MATERIALS["linear"]), control).linearised
+
+
+def test_a_linearised_step_whose_solves_fail_keeps_the_last_good_control(box_mesh,
+                                                                          monkeypatch):
+    model, control, truths, clouds = _sequence(box_mesh, "neohookean")
+    tracker = lr.Tracker(model, control, gtol=1e-6)
+    for cloud in clouds[:3]:
+        tracker.update(cloud)
+    good = tracker.current.copy()
+    solve = model.solve
+
+    def broken(*args, **kwargs):
+        raise lr.ConvergenceError("Newton did not converge (injected)")
+
+    monkeypatch.setattr(model, "solve", broken)
+    bad = tracker.update(clouds[3])
+    assert not bad.converged and "injected" in (bad.error or bad.reason), bad.reason
+    assert np.array_equal(tracker.current, good)
+    if not bad.failed:  # stopped at the last iterate: the last good control's force
+        assert np.allclose(bad.force, control.resultant(good))
+    monkeypatch.setattr(model, "solve", solve)
+    nxt = tracker.update(clouds[4])
+    err = np.linalg.norm(nxt.force - truths[4]) / np.linalg.norm(truths[4])
+    assert not nxt.failed and nxt.converged and err < 0.03, (nxt.reason, err)
+
+
+def test_an_unstable_trial_state_is_never_taken(box_mesh, monkeypatch):
+    """A trial point whose equilibrium the factorisation finds unstable is rejected:
+    the step goes on from a smaller trust region and reports another state."""
+    model, control, truths, clouds = _sequence(box_mesh, "neohookean")
+    tracker = lr.Tracker(model, control, gtol=1e-6)
+    tracker._carry = False  # a linearisation (and a stability verdict) at every trial
+    for cloud in clouds[:2]:
+        tracker.update(cloud)
+    refused, stable = [], model.tangent_stable
+
+    def judged():
+        if not refused:  # the first state factorised in this frame: "unstable"
+            refused.append(model.u.x.array.copy())
+            return False
+        return stable()
+
+    monkeypatch.setattr(model, "tangent_stable", judged)
+    step = tracker.update(clouds[2])
+    assert refused, "no trial state was factorised"
+    u = model.body.to_input_order(refused[0].reshape(-1, 3))
+    assert not np.allclose(step.displacement, u, rtol=0, atol=1e-9 * np.abs(u).max())
+    err = np.linalg.norm(step.force - truths[2]) / np.linalg.norm(truths[2])
+    assert step.converged and err < 0.03, (step.reason, err)
+    assert tracker._radius < np.inf  # the rejection shrank the trust region
+
+
 def test_bad_input_changes_nothing(box_mesh):
     model, control, truths, clouds = _sequence(box_mesh)
     tracker = lr.Tracker(model, control)
