@@ -10,7 +10,11 @@ every step), converged steps and the set-up time.
 
 Usage:
     python benchmarks/force_sequences.py [--data DIR] [--model linear neohookean]
-        [--sequences s1 s2 ...] [--steps N] [--first-step gauss-newton|unit] [--json FILE]
+        [--sequences s1 s2 ...] [--steps N] [--first-step gauss-newton|unit]
+        [--linearised auto|on|off] [--json FILE]
+
+``--linearised``: the `Tracker`'s linearised steps (default "auto": on for the
+neo-Hookean model); "off" runs L-BFGS-B on Phi itself, for a side-by-side comparison.
 
 On several cores: ``mpirun -n 2 python benchmarks/force_sequences.py ...`` (the mesh
 distributed, PETSc's solves and the closest-point queries divided among the ranks);
@@ -41,7 +45,11 @@ AUTHORS = {"linear": {"ms": [710, 440, 510, 680, 700], "evals": [11.1, 6.7, 8.0,
                       "err": [8.6, 6.7, 4.0, 3.8, 8.4]}}
 
 
-def run_sequence(data: Path, model_name: str, seq: str, steps: int | None, first_step: str):
+LINEARISED = {"auto": "auto", "on": True, "off": False}
+
+
+def run_sequence(data: Path, model_name: str, seq: str, steps: int | None, first_step: str,
+                 linearised: str = "auto"):
     mesh = data / "liver" / "mesh-remeshed"
     sdir = data / "liver" / "sequences" / model_name / seq
     t0 = time.perf_counter()
@@ -52,7 +60,8 @@ def run_sequence(data: Path, model_name: str, seq: str, steps: int | None, first
     t0 = time.perf_counter()
     model = lr.ForwardModel(body, MATERIALS[model_name]())
     control = lr.Control(body, "nodal")
-    tracker = lr.Tracker(model, control, first_step=first_step)
+    tracker = lr.Tracker(model, control, first_step=first_step,
+                         linearised=LINEARISED[linearised])
     t_model = time.perf_counter() - t0
     clouds = sorted((sdir / "pointclouds").glob("pc*.txt"))[:steps]
     truth = np.load(sdir / "true-forces.npy")[: len(clouds)]
@@ -73,6 +82,10 @@ def run_sequence(data: Path, model_name: str, seq: str, steps: int | None, first
         "cpu_ms_per_update": 1e3 * cpu if len(out) > 1 else None,
         "evaluations_per_update": float(np.mean([s.evaluations for s in upd])),
         "newton_per_update": float(np.mean([s.newton_iterations for s in upd])),
+        "linearised": tracker.linearised,
+        "linearisations_per_update": float(np.mean([s.linearisations for s in upd])),
+        "linearised_evaluations_per_update": float(
+            np.mean([s.linearised_evaluations for s in upd])),
         "error_percent": 100 * float(np.nanmean(err[1:] if len(err) > 1 else err)),
         "error_percent_all_steps": 100 * float(np.nanmean(err)),
         "converged_steps": int(sum(s.converged for s in out)),
@@ -93,6 +106,7 @@ def main(argv=None):
     p.add_argument("--sequences", nargs="+", default=[f"s{i}" for i in range(1, 6)])
     p.add_argument("--steps", type=int, default=None, help="clouds per sequence (all: 50)")
     p.add_argument("--first-step", default="gauss-newton", choices=lr.tracking.FIRST_STEPS)
+    p.add_argument("--linearised", default="auto", choices=sorted(LINEARISED))
     p.add_argument("--json", default=None, help="write the figures to this file")
     args = p.parse_args(argv)
     say = print if COMM.rank == 0 else (lambda *a, **k: None)
@@ -101,7 +115,8 @@ def main(argv=None):
         say(f"published data not found at {data} (give --data DIR): nothing measured")
         return 0
     say(f"# liverreg force tracking, mesh-remeshed, nodal control, first step "
-        f"{args.first_step}; {time.strftime('%Y-%m-%d')} on {platform.node()}")
+        f"{args.first_step}, linearised steps {args.linearised}; "
+        f"{time.strftime('%Y-%m-%d')} on {platform.node()}")
     say(f"# load average at the start: {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores; "
         f"{COMM.size} MPI rank(s)")
     say("| model | seq | steps | evals/update | Newton its/update | ms/update (max) | "
@@ -111,7 +126,8 @@ def main(argv=None):
     rows = []
     for model_name in args.model:
         for seq in args.sequences:
-            r = run_sequence(data, model_name, seq, args.steps, args.first_step)
+            r = run_sequence(data, model_name, seq, args.steps, args.first_step,
+                             args.linearised)
             rows.append(r)
             a = AUTHORS.get(model_name)
             i = int(seq[1:]) - 1
@@ -130,6 +146,7 @@ def main(argv=None):
     say(f"# load average at the end: {os.getloadavg()[0]:.2f}")
     if args.json and COMM.rank == 0:
         Path(args.json).write_text(json.dumps({"sequences": rows, "first_step": args.first_step,
+                                               "linearised": args.linearised,
                                                "date": time.strftime("%Y-%m-%d"),
                                                "load_average": os.getloadavg()[0]}, indent=1))
     return 0
