@@ -6,7 +6,8 @@ control, and the `Tracker`'s defaults (the paper's sequence stopping rule, warm
 starts). Prints, per sequence: evaluations per update, mean update time excluding
 the first cloud (a cold start), mean relative error of the resultant
 |f - f_true| / |f_true| (over the updates, as the authors average it, and over
-every step), converged steps and the set-up time.
+every step; a step whose true force is zero, the last of the neo-Hookean s5, is left
+out of it and its force given in the JSON), converged steps and the set-up time.
 
 Usage:
     python benchmarks/force_sequences.py [--data DIR] [--model linear neohookean]
@@ -72,8 +73,12 @@ def run_sequence(data: Path, model_name: str, seq: str, steps: int | None, first
     cpu0 = time.process_time()
     out += tracker.run(points[1:], progress=False)
     cpu = COMM.allreduce(time.process_time() - cpu0) / max(len(points) - 1, 1)
-    err = np.array([np.linalg.norm(s.force - f) / np.linalg.norm(f)
-                    for s, f in zip(out, truth, strict=True)])
+    # a relative error is undefined where the true force is zero (s5 ends with the
+    # tool let go): those steps are left out of it and their error given in newtons
+    zero = np.linalg.norm(truth, axis=1) == 0
+    err = np.array([np.linalg.norm(s.force - f) / np.linalg.norm(f) if not z else np.nan
+                    for s, f, z in zip(out, truth, zero, strict=True)])
+    err_zero = [float(np.linalg.norm(s.force)) for s, z in zip(out, zero, strict=True) if z]
     upd = out[1:] if len(out) > 1 else out
     return {
         "model": model_name, "sequence": seq, "steps": len(out),
@@ -88,6 +93,7 @@ def run_sequence(data: Path, model_name: str, seq: str, steps: int | None, first
             np.mean([s.linearised_evaluations for s in upd])),
         "error_percent": 100 * float(np.nanmean(err[1:] if len(err) > 1 else err)),
         "error_percent_all_steps": 100 * float(np.nanmean(err)),
+        "zero_force_steps": int(zero.sum()), "force_at_zero_N": err_zero,
         "converged_steps": int(sum(s.converged for s in out)),
         "failed_steps": int(sum(s.failed for s in out)),
         "setup_s": t_model + tracker.setup_time, "mesh_read_s": t_mesh, "ranks": COMM.size,
