@@ -123,7 +123,8 @@ def test_a_failed_step_is_reported_and_the_next_recovers(box_mesh, monkeypatch):
 def test_linearised_tracking_needs_fewer_solves_for_the_same_forces(box_mesh):
     """A neo-Hookean tracker minimises on linearisations between nonlinear solves
     ("auto"); told not to, it runs L-BFGS-B on Phi itself. Both stop by the same rule on
-    Phi's gradient and recover every step; the linearised one solves far fewer times."""
+    Phi's gradient and recover every step; the linearised one evaluates Phi far fewer
+    times."""
     model, control, truths, clouds = _sequence(box_mesh, "neohookean")
     n = 4
     lin = lr.Tracker(model, control, gtol=1e-6)
@@ -144,10 +145,12 @@ def test_linearised_tracking_needs_fewer_solves_for_the_same_forces(box_mesh):
         assert np.allclose(s.displacement, u, rtol=0, atol=1e-6 * np.abs(u).max())
         assert s.linearised_evaluations > 0 and t.linearised_evaluations == 0
     assert a[0].linearisations >= 1
-    solves = sum(s.evaluations for s in a[1:])
-    evals = sum(s.evaluations for s in b[1:])
-    print("nonlinear solves per update, linearised", solves / (n - 1), "plain", evals / (n - 1))
-    assert solves < 0.5 * evals, (solves, evals)
+    # evaluations of Phi: a nonlinear solve and an adjoint each
+    linearised = sum(s.evaluations for s in a[1:])
+    on_phi = sum(s.evaluations for s in b[1:])
+    print("evaluations of Phi per update, linearised", linearised / (n - 1), "on Phi",
+          on_phi / (n - 1))
+    assert linearised < 0.5 * on_phi, (linearised, on_phi)
     with pytest.raises(ValueError, match="linearised"):
         lr.Tracker(model, control, linearised="yes")
     assert not lr.Tracker(lr.ForwardModel(model.body, MATERIALS["linear"]), control).linearised
