@@ -471,12 +471,18 @@ class ForwardModel:
     def _eval_tangent(self, snes, x, A, P) -> None:
         x.copy(self._x)
         _compat.ghost_update_forward(self._x)
-        # Newton's first tangent, at a warm start, is often the adjoint's last one:
-        # leaving the matrix untouched keeps its factorisation too
+        self._factorised_tangent()
+
+    def _factorised_tangent(self) -> None:
+        """The KSP's PC made to hold a factorisation of the tangent at u (the direct
+        solves of ``"snes-direct"``): assembled only if u moved since the last one (a
+        warm start's first tangent is often the adjoint's last: the matrix untouched
+        keeps its factorisation too), factorised only if not yet, where a failure is
+        caught and retried."""
         if self._state_changed():
             self._assemble_tangent()
             self.factorisations += 1
-        if not self._pc_ready:  # factorised here, where a failure is caught and retried
+        if not self._pc_ready:
             self._factorise(self._A)
 
     def _state_changed(self) -> bool:
@@ -891,11 +897,9 @@ class ForwardModel:
         self._rhs.array[:] = np.where(self.free, rhs, 0.0)
         p = self._rhs.duplicate()
         if self.material.is_linear or not self._lagged:
-            if not self.material.is_linear and self._state_changed():
+            if not self.material.is_linear:
                 # the last Newton tangent was taken one iterate before the solution
-                self._assemble_tangent()
-                self.factorisations += 1
-                self.ksp.setOperators(self._A)
+                self._factorised_tangent()
             self._linear_solve(self._rhs, p, transpose=True)
         else:
             try:
@@ -986,17 +990,15 @@ class ForwardModel:
             raise RuntimeError("solve() must run before tangent_response()")
         # (sparse loads stay sparse: a tool's nodal loads are one entry per column)
         loads = (sp.diags(self.free.astype(float)) @ loads).tocoo() if sp.issparse(loads) \
-            else sp.coo_matrix(np.where(self.free[:, None], np.asarray(loads, dtype=float), 0))
-        if self._state_changed():
-            self._pc_ready = False
+            else sp.coo_matrix(np.where(self.free[:, None], loads, 0.0))
         if self._lagged:
-            if not self._pc_ready:
+            # the lagged factorisation is of an earlier state unless u is where the
+            # tangent was last assembled and factorised
+            if self._state_changed() or not self._pc_ready:
                 self._refactor = True
             self._prepare_preconditioner()
-        elif not self._pc_ready:
-            self._assemble_tangent()
-            self.factorisations += 1
-            self._factorise(self._A)
+        else:
+            self._factorised_tangent()
         k = loads.shape[1]
         if k == 0:
             return np.zeros((no, 0))
