@@ -424,18 +424,13 @@ class Tracker:
         radius = self._radius  # the trust radius, carried from frame to frame
         reason, converged, iterations, trials = "", False, 0, 0
         failed = []  # the errors of the solves that failed in a row
+        finish = ""  # why L-BFGS-B on Phi itself finishes the frame, if it does
         while True:
             if gn <= tol:
                 reason, converged = rule + (" at the start" if trials == 0 else ""), True
                 break
             if trials >= MAX_TRIALS:
-                c, reason, converged, extra = self._finish_on_phi(c, tol)
-                iterations += extra
-                if not np.array_equal(c, lin.c0):
-                    lin = self._lin = LinearisedFunctional(rf, c)
-                    used.append(lin)
-                    verified = lin
-                reason = f"{reason} (finished on Phi after {MAX_TRIALS} trial points)"
+                finish = f"{MAX_TRIALS} trial points without reaching the tolerance"
                 radius = np.inf  # the next frame starts afresh
                 break
             # L-BFGS-B on the linearisation, within the trust radius (a box about c)
@@ -453,13 +448,7 @@ class Tracker:
                 # or a kink of the misfit): L-BFGS-B on Phi itself finishes the frame
                 log.debug("step %d: no decrease on the linearisation (%s); on Phi", k,
                           res.reason)
-                c, reason, converged, extra = self._finish_on_phi(c, tol)
-                iterations += extra
-                if not np.array_equal(c, lin.c0):
-                    lin = self._lin = LinearisedFunctional(rf, c)
-                    used.append(lin)
-                    verified = lin
-                reason = f"{reason} (finished on Phi: the linearisation gave no decrease)"
+                finish = "the linearisation gave no decrease"
                 break
             trials += 1
             step = float(np.max(np.abs(trial - c)))
@@ -534,6 +523,14 @@ class Tracker:
             gn = gradient_norm(c, g)
             history.append(Iteration(len(history), phi, gn, self.model.solves - solves0,
                                      time.perf_counter() - t0))
+        if finish:
+            c, reason, converged, extra = self._finish_on_phi(c, tol)
+            iterations += extra
+            if not np.array_equal(c, lin.c0):
+                lin = self._lin = LinearisedFunctional(rf, c)
+                used.append(lin)
+                verified = lin
+            reason = f"{reason} (finished on Phi: {finish})"
         self.current, self._radius, self._verified = c, radius, verified
         value, grad = lin.evaluate(c)  # also the projections at c, for the RMS distance
         mf = rf.misfit
