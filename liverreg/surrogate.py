@@ -98,17 +98,13 @@ class LinearisedFunctional:
         self.evaluations += 1
         return value, grad
 
-    def __call__(self, z: np.ndarray) -> tuple[float, np.ndarray]:
-        """Phi_lin and its gradient in the variable z that L-BFGS-B sees."""
-        value, grad = self.evaluate(self.control.from_optimizer(np.asarray(z, dtype=float)))
-        return value, self.control.optimizer_gradient(grad)
+    #: Phi_lin and its gradient in the variable z that L-BFGS-B sees (as for Phi)
+    __call__ = ReducedFunctional.__call__
 
     def misfit_value(self, c: np.ndarray) -> float:
         """J of the linearised surface at c (without the regularisation)."""
-        value, _ = self.evaluate(c)
         c = self.control.check(c)
-        return (value - self.control.regularisation(self.regularisation, c)[0]
-                - self.h @ (c - self.c0))
+        return ReducedFunctional.misfit_value(self, c) - self.h @ (c - self.c0)
 
     def surface_displacement(self, c: np.ndarray) -> np.ndarray:
         """The linearised displacement (n_match, 3) of the matching nodes at c."""
