@@ -97,24 +97,30 @@ def test_warm_starts_need_far_fewer_evaluations(box_mesh):
     assert np.mean(warm) < 0.5 * np.mean(cold), (warm, cold)
 
 
-def test_a_failed_step_is_reported_and_the_next_recovers(box_mesh, monkeypatch):
-    model, control, truths, clouds = _sequence(box_mesh)
-    tracker = lr.Tracker(model, control, gtol=1e-6, reduced_operator=False)
-    for cloud in clouds[:4]:
+def _failing_frame(tracker, clouds, k, monkeypatch):
+    """Frames 0..k-1, then frame k with every solve failing, then frame k+1 with
+    solves working again: the last good control before frame k, and the two steps."""
+    for cloud in clouds[:k]:
         tracker.update(cloud)
     good = tracker.current.copy()
-    solve = model.solve
 
     def broken(*args, **kwargs):
         raise lr.ConvergenceError("Newton did not converge (injected)")
 
-    monkeypatch.setattr(model, "solve", broken)
-    failed = tracker.update(clouds[4])
+    with monkeypatch.context() as m:
+        m.setattr(tracker.model, "solve", broken)
+        bad = tracker.update(clouds[k])
+        current = tracker.current.copy()
+    return good, bad, current, tracker.update(clouds[k + 1])
+
+
+def test_a_failed_step_is_reported_and_the_next_recovers(box_mesh, monkeypatch):
+    model, control, truths, clouds = _sequence(box_mesh)
+    tracker = lr.Tracker(model, control, gtol=1e-6, reduced_operator=False)
+    good, failed, current, nxt = _failing_frame(tracker, clouds, 4, monkeypatch)
     assert failed.failed and not failed.converged and "injected" in failed.error
     assert np.all(np.isnan(failed.force)) and np.all(np.isnan(failed.displacement))
-    assert np.array_equal(tracker.current, good)  # the last good control is kept
-    monkeypatch.setattr(model, "solve", solve)
-    nxt = tracker.update(clouds[5])
+    assert np.array_equal(current, good)  # the last good control is kept
     err = np.linalg.norm(nxt.force - truths[5]) / np.linalg.norm(truths[5])
     assert not nxt.failed and nxt.converged and err < 0.03, (nxt.reason, err)
     assert len(tracker.steps) == 6
@@ -160,22 +166,11 @@ def test_a_linearised_step_whose_solves_fail_keeps_the_last_good_control(box_mes
                                                                           monkeypatch):
     model, control, truths, clouds = _sequence(box_mesh, "neohookean")
     tracker = lr.Tracker(model, control, gtol=1e-6)
-    for cloud in clouds[:3]:
-        tracker.update(cloud)
-    good = tracker.current.copy()
-    solve = model.solve
-
-    def broken(*args, **kwargs):
-        raise lr.ConvergenceError("Newton did not converge (injected)")
-
-    monkeypatch.setattr(model, "solve", broken)
-    bad = tracker.update(clouds[3])
+    good, bad, current, nxt = _failing_frame(tracker, clouds, 3, monkeypatch)
     assert not bad.converged and "injected" in (bad.error or bad.reason), bad.reason
-    assert np.array_equal(tracker.current, good)
+    assert np.array_equal(current, good)
     if not bad.failed:  # stopped at the last iterate: the last good control's force
         assert np.allclose(bad.force, control.resultant(good))
-    monkeypatch.setattr(model, "solve", solve)
-    nxt = tracker.update(clouds[4])
     err = np.linalg.norm(nxt.force - truths[4]) / np.linalg.norm(truths[4])
     assert not nxt.failed and nxt.converged and err < 0.03, (nxt.reason, err)
 
