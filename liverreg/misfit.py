@@ -37,6 +37,8 @@ is small) and returns the derivative on the dofs it owns.
 
 from __future__ import annotations
 
+import copy
+
 import igl
 import numpy as np
 from mpi4py import MPI
@@ -144,18 +146,34 @@ class _Near:
         self.tree, self.tree_X = None, None
         self.surface = surface
         if surface is not None:
-            k = surface.S.shape[1]
-            self.c = np.array(c, dtype=float)
-            self.rows = np.ascontiguousarray(
-                surface.S.reshape(len(X), 3, k)[self.nodes].reshape(-1, k))
-            # the nodes' positions less their linear part: Xs = Xs0 + rows c
-            self.Xs0 = X[self.nodes] - (self.rows @ self.c).reshape(-1, 3)
             left = np.ones(len(triangles), dtype=bool)
             left[subset] = False
             self.left = triangles[left]
-            self.moves = surface.gain[self.left].max(axis=1)  # per unit of |dc|
-            # the left-out triangles' motion is bounded from a base control
-            self.base_c, self.base_moves = self.c, np.zeros(len(self.left))
+            self._follow(surface, c, X)
+
+    def _follow(self, surface: LinearSurface, c: np.ndarray, X: np.ndarray) -> None:
+        """Take a linear surface, at control c where its nodes are at X (the anchor's
+        subset and clearances are kept: they bound any state by its motion since)."""
+        k = surface.S.shape[1]
+        self.surface, self.c = surface, np.array(c, dtype=float)
+        self.rows = np.ascontiguousarray(
+            surface.S.reshape(len(X), 3, k)[self.nodes].reshape(-1, k))
+        # the nodes' positions less their linear part: Xs = Xs0 + rows c
+        self.Xs0 = X[self.nodes] - (self.rows @ self.c).reshape(-1, 3)
+        self.moves = surface.gain[self.left].max(axis=1)  # per unit of |dc|
+        # the left-out triangles' motion since the anchor is bounded from a base control
+        self.base_c, self.base_moves = self.c, self._moved_left(X)
+
+    def _moved_left(self, X: np.ndarray) -> np.ndarray:
+        """How far each left-out triangle's nodes have moved from the anchor to X."""
+        moved = np.sqrt(np.einsum("ij,ij->i", X - self.Xa, X - self.Xa))
+        return moved[self.left].max(axis=1) if len(self.left) else np.zeros(0)
+
+    def followed(self, surface: LinearSurface, c: np.ndarray, X: np.ndarray) -> _Near:
+        """This subset for another linear surface (a copy; its tree is shared)."""
+        out = copy.copy(self)
+        out._follow(surface, c, X)
+        return out
 
     def build_tree(self, Xs: np.ndarray) -> None:
         """libigl's tree on the subset at Xs, each triangle's box grown by rho.
@@ -335,12 +353,16 @@ class Misfit:
         (the base then moves there) only when that bound is not enough for the proof.
         """
         near, hit = self._near, None
+        if near is not None and near.surface is not None and near.surface is not surface:
+            # another linear surface (e.g. a linearisation at a new state): the subset,
+            # chosen for this cloud, may still serve; the proof below says whether
+            near = self._near = near.followed(
+                surface, c, self.reference + surface.displacement(c))
         if near is not None and near.surface is surface:
             hit = self._query(near, near.Xs0 + (near.rows @ c).reshape(-1, 3))
             if not _proven_linear(near, hit, c):
                 X = self.reference + surface.displacement(c)
-                moved = np.sqrt(np.einsum("ij,ij->i", X - near.Xa, X - near.Xa))
-                near.base_c, near.base_moves = c.copy(), moved[near.left].max(axis=1)
+                near.base_c, near.base_moves = c.copy(), near._moved_left(X)
                 hit = hit if _proven_linear(near, hit, c) else None
         if hit is None:
             X = np.ascontiguousarray(self.reference + surface.displacement(c))

@@ -187,8 +187,9 @@ def _partial(cap, rng, m=80, axis=0):
 
 @pytest.mark.parametrize("scale", [1e-3, 3e-3])  # motions of about a triangle, and more
 def test_linear_surface_query_is_exact_over_controls_and_clouds(cap, scale):
-    """The linear path (subset rows, grown tree, a kept subset across new clouds)
-    gives libigl's full-surface answer, value and derivative, at every state."""
+    """The linear path (subset rows, grown tree, a kept subset across new clouds and
+    new linear surfaces) gives libigl's full-surface answer, value and derivative, at
+    every state."""
     import igl
 
     rng = np.random.default_rng(5)
@@ -200,13 +201,20 @@ def test_linear_surface_query_is_exact_over_controls_and_clouds(cap, scale):
     surface = lr.LinearSurface(np.zeros((n, 3)), S)
     c = np.zeros(k)
     check = lr.Misfit(cap, mf.points)  # the plain path, for the derivative
+    kept = 0  # new surfaces served by the subset already chosen
     for step in range(24):
         c = c + 0.15 * (1 + step % 5) * rng.standard_normal(k)  # small and large moves
         if step in (8, 16):  # a new frame: new points, partly elsewhere
             y = _partial(cap, rng, axis=step // 8 - 1)
             mf.set_points(y)
             check.set_points(y)
+        if step in (4, 12, 20):  # a new linearisation: another S, through the state at c
+            S = S * (1 + 0.2 * rng.standard_normal(S.shape))
+            surface = lr.LinearSurface(surface.displacement(c) - (S @ c).reshape(n, 3), S)
+            anchors = mf.queries["anchor"]
         value, grad = mf.linear_value_and_gradient(surface, c)
+        if step in (4, 12, 20):
+            kept += mf.queries["anchor"] == anchors
         X = mf.reference + surface.displacement(c)
         sq, _, _ = igl.point_mesh_squared_distance(mf.points, X, mf.triangles)
         assert np.allclose(mf.last["distances"], np.sqrt(sq), rtol=0, atol=1e-12)
@@ -216,6 +224,7 @@ def test_linear_surface_query_is_exact_over_controls_and_clouds(cap, scale):
     q = mf.queries
     # the grown tree outlived some states, and a subset outlived a new cloud
     assert q["tree"] < q["subset"] and q["anchor"] < 24, q
+    assert kept >= 1, q
 
 
 def test_linear_surface_gain_bounds_the_motion(cap):
