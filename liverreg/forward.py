@@ -351,8 +351,6 @@ class ForwardModel:
         #: whether a solve may start from the secant predictor (see `_secant_prediction`)
         self.secant_predictor = bool(secant_predictor)
         self.predictions = 0  # solves started from the secant predictor
-        self.guesses = 0  # solves started from a guess given to `start_from`
-        self._guess = None  # that guess, for the next solve only
 
     # -- set-up -------------------------------------------------------------------
     def _init_linear(self, options: dict) -> None:
@@ -518,13 +516,12 @@ class ForwardModel:
         """
         total = self.dead_load if load is None else self.dead_load + self._check_owned(load)
         self.solves += 1
-        guess, self._guess = self._guess, None  # `start_from`'s, for this solve only
         if self.material.is_linear:
             self._rhs.array[:] = self._lift.array + np.where(self.free, total, 0.0)
             self._linear_solve(self._rhs, self._x)
             _compat.ghost_update_forward(self._x)
         else:
-            self._solve_nonlinear(total, guess)
+            self._solve_nonlinear(total)
         self._state_load = total.copy()
         self._solved = True
         return self.u
@@ -755,33 +752,20 @@ class ForwardModel:
         raise LinearSolveError("the adjoint solve failed even on a fresh factorisation "
                                f"(KSP reason {self.ksp.getConvergedReason()})")
 
-    def start_from(self, u: np.ndarray, load: np.ndarray | None,
-                   guess: np.ndarray | None = None) -> None:
+    def start_from(self, u: np.ndarray, load: np.ndarray | None) -> None:
         """Make a known equilibrium the current state, for the next solve to start from.
 
         Args:
             u: the displacement's local array (``u.x.array``, ghosts included) of an
                 equilibrium solved earlier.
             load: the load it balances, as given to `solve` (None: the dead loads).
-            guess: optionally, a prediction of the next solve's state (local array),
-                e.g. the tangent's first-order prediction u + K(u)^-1 (load change),
-                which is Newton's first iterate from u: the next solve (with
-                ``"newton"``) starts from it, instead of from the remembered
-                equilibria, and falls back to load stepping from u if Newton fails
-                from it.
         """
         u = np.asarray(u, dtype=float)
-        shape = self.u.x.array.shape
-        if u.shape != shape or not np.all(np.isfinite(u)):
-            raise ValueError(f"u must be {shape} finite values")
-        if guess is not None:
-            guess = np.array(guess, dtype=float)
-            if guess.shape != shape or not np.all(np.isfinite(guess)):
-                raise ValueError(f"guess must be {shape} finite values")
+        if u.shape != self.u.x.array.shape or not np.all(np.isfinite(u)):
+            raise ValueError(f"u must be {self.u.x.array.shape} finite values")
         total = self.dead_load if load is None else self.dead_load + self._check_owned(load)
         self.u.x.array[:] = u
         self._state_load = total.copy()
-        self._guess = guess
         self._solved = True
         self.solves += 1  # the state changed: a cached one is not this
 
@@ -869,20 +853,8 @@ class ForwardModel:
             self._equilibria.insert(0, (target.copy(), self.u.x.array.copy()))
             del self._equilibria[self.warm_starts:]
 
-    def _solve_nonlinear(self, target: np.ndarray, guess: np.ndarray | None = None) -> None:
-        if self.nonlinear_solver == "newton" and guess is not None:
-            # the caller's prediction from its own equilibrium (`start_from`): the
-            # tangent's prediction is Newton's first iterate from there, so it is
-            # taken without a test (the residual, a poor merit function for a nearly
-            # incompressible body, is often larger there while the state is nearer)
-            base = self.u.x.array.copy()
-            self.u.x.array[:] = guess
-            self.guesses += 1
-            if self._newton(target):
-                self._remember(target)
-                return
-            self.u.x.array[:] = base  # load stepping from the equilibrium instead
-        elif self.nonlinear_solver == "newton":
+    def _solve_nonlinear(self, target: np.ndarray) -> None:
+        if self.nonlinear_solver == "newton":
             self._nearest_equilibrium(target)
             base = self.u.x.array.copy()
             if self._secant_prediction(target):

@@ -32,9 +32,7 @@ pivot; an unstable state is not one a body shows). Otherwise the next trial stay
 within a trust radius, a quarter of the rejected step (a box about c, which L-BFGS-B
 takes as bounds); the radius doubles after a good prediction up to it, shrinks to
 half the step when Newton needed load steps to reach the trial, and is carried from
-frame to frame. Each trial's solve starts from the linearisation's prediction of
-the trial's state, u(c) + K^-1 B (c* - c), which is Newton's first iterate from c's
-own state and so saves that iteration (`ForwardModel.start_from`, guess).
+frame to frame. Each trial's solve starts from the current control's own state.
 A factorisation costs as much as a few Newton iterations, so S is carried to a
 taken trial point when Phi's gradient there (an adjoint solve) differs from the
 linearisation's by less than the stopping threshold: the linearisation is moved to
@@ -230,7 +228,6 @@ class Tracker:
         self._radius = np.inf  # the trust radius of linearised steps (control units)
         self._verified: LinearisedFunctional | None = None  # the last one built
         self._carry = True  # whether S may be carried to a trial point (see the module)
-        self._predict = True  # whether a trial's solve starts from the predicted state
         self.model, self.control = model, control
         self.rule, self.gtol, self.maxiter = rule, gtol, int(maxiter)
         self.memory = control.size if memory is None else int(memory)
@@ -459,11 +456,9 @@ class Tracker:
             _, g_lin = lin.evaluate(trial)
             new, why = None, ""
             try:
-                # from c's own state (the model's memory may hold states nearer by
-                # load but not by path), through the linearisation's prediction of the
-                # trial's state: what Newton's first step from c would give, at no cost
-                guess = lin.displacement(trial).x.array if self._predict else None
-                self.model.start_from(lin.state, ctl.load(c), guess)
+                # from c's own state: the model's memory may hold states nearer by
+                # load but not by path
+                self.model.start_from(lin.state, ctl.load(c))
                 value, g_new = rf.evaluate(trial)  # a nonlinear solve and an adjoint
                 failed.clear()
                 if not phi - value >= ACCEPT_RATIO * predicted:

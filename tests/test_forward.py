@@ -387,39 +387,3 @@ def test_a_warm_newton_attempt_is_abandoned_when_its_residual_grows(beam):
     assert r[0] <= WARM_START_RESIDUAL * np.sqrt(beam.comm.allreduce(
         float(load @ load), MPI.SUM)) * 1.02 and np.all(np.diff(r) < 0), r
     assert "converged" in model.newton_reason
-
-
-def test_a_solve_starts_from_the_given_guess_or_falls_back(beam):
-    # start_from(u, load, guess) with the tangent's prediction u + K^-1 dload: it is
-    # Newton's first iterate from u, so that iteration is saved, for the same answer; a
-    # guess Newton cannot converge from falls back to load stepping from u; the guess
-    # serves one solve only
-    load, dload = _patch_load(beam, (0, 0, 1500.0)), _patch_load(beam, (0, 300.0, 300.0))
-    own = slice(0, 3 * beam.n_owned)
-    model = lr.ForwardModel(beam, MATERIALS["neohookean"], secant_predictor=False)
-    u0 = model.solve(load).x.array.copy()
-    dx = model.tangent_response(dload[:, None])[:, 0]
-    guess = u0.copy()
-    guess[own] += dx
-    model.u.x.array[:] = guess
-    model.u.x.scatter_forward()
-    guess = model.u.x.array.copy()  # the ghosts too
-    counts, states = [], []
-    for g in (None, guess, 1e3 * guess):
-        model.start_from(u0, load, g)
-        n, m, a = model.newton_iterations, model.guesses, model.newton_attempts
-        states.append(model.solve(load + dload).x.array[own].copy())
-        counts.append((model.newton_iterations - n, model.guesses - m,
-                       model.newton_attempts - a))
-    (plain, _, _), (guided, used, attempts), (_, bad_used, bad_attempts) = counts
-    assert used == 1 and attempts == 1 and guided == plain - 1, counts
-    assert bad_used == 1 and bad_attempts > 1, counts  # failed from it, then load steps
-    for s in states[1:]:
-        assert _norm(beam.comm, s - states[0]) <= 1e-9 * _norm(beam.comm, states[0])
-    model.start_from(u0, load, guess)
-    model.solve(load)
-    n = model.guesses
-    model.solve(load + dload)
-    assert model.guesses == n
-    with pytest.raises(ValueError, match="guess"):
-        model.start_from(u0, load, guess[:-1])

@@ -151,8 +151,6 @@ def test_linearised_tracking_needs_fewer_solves_for_the_same_forces(box_mesh):
         assert np.allclose(s.displacement, u, rtol=0, atol=1e-6 * np.abs(u).max())
         assert s.linearised_evaluations > 0 and t.linearised_evaluations == 0
     assert a[0].linearisations >= 1
-    # the trials' solves start from the linearisation's prediction of their state
-    assert model.guesses > 0 and plain_model.guesses == 0
     # evaluations of Phi: a nonlinear solve and an adjoint each
     linearised = sum(s.evaluations for s in a[1:])
     on_phi = sum(s.evaluations for s in b[1:])
