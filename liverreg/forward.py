@@ -167,17 +167,6 @@ class ForwardModel:
       test. From rest (a residual equal to the load) the test is off: there a
       first full step often overshoots and the next ones converge (6 iterations
       on the phantom liver; 117 with the test applied).
-    * the first attempt of a solve from a state other than rest (the start a
-      caller gave, a remembered equilibrium or the secant predictor), however far
-      from equilibrium it starts, is abandoned too when its residual rises from
-      one iteration to the next after the first step: the same cycling, from a
-      start beyond `WARM_START_RESIDUAL`. Measured on a trial point of the
-      published neo-Hookean s4 (a residual of 20 % of the load at the start): 19
-      iterations and 5.6 s of residuals going up and down before a NaN; over the 50
-      clouds of s4 (reproducible path) 3.1 instead of 12.5 CPU s per update, every
-      step converged (46 of 50 before). The attempts of load stepping keep the tests
-      above only: abandoning them too on a rise made load stepping fail on s3 (812
-      attempts in one frame).
 
     ``nonlinear_solver="snes-direct"`` is liverreg 0.1's SNES: ``bt`` on the
     residual norm, every step's tangent factorised afresh (`DIRECT_NEWTON`).
@@ -431,9 +420,6 @@ class ForwardModel:
         self.snes.setFromOptions()
         self._rtol, self._atol_option = self.snes.getTolerances()[:2]
         self._fnorm0, self._warm = 0.0, False  # the attempt's first residual; near start
-        # the last residual; whether the attempt must converge monotonically (the first
-        # of a solve, not from rest); whether the next attempt is a solve's first
-        self._fnorm_prev, self._monotone, self._first = 0.0, False, False
         self.snes.setConvergenceTest(self._converged)
         # SNES and KSP have read their options: free their slots (PETSc 3.18's
         # options table is bounded); PC and MUMPS read theirs at factorisation
@@ -685,7 +671,7 @@ class ForwardModel:
         fnorm = norms[2]
         reason = PETSc.SNES.ConvergedReason
         if its == 0:
-            self._fnorm0 = self._fnorm_prev = fnorm
+            self._fnorm0 = fnorm
             self._warm = fnorm <= WARM_START_RESIDUAL * self._eta_scale
         if not np.isfinite(fnorm):
             return reason.DIVERGED_FNORM_NAN
@@ -693,10 +679,7 @@ class ForwardModel:
             return reason.CONVERGED_FNORM_ABS
         if its > 0 and fnorm <= self._rtol * self._fnorm0:
             return reason.CONVERGED_FNORM_RELATIVE
-        previous, self._fnorm_prev = self._fnorm_prev, fnorm
         if its > 1 and self._warm and fnorm > self._fnorm0:
-            return reason.DIVERGED_DTOL
-        if its > 1 and self._monotone and fnorm > previous:
             return reason.DIVERGED_DTOL
         return reason.CONVERGED_ITERATING
 
@@ -737,11 +720,6 @@ class ForwardModel:
         # then zero on the fixed dofs and the energy is that of admissible states
         fem_petsc.set_bc(x, self.bcs)
         self.snes.setConvergenceHistory(reset=True)
-        # a solve's first attempt from a state other than rest must converge
-        # monotonically after its first step (see the class)
-        self._monotone = self._first and self.body.comm.allreduce(bool(np.any(x.array)),
-                                                                  op=MPI.LOR)
-        self._first = False
         self.newton_attempts += 1
         self.snes.solve(None, x)
         reason = self.snes.getConvergedReason()
@@ -876,7 +854,6 @@ class ForwardModel:
             del self._equilibria[self.warm_starts:]
 
     def _solve_nonlinear(self, target: np.ndarray) -> None:
-        self._first = True
         if self.nonlinear_solver == "newton":
             self._nearest_equilibrium(target)
             base = self.u.x.array.copy()

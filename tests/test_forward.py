@@ -354,36 +354,30 @@ def test_stiffness_is_the_tangent_at_rest_and_leaves_the_state(beam):
     assert np.allclose(z.array[lin.free], f[lin.free], atol=1e-9 * biggest(f))
 
 
-def test_a_newton_attempt_is_abandoned_when_its_residual_grows(beam):
-    """SNES's convergence test: PETSc's tolerances; a solve's first attempt from a state
-    other than rest stopped as diverged once its residual rises after the first step,
-    and any attempt that starts near equilibrium (residual <= WARM_START_RESIDUAL of the
-    load) once it exceeds the starting one; from rest a growing residual is let be."""
+def test_a_warm_newton_attempt_is_abandoned_when_its_residual_grows(beam):
+    """SNES's convergence test: PETSc's tolerances, and an attempt that starts near
+    equilibrium (residual <= WARM_START_RESIDUAL of the load) stopped as diverged once
+    its residual exceeds the starting one after the first step; from far (rest) a growing
+    residual is let be."""
     model = lr.ForwardModel(beam, MATERIALS["neohookean"])
     load = _patch_load(beam, (0, 0, 1500.0))
     model.solve(load)
-    assert not model._monotone  # from rest
     reason = PETSc.SNES.ConvergedReason
     scale, atol = model._eta_scale, model._atol
     assert scale > 0 and atol < 1e-6 * scale
     test = model._converged
 
-    def run(norms, monotone=True):
-        model._monotone = monotone
+    def run(norms):
         return [test(model.snes, k, (0.0, 0.0, f * scale)) for k, f in enumerate(norms)]
 
     near = 0.5 * WARM_START_RESIDUAL
-    assert run([near, 0.5 * near, 0.4 * near]) == [reason.ITERATING] * 3
-    assert run([near, 0.5 * near, 0.6 * near])[-1] == reason.DIVERGED_DTOL  # rose again
+    assert run([near, 0.5 * near, 0.6 * near]) == [reason.ITERATING] * 3  # still below the start
     assert run([near, 0.5 * near, 1.01 * near])[-1] == reason.DIVERGED_DTOL
     # the first step may raise the residual (the energy falls): not yet a divergence
     assert run([near, 1.5 * near, 0.1 * near]) == [reason.ITERATING] * 3
     assert run([near, 1.5 * near, 1.2 * near])[-1] == reason.DIVERGED_DTOL
     far = 2.0 * WARM_START_RESIDUAL
-    assert run([far, 5.0 * far, 0.1 * far, 0.01 * far]) == [reason.ITERATING] * 4
-    assert run([far, 5.0 * far, 0.1 * far, 0.2 * far])[-1] == reason.DIVERGED_DTOL
-    # from rest Newton may wander before it converges
-    assert run([1.0, 5.0, 0.1, 0.2, 0.01], monotone=False) == [reason.ITERATING] * 5
+    assert run([far, 5.0 * far, 0.1 * far]) == [reason.ITERATING] * 3
     assert run([far, 1e-3 * atol / scale])[-1] == reason.CONVERGED_FNORM_ABS
     assert run([far, float("nan")])[-1] == reason.DIVERGED_FNORM_NAN
     # a warm solve that converges is not disturbed: from the equilibrium under a
@@ -392,4 +386,4 @@ def test_a_newton_attempt_is_abandoned_when_its_residual_grows(beam):
     r = model.residual_history
     assert r[0] <= WARM_START_RESIDUAL * np.sqrt(beam.comm.allreduce(
         float(load @ load), MPI.SUM)) * 1.02 and np.all(np.diff(r) < 0), r
-    assert "converged" in model.newton_reason and model._monotone
+    assert "converged" in model.newton_reason
