@@ -353,20 +353,23 @@ class Misfit:
         (the base then moves there) only when that bound is not enough for the proof.
         """
         near, hit = self._near, None
+        X = None  # the whole surface at c: computed once, and only off the fast path
         if near is not None and near.surface is not None and near.surface is not surface:
             # another linear surface (e.g. a linearisation at a new state): the subset,
             # chosen for this cloud, may still serve; the proof below says whether
-            near = self._near = near.followed(
-                surface, c, self.reference + surface.displacement(c))
+            X = self.reference + surface.displacement(c)
+            near = self._near = near.followed(surface, c, X)
         if near is not None and near.surface is surface:
             hit = self._query(near, near.Xs0 + (near.rows @ c).reshape(-1, 3))
             if not _proven_linear(near, hit, c):
-                X = self.reference + surface.displacement(c)
+                if X is None:
+                    X = self.reference + surface.displacement(c)
                 near.base_c, near.base_moves = c.copy(), near._moved_left(X)
                 hit = hit if _proven_linear(near, hit, c) else None
         if hit is None:
-            X = np.ascontiguousarray(self.reference + surface.displacement(c))
-            hit = self._choose(X, surface, c)
+            if X is None:
+                X = self.reference + surface.displacement(c)
+            hit = self._choose(np.ascontiguousarray(X), surface, c)
         value, g, nodes = self._value_and_gradient(*hit[:5])
         if nodes is None:
             return value, surface.S.T @ g.ravel()
