@@ -191,6 +191,13 @@ class ForwardModel:
             a huge degree for non-polynomial expressions).
         max_load_steps: how many load increments a failed Newton solve may be
             split into before `ConvergenceError` is raised.
+        warm_load_steps: the same for a solve whose first attempt started near
+            equilibrium (residual at most `WARM_START_RESIDUAL` of the load).
+            Default None: ``max_load_steps``. An optimiser sets it to 1 (see
+            `liverreg.Tracker`): from a nearby equilibrium, Newton's failure marks
+            a load beyond a limit point of the load path more often than a small
+            basin, and load steps cannot pass a limit point; shortening the step
+            is then the optimiser's job, which knows the objective.
         load_rtol: Newton also stops when the residual is below this fraction of
             the norm of the loads (sought and current): a warm start's first
             residual can be so small that ``snes_rtol`` alone would ask for less
@@ -258,7 +265,7 @@ class ForwardModel:
                  load_rtol: float = 1e-11, nonlinear_solver: str = "newton",
                  line_search: str = "basic", refactor_iterations: int | None = None,
                  adjoint_rtol: float = 1e-10, warm_starts: int = 8,
-                 secant_predictor: bool = True):
+                 secant_predictor: bool = True, warm_load_steps: int | None = None):
         if "fixed" not in body.zones:
             raise ValueError("the body has no fixed zone: equilibrium would not be unique")
         if nonlinear_solver not in NONLINEAR_SOLVERS:
@@ -273,6 +280,9 @@ class ForwardModel:
             raise ValueError(f"adjoint_rtol must be in (0, 1), got {adjoint_rtol}")
         self.body, self.material = body, material
         self.max_load_steps = max_load_steps
+        if warm_load_steps is not None and int(warm_load_steps) < 1:
+            raise ValueError(f"warm_load_steps must be >= 1 or None, got {warm_load_steps}")
+        self.warm_load_steps = None if warm_load_steps is None else int(warm_load_steps)
         self.load_rtol = load_rtol
         self.nonlinear_solver = nonlinear_solver
         self.line_search = line_search
@@ -397,6 +407,7 @@ class ForwardModel:
         self.snes.setOptionsPrefix(self.prefix)
         self.snes.setFunction(self._eval_residual, self._F)
         self.ksp = self.snes.getKSP()
+        self._warm = False  # whether the last attempt started near equilibrium
         if not self._lagged:
             self.snes.setJacobian(self._eval_tangent, self._A)
             self.snes.setFromOptions()
@@ -419,7 +430,7 @@ class ForwardModel:
         self.snes.setUpdate(self._forcing_term)
         self.snes.setFromOptions()
         self._rtol, self._atol_option = self.snes.getTolerances()[:2]
-        self._fnorm0, self._warm = 0.0, False  # the attempt's first residual; near start
+        self._fnorm0 = 0.0  # the attempt's first residual
         self.snes.setConvergenceTest(self._converged)
         # SNES and KSP have read their options: free their slots (PETSc 3.18's
         # options table is bounded); PC and MUMPS read theirs at factorisation
@@ -864,6 +875,7 @@ class ForwardModel:
                 self.u.x.array[:] = base  # load stepping from the equilibrium instead
         start, done, step = self._state_load.copy(), 0.0, 1.0
         last = self.u.x.array.copy()
+        steps = self.max_load_steps
         while done < 1.0:
             theta = min(1.0, done + step)
             if self._newton(start + theta * (target - start)):
@@ -872,14 +884,18 @@ class ForwardModel:
                 if done >= 1.0:
                     self._remember(target)
                 continue
+            if done == 0.0 and theta == 1.0 and self._warm and self.warm_load_steps:
+                steps = self.warm_load_steps  # the whole load, from near equilibrium
             self.u.x.array[:] = last
             step /= 2
-            if step < 1.0 / self.max_load_steps:
+            if step < 1.0 / steps:
                 self._state_load = start + done * (target - start)
+                how = f"even with load steps of 1/{steps}" if steps > 1 else "in one step"
+                if steps != self.max_load_steps:
+                    how = f"from a nearby equilibrium {how} (warm_load_steps)"
                 raise ConvergenceError(
-                    f"Newton did not converge ({self.newton_reason}) even with load steps "
-                    f"of 1/{self.max_load_steps}; the state is left at "
-                    f"the last converged one ({done:.3g} of the load). Try a smaller load, "
+                    f"Newton did not converge ({self.newton_reason}) {how}; the state is "
+                    f"left at the last converged one ({done:.3g} of the load). Try a smaller load, "
                     "a stiffer material or other PETSc options.")
 
     def adjoint(self, rhs: np.ndarray) -> np.ndarray:

@@ -46,6 +46,19 @@ model Phi_lin is Phi, which is why the mode is for nonlinear ones. A frame that
 needs more than `MAX_TRIALS` trial points, or whose linearisation offers no decrease
 that round-off resolves, is finished by L-BFGS-B on Phi itself.
 
+Trial points beyond a limit point (``trial_load_steps``, a nonlinear model): a
+trial's solve starts from a nearby equilibrium, and when Newton fails from there
+the load is, more often than not, beyond a limit point of the path from that
+equilibrium: on the published neo-Hookean s4 the estimate's nodal forces, which
+partly cancel one another, bring a few cells within 1-2 % of the load of one, and
+Newton with a fresh factorisation at every step cycles for 30 iterations from a
+residual of 3e-5 N there. Load steps cannot pass a limit point; they only make
+the failure cost 8-13 attempts. So a trial whose solve from near equilibrium
+fails is rejected at once (``trial_load_steps=1``, the model's
+``warm_load_steps`` during the update) and the trust region, or L-BFGS-B's line
+search, shortens the step, knowing the objective. A solve from rest (the first
+frame's) keeps the model's load stepping.
+
 First trial step (``first_step="gauss-newton"``, the default): L-BFGS-B's first
 step of each run has unit length in its variable whatever the problem's scale (a
 1 N trial for a 0.5 N force), which a hyperelastic model pays for with hundreds
@@ -198,6 +211,10 @@ class Tracker:
             one nonlinear solve per linearisation (see the module); ``"auto"``: for
             a nonlinear material with a control of at most `DENSE_LIMIT` values (a
             linear model's reduced operator is already exact).
+        trial_load_steps: the model's ``warm_load_steps`` during an update: how
+            many load steps a solve that starts near equilibrium may take (1: none,
+            the trial is rejected at Newton's first failure; see the module). None
+            leaves the model's own setting.
     """
 
     def __init__(self, model: ForwardModel, control: Control, *, bounds=None,
@@ -206,7 +223,8 @@ class Tracker:
                  first_step: str = "gauss-newton", regularisation: Regularisation | None = None,
                  reduced_operator="auto", loss: str = "l2", delta: float | None = None,
                  trim: float = 0.1, moment_point=(0.0, 0.0, 0.0), plausibility: bool = False,
-                 solve_accuracy: float | None = SOLVE_ACCURACY, linearised="auto"):
+                 solve_accuracy: float | None = SOLVE_ACCURACY, linearised="auto",
+                 trial_load_steps: int | None = 1):
         if model.body is not control.body:
             raise ValueError("model and control must be built on the same body")
         if rule not in RULES:
@@ -219,6 +237,9 @@ class Tracker:
             raise ValueError(f"maxiter must be >= 1, got {maxiter}")
         if solve_accuracy is not None and not 0 < solve_accuracy < 1:
             raise ValueError(f"solve_accuracy must be in (0, 1) or None, got {solve_accuracy}")
+        if trial_load_steps is not None and int(trial_load_steps) < 1:
+            raise ValueError(f"trial_load_steps must be >= 1 or None, got {trial_load_steps}")
+        self.trial_load_steps = None if trial_load_steps is None else int(trial_load_steps)
         if linearised not in ("auto", True, False):
             raise ValueError(f"linearised must be 'auto', True or False, got {linearised!r}")
         self.solve_accuracy = solve_accuracy
@@ -260,6 +281,15 @@ class Tracker:
         Raises:
             ValueError: on an unusable cloud (nothing is changed then).
         """
+        model_steps = self.model.warm_load_steps
+        if self.trial_load_steps is not None:
+            self.model.warm_load_steps = self.trial_load_steps
+        try:
+            return self._update(cloud, weights)
+        finally:
+            self.model.warm_load_steps = model_steps
+
+    def _update(self, cloud, weights=None) -> TrackingStep:
         t0 = time.perf_counter()
         points = load_points(cloud)
         ctl = self.control

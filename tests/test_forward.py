@@ -83,6 +83,43 @@ def test_load_stepping_rescues_a_large_load(beam):
     assert np.allclose(model.u.x.array, ref.u.x.array, atol=1e-9)
 
 
+def test_warm_load_steps_rejects_a_nearby_load_in_one_attempt(beam):
+    # a load 6 % from an equilibrium that three Newton iterations cannot reach: the
+    # model's load steps get there; warm_load_steps=1 fails at the first attempt and
+    # leaves the equilibrium, which the next solve starts from
+    options = {"snes_max_it": 3}
+    base, near = _patch_load(beam, (0, 0, 3000.0)), _patch_load(beam, (0, 0, 3180.0))
+    stepped = lr.ForwardModel(beam, MATERIALS["neohookean"])
+    stepped.solve(base)
+    u_base = stepped.u.x.array.copy()
+    stepped = lr.ForwardModel(beam, MATERIALS["neohookean"], petsc_options=options)
+    stepped.start_from(u_base, base)
+    attempts = stepped.newton_attempts
+    stepped.solve(near)
+    assert stepped.newton_attempts - attempts > 1  # it needed load steps
+    assert stepped.residual_history[-1] <= 1e-9 * _norm(beam.comm, near)
+    model = lr.ForwardModel(beam, MATERIALS["neohookean"], petsc_options=options,
+                            warm_load_steps=1)
+    model.start_from(u_base, base)
+    attempts = model.newton_attempts
+    with pytest.raises(lr.ConvergenceError, match="from a nearby equilibrium in one step"):
+        model.solve(near)
+    assert model.newton_attempts - attempts == 1
+    assert np.array_equal(model.u.x.array, u_base)
+    model.solve(base)  # the state is the equilibrium of base: nothing to do
+    assert model.residual_history[0] <= 1e-9 * _norm(beam.comm, base)
+    # from rest the load steps stay (the start is not near equilibrium): the large
+    # load of test_load_stepping_rescues_a_large_load
+    rest = lr.ForwardModel(beam, MATERIALS["neohookean"], petsc_options={"snes_max_it": 10},
+                           warm_load_steps=1)
+    big = _patch_load(beam, (0, 0, 8000.0))
+    rest.solve(big)
+    assert rest.newton_attempts > 1
+    assert rest.residual_history[-1] <= 1e-9 * _norm(beam.comm, big)
+    with pytest.raises(ValueError, match="warm_load_steps"):
+        lr.ForwardModel(beam, MATERIALS["neohookean"], warm_load_steps=0)
+
+
 def test_non_convergence_raises_and_keeps_last_state(beam):
     model = lr.ForwardModel(beam, MATERIALS["neohookean"], max_load_steps=2,
                             petsc_options={"snes_max_it": 3})

@@ -126,6 +126,38 @@ def test_a_failed_step_is_reported_and_the_next_recovers(box_mesh, monkeypatch):
     assert len(tracker.steps) == 6
 
 
+def test_trial_solves_take_the_trackers_load_steps_and_the_model_keeps_its_own(
+        box_mesh, monkeypatch):
+    model, control, truths, clouds = _sequence(box_mesh)
+    model.warm_load_steps = 5  # the user's setting
+    seen, solve = [], model.solve
+
+    def spy(*args, **kwargs):
+        seen.append(model.warm_load_steps)
+        return solve(*args, **kwargs)
+
+    monkeypatch.setattr(model, "solve", spy)
+    tracker = lr.Tracker(model, control, reduced_operator=False)
+    tracker.update(clouds[0])
+    assert seen and set(seen) == {1}
+    assert model.warm_load_steps == 5
+
+    def broken(*args, **kwargs):
+        seen.append(model.warm_load_steps)
+        raise lr.ConvergenceError("Newton did not converge (injected)")
+
+    seen.clear()
+    monkeypatch.setattr(model, "solve", broken)
+    assert tracker.update(clouds[1]).failed
+    assert seen and set(seen) == {1} and model.warm_load_steps == 5
+    seen.clear()
+    monkeypatch.setattr(model, "solve", spy)
+    lr.Tracker(model, control, reduced_operator=False, trial_load_steps=None).update(clouds[0])
+    assert seen and set(seen) == {5}
+    with pytest.raises(ValueError, match="trial_load_steps"):
+        lr.Tracker(model, control, trial_load_steps=0)
+
+
 def test_linearised_tracking_needs_fewer_solves_for_the_same_forces(box_mesh):
     """A neo-Hookean tracker minimises on linearisations between nonlinear solves
     ("auto"); told not to, it runs L-BFGS-B on Phi itself. Both stop by the same rule on
