@@ -49,14 +49,16 @@ that round-off resolves, is finished by L-BFGS-B on Phi itself.
 Trial points beyond a limit point (``trial_load_steps``, a nonlinear model): a
 trial's solve starts from a nearby equilibrium, and when Newton fails from there
 the load is, more often than not, beyond a limit point of the path from that
-equilibrium: on the published neo-Hookean s4 the estimate's nodal forces, which
-partly cancel one another, bring a few cells within 1-2 % of the load of one, and
-Newton with a fresh factorisation at every step cycles for 30 iterations from a
-residual of 3e-5 N there. Load steps cannot pass a limit point; they only make
-the failure cost 8-13 attempts. So a trial whose solve from near equilibrium
-fails is rejected at once (``trial_load_steps=1``, the model's
-``warm_load_steps`` during the update) and the trust region, or L-BFGS-B's line
-search, shortens the step, knowing the objective. A solve from rest (the first
+equilibrium. On the published neo-Hookean sequences (first 13-20 frames each),
+load steps rescued at most 8 of the 41 trial solves whose first attempt failed;
+the other 33 failed after 8-13 attempts (2-4 s each). At two of them, on s4, the
+estimate's nodal forces (which partly cancel one another) have a limit point within
+1-2 % of the load, and Newton with a fresh factorisation at every step cycles for
+30 iterations from a residual of 3e-5 N. Load steps cannot pass a limit point.
+So a trial whose solve from near equilibrium fails is rejected at once
+(``trial_load_steps=1``, the model's ``warm_load_steps`` during the update) and
+the trust region, or L-BFGS-B's line search, shortens the step, knowing the
+objective. A solve from rest (the first
 frame's) keeps the model's load stepping.
 
 First trial step (``first_step="gauss-newton"``, the default): L-BFGS-B's first
