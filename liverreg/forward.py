@@ -191,13 +191,15 @@ class ForwardModel:
             a huge degree for non-polynomial expressions).
         max_load_steps: how many load increments a failed Newton solve may be
             split into before `ConvergenceError` is raised.
-        warm_load_steps: the same for a solve whose first attempt started near
-            equilibrium (residual at most `WARM_START_RESIDUAL` of the load).
-            Default None: ``max_load_steps``. An optimiser sets it to 1 (see
-            `liverreg.Tracker`): from a nearby equilibrium, Newton's failure marks
-            a load beyond a limit point of the load path more often than a small
-            basin, and load steps cannot pass a limit point; shortening the step
-            is then the optimiser's job, which knows the objective.
+        warm_load_steps: of ``"newton"``: the same for a solve whose first attempt
+            started near equilibrium (residual at most `WARM_START_RESIDUAL` of the
+            load).
+            Default None: ``max_load_steps``. 1 rejects such a load at once
+            (``Tracker(trial_load_steps=1)``, an option, see `liverreg.tracking`):
+            from a nearby equilibrium, Newton's failure marks a load beyond a limit
+            point of the load path more often than a small basin, and load steps
+            cannot pass a limit point; shortening the step is then the optimiser's
+            job, which knows the objective.
         load_rtol: Newton also stops when the residual is below this fraction of
             the norm of the loads (sought and current): a warm start's first
             residual can be so small that ``snes_rtol`` alone would ask for less

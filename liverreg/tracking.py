@@ -46,20 +46,22 @@ model Phi_lin is Phi, which is why the mode is for nonlinear ones. A frame that
 needs more than `MAX_TRIALS` trial points, or whose linearisation offers no decrease
 that round-off resolves, is finished by L-BFGS-B on Phi itself.
 
-Trial points beyond a limit point (``trial_load_steps``, a nonlinear model): a
-trial's solve starts from a nearby equilibrium, and when Newton fails from there
-the load is, more often than not, beyond a limit point of the path from that
-equilibrium. On the published neo-Hookean sequences (first 13-20 frames each),
+Trial points beyond a limit point (``trial_load_steps``, a nonlinear model, off by
+default): a trial's solve starts from a nearby equilibrium, and when Newton fails
+from there the load is, more often than not, beyond a limit point of the path from
+that equilibrium. On the published neo-Hookean sequences (first 13-20 frames each),
 load steps rescued at most 8 of the 41 trial solves whose first attempt failed;
 the other 33 failed after 8-13 attempts (2-4 s each). At two of them, on s4, the
 estimate's nodal forces (which partly cancel one another) have a limit point within
 1-2 % of the load, and Newton with a fresh factorisation at every step cycles for
 30 iterations from a residual of 3e-5 N. Load steps cannot pass a limit point.
-So a trial whose solve from near equilibrium fails is rejected at once
-(``trial_load_steps=1``, the model's ``warm_load_steps`` during the update) and
-the trust region, or L-BFGS-B's line search, shortens the step, knowing the
-objective. A solve from rest (the first
-frame's) keeps the model's load stepping.
+With ``trial_load_steps=1`` (the model's ``warm_load_steps`` during the update) a
+trial whose solve from near equilibrium fails is rejected at once and the trust
+region, or L-BFGS-B's line search, shortens the step; a solve from rest keeps its
+load steps. On the reproducible path (``refactor_iterations=20``) it made s4 4.4
+times faster with every step converged; on the timed path two runs were mixed (s5
+3.2 against 11.4 s per update in one, s4 34.9 against 5.6 s in the other), so it is
+not the default.
 
 First trial step (``first_step="gauss-newton"``, the default): L-BFGS-B's first
 step of each run has unit length in its variable whatever the problem's scale (a
@@ -215,8 +217,8 @@ class Tracker:
             linear model's reduced operator is already exact).
         trial_load_steps: the model's ``warm_load_steps`` during an update: how
             many load steps a solve that starts near equilibrium may take (1: none,
-            the trial is rejected at Newton's first failure; see the module). None
-            leaves the model's own setting.
+            the trial is rejected at Newton's first failure; see the module).
+            Default None: the model's own setting (load steps as for any solve).
     """
 
     def __init__(self, model: ForwardModel, control: Control, *, bounds=None,
@@ -226,7 +228,7 @@ class Tracker:
                  reduced_operator="auto", loss: str = "l2", delta: float | None = None,
                  trim: float = 0.1, moment_point=(0.0, 0.0, 0.0), plausibility: bool = False,
                  solve_accuracy: float | None = SOLVE_ACCURACY, linearised="auto",
-                 trial_load_steps: int | None = 1):
+                 trial_load_steps: int | None = None):
         if model.body is not control.body:
             raise ValueError("model and control must be built on the same body")
         if rule not in RULES:

@@ -137,7 +137,7 @@ def test_trial_solves_take_the_trackers_load_steps_and_the_model_keeps_its_own(
         return solve(*args, **kwargs)
 
     monkeypatch.setattr(model, "solve", spy)
-    tracker = lr.Tracker(model, control, reduced_operator=False)
+    tracker = lr.Tracker(model, control, reduced_operator=False, trial_load_steps=1)
     tracker.update(clouds[0])
     assert seen and set(seen) == {1}
     assert model.warm_load_steps == 5
@@ -152,7 +152,7 @@ def test_trial_solves_take_the_trackers_load_steps_and_the_model_keeps_its_own(
     assert seen and set(seen) == {1} and model.warm_load_steps == 5
     seen.clear()
     monkeypatch.setattr(model, "solve", spy)
-    lr.Tracker(model, control, reduced_operator=False, trial_load_steps=None).update(clouds[0])
+    lr.Tracker(model, control, reduced_operator=False).update(clouds[0])  # the default
     assert seen and set(seen) == {5}
     with pytest.raises(ValueError, match="trial_load_steps"):
         lr.Tracker(model, control, trial_load_steps=0)
