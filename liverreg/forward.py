@@ -62,6 +62,14 @@ NONLINEAR_SOLVERS = ("newton", "snes-direct")
 #: ``refactor_iterations`` is given and large): past that many, a solve costs
 #: about a factorisation (15-25 iterations on the 3829-node liver)
 GMRES_MAX_IT = 20
+#: the rent-or-buy threshold counted, not timed (``refactor_iterations=None``): a
+#: factorisation (with its assembly) costs about REFACTOR_ITERATIONS GMRES iterations
+#: when the factor has REFACTOR_DENSITY flops per entry (the 3829-node liver: timed as
+#: the solver runs, 12-32, median 18.5), and the ratio grows as the cube root of that
+#: density (the front size: timed on meshes of 8k-50k dofs, 23 at 270 flops per entry
+#: to 41-43 at 1500; the dense kernels speed up as the fronts grow)
+REFACTOR_ITERATIONS = 20.0
+REFACTOR_DENSITY = 350.0
 #: a Newton attempt of ``"newton"`` that starts within this relative residual of
 #: equilibrium (the residual over the load) is abandoned when its residual exceeds
 #: the starting one after the first step (see `ForwardModel`, ``"newton"``)
@@ -138,7 +146,7 @@ class ForwardModel:
       a factorisation's cost. The factorisation is renewed by the rent-or-buy
       rule (see ``refactor_iterations``): once the GMRES iterations that the
       lagged factorisation has cost beyond a fresh one's (one per solve) add up
-      to what a factorisation costs, measured as it runs, the tangent is
+      to what a factorisation costs, counted from the factor's size, the tangent is
       reassembled and refactorised at the state of the next solve (a solve
       that fails within `GMRES_MAX_IT` iterations has its last iterate as the
       step, and the next one a fresh factorisation);
@@ -217,18 +225,23 @@ class ForwardModel:
             step failed at none.
         refactor_iterations: of ``"newton"``: the tangent is refactorised before
             the next solve once the GMRES iterations beyond the first of each solve,
-            summed since the last factorisation, reach this number. Default None:
-            the cost of the last assembly and factorisation divided by that of a
-            GMRES iteration (tangent action, back-substitution, orthogonalisation),
-            both timed as the solver runs (about 15-25 on the 3829-node liver).
-            This is the rent-or-buy rule: a solve on a fresh factorisation needs
-            one iteration, so the extra iterations are what the lagged one costs;
-            renewing it once they have cost a factorisation never spends more than
-            twice what the best choice made in hindsight would, whatever the
-            sequence of states. (The rule of liverreg <= 0.1, a refactorisation
-            after any solve of more than 5 iterations, refactorised at nearly every
-            evaluation: the adjoint, solved to 1e-10, needs 6 to 10 on a lagged
-            factorisation.) A number makes the choice reproducible run to run.
+            summed since the last factorisation, reach this number. This is the
+            rent-or-buy rule: a solve on a fresh factorisation needs one iteration,
+            so the extra iterations are what the lagged one costs; renewing it once
+            they have cost a factorisation never spends more than twice what the
+            best choice made in hindsight would, whatever the sequence of states.
+            (The rule of liverreg <= 0.1, a refactorisation after any solve of more
+            than 5 iterations, refactorised at nearly every evaluation: the
+            adjoint, solved to 1e-10, needs 6 to 10 on a lagged factorisation.)
+            Default None: the cost of an assembly and factorisation over that of a
+            GMRES iteration, counted from MUMPS's analysis of the tangent (flops
+            per factor entry, see `REFACTOR_ITERATIONS`; 20 on the 3829-node liver,
+            and 20 for another factorisation package), so that the same inputs
+            give the same answer run after run, whatever the machine's load.
+            ``"timed"``: that ratio timed as the solver runs (the earlier default;
+            it follows the machine, but a run's path and answer then depend on the
+            machine's load: two runs of the published neo-Hookean s4 converged at
+            40 and 50 of its 50 steps).
         warm_starts: of ``"newton"``: how many recent equilibria (load and state)
             are remembered; each solve starts from the one whose load is nearest
             to the load sought (the current state included). An optimiser's
@@ -265,7 +278,7 @@ class ForwardModel:
                  petsc_options: dict | None = None, quadrature_degree: int = 1,
                  load_quadrature_degree: int = 4, max_load_steps: int = 64,
                  load_rtol: float = 1e-11, nonlinear_solver: str = "newton",
-                 line_search: str = "basic", refactor_iterations: int | None = None,
+                 line_search: str = "basic", refactor_iterations: int | str | None = None,
                  adjoint_rtol: float = 1e-10, warm_starts: int = 8,
                  secant_predictor: bool = True, warm_load_steps: int | None = None):
         if "fixed" not in body.zones:
@@ -275,9 +288,10 @@ class ForwardModel:
                              f"got {nonlinear_solver!r}")
         if line_search not in LINE_SEARCHES:
             raise ValueError(f"line_search must be one of {LINE_SEARCHES}, got {line_search!r}")
-        if refactor_iterations is not None and int(refactor_iterations) < 1:
-            raise ValueError(f"refactor_iterations must be >= 1 or None, "
-                             f"got {refactor_iterations}")
+        if not (refactor_iterations is None or refactor_iterations == "timed"
+                or (not isinstance(refactor_iterations, str) and int(refactor_iterations) >= 1)):
+            raise ValueError(f"refactor_iterations must be >= 1, None or 'timed', "
+                             f"got {refactor_iterations!r}")
         if not 0 < adjoint_rtol < 1:
             raise ValueError(f"adjoint_rtol must be in (0, 1), got {adjoint_rtol}")
         self.body, self.material = body, material
@@ -288,8 +302,9 @@ class ForwardModel:
         self.load_rtol = load_rtol
         self.nonlinear_solver = nonlinear_solver
         self.line_search = line_search
-        self.refactor_iterations = (None if refactor_iterations is None
+        self.refactor_iterations = (refactor_iterations if refactor_iterations in (None, "timed")
                                     else int(refactor_iterations))
+        self._counted_threshold = None  # of refactor_iterations=None, from the first factor
         self.adjoint_rtol = float(adjoint_rtol)
         if int(warm_starts) < 0:
             raise ValueError(f"warm_starts must be >= 0, got {warm_starts}")
@@ -449,7 +464,8 @@ class ForwardModel:
         self.ksp.setNormType(PETSc.KSP.NormType.UNPRECONDITIONED)
         # GMRES stopped at its limit on a lagged factorisation (the direction it
         # has is kept) has the next step on a fresh one
-        self.ksp.setTolerances(max_it=max(GMRES_MAX_IT, 4 * (self.refactor_iterations or 0)))
+        fixed = self.refactor_iterations if isinstance(self.refactor_iterations, int) else 0
+        self.ksp.setTolerances(max_it=max(GMRES_MAX_IT, 4 * fixed))
         self.snes.setMaxLinearSolveFailures(1 << 30)
         self._factored = False  # whether the PC holds a factorisation of _A
         self._refactor = False  # a solve was slow or failed: refactorise for the next one
@@ -632,14 +648,34 @@ class ForwardModel:
 
     def refactor_threshold(self) -> float:
         """Extra GMRES iterations that trigger a refactorisation (collective)."""
-        if self.refactor_iterations is not None:
+        if isinstance(self.refactor_iterations, int):
             return float(self.refactor_iterations)
+        if self.refactor_iterations is None:
+            if self._counted_threshold is None and self._factored:
+                self._counted_threshold = self._count_threshold()
+            return self._counted_threshold or REFACTOR_ITERATIONS
         comm = self.body.comm  # every rank must decide alike: the slowest rank's costs
         factor = comm.allreduce(self._cost_factor, op=MPI.MAX)
         iteration = comm.allreduce(self._cost_iteration, op=MPI.MAX)
         if iteration <= 0.0:  # nothing timed yet
             return float(GMRES_MAX_IT)
         return max(1.0, factor / iteration)
+
+    def _count_threshold(self) -> float:
+        """`REFACTOR_ITERATIONS` scaled by the cube root of the factor's flops per
+        entry, from MUMPS's analysis (global, so alike on every rank; fixed by the
+        tangent's pattern); `REFACTOR_ITERATIONS` for another package or before any
+        factorisation."""
+        try:
+            F = self.ksp.getPC().getFactorMatrix()
+            flops, entries = float(F.getMumpsRinfog(1)), int(F.getMumpsInfog(20))
+        except Exception:  # noqa: BLE001 - not MUMPS, or no factor yet
+            return REFACTOR_ITERATIONS
+        if entries < 0:  # INFOG(20) < 0: the count in millions
+            entries = -entries * 10**6
+        if not (flops > 0 and entries > 0):
+            return REFACTOR_ITERATIONS
+        return max(1.0, REFACTOR_ITERATIONS * (flops / entries / REFACTOR_DENSITY) ** (1 / 3))
 
     def _prepare_preconditioner(self) -> None:
         if self._factored and (self._excess >= self.refactor_threshold()

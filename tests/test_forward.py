@@ -267,7 +267,7 @@ def test_refactorisation_follows_the_rent_or_buy_rule(beam):
     # sequence, and at most once per threshold's worth of extra iterations
     ones = np.ones(3 * beam.n_owned)
     load, dload = _patch_load(beam, (0, 0, 1500.0)), _patch_load(beam, (0, 300.0, 300.0))
-    for threshold in (8, None):
+    for threshold in (8, None, "timed"):
         model = lr.ForwardModel(beam, MATERIALS["neohookean"], refactor_iterations=threshold)
         model.solve(load)
         model.adjoint(ones)
@@ -280,10 +280,51 @@ def test_refactorisation_follows_the_rent_or_buy_rule(beam):
         refactors = model.factorisations - f0
         limit = model.refactor_threshold()
         assert 1.0 <= limit < np.inf
-        if threshold is not None:
-            assert 1 <= refactors <= extra / threshold, (refactors, extra)
-        else:  # the measured cost ratio, which varies as it is measured
+        if threshold == "timed":  # the measured cost ratio, which varies as it is measured
             assert 1 <= refactors < solves / 2, (refactors, solves)
+        else:
+            assert 1 <= refactors <= extra / limit, (refactors, extra, limit)
+
+
+def _counted_factor_density(model):
+    F = model.ksp.getPC().getFactorMatrix()
+    return F.getMumpsRinfog(1) / F.getMumpsInfog(20)
+
+
+def test_default_refactorisation_is_counted_not_timed(beam, monkeypatch):
+    # the default threshold comes from MUMPS's analysis of the tangent: the same
+    # inputs take the same path and give the same answer however slow the clock
+    # says the solver is (a clock that makes every factorisation look 1000 times
+    # dearer than an iteration, then cheap, changes the timed rule's path)
+    import itertools
+
+    import liverreg.forward as fw
+
+    load, dload = _patch_load(beam, (0, 0, 1500.0)), _patch_load(beam, (0, 300.0, 300.0))
+    ones = np.ones(3 * beam.n_owned)
+
+    def run(rule):
+        model = lr.ForwardModel(beam, MATERIALS["neohookean"], refactor_iterations=rule)
+        for k in range(8):
+            model.solve(load + 0.1 * k * dload)
+            model.adjoint(ones)
+        return model, (model.factorisations, model.krylov_iterations, model.newton_iterations)
+
+    model, counts = run(None)
+    density = _counted_factor_density(model)
+    expected = fw.REFACTOR_ITERATIONS * (density / fw.REFACTOR_DENSITY) ** (1 / 3)
+    assert model.refactor_threshold() == pytest.approx(expected, rel=1e-12)
+    timed = run("timed")[1]
+    ticks = itertools.count()
+    slow = {"t": 0.0}
+
+    def clock():  # alternately a long and a short tick
+        slow["t"] += 1000.0 if next(ticks) % 2 else 1e-3
+        return slow["t"]
+
+    monkeypatch.setattr(fw.time, "perf_counter", clock)
+    assert run(None)[1] == counts
+    assert run("timed")[1] != timed, "the timed rule should have followed the clock"
 
 
 @pytest.mark.parametrize("line_search", ["energy", "basic"])
@@ -301,6 +342,7 @@ def test_line_searches_agree(beam, line_search):
     ({"nonlinear_solver": "picard"}, "nonlinear_solver"),
     ({"line_search": "cp"}, "line_search"),
     ({"refactor_iterations": 0}, "refactor_iterations"),
+    ({"refactor_iterations": "counted"}, "refactor_iterations"),
     ({"adjoint_rtol": 0.0}, "adjoint_rtol"),
     ({"petsc_options": {"ksp_type": "preonly"}}, "preonly"),
 ])
