@@ -12,7 +12,16 @@ out of it and its force given in the JSON), converged steps and the set-up time.
 Usage:
     python benchmarks/force_sequences.py [--data DIR] [--model linear neohookean]
         [--sequences s1 s2 ...] [--steps N] [--first-step gauss-newton|unit]
-        [--linearised auto|on|off] [--json FILE]
+        [--linearised auto|on|off] [--held-out N [--seed S] [--held-out-dir DIR]]
+        [--json FILE]
+
+``--held-out N``: instead of the published sequences, N sequences made like them
+(`liverreg.synthetic.generate_force_sequence`: another tool place, direction, size
+and path per seed, generated on mesh-default with the model's material, registered
+on mesh-remeshed with its anterior nodes within 1.5 tool radii as the admissible
+zone), seeds S, S+1, ... (default 1); a seed whose pull cannot be made (more than
+6 N, or a failed solve) is reported and the next one drawn. They are written to
+DIR (default a temporary folder) in the published layout.
 
 ``--linearised``: the `Tracker`'s linearised steps (default "auto": on for the
 neo-Hookean model); "off" runs L-BFGS-B on Phi itself, for a side-by-side comparison.
@@ -50,9 +59,9 @@ LINEARISED = {"auto": "auto", "on": True, "off": False}
 
 
 def run_sequence(data: Path, model_name: str, seq: str, steps: int | None, first_step: str,
-                 linearised: str = "auto"):
+                 linearised: str = "auto", sdir: Path | None = None, control: str = "nodal"):
     mesh = data / "liver" / "mesh-remeshed"
-    sdir = data / "liver" / "sequences" / model_name / seq
+    sdir = sdir or data / "liver" / "sequences" / model_name / seq
     t0 = time.perf_counter()
     body = lr.load_mesh(mesh / "liver.msh", fixed=mesh / "dirichlet-vertices.npy",
                         loaded=sdir / "forces-vertices-remeshed.npy",
@@ -60,7 +69,7 @@ def run_sequence(data: Path, model_name: str, seq: str, steps: int | None, first
     t_mesh = time.perf_counter() - t0
     t0 = time.perf_counter()
     model = lr.ForwardModel(body, MATERIALS[model_name]())
-    control = lr.Control(body, "nodal")
+    control = lr.Control(body, control)
     tracker = lr.Tracker(model, control, first_step=first_step,
                          linearised=LINEARISED[linearised])
     t_model = time.perf_counter() - t0
@@ -82,6 +91,7 @@ def run_sequence(data: Path, model_name: str, seq: str, steps: int | None, first
     upd = out[1:] if len(out) > 1 else out
     return {
         "model": model_name, "sequence": seq, "steps": len(out),
+        "control": control.inner_product,
         "ms_per_update": 1e3 * float(np.mean([s.time for s in upd])),
         "ms_max_update": 1e3 * float(np.max([s.time for s in upd])),
         "cpu_ms_per_update": 1e3 * cpu if len(out) > 1 else None,
@@ -104,6 +114,48 @@ def run_sequence(data: Path, model_name: str, seq: str, steps: int | None, first
     }
 
 
+def held_out_sequences(data: Path, model_name: str, count: int, seed: int, steps: int,
+                       out: Path, say) -> list[tuple[str, Path]]:
+    """Make ``count`` sequences like the published ones on mesh-default (rank 0 writes
+    them), seeds from ``seed`` on, skipping the draws that cannot be made."""
+    from liverreg.forward import ConvergenceError
+    from liverreg.mesh import read_mesh_file
+    from liverreg.synthetic import SEQUENCE_RECIPE, admissible_nodes, generate_force_sequence
+
+    gen, rec = data / "liver" / "mesh-default", data / "liver" / "mesh-remeshed"
+    P, T, _, _ = read_mesh_file(gen / "liver.msh")
+    Q, _, _, _ = read_mesh_file(rec / "liver.msh")
+    fixed, match = np.load(gen / "dirichlet-vertices.npy"), np.load(gen / "matching-triangles.npy")
+    match_rec = np.load(rec / "matching-triangles.npy")
+    made, s = [], seed
+    while len(made) < count:
+        t0 = time.perf_counter()
+        try:
+            sq = generate_force_sequence(P, T, fixed, match, MATERIALS[model_name](), s,
+                                         steps=steps, source="mesh-default")
+        except (ValueError, ConvergenceError) as e:
+            say(f"# seed {s}: not made ({e})")
+            s += 1
+            continue
+        name = f"h{s}"
+        adm = admissible_nodes(Q, match_rec, sq.tool_centre,
+                               SEQUENCE_RECIPE["admissible"] * sq.tool_radius)
+        if COMM.rank == 0:
+            sq.save(out / name, admissible=adm)
+        COMM.barrier()
+        t = sq.metadata["trajectory"]
+        path = "let go" if t["release"] else f"x{t['growth']:.2f}"
+        say(f"# {name}: tool {len(sq.tool_nodes)} nodes, admissible {len(adm)}, first force "
+            f"{t['first_force_N']:.2f} N at {t['angle_to_normal_deg']:.0f} deg to the normal, "
+            f"turning {t['turn_deg']:.0f} deg, "
+            f"{path}, peak displacement "
+            f"{1e3 * sq.metadata['peak_displacement']:.0f} mm; made in "
+            f"{time.perf_counter() - t0:.1f} s")
+        made.append((name, out / name))
+        s += 1
+    return made
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--data", default=str(ROOT.parent / "shared" / "data" / "mestdagh2022"))
@@ -113,6 +165,13 @@ def main(argv=None):
     p.add_argument("--steps", type=int, default=None, help="clouds per sequence (all: 50)")
     p.add_argument("--first-step", default="gauss-newton", choices=lr.tracking.FIRST_STEPS)
     p.add_argument("--linearised", default="auto", choices=sorted(LINEARISED))
+    p.add_argument("--control", default="nodal", choices=lr.control.INNER_PRODUCTS,
+                   help="the control's inner product (default nodal, the paper's)")
+    p.add_argument("--held-out", type=int, default=0, metavar="N",
+                   help="N sequences made like the published ones instead of them")
+    p.add_argument("--seed", type=int, default=1, help="first seed of --held-out")
+    p.add_argument("--held-out-dir", default=None, metavar="DIR",
+                   help="where --held-out writes its sequences (default a temporary folder)")
     p.add_argument("--json", default=None, help="write the figures to this file")
     args = p.parse_args(argv)
     say = print if COMM.rank == 0 else (lambda *a, **k: None)
@@ -120,7 +179,7 @@ def main(argv=None):
     if not (data / "liver" / "mesh-remeshed").is_dir():
         say(f"published data not found at {data} (give --data DIR): nothing measured")
         return 0
-    say(f"# liverreg force tracking, mesh-remeshed, nodal control, first step "
+    say(f"# liverreg force tracking, mesh-remeshed, {args.control} control, first step "
         f"{args.first_step}, linearised steps {args.linearised}; "
         f"{time.strftime('%Y-%m-%d')} on {platform.node()}")
     say(f"# load average at the start: {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores; "
@@ -130,13 +189,24 @@ def main(argv=None):
         "authors: ms, evals, error % |")
     say("|---|---|---|---|---|---|---|---|---|---|---|")
     rows = []
+    tmp = None
+    if args.held_out:
+        import tempfile
+        tmp = tempfile.TemporaryDirectory() if args.held_out_dir is None else None
+        out = Path(args.held_out_dir or tmp.name)
     for model_name in args.model:
-        for seq in args.sequences:
+        if args.held_out:
+            # 50 frames, as published: --steps takes the first ones, at the same pace
+            todo = held_out_sequences(data, model_name, args.held_out, args.seed, 50,
+                                      out / model_name, say)
+        else:
+            todo = [(seq, None) for seq in args.sequences]
+        for seq, sdir in todo:
             r = run_sequence(data, model_name, seq, args.steps, args.first_step,
-                             args.linearised)
+                             args.linearised, sdir, args.control)
             rows.append(r)
             a = AUTHORS.get(model_name)
-            i = int(seq[1:]) - 1
+            i = int(seq[1:]) - 1 if sdir is None else -1
             ref = (f"{a['ms'][i]}, {a['evals'][i]}, {a['err'][i]}" if a and 0 <= i < 5 else "-")
             say(f"| {model_name} | {seq} | {r['steps']} | {r['evaluations_per_update']:.1f} | "
                 f"{r['newton_per_update']:.1f} | "
@@ -153,6 +223,9 @@ def main(argv=None):
     if args.json and COMM.rank == 0:
         Path(args.json).write_text(json.dumps({"sequences": rows, "first_step": args.first_step,
                                                "linearised": args.linearised,
+                                               "control": args.control,
+                                               "held_out": args.held_out,
+                                               "seed": args.seed if args.held_out else None,
                                                "date": time.strftime("%Y-%m-%d"),
                                                "load_average": os.getloadavg()[0]}, indent=1))
     return 0

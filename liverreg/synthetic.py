@@ -116,11 +116,13 @@ def sample_on_triangles(points, triangles, n, rng) -> np.ndarray:
     return np.einsum("ij,ijk->ik", w, points[triangles[t]])
 
 
-def connected_patch(points, triangles, fraction, rng) -> np.ndarray:
+def connected_patch(points, triangles, fraction, rng, seed_triangle: int | None = None
+                    ) -> np.ndarray:
     """Indices of a connected set of triangles covering ``fraction`` of the area.
 
-    Grown from a random triangle in order of distance along the surface
-    (Dijkstra on the triangle adjacency graph, centroid to centroid).
+    Grown from ``seed_triangle`` (a random one, by area, when None) in order of
+    distance along the surface (Dijkstra on the triangle adjacency graph, centroid
+    to centroid).
     """
     a = triangle_areas(points, triangles)
     c = points[triangles].mean(axis=1)
@@ -134,7 +136,7 @@ def connected_patch(points, triangles, fraction, rng) -> np.ndarray:
     w = np.linalg.norm(c[i] - c[j], axis=1)
     G = sp.coo_matrix((np.r_[w, w], (np.r_[i, j], np.r_[j, i])),
                       shape=(len(triangles),) * 2).tocsr()
-    seed = rng.choice(len(triangles), p=a / a.sum())
+    seed = rng.choice(len(triangles), p=a / a.sum()) if seed_triangle is None else seed_triangle
     dist = dijkstra(G, indices=seed)
     reach = np.flatnonzero(np.isfinite(dist))
     reach = reach[np.argsort(dist[reach], kind="stable")]
@@ -327,5 +329,245 @@ def generate_sparse_case(body: Body, material: Material, seed: int,
                       noise=float(noise), coverage=seen, metadata=meta)
 
 
-__all__ = ["COVERAGE_BANDS", "SparseCase", "connected_patch", "generate_sparse_case",
+# -- synthetic force sequences (issue 6's held-out cases) ----------------------------
+#: how the published neo-Hookean sequences were made, as far as their files tell
+#: (mesh-default, s1-s5): a tool on 20-35 anterior nodes within 14-19 mm of a centre
+#: 46-96 mm from the fixed zone, its resultant spread evenly over them (which
+#: reproduces the published states to 1.4-2.6 %); at the first frame 1.5-2.7 N, moving
+#: the tool by 26-61 mm, at 19-127 degrees from the outward normal; then growing
+#: (x2.0), shrinking (x0.8), constant, or let go (to zero at the last frame), turning
+#: by 0-53 degrees over the 50 frames; 500
+#: points per frame, drawn afresh, on a patch of the deformed anterior surface around
+#: the tool, without noise; the admissible zone of the reconstructing mesh its
+#: anterior nodes within 1.4-1.8 times the tool's radius.
+SEQUENCE_RECIPE = {"tool_radius": (0.014, 0.019), "fixed_clearance": 0.04,
+                   "tool_displacement": (0.025, 0.06), "max_force": 6.0,
+                   "angle": (0.0, 120.0), "growth": (0.6, 2.0),
+                   "release": 0.2, "turn": (0.0, 50.0), "view": (0.2, 0.3), "points": 500,
+                   "admissible": 1.5}
+
+
+@dataclass
+class ForceSequence:
+    """A synthetic force-tracking sequence: a tool pulling on the matching surface.
+
+    Attributes:
+        clouds: (steps, m, 3) observed points of each frame.
+        forces: (steps, 3) true resultant force of each frame (N).
+        positions: (steps, n, 3) deformed node positions of the generating mesh.
+        tool_nodes: input indices of the generating mesh's nodes the tool pulls.
+        tool_centre: (3,) the tool's centre, in the reference configuration.
+        tool_radius: the tool's radius (m).
+        metadata: how it was made (seed, trajectory, recipe, material, ...).
+    """
+
+    clouds: np.ndarray
+    forces: np.ndarray
+    positions: np.ndarray
+    tool_nodes: np.ndarray
+    tool_centre: np.ndarray
+    tool_radius: float
+    metadata: dict = field(default_factory=dict)
+
+    def save(self, folder: str | os.PathLike, admissible: np.ndarray | None = None,
+             mesh_label: str = "remeshed") -> None:
+        """Write the sequence in the layout of the published ones (``pointclouds/pcNN.txt``,
+        ``true-forces.npy``, ``positions-default.npy``, ``tool-vertices-default.txt``),
+        with ``forces-vertices-{mesh_label}.npy`` when ``admissible`` (the admissible
+        nodes of a reconstructing mesh, `admissible_nodes`) is given, and
+        ``metadata.json``."""
+        from pathlib import Path
+
+        d = Path(folder)
+        (d / "pointclouds").mkdir(parents=True, exist_ok=True)
+        for k, c in enumerate(self.clouds):
+            np.savetxt(d / "pointclouds" / f"pc{k:02d}.txt", c)
+        np.save(d / "true-forces.npy", self.forces)
+        np.save(d / "positions-default.npy", self.positions)
+        np.savetxt(d / "tool-vertices-default.txt", self.tool_nodes, fmt="%d")
+        if admissible is not None:
+            np.save(d / f"forces-vertices-{mesh_label}.npy", np.asarray(admissible, np.int64))
+        (d / "metadata.json").write_text(json.dumps(self.metadata, indent=1))
+
+
+def _vertex_normals(points: np.ndarray, tets: np.ndarray, nodes: np.ndarray) -> np.ndarray:
+    """Area-weighted outward normals of the boundary at ``nodes`` (unit, (k, 3))."""
+    bnd, opp = boundary_triangles(tets)
+    n = outward_normals(points, bnd, opp) * triangle_areas(points, bnd)[:, None]
+    vn = np.zeros((len(points), 3))
+    for k in range(3):
+        np.add.at(vn, bnd[:, k], n)
+    vn = vn[nodes]
+    return vn / np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-300)
+
+
+def draw_tool(points: np.ndarray, matching: np.ndarray, fixed: np.ndarray, rng,
+              radius: tuple[float, float] = SEQUENCE_RECIPE["tool_radius"],
+              clearance: float = SEQUENCE_RECIPE["fixed_clearance"]
+              ) -> tuple[np.ndarray, np.ndarray, float]:
+    """A tool on the matching surface: its nodes, centre and radius.
+
+    Args:
+        points: (n, 3) reference node positions; matching: (k, 3) the matching
+            surface's triangles; fixed: the fixed nodes (input indices).
+        rng: a numpy Generator.
+        radius: band of the tool's radius (m).
+        clearance: least distance of the tool's centre to the fixed nodes (m).
+
+    Returns:
+        (the matching nodes within the radius of the centre, the centre, the radius).
+    """
+    nodes = np.unique(matching)
+    d_fixed = np.min(np.linalg.norm(points[nodes][:, None] - points[np.asarray(fixed)][None],
+                                    axis=2), axis=1) if len(fixed) else np.full(len(nodes), np.inf)
+    far = nodes[d_fixed >= clearance]
+    if len(far) == 0:
+        raise ValueError(f"no matching node is {clearance} m from the fixed zone")
+    r = float(rng.uniform(*radius))
+    for _ in range(100):
+        centre = points[int(rng.choice(far))]
+        tool = nodes[np.linalg.norm(points[nodes] - centre, axis=1) <= r]
+        # the tool needs whole triangles to act on
+        if np.isin(matching, tool).all(axis=1).sum() >= 2:
+            return tool, centre, r
+    raise ValueError(f"no tool of radius {r:.3g} m covers two matching triangles")
+
+
+def admissible_nodes(points: np.ndarray, matching: np.ndarray, centre, radius: float
+                     ) -> np.ndarray:
+    """The matching nodes of a (reconstructing) mesh within ``radius`` of ``centre``."""
+    nodes = np.unique(matching)
+    return nodes[np.linalg.norm(points[nodes] - np.asarray(centre), axis=1) <= radius]
+
+
+def force_trajectory(rng, steps: int, normal: np.ndarray, recipe: dict | None = None
+                     ) -> tuple[np.ndarray, dict]:
+    """(steps, 3) resultants of a tool pull, drawn by ``recipe`` (`SEQUENCE_RECIPE`),
+    of unit magnitude at the first frame: at an angle to the outward ``normal``, growing or
+    shrinking linearly, or let go (a quarter cosine to zero at the last frame), its
+    direction turning at a constant rate about a random axis."""
+    R = dict(SEQUENCE_RECIPE, **(recipe or {}))
+    normal = np.asarray(normal, float) / np.linalg.norm(normal)
+    angle = np.radians(rng.uniform(*R["angle"]))
+    t = np.cross(normal, rng.normal(size=3))
+    t /= np.linalg.norm(t)
+    d0 = np.cos(angle) * normal + np.sin(angle) * t
+    axis = np.cross(d0, rng.normal(size=3))
+    axis /= np.linalg.norm(axis)
+    turn = np.radians(rng.uniform(*R["turn"]))
+    m0 = 1.0
+    s = np.linspace(0.0, 1.0, steps)
+    release = bool(rng.random() < R["release"])
+    growth = 0.0 if release else float(rng.uniform(*R["growth"]))
+    mag = m0 * (np.cos(0.5 * np.pi * s) if release else 1.0 + (growth - 1.0) * s)
+    if release:
+        mag[-1] = 0.0  # cos(pi/2) is 6e-17, not the zero a let-go tool gives
+    dirs = Rotation.from_rotvec(np.outer(s * turn, axis)).apply(d0)
+    meta = {"angle_to_normal_deg": float(np.degrees(angle)),
+            "turn_deg": float(np.degrees(turn)), "release": release, "growth": growth}
+    return mag[:, None] * dirs, meta
+
+
+def generate_force_sequence(points: np.ndarray, tets: np.ndarray, fixed: np.ndarray,
+                            matching: np.ndarray, material: Material, seed: int,
+                            steps: int = 50, noise: float = 0.0, recipe: dict | None = None,
+                            source: str = "", comm=None) -> ForceSequence:
+    """Make a synthetic force-tracking sequence like the published ones.
+
+    A tool (`draw_tool`) pulls with a resultant that follows `force_trajectory`,
+    spread evenly over its nodes, scaled so that the first frame moves the tool's
+    nodes by a drawn ``recipe["tool_displacement"]`` on average (the published
+    sequences are alike in deformation, which is what makes a hyperelastic one hard,
+    more than in force); each frame is solved from the last one's
+    equilibrium; each frame's cloud is drawn afresh, uniform by area, on a patch of
+    the deformed matching surface grown from the tool (a fraction ``recipe["view"]``
+    of that surface's area), with Gaussian noise of ``noise`` per coordinate.
+
+    Args:
+        points, tets: the generating mesh (reference node positions, tetrahedra).
+        fixed: its fixed nodes; matching: its matching triangles (input indices).
+        material: the generating material.
+        seed: the sequence is a function of it.
+        steps: number of frames.
+        noise: Gaussian noise per coordinate (m).
+        recipe: overrides of `SEQUENCE_RECIPE`.
+        source: a label of the generating mesh, kept in the metadata.
+        comm: MPI communicator of the generating body (default COMM_WORLD).
+
+    Raises:
+        ConvergenceError: when a frame's forward solve fails (the drawn pull is
+            beyond what the body sustains): draw another seed.
+        ValueError: when the first frame needs more than ``recipe["max_force"]``.
+    """
+    from mpi4py import MPI
+
+    from .mesh import create_body
+
+    t0 = time.perf_counter()
+    R = dict(SEQUENCE_RECIPE, **(recipe or {}))
+    if steps < 1 or noise < 0:
+        raise ValueError(f"steps must be >= 1 and noise >= 0, got {steps}, {noise}")
+    rng = np.random.default_rng(seed)
+    points, tets = np.asarray(points, float), np.asarray(tets, np.int64)
+    matching = np.asarray(matching, np.int64)
+    tool, centre, radius = draw_tool(points, matching, fixed, rng, R["tool_radius"],
+                                     R["fixed_clearance"])
+    body = create_body(points, tets, fixed=np.asarray(fixed), loaded=tool, matching=matching,
+                       comm=comm or MPI.COMM_WORLD)
+    control = Control(body, "nodal")
+    normal = _vertex_normals(points, tets, control.nodes).sum(axis=0)
+    forces, traj = force_trajectory(rng, steps, normal, R)
+    model = ForwardModel(body, material)
+    share = np.tile(1.0 / len(control.nodes), len(control.nodes))[:, None]
+
+    def tool_move(scale):
+        model.solve(control.load((scale * share * forces[0]).ravel()))
+        u = body.to_input_order(model.u.x.array.reshape(-1, 3))
+        return float(np.linalg.norm(u[tool].mean(axis=0)))
+
+    # the first force's size, by secant steps from a linear guess
+    target = float(rng.uniform(*R["tool_displacement"]))
+    scale = 0.1 * target / tool_move(0.1)
+    prev = (0.0, 0.0)
+    for _ in range(30):
+        if scale > R["max_force"]:
+            raise ValueError(f"moving the tool by {target:.3g} m needs more than "
+                             f"{R['max_force']} N")
+        move = tool_move(scale)
+        if abs(move - target) <= 1e-3 * target:
+            break
+        new = scale + (target - move) * (scale - prev[0]) / (move - prev[1])
+        prev, scale = (scale, move), float(np.clip(new, 0.5 * scale, 2.0 * scale))
+    forces = scale * forces
+    traj["first_force_N"], traj["tool_displacement"] = float(scale), target
+    tris = body.zones["matching"].triangles
+    start = int(np.argmin(np.linalg.norm(points[tris].mean(axis=1) - centre, axis=1)))
+    view = float(rng.uniform(*R["view"]))
+    patch = connected_patch(points, tris, view, rng, seed_triangle=start)
+    clouds, positions = [], []
+    for f in forces:
+        model.solve(control.load((share * f).ravel()))
+        X = points + body.to_input_order(model.u.x.array.reshape(-1, 3))
+        cloud = sample_on_triangles(X, tris[patch], int(R["points"]), rng)
+        if noise > 0:
+            cloud = cloud + rng.normal(0.0, noise, cloud.shape)
+        clouds.append(cloud)
+        positions.append(X)
+    meta = {"seed": int(seed), "steps": int(steps), "noise": float(noise), "recipe": R,
+            "trajectory": traj, "tool_nodes": int(len(tool)), "tool_radius": radius,
+            "tool_centre": centre.tolist(), "view_fraction": view,
+            "material": type(material).__name__,
+            "material_parameters": {k: float(v) for k, v in vars(material).items()
+                                    if isinstance(v, (int, float))},
+            "source": source, "n_nodes": int(len(points)),
+            "peak_displacement": float(max(np.linalg.norm(X - points, axis=1).max()
+                                            for X in positions)),
+            "time": time.perf_counter() - t0}
+    return ForceSequence(clouds=np.array(clouds), forces=forces, positions=np.array(positions),
+                         tool_nodes=tool, tool_centre=centre, tool_radius=radius,
+                         metadata=meta)
+
+
+__all__ = ["COVERAGE_BANDS", "ForceSequence", "SparseCase", "admissible_nodes",
+           "connected_patch", "draw_tool", "generate_force_sequence", "generate_sparse_case",
            "input_tetrahedra", "interior_points", "random_rigid", "sample_on_triangles"]

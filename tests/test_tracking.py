@@ -258,6 +258,25 @@ def test_benchmark_runs_on_three_steps(data_dir, tmp_path):
     assert row["error_percent"] < 20
 
 
+@pytest.mark.data
+@pytest.mark.skipif(MPI.COMM_WORLD.size > 1, reason="the benchmark is a serial run")
+def test_benchmark_makes_and_runs_held_out_sequences(data_dir, tmp_path):
+    # sequences made like the published ones on mesh-default, run on mesh-remeshed
+    out, seqs = tmp_path / "held.json", tmp_path / "held"
+    subprocess.run([sys.executable, str(ROOT / "benchmarks" / "force_sequences.py"),
+                    "--data", str(data_dir), "--model", "linear", "--held-out", "1",
+                    "--steps", "3", "--held-out-dir", str(seqs), "--json", str(out)],
+                   check=True, capture_output=True)
+    result = json.loads(out.read_text())
+    (row,) = result["sequences"]
+    assert result["held_out"] == 1 and row["sequence"].startswith("h")
+    assert row["steps"] == 3 and row["converged_steps"] == 3, row["reasons"]
+    folder = seqs / "linear" / row["sequence"]
+    assert len(list((folder / "pointclouds").glob("pc*.txt"))) == 50
+    assert np.load(folder / "true-forces.npy").shape == (50, 3)
+    assert row["error_percent"] < 20
+
+
 def test_a_shared_reduced_operator_gives_the_same_functional(box_mesh):
     model, control, truths, clouds = _sequence(box_mesh)
     first = lr.ReducedFunctional(model, control, lr.Misfit(model.body, clouds[0]))
