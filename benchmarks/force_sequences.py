@@ -2,8 +2,9 @@
 
 Every sequence is registered on mesh-remeshed (the data were generated on
 mesh-default: no inverse crime) with its remeshed admissible zone, the nodal
-control, and the `Tracker`'s defaults (the paper's sequence stopping rule, warm
-starts). Prints, per sequence: evaluations per update, mean update time excluding
+control for the linear model (the paper's) and the l2 traction for the neo-Hookean
+one (``--control``, see `AUTO_CONTROL`), and the `Tracker`'s defaults (the paper's
+sequence stopping rule, warm starts). Prints, per sequence: evaluations per update, mean update time excluding
 the first cloud (a cold start), mean relative error of the resultant
 |f - f_true| / |f_true| (over the updates, as the authors average it, and over
 every step; a step whose true force is zero, the last of the neo-Hookean s5, is left
@@ -12,16 +13,18 @@ out of it and its force given in the JSON), converged steps and the set-up time.
 Usage:
     python benchmarks/force_sequences.py [--data DIR] [--model linear neohookean]
         [--sequences s1 s2 ...] [--steps N] [--first-step gauss-newton|unit]
-        [--linearised auto|on|off] [--held-out N [--seed S] [--held-out-dir DIR]]
+        [--linearised auto|on|off] [--control auto|nodal|l2]
+        [--held-out N [--seed S] [--held-out-dir DIR]]
         [--json FILE]
 
 ``--held-out N``: instead of the published sequences, N sequences made like them
 (`liverreg.synthetic.generate_force_sequence`: another tool place, direction, size
-and path per seed, generated on mesh-default with the model's material, registered
-on mesh-remeshed with its anterior nodes within 1.5 tool radii as the admissible
-zone), seeds S, S+1, ... (default 1); a seed whose pull cannot be made (more than
-6 N, or a failed solve) is reported and the next one drawn. They are written to
-DIR (default a temporary folder) in the published layout.
+and path per seed, generated on mesh-default with the model's material and the
+recipe its published sequences show (`RECIPES`), registered on mesh-remeshed with
+its anterior nodes within 1.5 tool radii as the admissible zone), seeds S, S+1, ...
+(default 1); a seed whose pull cannot be made (beyond the recipe's largest force,
+or a failed solve) is reported and the next one drawn. They are written to DIR
+(default a temporary folder) in the published layout.
 
 ``--linearised``: the `Tracker`'s linearised steps (default "auto": on for the
 neo-Hookean model); "off" runs L-BFGS-B on Phi itself, for a side-by-side comparison.
@@ -56,6 +59,21 @@ AUTHORS = {"linear": {"ms": [710, 440, 510, 680, 700], "evals": [11.1, 6.7, 8.0,
 
 
 LINEARISED = {"auto": "auto", "on": True, "off": False}
+#: --control auto: the paper's nodal forces for the linear model; for a hyperelastic
+#: one the l2 traction, whose steps are tractions rather than forces on single nodes
+#: (a point force on a hyperelastic body has no finite-energy equilibrium, and near
+#: one the discrete body has limit points; see benchmarks/README.md)
+AUTO_CONTROL = {"linear": "nodal", "neohookean": "l2"}
+#: --held-out: `liverreg.synthetic.SEQUENCE_RECIPE` (drawn from the published
+#: neo-Hookean sequences) with, for the linear model, what its published sequences
+#: show instead: 3-7 tool nodes within 5-7 mm, the tool moved by 48-74 mm by 5-8.7 N,
+#: a size within 10 % and a turn of 1-7 degrees over the 50 frames, never let go, and
+#: an admissible zone within 2.2-4 tool radii (18-27 remeshed nodes)
+RECIPES = {"neohookean": {},
+           "linear": {"tool_radius": (0.005, 0.007), "admissible": 3.0,
+                      "tool_displacement": (0.045, 0.075),
+                      "max_force": 12.0, "growth": (0.9, 1.1), "release": 0.0,
+                      "turn": (0.0, 8.0)}}
 
 
 def run_sequence(data: Path, model_name: str, seq: str, steps: int | None, first_step: str,
@@ -120,7 +138,7 @@ def held_out_sequences(data: Path, model_name: str, count: int, seed: int, steps
     them), seeds from ``seed`` on, skipping the draws that cannot be made."""
     from liverreg.forward import ConvergenceError
     from liverreg.mesh import read_mesh_file
-    from liverreg.synthetic import SEQUENCE_RECIPE, admissible_nodes, generate_force_sequence
+    from liverreg.synthetic import admissible_nodes, generate_force_sequence
 
     gen, rec = data / "liver" / "mesh-default", data / "liver" / "mesh-remeshed"
     P, T, _, _ = read_mesh_file(gen / "liver.msh")
@@ -132,14 +150,15 @@ def held_out_sequences(data: Path, model_name: str, count: int, seed: int, steps
         t0 = time.perf_counter()
         try:
             sq = generate_force_sequence(P, T, fixed, match, MATERIALS[model_name](), s,
-                                         steps=steps, source="mesh-default")
+                                         steps=steps, recipe=RECIPES[model_name],
+                                         source="mesh-default")
         except (ValueError, ConvergenceError) as e:
             say(f"# seed {s}: not made ({e})")
             s += 1
             continue
         name = f"h{s}"
         adm = admissible_nodes(Q, match_rec, sq.tool_centre,
-                               SEQUENCE_RECIPE["admissible"] * sq.tool_radius)
+                               sq.metadata["recipe"]["admissible"] * sq.tool_radius)
         if COMM.rank == 0:
             sq.save(out / name, admissible=adm)
         COMM.barrier()
@@ -165,8 +184,9 @@ def main(argv=None):
     p.add_argument("--steps", type=int, default=None, help="clouds per sequence (all: 50)")
     p.add_argument("--first-step", default="gauss-newton", choices=lr.tracking.FIRST_STEPS)
     p.add_argument("--linearised", default="auto", choices=sorted(LINEARISED))
-    p.add_argument("--control", default="nodal", choices=lr.control.INNER_PRODUCTS,
-                   help="the control's inner product (default nodal, the paper's)")
+    p.add_argument("--control", default="auto", choices=("auto", *lr.control.INNER_PRODUCTS),
+                   help="the control's inner product (default auto: nodal, the paper's, for "
+                   "the linear model, l2 for the neo-Hookean one)")
     p.add_argument("--held-out", type=int, default=0, metavar="N",
                    help="N sequences made like the published ones instead of them")
     p.add_argument("--seed", type=int, default=1, help="first seed of --held-out")
@@ -179,7 +199,8 @@ def main(argv=None):
     if not (data / "liver" / "mesh-remeshed").is_dir():
         say(f"published data not found at {data} (give --data DIR): nothing measured")
         return 0
-    say(f"# liverreg force tracking, mesh-remeshed, {args.control} control, first step "
+    say(f"# liverreg force tracking, mesh-remeshed, control {args.control} "
+        f"({', '.join(f'{m} {AUTO_CONTROL[m]}' for m in args.model)} when auto), first step "
         f"{args.first_step}, linearised steps {args.linearised}; "
         f"{time.strftime('%Y-%m-%d')} on {platform.node()}")
     say(f"# load average at the start: {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores; "
@@ -203,7 +224,8 @@ def main(argv=None):
             todo = [(seq, None) for seq in args.sequences]
         for seq, sdir in todo:
             r = run_sequence(data, model_name, seq, args.steps, args.first_step,
-                             args.linearised, sdir, args.control)
+                             args.linearised, sdir,
+                             AUTO_CONTROL[model_name] if args.control == "auto" else args.control)
             rows.append(r)
             a = AUTHORS.get(model_name)
             i = int(seq[1:]) - 1 if sdir is None else -1
