@@ -4,8 +4,9 @@ Every sequence is registered on mesh-remeshed (the data were generated on
 mesh-default: no inverse crime) with its remeshed admissible zone, the nodal
 control for the linear model (the paper's) and the l2 traction for the neo-Hookean
 one (``--control``, see `AUTO_CONTROL`), and the `Tracker`'s defaults (the paper's
-sequence stopping rule, warm starts). Prints, per sequence: evaluations per update, mean update time excluding
-the first cloud (a cold start), mean relative error of the resultant
+sequence stopping rule, warm starts). Prints, per sequence: evaluations per update,
+mean update time excluding the first cloud (a cold start), mean relative error of
+the resultant
 |f - f_true| / |f_true| (over the updates, as the authors average it, and over
 every step; a step whose true force is zero, the last of the neo-Hookean s5, is left
 out of it and its force given in the JSON), converged steps and the set-up time.

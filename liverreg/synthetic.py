@@ -1,4 +1,5 @@
-"""Synthetic sparse-data cases: a deformed organ seen partially, with its true interior targets.
+"""Synthetic cases: sparse-data registration (a deformed organ seen partially, with its
+true interior targets) and force tracking (a tool pulling over a sequence of frames).
 
 No hospital data leaves the hospital, so the benchmark makes its own, in the
 setting of the Sparse Data Challenge:
@@ -20,6 +21,13 @@ setting of the Sparse Data Challenge:
 
 A case holds points only, no mesh: generate on one mesh and register on another
 (refined or re-meshed) of the same organ, so that there is no inverse crime.
+
+Force sequences (`generate_force_sequence`, the held-out cases of
+``benchmarks/force_sequences.py --held-out``) follow `SEQUENCE_RECIPE`, read off the
+published sequences: a tool on the matching surface, its resultant spread evenly
+over its nodes, sized to move it by a drawn distance at the first frame, then
+growing, shrinking or let go while it turns; each frame solved from the last one's
+equilibrium and seen as a fresh cloud on a patch around the tool.
 """
 
 from __future__ import annotations

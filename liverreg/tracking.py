@@ -58,10 +58,16 @@ estimate's nodal forces (which partly cancel one another) have a limit point wit
 With ``trial_load_steps=1`` (the model's ``warm_load_steps`` during the update) a
 trial whose solve from near equilibrium fails is rejected at once and the trust
 region, or L-BFGS-B's line search, shortens the step; a solve from rest keeps its
-load steps. On the reproducible path (``refactor_iterations=20``) it made s4 4.4
-times faster with every step converged; on the timed path two runs were mixed (s5
-3.2 against 11.4 s per update in one, s4 34.9 against 5.6 s in the other), so it is
-not the default.
+load steps. With the nodal control and ``refactor_iterations=20`` it made s4 4.4
+times faster with every step converged; with the timed refactorisation rule two runs
+were mixed (s5 3.2 against 11.4 s per update in one, s4 34.9 against 5.6 s in the
+other), so it is not the default.
+
+The control of a hyperelastic model: prefer ``Control(body, "l2")``. With
+``"nodal"`` L-BFGS-B's steps are forces on single nodes, and a point force on a
+hyperelastic body has no finite-energy equilibrium: near one the discrete body has
+limit points, where every trial solve fails (on a held-out sequence, an estimate
+with 1.4 of its 3.2 N on one node failed every frame; see benchmarks/README.md).
 
 First trial step (``first_step="gauss-newton"``, the default): L-BFGS-B's first
 step of each run has unit length in its variable whatever the problem's scale (a
