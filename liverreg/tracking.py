@@ -258,6 +258,9 @@ class Tracker:
         self._lin: LinearisedFunctional | None = None  # at the last good control
         self._radius = np.inf  # the trust radius of linearised steps (control units)
         self._verified: LinearisedFunctional | None = None  # the last one built
+        # the equilibrium of the last good control (linearised steps): a frame that has
+        # to solve there again starts from it, not from the model's nearest state by load
+        self._current_state: np.ndarray | None = None
         self._carry = True  # whether S may be carried to a trial point (see the module)
         self.model, self.control = model, control
         self.rule, self.gtol, self.maxiter = rule, gtol, int(maxiter)
@@ -400,7 +403,7 @@ class Tracker:
         self.objective_scale = float(state["objective_scale"])
         self.current = current
         # linearised steps: the next frame linearises at the restored control
-        self._lin = self._verified = None
+        self._lin = self._verified = self._current_state = None
         radius = state.get("radius")
         self._radius = np.inf if radius is None else float(radius)
 
@@ -444,6 +447,10 @@ class Tracker:
         reused = lin if lin is not None and np.array_equal(lin.c0, c) else None
         used, e_start = [], reused.evaluations if reused is not None else 0
         if reused is None:
+            if self._current_state is not None:
+                # after a failed frame the model's memory holds other states, from
+                # which Newton may fail at c every frame; c's own is an equilibrium
+                self.model.start_from(self._current_state, ctl.load(c))
             lin = self._lin = LinearisedFunctional(rf, c)
             used.append(lin)
         elif not lin.exact:  # a carried S: Phi's gradient for this cloud corrects it
@@ -572,6 +579,7 @@ class Tracker:
                 verified = lin
             reason = f"{reason} (finished on Phi: {finish})"
         self.current, self._radius, self._verified = c, radius, verified
+        self._current_state = lin.state
         value, grad = lin.evaluate(c)  # also the projections at c, for the RMS distance
         mf = rf.misfit
         rms = mf.rms()

@@ -207,6 +207,38 @@ def test_a_linearised_step_whose_solves_fail_keeps_the_last_good_control(box_mes
     assert not nxt.failed and nxt.converged and err < 0.03, (nxt.reason, err)
 
 
+def test_a_frame_solving_again_at_the_last_good_control_starts_from_its_state(
+        box_mesh, monkeypatch):
+    # a failed frame can leave the model's memory full of other states and no
+    # linearisation at the last good control: the next frame solves there again,
+    # from that control's own equilibrium (no Newton iteration), not from the
+    # nearest remembered state by load (from which Newton may fail every frame)
+    model, control, truths, clouds = _sequence(box_mesh, "neohookean")
+    tracker = lr.Tracker(model, control, gtol=1e-6)
+    for cloud in clouds[:3]:
+        tracker.update(cloud)
+    good = tracker.current.copy()
+    for s in np.linspace(1.3, 1.6, model.warm_starts):
+        model.solve(control.load(s * good))  # the memory: states of other loads
+    tracker._lin = None  # as a frame that failed after linearising elsewhere leaves it
+    solve, first = model.solve, []
+
+    def counting(load=None):
+        n = model.newton_iterations
+        try:
+            return solve(load)
+        finally:
+            first.append((model.newton_iterations - n, load))
+
+    monkeypatch.setattr(model, "solve", counting)
+    nxt = tracker.update(clouds[3])
+    iterations, load = first[0]
+    assert np.allclose(load, control.load(good), rtol=0, atol=1e-14)
+    assert iterations == 0, iterations
+    err = np.linalg.norm(nxt.force - truths[3]) / np.linalg.norm(truths[3])
+    assert nxt.converged and err < 0.03, (nxt.reason, err)
+
+
 def test_an_unstable_trial_state_is_never_taken(box_mesh, monkeypatch):
     """A trial point whose equilibrium the factorisation finds unstable is rejected:
     the step goes on from a smaller trust region and reports another state."""
