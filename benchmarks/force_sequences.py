@@ -78,7 +78,8 @@ RECIPES = {"neohookean": {},
 
 
 def run_sequence(data: Path, model_name: str, seq: str, steps: int | None, first_step: str,
-                 linearised: str = "auto", sdir: Path | None = None, control: str = "nodal"):
+                 linearised: str = "auto", sdir: Path | None = None, control: str = "nodal",
+                 trial_load_steps: int | None = None):
     mesh = data / "liver" / "mesh-remeshed"
     sdir = sdir or data / "liver" / "sequences" / model_name / seq
     t0 = time.perf_counter()
@@ -90,6 +91,7 @@ def run_sequence(data: Path, model_name: str, seq: str, steps: int | None, first
     model = lr.ForwardModel(body, MATERIALS[model_name]())
     control = lr.Control(body, control)
     tracker = lr.Tracker(model, control, first_step=first_step,
+                         trial_load_steps=trial_load_steps,
                          linearised=LINEARISED[linearised])
     t_model = time.perf_counter() - t0
     clouds = sorted((sdir / "pointclouds").glob("pc*.txt"))[:steps]
@@ -188,6 +190,8 @@ def main(argv=None):
     p.add_argument("--control", default="auto", choices=("auto", *lr.control.INNER_PRODUCTS),
                    help="the control's inner product (default auto: nodal, the paper's, for "
                    "the linear model, l2 for the neo-Hookean one)")
+    p.add_argument("--trial-load-steps", type=int, default=None, metavar="N",
+                   help="the Tracker's trial_load_steps (default None: the model's)")
     p.add_argument("--held-out", type=int, default=0, metavar="N",
                    help="N sequences made like the published ones instead of them")
     p.add_argument("--seed", type=int, default=1, help="first seed of --held-out")
@@ -226,7 +230,8 @@ def main(argv=None):
         for seq, sdir in todo:
             r = run_sequence(data, model_name, seq, args.steps, args.first_step,
                              args.linearised, sdir,
-                             AUTO_CONTROL[model_name] if args.control == "auto" else args.control)
+                             AUTO_CONTROL[model_name] if args.control == "auto" else args.control,
+                             args.trial_load_steps)
             rows.append(r)
             a = AUTHORS.get(model_name)
             i = int(seq[1:]) - 1 if sdir is None else -1
@@ -247,6 +252,7 @@ def main(argv=None):
         Path(args.json).write_text(json.dumps({"sequences": rows, "first_step": args.first_step,
                                                "linearised": args.linearised,
                                                "control": args.control,
+                                               "trial_load_steps": args.trial_load_steps,
                                                "held_out": args.held_out,
                                                "seed": args.seed if args.held_out else None,
                                                "date": time.strftime("%Y-%m-%d"),
