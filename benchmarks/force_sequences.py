@@ -90,9 +90,9 @@ def run_sequence(data: Path, model_name: str, seq: str, steps: int | None, first
     t0 = time.perf_counter()
     model = lr.ForwardModel(body, MATERIALS[model_name]())
     control = lr.Control(body, control)
+    extra = {} if trial_load_steps is None else {"trial_load_steps": trial_load_steps}
     tracker = lr.Tracker(model, control, first_step=first_step,
-                         trial_load_steps=trial_load_steps,
-                         linearised=LINEARISED[linearised])
+                         linearised=LINEARISED[linearised], **extra)
     t_model = time.perf_counter() - t0
     clouds = sorted((sdir / "pointclouds").glob("pc*.txt"))[:steps]
     truth = np.load(sdir / "true-forces.npy")[: len(clouds)]
@@ -191,7 +191,7 @@ def main(argv=None):
                    help="the control's inner product (default auto: nodal, the paper's, for "
                    "the linear model, l2 for the neo-Hookean one)")
     p.add_argument("--trial-load-steps", type=int, default=None, metavar="N",
-                   help="the Tracker's trial_load_steps (default None: the model's)")
+                   help="the Tracker's trial_load_steps (default: the Tracker's, 1)")
     p.add_argument("--held-out", type=int, default=0, metavar="N",
                    help="N sequences made like the published ones instead of them")
     p.add_argument("--seed", type=int, default=1, help="first seed of --held-out")

@@ -46,7 +46,7 @@ model Phi_lin is Phi, which is why the mode is for nonlinear ones. A frame that
 needs more than `MAX_TRIALS` trial points, or whose linearisation offers no decrease
 that round-off resolves, is finished by L-BFGS-B on Phi itself.
 
-Trial points beyond a limit point (``trial_load_steps``, a nonlinear model, off by
+Trial points beyond a limit point (``trial_load_steps``, a nonlinear model, on by
 default): a trial's solve starts from a nearby equilibrium, and when Newton fails
 from there the load is, more often than not, beyond a limit point of the path from
 that equilibrium. On the published neo-Hookean sequences (first 13-20 frames each),
@@ -59,9 +59,12 @@ With ``trial_load_steps=1`` (the model's ``warm_load_steps`` during the update) 
 trial whose solve from near equilibrium fails is rejected at once and the trust
 region, or L-BFGS-B's line search, shortens the step; a solve from rest keeps its
 load steps. With the nodal control and ``refactor_iterations=20`` it made s4 4.4
-times faster with every step converged; with the timed refactorisation rule two runs
-were mixed (s5 3.2 against 11.4 s per update in one, s4 34.9 against 5.6 s in the
-other), so it is not the default.
+times faster with every step converged (with the timed refactorisation rule two runs
+were mixed). With the l2 control and the counted rule it changed the path of 3 of 8
+sequences (s3, s4 and a held-out one) and all three for the better: 1.6 against 5.6,
+2.6 against 3.4 and 3.3 against 4.2 s per update, 47 against 46, 50 against 50 and 50
+against 49 converged steps (benchmarks/README.md). ``trial_load_steps=None`` gives the
+model's own load steps.
 
 The control of a hyperelastic model: prefer ``Control(body, "l2")``. With
 ``"nodal"`` L-BFGS-B's steps are forces on single nodes, and a point force on a
@@ -224,7 +227,7 @@ class Tracker:
         trial_load_steps: the model's ``warm_load_steps`` during an update: how
             many load steps a solve that starts near equilibrium may take (1: none,
             the trial is rejected at Newton's first failure; see the module).
-            Default None: the model's own setting (load steps as for any solve).
+            Default 1; None: the model's own setting (load steps as for any solve).
     """
 
     def __init__(self, model: ForwardModel, control: Control, *, bounds=None,
@@ -234,7 +237,7 @@ class Tracker:
                  reduced_operator="auto", loss: str = "l2", delta: float | None = None,
                  trim: float = 0.1, moment_point=(0.0, 0.0, 0.0), plausibility: bool = False,
                  solve_accuracy: float | None = SOLVE_ACCURACY, linearised="auto",
-                 trial_load_steps: int | None = None):
+                 trial_load_steps: int | None = 1):
         if model.body is not control.body:
             raise ValueError("model and control must be built on the same body")
         if rule not in RULES:

@@ -153,7 +153,10 @@ def test_trial_solves_take_the_trackers_load_steps_and_the_model_keeps_its_own(
     seen.clear()
     monkeypatch.setattr(model, "solve", spy)
     lr.Tracker(model, control, reduced_operator=False).update(clouds[0])  # the default
-    assert seen and set(seen) == {5}
+    assert seen and set(seen) == {1} and model.warm_load_steps == 5
+    seen.clear()
+    lr.Tracker(model, control, reduced_operator=False, trial_load_steps=None).update(clouds[0])
+    assert seen and set(seen) == {5}  # the model's own
     with pytest.raises(ValueError, match="trial_load_steps"):
         lr.Tracker(model, control, trial_load_steps=0)
 
