@@ -188,6 +188,16 @@ def random_rigid(rng, centre, max_angle_deg: float, max_shift: float) -> np.ndar
     return compose(R, centre - R @ centre + shift)
 
 
+def vertex_normal_sums(points: np.ndarray, triangles: np.ndarray, normals: np.ndarray
+                       ) -> np.ndarray:
+    """(n, 3) area-weighted sums of the unit ``normals`` of ``triangles`` at each node."""
+    vn = np.zeros((len(points), 3))
+    weighted = normals * triangle_areas(points, triangles)[:, None]
+    for k in range(3):
+        np.add.at(vn, triangles[:, k], weighted)
+    return vn
+
+
 def contact_traction(body: Body, control: Control, tets: np.ndarray, rng,
                      n_patches: int) -> tuple[np.ndarray, list[dict]]:
     """A smooth random contact traction on the loaded zone (unit scale), and its patches."""
@@ -196,10 +206,7 @@ def contact_traction(body: Body, control: Control, tets: np.ndarray, rng,
     normals = outward_normals(P, bnd, opp)
     loaded = np.isin(triangle_keys(bnd, body.n_input),
                      triangle_keys(body.zones["loaded"].triangles, body.n_input))
-    vn = np.zeros((body.n_input, 3))
-    area = triangle_areas(P, bnd[loaded])
-    for k in range(3):  # area-weighted vertex normals of the loaded surface
-        np.add.at(vn, bnd[loaded][:, k], normals[loaded] * area[:, None])
+    vn = vertex_normal_sums(P, bnd[loaded], normals[loaded])  # of the loaded surface
     nodes = control.nodes
     x = P[nodes]
     diag = np.linalg.norm(P.max(axis=0) - P.min(axis=0))
@@ -401,11 +408,7 @@ class ForceSequence:
 def _vertex_normals(points: np.ndarray, tets: np.ndarray, nodes: np.ndarray) -> np.ndarray:
     """Area-weighted outward normals of the boundary at ``nodes`` (unit, (k, 3))."""
     bnd, opp = boundary_triangles(tets)
-    n = outward_normals(points, bnd, opp) * triangle_areas(points, bnd)[:, None]
-    vn = np.zeros((len(points), 3))
-    for k in range(3):
-        np.add.at(vn, bnd[:, k], n)
-    vn = vn[nodes]
+    vn = vertex_normal_sums(points, bnd, outward_normals(points, bnd, opp))[nodes]
     return vn / np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-300)
 
 
@@ -463,11 +466,10 @@ def force_trajectory(rng, steps: int, normal: np.ndarray, recipe: dict | None = 
     axis = np.cross(d0, rng.normal(size=3))
     axis /= np.linalg.norm(axis)
     turn = np.radians(rng.uniform(*R["turn"]))
-    m0 = 1.0
     s = np.linspace(0.0, 1.0, steps)
     release = bool(rng.random() < R["release"])
     growth = 0.0 if release else float(rng.uniform(*R["growth"]))
-    mag = m0 * (np.cos(0.5 * np.pi * s) if release else 1.0 + (growth - 1.0) * s)
+    mag = np.cos(0.5 * np.pi * s) if release else 1.0 + (growth - 1.0) * s
     if release:
         mag[-1] = 0.0  # cos(pi/2) is 6e-17, not the zero a let-go tool gives
     dirs = Rotation.from_rotvec(np.outer(s * turn, axis)).apply(d0)
