@@ -21,6 +21,10 @@ from .misfit import LinearSurface, Misfit
 
 #: "auto" uses the reduced operator for linear models up to this many control dofs
 DENSE_LIMIT = 600
+#: equilibria of recent evaluations kept (nonlinear model; a state each, a few hundred
+#: kB on a liver): enough that an accepted iterate, asked for again at each L-BFGS-B
+#: iteration, outlives the line search's trial points
+STATES_KEPT = 32
 #: the arrays of a reduced operator (shared by functionals on one model, see ``share``)
 _OPERATOR = ("_u0", "_surface", "_X", "_u0_owned")
 
@@ -63,6 +67,11 @@ class ReducedFunctional:
         self._cache: OrderedDict[bytes, tuple[float, np.ndarray]] = OrderedDict()
         self._cache_size = cache_size
         self._state = None  # the control the model's state was last solved for
+        # the equilibria of the recent evaluations (nonlinear model): they do not
+        # depend on the cloud, so a new cloud keeps them; `displacement` restores one
+        # instead of solving again from wherever the model is (near a limit point a
+        # solve from elsewhere can fail where the evaluation succeeded)
+        self._states: OrderedDict[bytes, np.ndarray] = OrderedDict()
         self.dense = reduced_operator is True or (
             reduced_operator == "auto" and model.material.is_linear and control.size <= DENSE_LIMIT)
         if share is not None:
@@ -155,6 +164,8 @@ class ReducedFunctional:
         """Phi(c) and its derivative dPhi/dc (Euclidean, control vector)."""
         c = self.control.check(c)
         key = c.tobytes()
+        if key in self._states:
+            self._states.move_to_end(key)  # an iterate asked for again stays kept
         if key in self._cache:
             self._cache.move_to_end(key)
             value, grad = self._cache[key]
@@ -167,8 +178,14 @@ class ReducedFunctional:
             value, grad = self.misfit.linear_value_and_gradient(self._surface, c)
             t2 = time.perf_counter()
         else:
-            u = self.model.solve(self.control.load(c))
+            load = self.control.load(c)
+            if key in self._states:  # solved here before (for another cloud, or evicted)
+                self.model.start_from(self._states[key], load)
+            u = self.model.solve(load)
             self._state = (self.model.solves, c.copy())
+            self._states[key] = u.x.array.copy()
+            if len(self._states) > STATES_KEPT:
+                self._states.popitem(last=False)
             t1 = time.perf_counter()
             value, dJ = self.misfit.value_and_gradient(u.x.array.reshape(-1, 3))
             t2 = time.perf_counter()
@@ -210,6 +227,8 @@ class ReducedFunctional:
                 u = self.model.u
                 u.x.array[: self._X.shape[0]] = self._u0_owned + self._X @ c
                 u.x.scatter_forward()
+            elif c.tobytes() in self._states:  # an equilibrium solved here before
+                self.model.start_from(self._states[c.tobytes()], self.control.load(c))
             else:
                 self.model.solve(self.control.load(c))
             self._state = (self.model.solves, c.copy())

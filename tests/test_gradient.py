@@ -66,3 +66,26 @@ def test_cache_returns_without_solving(box_mesh):
     n = rf.evaluations
     v2, g2 = rf.evaluate(c_true * 0.5)
     assert rf.evaluations == n and v1 == v2 and np.array_equal(g1, g2)
+
+
+def test_a_control_evaluated_before_is_solved_from_its_own_equilibrium(box_mesh):
+    # an accepted iterate asked for again after its cached value is gone (a new cloud,
+    # or many trial points since) starts from the equilibrium found there, not from
+    # wherever the model is: no Newton iteration, the same state, the same Phi
+    rf, c_true = scene(box_mesh, "neohookean", "l2")
+    model = rf.model
+    c = 0.8 * c_true
+    v1, g1 = rf.evaluate(c)
+    u1 = model.u.x.array.copy()
+    for s in np.linspace(1.2, 1.5, rf._cache_size + 1):  # more than the value cache holds
+        rf.evaluate(s * c_true)
+    rf.set_points(rf.misfit.points)  # a new cloud: every cached value is dropped
+    n = model.newton_iterations
+    v2, g2 = rf.evaluate(c)
+    assert model.newton_iterations == n, model.newton_iterations - n
+    assert np.array_equal(model.u.x.array, u1)
+    assert np.isclose(v1, v2, rtol=1e-12) and np.allclose(g1, g2, rtol=1e-9, atol=0)
+    # and the displacement of an earlier control is that equilibrium, not a new solve
+    rf.evaluate(1.5 * c_true)
+    n = model.newton_iterations
+    assert np.array_equal(rf.displacement(c).x.array, u1) and model.newton_iterations == n

@@ -224,6 +224,7 @@ def test_a_frame_solving_again_at_the_last_good_control_starts_from_its_state(
     for s in np.linspace(1.3, 1.6, model.warm_starts):
         model.solve(control.load(s * good))  # the memory: states of other loads
     tracker._lin = None  # as a frame that failed after linearising elsewhere leaves it
+    tracker.rf._states.clear()  # and with the functional's kept equilibria gone
     solve, first = model.solve, []
 
     def counting(load=None):
@@ -239,6 +240,42 @@ def test_a_frame_solving_again_at_the_last_good_control_starts_from_its_state(
     assert np.allclose(load, control.load(good), rtol=0, atol=1e-14)
     assert iterations == 0, iterations
     err = np.linalg.norm(nxt.force - truths[3]) / np.linalg.norm(truths[3])
+    assert nxt.converged and err < 0.03, (nxt.reason, err)
+
+
+def test_a_frame_whose_last_iterate_cannot_be_solved_again_ends_at_its_start(
+        box_mesh, monkeypatch):
+    # L-BFGS-B on Phi finishes a frame; if the linearisation at its answer cannot be
+    # built (the solve fails there), the frame ends at its starting control, whose
+    # state is known: a step that is not converged, never a failed one or a wrong state
+    import liverreg.tracking as tracking
+
+    model, control, truths, clouds = _sequence(box_mesh, "neohookean")
+    tracker = lr.Tracker(model, control, gtol=1e-6)
+    for cloud in clouds[:3]:
+        tracker.update(cloud)
+    start = tracker.current.copy()
+    real = tracking.LinearisedFunctional
+
+    def failing_after_phi(rf, c):
+        if not np.array_equal(c, start):
+            raise lr.ConvergenceError("Newton did not converge (injected)")
+        return real(rf, c)
+
+    monkeypatch.setattr(tracking, "MAX_TRIALS", 0)  # straight to L-BFGS-B on Phi
+    monkeypatch.setattr(tracking, "LinearisedFunctional", failing_after_phi)
+    step = tracker.update(clouds[3])
+    assert not step.failed and not step.converged, step.reason
+    assert "could not be solved again" in step.reason, step.reason
+    assert np.array_equal(step.control, start) and np.array_equal(tracker.current, start)
+    assert np.allclose(step.force, control.resultant(start))
+    model.start_from(np.zeros_like(model.u.x.array), None)
+    model.solve(control.load(start))  # the state reported is the start's equilibrium
+    ref = model.body.to_input_order(model.u.x.array.reshape(-1, 3))
+    assert np.allclose(step.displacement, ref, atol=1e-9 * np.abs(ref).max())
+    monkeypatch.undo()
+    nxt = tracker.update(clouds[4])
+    err = np.linalg.norm(nxt.force - truths[4]) / np.linalg.norm(truths[4])
     assert nxt.converged and err < 0.03, (nxt.reason, err)
 
 
