@@ -21,8 +21,8 @@ from .misfit import LinearSurface, Misfit
 
 #: "auto" uses the reduced operator for linear models up to this many control dofs
 DENSE_LIMIT = 600
-#: equilibria of recent evaluations kept (nonlinear model; a state each, a few hundred
-#: kB on a liver): enough that an accepted iterate, asked for again at each L-BFGS-B
+#: equilibria of recent evaluations kept (nonlinear model; a state each, 90 kB on the
+#: 3829-node liver): enough that an accepted iterate, asked for again at each L-BFGS-B
 #: iteration, outlives the line search's trial points
 STATES_KEPT = 32
 #: the arrays of a reduced operator (shared by functionals on one model, see ``share``)
@@ -68,9 +68,10 @@ class ReducedFunctional:
         self._cache_size = cache_size
         self._state = None  # the control the model's state was last solved for
         # the equilibria of the recent evaluations (nonlinear model): they do not
-        # depend on the cloud, so a new cloud keeps them; `displacement` restores one
-        # instead of solving again from wherever the model is (near a limit point a
-        # solve from elsewhere can fail where the evaluation succeeded)
+        # depend on the cloud, so a new cloud keeps them; `evaluate` and `displacement`
+        # start a control solved before from its own instead of from wherever the
+        # model is (near a limit point a solve from elsewhere can fail where the
+        # first one succeeded)
         self._states: OrderedDict[bytes, np.ndarray] = OrderedDict()
         self.dense = reduced_operator is True or (
             reduced_operator == "auto" and model.material.is_linear and control.size <= DENSE_LIMIT)

@@ -574,23 +574,24 @@ class Tracker:
             history.append(Iteration(len(history), phi, gn, self.model.solves - solves0,
                                      time.perf_counter() - t0))
         if finish:
-            c_start = c
-            c, reason, converged, extra = self._finish_on_phi(c, tol)
-            iterations += extra
-            if not np.array_equal(c, lin.c0):
-                try:  # at c's own equilibrium when Phi's evaluations kept it
+            c_start, reason = c, ""
+            try:
+                c, reason, converged, extra = self._finish_on_phi(c, tol)
+                iterations += extra
+                if not np.array_equal(c, lin.c0):  # at c's own equilibrium, when kept
                     lin = self._lin = LinearisedFunctional(rf, c)
                     used.append(lin)
                     verified = lin
-                except ConvergenceError as e:
-                    # never a wrong state: the frame ends where it started, whose
-                    # state is known, rather than failing
-                    log.info("step %d: the last iterate on Phi could not be solved again "
-                             "(%s); the frame ends at its start", k, e)
-                    c, converged = c_start, False
-                    reason = (f"{reason}; its last iterate could not be solved again, so "
-                              "the frame ends at its starting control")
-                    self.model.start_from(lin.state, ctl.load(c))
+            except ConvergenceError as e:
+                # its last iterate could not be solved again (from elsewhere, near a
+                # limit point): never a wrong state, nor a failed frame; the frame
+                # ends where it started, whose state is known
+                log.info("step %d: the last iterate on Phi could not be solved again "
+                         "(%s); the frame ends at its start", k, e)
+                c, converged = c_start, False
+                reason = ((f"{reason}; " if reason else "") + f"its last iterate could not be "
+                          f"solved again ({e}), so the frame ends at its starting control")
+                self.model.start_from(lin.state, ctl.load(c))
             reason = f"{reason} (finished on Phi: {finish})"
         self.current, self._radius, self._verified = c, radius, verified
         self._current_state = lin.state

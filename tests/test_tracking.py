@@ -243,8 +243,9 @@ def test_a_frame_solving_again_at_the_last_good_control_starts_from_its_state(
     assert nxt.converged and err < 0.03, (nxt.reason, err)
 
 
+@pytest.mark.parametrize("where", ["linearisation", "finish"])
 def test_a_frame_whose_last_iterate_cannot_be_solved_again_ends_at_its_start(
-        box_mesh, monkeypatch):
+        box_mesh, monkeypatch, where):
     # L-BFGS-B on Phi finishes a frame; if the linearisation at its answer cannot be
     # built (the solve fails there), the frame ends at its starting control, whose
     # state is known: a step that is not converged, never a failed one or a wrong state
@@ -262,8 +263,14 @@ def test_a_frame_whose_last_iterate_cannot_be_solved_again_ends_at_its_start(
             raise lr.ConvergenceError("Newton did not converge (injected)")
         return real(rf, c)
 
+    def failing_finish(c, tol):
+        raise lr.ConvergenceError("Newton did not converge (injected)")
+
     monkeypatch.setattr(tracking, "MAX_TRIALS", 0)  # straight to L-BFGS-B on Phi
-    monkeypatch.setattr(tracking, "LinearisedFunctional", failing_after_phi)
+    if where == "linearisation":
+        monkeypatch.setattr(tracking, "LinearisedFunctional", failing_after_phi)
+    else:  # minimize's own last evaluation of its answer
+        monkeypatch.setattr(tracker, "_finish_on_phi", failing_finish)
     step = tracker.update(clouds[3])
     assert not step.failed and not step.converged, step.reason
     assert "could not be solved again" in step.reason, step.reason
