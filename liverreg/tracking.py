@@ -44,7 +44,8 @@ the current control meets the stopping rule: the test L-BFGS-B on Phi itself wou
 apply, so the early stopping that regularises the problem is kept. For a linear
 model Phi_lin is Phi, which is why the mode is for nonlinear ones. A frame that
 needs more than `MAX_TRIALS` trial points, or whose linearisation offers no decrease
-that round-off resolves, is finished by L-BFGS-B on Phi itself.
+that round-off resolves, is finished by L-BFGS-B on Phi itself; if that answer cannot
+be solved again (near a limit point), the frame ends, not converged, at its start.
 
 Trial points beyond a limit point (``trial_load_steps``, a nonlinear model, on by
 default): a trial's solve starts from a nearby equilibrium, and when Newton fails
