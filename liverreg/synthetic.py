@@ -198,6 +198,11 @@ def vertex_normal_sums(points: np.ndarray, triangles: np.ndarray, normals: np.nd
     return vn
 
 
+def _material_parameters(material: Material) -> dict:
+    """The material's numeric parameters, for a case's metadata."""
+    return {k: float(v) for k, v in vars(material).items() if isinstance(v, (int, float))}
+
+
 def contact_traction(body: Body, control: Control, tets: np.ndarray, rng,
                      n_patches: int) -> tuple[np.ndarray, list[dict]]:
     """A smooth random contact traction on the loaded zone (unit scale), and its patches."""
@@ -333,8 +338,7 @@ def generate_sparse_case(body: Body, material: Material, seed: int,
         "n_patches": n_patches, "patches": patches, "peak": float(target_peak), "peak_of": peak_of,
         "peak_displacement": float(np.linalg.norm(u, axis=1).max()),
         "material": type(material).__name__,
-        "material_parameters": {k: float(v) for k, v in vars(material).items()
-                                if isinstance(v, (int, float))},
+        "material_parameters": _material_parameters(material),
         "source": source, "n_nodes": int(body.n_input), "n_points": int(m),
         "resultant_force": control.resultant(c).tolist(), "misaligned": bool(misalign),
         "target_depth": float(target_depth), "time": time.perf_counter() - t0,
@@ -567,8 +571,7 @@ def generate_force_sequence(points: np.ndarray, tets: np.ndarray, fixed: np.ndar
             "trajectory": traj, "tool_nodes": int(len(tool)), "tool_radius": radius,
             "tool_centre": centre.tolist(), "view_fraction": view,
             "material": type(material).__name__,
-            "material_parameters": {k: float(v) for k, v in vars(material).items()
-                                    if isinstance(v, (int, float))},
+            "material_parameters": _material_parameters(material),
             "source": source, "n_nodes": int(len(points)),
             "peak_displacement": float(max(np.linalg.norm(X - points, axis=1).max()
                                             for X in positions)),
