@@ -20,7 +20,11 @@ larger R if needed). Nothing is approximate: the result is that of the full tree
 A new cloud (the next frame) keeps the subset: a new point within e_j of the
 anchor's cloud is farther than R - e_j - delta from every left-out triangle, and
 the check is made point by point with that room. A subset is chosen with room for
-the next cloud to differ from the current one as much as the last one did.
+the next cloud to differ from the current one as much as the last one did, and for
+the state to move about as far as the points were off at the last cloud's best
+state (not at an optimiser's far trials). When the subset would be the whole
+surface (a state far from the cloud), the whole surface is kept as the subset, with
+its tree, until the next cloud: nothing is left out, so it needs no check.
 
 The subset's own tree is not rebuilt at every state either: it is built with each
 triangle's box grown by rho (`TREE_MARGIN` of the mesh size) and queried with the
@@ -264,9 +268,15 @@ class Misfit:
         # subset is chosen with that much room, so that it can serve the next cloud
         self._shift = 0.0
         self._near = None
-        self._farthest = 0.0  # the largest distance of a point seen with this cloud
+        # the largest distance of a point at the best state seen with this cloud (the
+        # lowest value: an optimiser's answer, where the next cloud starts), with its value
+        self._farthest, self._best = 0.0, np.inf
         self._node_tree = cKDTree(self.reference)
         self._reach = triangle_reach(self.reference, self.triangles)
+        corners = self.reference[self.triangles]
+        # the triangles' mean radius (centre to farthest corner) in the reference state
+        self._rbar = float(np.mean(np.max(np.linalg.norm(
+            corners - corners.mean(axis=1, keepdims=True), axis=2), axis=1)))
         self._size = body_size(body.input_points)
         self.set_points(points, weights)
 
@@ -296,12 +306,13 @@ class Misfit:
             e, _ = near.cloud_tree.query(self.points)
             near.slack = e
             self._shift = float(e.max())
-            # the room the last cloud needed (its points' distances): a subset more
-            # than twice as wide as that costs more in queries than a new choice
+            # the room the last cloud needed (its points' distances at its best
+            # state, not at an optimiser's far trials): a subset more than twice as
+            # wide as that costs more in queries than a new choice
             self._radius = _room(self._farthest, near.rbar)
             if near.R > 2.0 * (self._radius + self._shift):
                 near = None
-        self._farthest = 0.0
+        self._farthest, self._best = 0.0, np.inf
         self._cloud_tree = cKDTree(self.points)
         # each rank queries a contiguous share of the points (see `_closest`)
         size, rank = self.body.comm.size, self.body.comm.rank
@@ -395,7 +406,8 @@ class Misfit:
         else:
             rho, scale = r**2 / 2, np.ones_like(r)
         value = float(w @ rho) / m
-        self._farthest = max(self._farthest, float(r.max()))
+        if value <= self._best:
+            self._farthest, self._best = float(r.max()), value
         lam = _barycentric(proj, Xn[f[:, 0]], Xn[f[:, 1]], Xn[f[:, 2]])
         coef = (w * scale / m)[:, None] * res
         contrib = (lam[:, :, None] * coef[:, None, :]).reshape(-1, 3)
@@ -460,9 +472,17 @@ class Misfit:
                 R *= 2.0
                 continue
             if len(subset) == len(T):
-                _, t, p = self._closest(lambda y: igl.point_mesh_squared_distance(y, X, T))
-                self._near = None
-                return t, p, T[t], X, None
+                # the whole surface: kept as a subset with nothing left out (always
+                # exact, R infinite) until the next cloud, so that the evaluations
+                # after it keep its tree instead of choosing again and querying
+                # without one (a far trial state of a frame made every later
+                # evaluation of the cloud pay both)
+                # (the tree's margin and the next cloud's room from the triangles' size
+                # in the reference state: a far state may be a distorted one)
+                near = _Near(X, np.inf, np.arange(len(T)), T, self._rbar,
+                             self._cloud_tree, np.zeros(0), surface, c)
+                self._near = near
+                return self._query(near, X[near.nodes])[:-1]
             # how far each left-out triangle was from the cloud at least (from its
             # centre: to the nearest point, or to the cloud's box), for the proof
             left = np.ones(len(T), dtype=bool)

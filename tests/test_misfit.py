@@ -227,6 +227,46 @@ def test_linear_surface_query_is_exact_over_controls_and_clouds(cap, scale):
     assert kept >= 1, q
 
 
+@pytest.mark.parametrize("linear", [False, True])
+def test_a_far_state_does_not_make_every_later_evaluation_choose_again(cap, linear):
+    """A state whose surface is far from the cloud (an optimiser's wild trial) needs the
+    whole surface; the evaluations after it, back near the cloud, keep that choice and
+    its tree (exact, nothing is left out) instead of choosing anew each time, and the
+    next cloud chooses the subset a misfit that never saw the far state chooses."""
+    import igl
+
+    rng = np.random.default_rng(8)
+    y = _cloud(cap, rng, m=80, offset=2e-4)
+    y = y[y[:, 0] > 0.02]  # a small part of the cap, so that the subset is a real one
+    mf, twin = lr.Misfit(cap, y), lr.Misfit(cap, y)
+    n = len(mf.nodes)
+    smooth = 1e-3 * np.sin(30 * mf.reference[:, [1, 2, 0]])
+    surface = lr.LinearSurface(np.zeros((n, 3)), smooth.reshape(3 * n, 1))
+
+    def evaluate(f, t):
+        if linear:
+            f.linear_value_and_gradient(surface, np.array([t]))
+        else:
+            f.surface_value_and_gradient(t * smooth)
+        X = f.reference + t * smooth
+        sq, _, _ = igl.point_mesh_squared_distance(f.points, X, f.triangles)
+        assert np.allclose(f.last["distances"], np.sqrt(sq), rtol=0, atol=1e-12)
+
+    for f in (mf, twin):
+        evaluate(f, 0.5)
+        assert len(f._near.subset) < len(f.triangles)  # a real subset
+    evaluate(mf, 1e6)  # the surface a kilometre off: no subset is smaller than the whole
+    anchors = mf.queries["anchor"]
+    for t in np.linspace(0.4, 0.6, 6):
+        for f in (mf, twin):
+            evaluate(f, t)
+    assert mf.queries["anchor"] == anchors, mf.queries
+    for f in (mf, twin):
+        f.set_points(y + 1e-4)
+        evaluate(f, 0.5)
+    assert len(mf._near.subset) == len(twin._near.subset) < len(mf.triangles)
+
+
 def test_linear_surface_gain_bounds_the_motion(cap):
     rng = np.random.default_rng(6)
     n, k = 30, 5
