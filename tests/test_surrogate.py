@@ -115,7 +115,8 @@ def test_a_rebased_linearisation_has_phis_value_and_gradient(box_mesh):
     moved = lin.rebased(c1, g1)
     assert not moved.exact and moved.stable is None and lin.exact
     assert np.array_equal(moved.c0, c1) and np.array_equal(lin.c0, 0.5 * c_true)
-    assert lin.evaluate(c1)[0] == before[0]
+    # unchanged, to round-off (the misfit's kept subset may sum in another order)
+    assert lin.evaluate(c1)[0] == pytest.approx(before[0], rel=1e-12, abs=0)
     vl, gl = moved.evaluate(c1)
     assert vl == pytest.approx(v1, rel=1e-10)
     assert np.allclose(gl, g1, rtol=0, atol=1e-9 * np.abs(g1).max())
