@@ -115,6 +115,14 @@ class LinearSurface:
         return self.u0 + (self.S @ c).reshape(-1, 3)
 
 
+def _balls(X: np.ndarray, triangles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Each triangle's centroid and radius (centroid to farthest corner) at X."""
+    corners = X[triangles]
+    centre = corners.mean(axis=1)
+    d = corners - centre[:, None]
+    return centre, np.sqrt(np.max(np.einsum("ijk,ijk->ij", d, d), axis=1))
+
+
 def _room(farthest: float, rbar: float) -> float:
     """The radius a subset is chosen with: room for the state to move about as far as
     the points are off now (a failed proof only costs a new choice)."""
@@ -273,10 +281,8 @@ class Misfit:
         self._farthest, self._best = 0.0, np.inf
         self._node_tree = cKDTree(self.reference)
         self._reach = triangle_reach(self.reference, self.triangles)
-        corners = self.reference[self.triangles]
-        # the triangles' mean radius (centre to farthest corner) in the reference state
-        self._rbar = float(np.mean(np.max(np.linalg.norm(
-            corners - corners.mean(axis=1, keepdims=True), axis=2), axis=1)))
+        # the triangles' mean radius in the reference state
+        self._rbar = float(_balls(self.reference, self.triangles)[1].mean())
         self._size = body_size(body.input_points)
         self.set_points(points, weights)
 
@@ -454,10 +460,7 @@ class Misfit:
         when the subset would be all of it."""
         self.queries["anchor"] += 1
         y, T = self.points, self.triangles
-        corners = X[T]
-        centre = corners.mean(axis=1)
-        radius = np.sqrt(np.max(np.einsum("ijk,ijk->ij", corners - centre[:, None],
-                                          corners - centre[:, None]), axis=1))
+        centre, radius = _balls(X, T)
         R = (self._radius if self._radius is not None else float(radius.mean())) + self._shift
         lo, hi = y.min(axis=0), y.max(axis=0)
         while True:
@@ -476,9 +479,9 @@ class Misfit:
                 # exact, R infinite) until the next cloud, so that the evaluations
                 # after it keep its tree instead of choosing again and querying
                 # without one (a far trial state of a frame made every later
-                # evaluation of the cloud pay both)
-                # (the tree's margin and the next cloud's room from the triangles' size
-                # in the reference state: a far state may be a distorted one)
+                # evaluation of the cloud pay both); the tree's margin and the next
+                # cloud's room from the triangles' size in the reference state, since
+                # a far state may be a distorted one
                 near = _Near(X, np.inf, np.arange(len(T)), T, self._rbar,
                              self._cloud_tree, np.zeros(0), surface, c)
                 self._near = near
