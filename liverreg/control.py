@@ -77,6 +77,8 @@ class Control:
             raise ValueError("the loaded zone has no boundary triangle to carry a traction; "
                              "use inner_product='nodal' for a set of isolated nodes")
         self.body, self.inner_product = body, inner_product
+        #: whether bounds on c are simple bounds on the optimiser's variable
+        self.takes_bounds = True
         self.nodes = np.unique(zone.triangles) if inner_product == "l2" else zone.nodes
         fixed = (np.isin(self.nodes, body.zones["fixed"].nodes) if "fixed" in body.zones
                  else np.zeros(len(self.nodes), dtype=bool))
@@ -210,6 +212,21 @@ class Control:
         return g / self.scale
 
 
+def loaded_edge_length(body: Body) -> float:
+    """Mean edge length (m) of the loaded zone's triangles: the mesh's own scale there.
+
+    A length for `SobolevControl` from the discretisation alone: its Riesz map damps
+    the node-to-node loads, which pinch P1 cells, by about 1 / (1 + pi^2), and leaves
+    loads spread over a few cells nearly as they are.
+    """
+    tri = body.zones["loaded"].triangles if "loaded" in body.zones else np.empty((0, 3))
+    if len(tri) == 0:
+        raise ValueError("the body has no loaded triangles to measure")
+    X = body.input_points
+    edges = [np.linalg.norm(X[tri[:, i]] - X[tri[:, (i + 1) % 3]], axis=1) for i in range(3)]
+    return float(np.mean(np.concatenate(edges)))
+
+
 class SobolevControl(Control):
     """A P1 traction on the loaded zone with the H1(loaded surface) inner product.
 
@@ -238,6 +255,7 @@ class SobolevControl(Control):
             raise ValueError(f"the H1 length scale must be finite and > 0, got {length}")
         super().__init__(body, "l2")
         self.inner_product = "h1"
+        self.takes_bounds = False
         self.length = float(length)
         #: the Gram matrix of the inner product (dense, identical on every rank)
         self.gram = (self.mass + self.length**2 * self.surface_stiffness).toarray()

@@ -98,6 +98,10 @@ def control_bounds(control, bounds, zone_weights=None) -> tuple[np.ndarray, np.n
         # 0 * inf is nan: an unbounded side stays unbounded unless the weight is 0
         lo = np.where(w3 == 0, 0.0, lo * np.where(w3 == 0, 1.0, w3))
         hi = np.where(w3 == 0, 0.0, hi * np.where(w3 == 0, 1.0, w3))
+    if not getattr(control, "takes_bounds", True) and (np.any(np.isfinite(lo))
+                                                       or np.any(np.isfinite(hi))):
+        raise ValueError(f"the {control.inner_product} control takes no bounds nor zone "
+                         "weights: they are not simple bounds in its optimiser's variable")
     return lo, hi
 
 
@@ -142,7 +146,8 @@ def minimize(rf: ReducedFunctional, c0: np.ndarray | None = None, bounds=None,
              memory: int = 10, factr: float = 1e-15 / np.finfo(float).eps,
              norm: str = "l2", first_step: float | None = None,
              objective_scale: float = 1.0, plausibility: bool = True,
-             bound_checks: bool = True) -> RegistrationResult:
+             bound_checks: bool = True,
+             optimizer_bounds: tuple[np.ndarray, np.ndarray] | None = None) -> RegistrationResult:
     """Minimise Phi with L-BFGS-B.
 
     Args:
@@ -173,6 +178,10 @@ def minimize(rf: ReducedFunctional, c0: np.ndarray | None = None, bounds=None,
             tens of ms on a liver mesh) and put what is doubtful in ``warnings``.
         bound_checks: warn when bounds are active at the answer (off for a run whose
             bounds are a solver's own, e.g. a trust region).
+        optimizer_bounds: (lower, upper) bounds on L-BFGS-B's variable z itself, used
+            instead of ``bounds`` (a trust region's box about a point in the control's
+            own inner product, which for `SobolevControl` is no box in c); the
+            starting point is clipped into them.
 
     Returns:
         A `RegistrationResult`.
@@ -196,8 +205,15 @@ def minimize(rf: ReducedFunctional, c0: np.ndarray | None = None, bounds=None,
     clo, chi = control_bounds(ctl, bounds, zone_weights)
     c0 = np.zeros(ctl.size) if c0 is None else ctl.check(c0)
     c0 = np.clip(c0, clo, chi)
-    lo, hi = ctl.to_optimizer(clo), ctl.to_optimizer(chi)
-    z0 = ctl.to_optimizer(c0)
+    if optimizer_bounds is None:
+        lo, hi = ctl.to_optimizer(clo), ctl.to_optimizer(chi)
+        z0 = ctl.to_optimizer(c0)
+    else:
+        lo, hi = (np.asarray(b, dtype=float) for b in optimizer_bounds)
+        if lo.shape != (ctl.size,) or hi.shape != (ctl.size,) or np.any(lo > hi):
+            raise ValueError(f"optimizer_bounds must be two arrays of {ctl.size} values, "
+                             "lower <= upper")
+        z0 = np.clip(ctl.to_optimizer(c0), lo, hi)
     start_evals, t0 = rf.evaluations, time.perf_counter()
     history: list[Iteration] = []
     state = {"z": z0}

@@ -30,8 +30,9 @@ decrease Phi_lin predicted and the state there is a stable equilibrium (the
 factorisation at c*, which the next linearisation needs anyway, has no negative
 pivot; an unstable state is not one a body shows). Otherwise the next trial stays
 within a trust radius, a quarter of the rejected step (a box about c, which L-BFGS-B
-takes as bounds); the radius doubles after a good prediction up to it, shrinks to
-half the step when Newton needed load steps to reach the trial, and is carried from
+takes as bounds; for the h1 control, a box in L-BFGS-B's variable z = L^T c, since a
+box in c is none in z); the radius doubles after a good prediction up to it, shrinks
+to half the step when Newton needed load steps to reach the trial, and is carried from
 frame to frame. Each trial's solve starts from the current control's own state.
 A factorisation costs as much as a few Newton iterations, so S is carried to a
 taken trial point when Phi's gradient there (an adjoint solve) differs from the
@@ -260,7 +261,8 @@ class Tracker:
         self.linearised = (not model.material.is_linear and control.size <= DENSE_LIMIT
                            if linearised == "auto" else bool(linearised))
         self._lin: LinearisedFunctional | None = None  # at the last good control
-        self._radius = np.inf  # the trust radius of linearised steps (control units)
+        # the trust radius of linearised steps (in c, or in z for the h1 control)
+        self._radius = np.inf
         self._verified: LinearisedFunctional | None = None  # the last one built
         # the equilibrium of the last good control (linearised steps): a frame that has
         # to solve there again starts from it, not from the model's nearest state by load
@@ -485,10 +487,10 @@ class Tracker:
                 radius = np.inf  # the next frame starts afresh
                 break
             # L-BFGS-B on the linearisation, within the trust radius (a box about c)
-            blo, bhi = np.maximum(lo, c - radius), np.minimum(hi, c + radius)
-            first = (self._first_step(c, lin, (blo, bhi))
+            box = self._trust_box(c, radius)
+            first = (self._first_step(c, lin, box)
                      if self.first_step == "gauss-newton" else None)
-            res = minimize(lin, c0=c, bounds=(blo, bhi), maxiter=self.maxiter,
+            res = minimize(lin, c0=c, maxiter=self.maxiter, **box,
                            memory=self.memory, factr=self.factr, first_step=first,
                            objective_scale=self.objective_scale, plausibility=False,
                            bound_checks=False, gtol_abs=tol, norm="inf")
@@ -502,7 +504,7 @@ class Tracker:
                 finish = "the linearisation gave no decrease"
                 break
             trials += 1
-            step = float(np.max(np.abs(trial - c)))
+            step = self._trust_distance(trial, c)
             attempts = self.model.newton_attempts
             _, g_lin = lin.evaluate(trial)
             new, why = None, ""
@@ -545,7 +547,7 @@ class Tracker:
                 # c, reached with a carried S, is unstable: back to the last verified
                 # state, with a radius that excludes c
                 log.debug("step %d: unstable state with a carried S; back", k)
-                radius = 0.25 * float(np.max(np.abs(c - verified.c0)))
+                radius = 0.25 * self._trust_distance(c, verified.c0)
                 c, lin = verified.c0.copy(), verified
                 self._lin = lin
                 phi, g = lin.evaluate(c)
@@ -555,7 +557,7 @@ class Tracker:
                 # a poor prediction, a failed solve or an unstable state: the next step
                 # stays within a quarter of this one
                 radius = 0.25 * step
-                if radius <= 1e-12 * max(float(np.max(np.abs(c))), 1e-300):
+                if radius <= 1e-12 * max(self._trust_distance(c, 0 * c), 1e-300):
                     trials = MAX_TRIALS  # no step left: L-BFGS-B on Phi finishes
                 continue
             if self.model.newton_attempts - attempts > 1:
@@ -630,15 +632,35 @@ class Tracker:
         failed_trial = res.reason.startswith("stopped at the last iterate")
         return res.control, res.reason, res.success and not failed_trial, res.iterations
 
-    def _first_step(self, c0: np.ndarray, rf=None, bounds=None) -> float | None:
+    def _trust_box(self, c: np.ndarray, radius: float) -> dict:
+        """The trust region about c, as `minimize`'s bounds: a box in c (each node's
+        load change bounded, where the control's own bounds live) for a control that
+        takes bounds; for the h1 one, whose optimiser variable z = L^T c is no
+        scaling of c, a box in z."""
+        lo, hi = self.bounds
+        if self.control.takes_bounds:
+            return {"bounds": (np.maximum(lo, c - radius), np.minimum(hi, c + radius))}
+        z = self.control.to_optimizer(c)
+        return {"optimizer_bounds": (z - radius, z + radius)}
+
+    def _trust_distance(self, a: np.ndarray, b: np.ndarray) -> float:
+        """The inf-norm of a - b in the trust region's variable (see `_trust_box`)."""
+        d = a - b if self.control.takes_bounds else self.control.to_optimizer(a - b)
+        return float(np.max(np.abs(d)))
+
+    def _first_step(self, c0: np.ndarray, rf=None, box=None) -> float | None:
         """Length in z of the Gauss-Newton (point-to-plane) minimiser along -grad of
-        ``rf`` (default: the tracker's functional), within ``bounds``."""
+        ``rf`` (default: the tracker's functional), within ``box`` (`_trust_box`;
+        default the tracker's bounds)."""
         rf = self.rf if rf is None else rf
         ctl = self.control
         z0 = ctl.to_optimizer(c0)
         computed = rf.evaluations
         _, g = rf(z0)
-        lo, hi = (ctl.to_optimizer(b) for b in (self.bounds if bounds is None else bounds))
+        if box is None or "bounds" in box:
+            lo, hi = (ctl.to_optimizer(b) for b in (self.bounds if box is None else box["bounds"]))
+        else:
+            lo, hi = box["optimizer_bounds"]
         pg = _projected(z0, g, lo, hi)
         gn = np.linalg.norm(pg)
         if gn == 0:

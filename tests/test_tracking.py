@@ -13,6 +13,7 @@ from mpi4py import MPI
 from scenes import BOX, MATERIALS, make_body, observed_cloud, true_traction
 
 import liverreg as lr
+from liverreg.control import SobolevControl, loaded_edge_length
 
 STEPS = 8
 
@@ -49,6 +50,26 @@ def test_tracking_recovers_every_step(box_mesh, material):
         assert s.rms < 1e-3 * BOX[0]
     if material != "linear":
         assert sum(s.newton_iterations for s in steps) > 0
+
+
+def test_an_h1_control_tracks_a_hyperelastic_body(box_mesh):
+    """With the h1 control (its inner product measures the linearised steps' trust
+    region, a box in its optimiser's variable, no box in c) a neo-Hookean tracker
+    recovers every step as the l2 one does; bounds, which are no simple bounds in
+    that variable, are refused when the tracker is built."""
+    model, control, truths, clouds = _sequence(box_mesh, "neohookean")
+    h1 = SobolevControl(model.body, loaded_edge_length(model.body))
+    assert 0.5 * 0.0125 < h1.length < 2 * 0.0125  # the box mesh's size
+    tracker = lr.Tracker(model, h1, gtol=1e-6)
+    assert tracker.linearised
+    steps = tracker.run(clouds, progress=False)
+    for s, f in zip(steps, truths, strict=True):
+        err = np.linalg.norm(s.force - f) / np.linalg.norm(f)
+        assert s.converged and not s.failed, s.reason
+        assert err < 0.03, f"step {s.step}: {s.force} vs {f} ({err:.1%}, {s.reason})"
+        assert s.linearised_evaluations > 0
+    with pytest.raises(ValueError, match="no bounds"):
+        lr.Tracker(model, h1, bounds=1e3)
 
 
 def test_solves_are_as_accurate_as_the_stopping_rule_needs(box_mesh):
