@@ -256,6 +256,14 @@ def test_sobolev_control_is_the_h1_inner_product(setting):
         ctl.to_optimizer(np.full(ctl.size, 10.0) * np.r_[np.inf, np.ones(ctl.size - 1)])
     with pytest.raises(ValueError, match="length"):
         SobolevControl(sr.body, 0.0)
+    # bounds on c are no simple bounds on z = L^T c: refused, not mapped into others
+    weights = np.ones(len(ctl.nodes))
+    weights[0] = 0.0  # a node that carries nothing: a zero bound
+    for spec in ({"bounds": 1e3}, {"bounds": (0.0, np.inf)}, {"bounds": None, "zone_weights": weights}):
+        with pytest.raises(ValueError, match="no bounds"):
+            lr.control_bounds(ctl, **spec)
+    lo, hi = lr.control_bounds(ctl, None, np.ones(len(ctl.nodes)))  # no bound: accepted
+    assert np.isinf(lo).all() and np.isinf(hi).all()
 
 
 @pytest.mark.parametrize("material", sorted(MATERIALS))
