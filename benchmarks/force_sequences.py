@@ -14,7 +14,7 @@ out of it and its force given in the JSON), converged steps and the set-up time.
 Usage:
     python benchmarks/force_sequences.py [--data DIR] [--model linear neohookean]
         [--sequences s1 s2 ...] [--steps N] [--first-step gauss-newton|unit]
-        [--linearised auto|on|off] [--control auto|nodal|l2]
+        [--linearised auto|on|off] [--control auto|nodal|l2|h1]
         [--held-out N [--seed S] [--held-out-dir DIR]]
         [--json FILE]
 
@@ -89,7 +89,12 @@ def run_sequence(data: Path, model_name: str, seq: str, steps: int | None, first
     t_mesh = time.perf_counter() - t0
     t0 = time.perf_counter()
     model = lr.ForwardModel(body, MATERIALS[model_name]())
-    control = lr.Control(body, control)
+    if control == "h1":  # the H1 inner product at the loaded zone's mesh scale
+        from liverreg.control import SobolevControl, loaded_edge_length
+
+        control = SobolevControl(body, loaded_edge_length(body))
+    else:
+        control = lr.Control(body, control)
     extra = {} if trial_load_steps is None else {"trial_load_steps": trial_load_steps}
     tracker = lr.Tracker(model, control, first_step=first_step,
                          linearised=LINEARISED[linearised], **extra)
@@ -187,8 +192,10 @@ def main(argv=None):
     p.add_argument("--steps", type=int, default=None, help="clouds per sequence (all: 50)")
     p.add_argument("--first-step", default="gauss-newton", choices=lr.tracking.FIRST_STEPS)
     p.add_argument("--linearised", default="auto", choices=sorted(LINEARISED))
-    p.add_argument("--control", default="auto", choices=("auto", *lr.control.INNER_PRODUCTS),
-                   help="the control's inner product (default auto: nodal, the paper's, for "
+    p.add_argument("--control", default="auto",
+                   choices=("auto", *lr.control.INNER_PRODUCTS, "h1"),
+                   help="the control's inner product (h1: liverreg.control.SobolevControl at "
+                   "the loaded zone's mean edge length; default auto: nodal, the paper's, for "
                    "the linear model, l2 for the neo-Hookean one)")
     p.add_argument("--trial-load-steps", type=int, default=None, metavar="N",
                    help="the Tracker's trial_load_steps (default: the Tracker's, 1)")

@@ -259,7 +259,8 @@ def test_sobolev_control_is_the_h1_inner_product(setting):
     # bounds on c are no simple bounds on z = L^T c: refused, not mapped into others
     weights = np.ones(len(ctl.nodes))
     weights[0] = 0.0  # a node that carries nothing: a zero bound
-    for spec in ({"bounds": 1e3}, {"bounds": (0.0, np.inf)}, {"bounds": None, "zone_weights": weights}):
+    for spec in ({"bounds": 1e3}, {"bounds": (0.0, np.inf)},
+                 {"bounds": None, "zone_weights": weights}):
         with pytest.raises(ValueError, match="no bounds"):
             lr.control_bounds(ctl, **spec)
     lo, hi = lr.control_bounds(ctl, None, np.ones(len(ctl.nodes)))  # no bound: accepted
