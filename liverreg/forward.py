@@ -15,6 +15,7 @@ extra GMRES iterations have cost as much as a factorisation.
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import logging
 import time
@@ -817,6 +818,24 @@ class ForwardModel:
         self._state_load = total.copy()
         self._solved = True
         self.solves += 1  # the state changed: a cached one is not this
+
+    @contextlib.contextmanager
+    def from_rest(self):
+        """Solves in this block start from the reference state (u = 0), with load
+        stepping as from a cold start: the remembered equilibria are not used as
+        starting points there (nor forgotten; what the block solves is remembered)."""
+        kept = self._equilibria
+        self._equilibria = []
+        try:
+            # u = 0 balances no load at all (dead loads included): load stepping from
+            # there applies every load
+            self.u.x.array[:] = 0.0
+            self._state_load = np.zeros_like(self._state_load)
+            self._solved = True
+            self.solves += 1
+            yield self
+        finally:
+            self._equilibria = (self._equilibria + kept)[: self.warm_starts]
 
     def solve_forces(self, forces: np.ndarray | None) -> fem.Function:
         """Solve under nodal forces (n_input, 3) given in the node order of the input file."""

@@ -48,6 +48,21 @@ needs more than `MAX_TRIALS` trial points, or whose linearisation offers no decr
 that round-off resolves, is finished by L-BFGS-B on Phi itself; if that answer cannot
 be solved again (near a limit point), the frame ends, not converged, at its start.
 
+A frame that does not converge (``smooth_restart``, on by default, linearised mode
+with a traction control): on the published neo-Hookean sequences such frames sit at
+states near a local stability limit. The estimate's traction pinches a few cells (on
+s3, 27 kPa peaks for a 3 kPa mean, det F from 0.78 to 1.47 in a material with nu =
+0.49), and the tangent's softest mode there, 11 to 17 nodes wide, softens frame after
+frame (eigenvalue 0.15, 0.12, 0.041, 0.022 over frames 3-6 of s3, while the global
+modes stay at 0.038 and 0.055). Newton from the frame's own equilibrium then fails
+for load changes of 0.05 Pa, exactly solved or not, and every later trial is rejected
+(benchmarks/README.md). The next frame therefore starts from the control smoothed at
+the mesh's scale, s with (M + h^2 K) s = M c (M the boundary mass, K the surface
+stiffness, h `liverreg.control.loaded_edge_length`): the traction's resultant is kept
+exactly, the node-to-node pinching, damped by about 1 / (1 + pi^2), is not. Its state
+is solved from rest, as the first cloud's; if that fails, or is unstable, the next
+frame starts from c as before. A frame that converges changes nothing.
+
 Trial points beyond a limit point (``trial_load_steps``, a nonlinear model, on by
 default): a trial's solve starts from a nearby equilibrium, and when Newton fails
 from there the load is, more often than not, beyond a limit point of the path from
@@ -110,9 +125,10 @@ from collections.abc import Iterable
 from dataclasses import dataclass, field
 
 import numpy as np
+import scipy.sparse.linalg
 
 from .checks import bound_warnings, deformation_warnings
-from .control import Control, Regularisation
+from .control import Control, Regularisation, loaded_edge_length
 from .forward import ConvergenceError, ForwardModel, LinearSolveError
 from .misfit import Misfit, load_points
 from .optimize import MAX_FAILED_TRIALS, Iteration, _projected, control_bounds, minimize
@@ -159,6 +175,8 @@ class TrackingStep:
             linearisations built in this frame (factorisations) and the evaluations
             of linearised functionals (cheap ones); ``evaluations`` counts those of
             Phi (a nonlinear solve and an adjoint each) either way.
+        restart: True when this frame did not converge and the next one starts from
+            its control smoothed (``smooth_restart``, see `Tracker`), not from it.
     """
 
     step: int
@@ -182,6 +200,7 @@ class TrackingStep:
     forward_reason: str = ""
     linearisations: int = 0
     linearised_evaluations: int = 0
+    restart: bool = False
 
     def summary(self) -> dict:
         """The scalars of the step, JSON-friendly."""
@@ -193,7 +212,8 @@ class TrackingStep:
                 "error": self.error, "warnings": list(self.warnings),
                 "forward_reason": self.forward_reason,
                 "linearisations": self.linearisations,
-                "linearised_evaluations": self.linearised_evaluations}
+                "linearised_evaluations": self.linearised_evaluations,
+                "restart": self.restart}
 
 
 class Tracker:
@@ -230,6 +250,10 @@ class Tracker:
             many load steps a solve that starts near equilibrium may take (1: none,
             the trial is rejected at Newton's first failure; see the module).
             Default 1; None: the model's own setting (load steps as for any solve).
+        smooth_restart: in ``linearised`` mode with a traction control (``l2``,
+            ``h1``), a frame that does not converge has the next one start from its
+            control smoothed at the mesh's scale, the resultant kept, solved from
+            rest (see the module); False: from the frame's control itself.
     """
 
     def __init__(self, model: ForwardModel, control: Control, *, bounds=None,
@@ -239,7 +263,7 @@ class Tracker:
                  reduced_operator="auto", loss: str = "l2", delta: float | None = None,
                  trim: float = 0.1, moment_point=(0.0, 0.0, 0.0), plausibility: bool = False,
                  solve_accuracy: float | None = SOLVE_ACCURACY, linearised="auto",
-                 trial_load_steps: int | None = 1):
+                 trial_load_steps: int | None = 1, smooth_restart: bool = True):
         if model.body is not control.body:
             raise ValueError("model and control must be built on the same body")
         if rule not in RULES:
@@ -268,6 +292,7 @@ class Tracker:
         # to solve there again starts from it, not from the model's nearest state by load
         self._current_state: np.ndarray | None = None
         self._carry = True  # whether S may be carried to a trial point (see the module)
+        self.smooth_restart = bool(smooth_restart)
         self.model, self.control = model, control
         self.rule, self.gtol, self.maxiter = rule, gtol, int(maxiter)
         self.memory = control.size if memory is None else int(memory)
@@ -613,13 +638,44 @@ class Tracker:
             warnings += deformation_warnings(body.input_points, body.input_cells,
                                              np.nan_to_num(displacement), False)
         r, _ = ctl.regularisation(self.regularisation, c)
+        restart = (not converged and self.smooth_restart
+                   and ctl.inner_product in ("l2", "h1") and self._restart_smoothed(k))
         return TrackingStep(
             step=k, force=ctl.resultant(c), moment=ctl.moment(c, self.moment_point),
             nodal_forces=ctl.nodal_forces(c), displacement=displacement, control=c.copy(),
             evaluations=0, iterations=iterations, newton_iterations=0,
             time=time.perf_counter() - t0, misfit=value - r, rms=rms, reason=reason,
             converged=converged, history=history, warnings=warnings,
-            linearisations=sum(f.exact for f in used), linearised_evaluations=lin_evals)
+            linearisations=sum(f.exact for f in used), linearised_evaluations=lin_evals,
+            restart=restart)
+
+    def _restart_smoothed(self, k: int) -> bool:
+        """After a frame that did not converge: the next starts from the current
+        control smoothed at the mesh's scale (see the module), when its state, solved
+        from rest, is a stable equilibrium; whether it was taken."""
+        ctl, c = self.control, self.current
+        h = loaded_edge_length(ctl.body)
+        # (M + h^2 K) s = M c: the constants are in K's kernel, so the integral of the
+        # traction, its resultant, is kept exactly
+        smooth = scipy.sparse.linalg.spsolve(
+            (ctl.mass + h * h * ctl.surface_stiffness).tocsc(), ctl.mass @ c)
+        smooth = np.clip(smooth, *self.bounds)
+        stable = False
+        try:
+            with self.model.from_rest():
+                lin = LinearisedFunctional(self.rf, smooth)
+            stable = lin.stable is not False
+        except (ConvergenceError, LinearSolveError) as e:
+            log.info("step %d: the smoothed control could not be solved (%s)", k, e)
+        if not stable:  # the next frame starts from c, its state as it was
+            self.model.start_from(self._current_state, ctl.load(c))
+            return False
+        log.info("step %d did not converge: the next starts from its control smoothed at "
+                 "%.3g m (inf-norm change %.3g)", k, h, float(np.max(np.abs(smooth - c))))
+        self.current, self._radius = smooth, np.inf
+        self._lin = self._verified = lin
+        self._current_state = lin.state
+        return True
 
     def _finish_on_phi(self, c: np.ndarray, tol: float) -> tuple[np.ndarray, str, bool, int]:
         """L-BFGS-B on Phi from c down to the frame's threshold: (control, reason,

@@ -369,6 +369,32 @@ def test_solves_start_from_the_nearest_remembered_equilibrium(beam):
         lr.ForwardModel(beam, MATERIALS["neohookean"], warm_starts=-1)
 
 
+def test_a_solve_from_rest_ignores_the_remembered_equilibria_and_keeps_them(beam):
+    # inside from_rest a solve starts from u = 0, not from the remembered equilibrium
+    # nearest by load (more Newton iterations than the warm solve, the same answer);
+    # after it the memory holds the new equilibrium first and the old ones after it
+    near, far = _patch_load(beam, (0, 0, 1000.0)), _patch_load(beam, (0, 600.0, 3000.0))
+    counts, states = [], []
+    for rest in (True, False):
+        model = lr.ForwardModel(beam, MATERIALS["neohookean"])
+        model.solve(near)
+        model.solve(far)
+        before = [load.copy() for load, _ in model._equilibria]
+        n = model.newton_iterations
+        if rest:
+            with model.from_rest():
+                model.solve(1.01 * near)
+            loads = [load for load, _ in model._equilibria]
+            assert np.array_equal(loads[0], model.dead_load + 1.01 * near)
+            assert all(np.array_equal(a, b) for a, b in zip(loads[1:], before, strict=False))
+        else:
+            model.solve(1.01 * near)
+        counts.append(model.newton_iterations - n)
+        states.append(model.u.x.array[: 3 * beam.n_owned].copy())
+    assert counts[0] > counts[1], counts
+    assert _norm(beam.comm, states[0] - states[1]) <= 1e-8 * _norm(beam.comm, states[1])
+
+
 def test_secant_predictor_saves_newton_iterations(beam):
     # loads along a line: the secant predictor through the remembered equilibria
     # starts Newton nearer than the nearest equilibrium does (its first step lands
