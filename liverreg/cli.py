@@ -114,8 +114,10 @@ def _scene_options(p: argparse.ArgumentParser, track: bool) -> None:
                    "(default linear)")
     m.add_argument("--young", type=float, metavar="PA", help="Young's modulus (Pa), required")
     m.add_argument("--poisson", type=float, metavar="NU", help="Poisson's ratio (default 0.45)")
-    m.add_argument("--control", choices=("l2", "nodal"), help="l2: a traction (Pa) on the "
-                   "loaded zone; nodal: nodal forces (N) (default l2)")
+    m.add_argument("--control", choices=CONTROLS, help="l2: a traction (Pa) on the "
+                   "loaded zone; nodal: nodal forces (N); h1: the traction with the "
+                   "H1(loaded surface) inner product at the zone's mesh scale, no "
+                   "--max-traction (default l2)")
     m.add_argument("--max-traction", type=float, metavar="M", help="bound |each component| "
                    "of the control (Pa for l2, N for nodal)")
     m.add_argument("--rigid", metavar="icp|none|FILE", help="rigid pre-alignment: a 4x4 "
@@ -130,6 +132,8 @@ def _scene_options(p: argparse.ArgumentParser, track: bool) -> None:
 
 # max_iter: None leaves the library's default (minimize 200, Tracker 1000, the sparse
 # pipeline's time budget liverreg.sparse.MAX_ITERATIONS)
+#: --control: the control's inner product (liverreg.control)
+CONTROLS = ("l2", "nodal", "h1")
 DEFAULTS = {"material": "linear", "poisson": 0.45, "control": "l2", "rigid": "none",
             "gtol_rel": 5e-4, "units": "m", "force": False, "png": False,
             "quiet": False, "verbose": False, "resume": False}
@@ -366,6 +370,11 @@ class Settings:
                     raise CLIError(f"--noise {self.noise!r}: must be >= 0")
         if self.max_traction is not None and not self.max_traction > 0:
             raise CLIError(f"--max-traction must be > 0, got {self.max_traction}")
+        if self.control not in CONTROLS:
+            raise CLIError(f"--control {self.control!r}: choose one of {', '.join(CONTROLS)}")
+        if self.control == "h1" and self.max_traction is not None:
+            raise CLIError("--max-traction with --control h1: bounds on the traction are no "
+                           "simple bounds in the h1 control's optimiser variable; use l2")
         if str(self.material).lower() not in MATERIAL_NAMES:
             raise CLIError(f"--material {self.material!r}: choose one of "
                            f"{', '.join(sorted(MATERIAL_NAMES))}")
@@ -445,7 +454,12 @@ def build_model(st: Settings):
                            f"{_petsc_message(e)}") from e
         raise
     with _context(f"--loaded {st.loaded or 'loaded'}"):
-        control = lr.Control(body, st.control)
+        if st.control == "h1":
+            from liverreg.control import SobolevControl, loaded_edge_length
+
+            control = SobolevControl(body, loaded_edge_length(body))
+        else:
+            control = lr.Control(body, st.control)
     return body, tets, model, control
 
 

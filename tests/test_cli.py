@@ -193,6 +193,24 @@ def test_track(case):
     assert "force error vs truth" in proc.stdout
 
 
+def test_track_with_the_h1_control(case):
+    # the h1 control from the command line: the same traction, another inner product
+    # (at the loaded zone's mesh scale); the forces are recovered as with l2
+    d = case["dir"]
+    proc = liverreg("track", "--mesh", case["mesh"], "--fixed", "left", "--loaded", LOADED,
+                    "--matching", "top", "--clouds", d / "seq0.npy", d / "seq1.vtk",
+                    "--young", 5000, "--control", "h1", "--gtol-rel", 1e-6,
+                    "--out", d / "t-h1")
+    assert proc.returncode == 0, proc.stderr
+    csv = results.read_forces_csv(d / "t-h1" / "forces.csv")
+    forces = np.column_stack([csv["fx"], csv["fy"], csv["fz"]])
+    truth = np.array(case["truth"][:2])
+    assert np.all(csv["converged"] == 1)
+    assert np.all(np.linalg.norm(forces - truth, axis=1) < 0.1 * np.linalg.norm(truth, axis=1))
+    rep = json.loads((d / "t-h1" / "report.json").read_text())
+    assert "h1" in json.dumps(rep), "the report names the control"
+
+
 def test_a_failed_run_leaves_out_untouched(case, run_m):
     d = case["dir"]
     before = {p.name: results.file_hash(p) for p in (d / "m").iterdir()}
@@ -230,6 +248,8 @@ def test_error_messages(case, capsys, tmp_path):
         (base + ["--out", tmp_path / "a", "--material", "rubber"], ["invalid choice"]),
         (base + ["--out", tmp_path / "a", "--petsc-options", "lu"], ["--petsc-options"]),
         (base + ["--out", tmp_path / "a", "--loaded", "left"], ["fixed zone"]),
+        (base + ["--out", tmp_path / "a", "--control", "h1", "--max-traction", "100"],
+         ["--max-traction", "h1"]),
         (["register", "--scene", tmp_path / "none.toml", "--out", tmp_path / "a"], ["none.toml"]),
         (["demo", "nosuch"], ["unknown demo"]),
     ]:
