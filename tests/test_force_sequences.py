@@ -39,7 +39,7 @@ def test_a_sequence_is_a_function_of_its_seed(beam_mesh, sequence):
                                     recipe=RECIPE)
     other = generate_force_sequence(*beam_mesh, MATERIALS["neohookean"], seed=4, steps=STEPS,
                                     recipe=RECIPE)
-    # equal to round-off, not bit for bit: the solves' BLAS and MUMPS may thread (a
+    # to a nanometre, not bit for bit: the solves' BLAS and MUMPS may thread (a
     # Debian 13 CI run under load once differed in the last digits)
     assert np.allclose(again.clouds, sequence.clouds, rtol=0, atol=1e-9)  # a nanometre
     assert np.allclose(again.forces, sequence.forces, rtol=1e-9, atol=0)
