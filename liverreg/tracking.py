@@ -59,9 +59,10 @@ for load changes of 0.05 Pa, exactly solved or not, and every later trial is rej
 (benchmarks/README.md). The next frame therefore starts from the control smoothed at
 the mesh's scale, s with (M + h^2 K) s = M c (M the boundary mass, K the surface
 stiffness, h `liverreg.control.loaded_edge_length`): the traction's resultant is kept
-exactly, the node-to-node pinching, damped by about 1 / (1 + pi^2), is not. Its state
-is solved from rest, as the first cloud's; if that fails, or is unstable, the next
-frame starts from c as before. A frame that converges changes nothing.
+exactly (unless a bound clips s), the node-to-node pinching, damped by about
+1 / (1 + pi^2), is not. Its state is solved from rest, as the first cloud's; if that
+fails, or is unstable, the next frame starts from c as before. A frame that converges
+changes nothing.
 
 Trial points beyond a limit point (``trial_load_steps``, a nonlinear model, on by
 default): a trial's solve starts from a nearby equilibrium, and when Newton fails
