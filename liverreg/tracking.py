@@ -48,21 +48,22 @@ needs more than `MAX_TRIALS` trial points, or whose linearisation offers no decr
 that round-off resolves, is finished by L-BFGS-B on Phi itself; if that answer cannot
 be solved again (near a limit point), the frame ends, not converged, at its start.
 
-A frame that does not converge (``smooth_restart``, on by default, linearised mode
-with a traction control): on the published neo-Hookean sequences such frames sit at
-states near a local stability limit. The estimate's traction pinches a few cells (on
-s3, 27 kPa peaks for a 3 kPa mean, det F from 0.78 to 1.47 in a material with nu =
-0.49), and the tangent's softest mode there, 11 to 17 nodes wide, softens frame after
-frame (eigenvalue 0.15, 0.12, 0.041, 0.022 over frames 3-6 of s3, while the global
-modes stay at 0.038 and 0.055). Newton from the frame's own equilibrium then fails
-for load changes of 0.05 Pa, exactly solved or not, and every later trial is rejected
-(benchmarks/README.md). The next frame therefore starts from the control smoothed at
-the mesh's scale, s with (M + h^2 K) s = M c (M the boundary mass, K the surface
-stiffness, h `liverreg.control.loaded_edge_length`): the traction's resultant is kept
-exactly (unless a bound clips s), the node-to-node pinching, damped by about
-1 / (1 + pi^2), is not. Its state is solved from rest, as the first cloud's; if that
-fails, or is unstable, the next frame starts from c as before. A frame that converges
-changes nothing.
+A frame out of trial points (``smooth_restart``, on by default, linearised mode with a
+traction control): on the published neo-Hookean sequences such frames sit at states
+near a local stability limit. The estimate's traction pinches a few cells (on s3, 27 kPa
+peaks for a 3 kPa mean, det F from 0.78 to 1.47 in a material with nu = 0.49), and the
+tangent's softest mode there, 11 to 17 nodes wide, softens frame after frame
+(eigenvalue 0.15, 0.12, 0.041, 0.022 over frames 3-6 of s3, while the global modes stay
+at 0.038 and 0.055). Newton from the frame's own equilibrium then fails for load
+changes of 0.05 Pa, exactly solved or not, and every later trial is rejected
+(benchmarks/README.md). So, once per frame, when `MAX_TRIALS` trial points have not
+reached the tolerance, the frame goes on from its control smoothed at the mesh's scale,
+s with (M + h^2 K) s = M c (M the boundary mass, K the surface stiffness, h
+`liverreg.control.loaded_edge_length`), with a new budget of trial points. The
+traction's resultant is kept exactly (unless a bound clips s), the node-to-node
+pinching, damped by about 1 / (1 + pi^2), is not. Its state is solved from rest, as the
+first cloud's; if that fails, or is unstable, the frame is finished by L-BFGS-B on Phi
+as before. A frame that needs fewer trial points changes nothing.
 
 Trial points beyond a limit point (``trial_load_steps``, a nonlinear model, on by
 default): a trial's solve starts from a nearby equilibrium, and when Newton fails
@@ -176,8 +177,8 @@ class TrackingStep:
             linearisations built in this frame (factorisations) and the evaluations
             of linearised functionals (cheap ones); ``evaluations`` counts those of
             Phi (a nonlinear solve and an adjoint each) either way.
-        restart: True when this frame did not converge and the next one starts from
-            its control smoothed (``smooth_restart``, see `Tracker`), not from it.
+        restart: True when this frame ran out of trial points and went on from its
+            control smoothed (``smooth_restart``, see `liverreg.tracking`).
     """
 
     step: int
@@ -252,9 +253,9 @@ class Tracker:
             the trial is rejected at Newton's first failure; see the module).
             Default 1; None: the model's own setting (load steps as for any solve).
         smooth_restart: in ``linearised`` mode with a traction control (``l2``,
-            ``h1``), a frame that does not converge has the next one start from its
-            control smoothed at the mesh's scale, the resultant kept, solved from
-            rest (see the module); False: from the frame's control itself.
+            ``h1``), a frame out of trial points goes on, once, from its control
+            smoothed at the mesh's scale, the resultant kept, solved from rest (see
+            the module); False: it is finished by L-BFGS-B on Phi at once.
     """
 
     def __init__(self, model: ForwardModel, control: Control, *, bounds=None,
@@ -502,6 +503,8 @@ class Tracker:
         history = [Iteration(0, phi, gn, 0, time.perf_counter() - t0)]
         radius = self._radius  # the trust radius, carried from frame to frame
         reason, converged, iterations, trials = "", False, 0, 0
+        # the smoothed restart (see the module), at most once per frame
+        restarted, can_restart = False, self.smooth_restart and ctl.inner_product in ("l2", "h1")
         failed = []  # the errors of the solves that failed in a row
         finish = ""  # why L-BFGS-B on Phi itself finishes the frame, if it does
         while True:
@@ -509,6 +512,16 @@ class Tracker:
                 reason, converged = rule + (" at the start" if trials == 0 else ""), True
                 break
             if trials >= MAX_TRIALS:
+                new = None if restarted or not can_restart else self._smoothed(k, c, lin.state)
+                if new is not None:  # once per frame: from c smoothed, a new trial budget
+                    restarted = True
+                    used.append(new)
+                    lin = self._lin = verified = new
+                    c, radius, trials = new.c0.copy(), np.inf, 0
+                    failed.clear()
+                    phi, g = lin.evaluate(c)
+                    gn = gradient_norm(c, g)
+                    continue
                 finish = f"{MAX_TRIALS} trial points without reaching the tolerance"
                 radius = np.inf  # the next frame starts afresh
                 break
@@ -639,8 +652,6 @@ class Tracker:
             warnings += deformation_warnings(body.input_points, body.input_cells,
                                              np.nan_to_num(displacement), False)
         r, _ = ctl.regularisation(self.regularisation, c)
-        restart = (not converged and self.smooth_restart
-                   and ctl.inner_product in ("l2", "h1") and self._restart_smoothed(k))
         return TrackingStep(
             step=k, force=ctl.resultant(c), moment=ctl.moment(c, self.moment_point),
             nodal_forces=ctl.nodal_forces(c), displacement=displacement, control=c.copy(),
@@ -648,35 +659,32 @@ class Tracker:
             time=time.perf_counter() - t0, misfit=value - r, rms=rms, reason=reason,
             converged=converged, history=history, warnings=warnings,
             linearisations=sum(f.exact for f in used), linearised_evaluations=lin_evals,
-            restart=restart)
+            restart=restarted)
 
-    def _restart_smoothed(self, k: int) -> bool:
-        """After a frame that did not converge: the next starts from the current
-        control smoothed at the mesh's scale (see the module), when its state, solved
-        from rest, is a stable equilibrium; whether it was taken."""
-        ctl, c = self.control, self.current
+    def _smoothed(self, k: int, c: np.ndarray, state: np.ndarray
+                  ) -> LinearisedFunctional | None:
+        """The linearisation at c's traction smoothed at the mesh's scale (see the
+        module), its state solved from rest; None, with the model back at ``state``
+        (c's equilibrium), when that solve fails or its state is unstable."""
+        ctl = self.control
         h = loaded_edge_length(ctl.body)
         # (M + h^2 K) s = M c: the constants are in K's kernel, so the integral of the
         # traction, its resultant, is kept exactly
         smooth = scipy.sparse.linalg.spsolve(
             (ctl.mass + h * h * ctl.surface_stiffness).tocsc(), ctl.mass @ c)
         smooth = np.clip(smooth, *self.bounds)
-        stable = False
         try:
             with self.model.from_rest():
                 lin = LinearisedFunctional(self.rf, smooth)
-            stable = lin.stable is not False
+            if lin.stable is not False:
+                log.info("step %d: %d trial points without reaching the tolerance; from the "
+                         "control smoothed at %.3g m (inf-norm change %.3g)", k, MAX_TRIALS, h,
+                         float(np.max(np.abs(smooth - c))))
+                return lin
         except (ConvergenceError, LinearSolveError) as e:
             log.info("step %d: the smoothed control could not be solved (%s)", k, e)
-        if not stable:  # the next frame starts from c, its state as it was
-            self.model.start_from(self._current_state, ctl.load(c))
-            return False
-        log.info("step %d did not converge: the next starts from its control smoothed at "
-                 "%.3g m (inf-norm change %.3g)", k, h, float(np.max(np.abs(smooth - c))))
-        self.current, self._radius = smooth, np.inf
-        self._lin = self._verified = lin
-        self._current_state = lin.state
-        return True
+        self.model.start_from(state, ctl.load(c))
+        return None
 
     def _finish_on_phi(self, c: np.ndarray, tol: float) -> tuple[np.ndarray, str, bool, int]:
         """L-BFGS-B on Phi from c down to the frame's threshold: (control, reason,

@@ -74,32 +74,35 @@ def test_an_h1_control_tracks_a_hyperelastic_body(box_mesh):
 
 
 def _stalled_frame(tracker, clouds, k, monkeypatch):
-    """Frames 0..k-1, then frame k made to end unconverged at its start: no trial
-    point allowed, and L-BFGS-B on Phi reporting a stall."""
+    """Frames 0..k-1, then frame k with no trial point allowed and L-BFGS-B on Phi
+    reporting a stall (the frame ends where its trials have left it): the control
+    before frame k, and frame k's step."""
     for cloud in clouds[:k]:
         assert tracker.update(cloud).converged
+    before = tracker.current.copy()
     with monkeypatch.context() as m:
         m.setattr(tracking, "MAX_TRIALS", 0)
         m.setattr(tracker, "_finish_on_phi", lambda c, tol: (c, "injected stall", False, 0))
-        return tracker.update(clouds[k])
+        return before, tracker.update(clouds[k])
 
 
-def test_a_frame_that_does_not_converge_has_the_next_start_smoothed(box_mesh, monkeypatch):
-    """After a neo-Hookean frame that did not converge the next starts from its control
-    smoothed at the mesh's scale: the same resultant, a smaller surface gradient, its
-    own equilibrium (solved from rest) as the state; the tracking then recovers. With
-    smooth_restart=False the next frame starts from the control itself."""
+def test_a_frame_out_of_trial_points_goes_on_from_its_control_smoothed(box_mesh,
+                                                                       monkeypatch):
+    """A neo-Hookean frame out of trial points goes on from its control smoothed at the
+    mesh's scale: the same resultant, a smaller surface gradient, its own equilibrium
+    (solved from rest) as the state; the tracking then recovers. With
+    smooth_restart=False the frame stays at its control."""
     model, control, truths, clouds = _sequence(box_mesh, "neohookean")
     tracker = lr.Tracker(model, control, gtol=1e-6)
-    bad = _stalled_frame(tracker, clouds, 3, monkeypatch)
+    before, bad = _stalled_frame(tracker, clouds, 3, monkeypatch)
     assert not bad.converged and bad.restart and "injected" in bad.reason
-    start = tracker.current
-    assert not np.allclose(start, bad.control)
-    assert np.allclose(control.resultant(start), bad.force, rtol=1e-10, atol=0)
+    assert np.array_equal(tracker.current, bad.control)
+    assert not np.allclose(bad.control, before)
+    assert np.allclose(bad.force, control.resultant(before), rtol=1e-10, atol=0)
     rough = lambda c: c @ (control.surface_stiffness @ c)  # noqa: E731
-    assert rough(start) < rough(bad.control)
+    assert rough(bad.control) < rough(before)
     fresh = lr.ForwardModel(model.body, model.material)
-    u = fresh.solve(control.load(start)).x.array
+    u = fresh.solve(control.load(bad.control)).x.array
     assert np.allclose(tracker._current_state, u, rtol=0, atol=1e-6 * np.abs(u).max())
     for k in (4, 5):
         step = tracker.update(clouds[k])
@@ -107,9 +110,9 @@ def test_a_frame_that_does_not_converge_has_the_next_start_smoothed(box_mesh, mo
         assert step.converged and not step.restart and err < 0.03, (k, err, step.reason)
     plain = lr.Tracker(lr.ForwardModel(model.body, model.material), control, gtol=1e-6,
                        smooth_restart=False)
-    kept = _stalled_frame(plain, clouds, 3, monkeypatch)
-    assert not kept.converged and not kept.restart
-    assert np.array_equal(plain.current, kept.control)
+    kept, same = _stalled_frame(plain, clouds, 3, monkeypatch)
+    assert not same.converged and not same.restart
+    assert np.array_equal(same.control, kept) and np.array_equal(plain.current, kept)
 
 
 def test_solves_are_as_accurate_as_the_stopping_rule_needs(box_mesh):
@@ -313,7 +316,8 @@ def test_a_frame_whose_last_iterate_cannot_be_solved_again_ends_at_its_start(
     import liverreg.tracking as tracking
 
     model, control, truths, clouds = _sequence(box_mesh, "neohookean")
-    tracker = lr.Tracker(model, control, gtol=1e-6)
+    # no trial point allowed: straight to L-BFGS-B on Phi, without the smoothed restart
+    tracker = lr.Tracker(model, control, gtol=1e-6, smooth_restart=False)
     for cloud in clouds[:3]:
         tracker.update(cloud)
     start = tracker.current.copy()
@@ -335,15 +339,8 @@ def test_a_frame_whose_last_iterate_cannot_be_solved_again_ends_at_its_start(
     step = tracker.update(clouds[3])
     assert not step.failed and not step.converged, step.reason
     assert "could not be solved again" in step.reason, step.reason
-    assert np.array_equal(step.control, start)
-    assert np.allclose(step.force, control.resultant(start))
-    # the next frame starts from the start smoothed (same resultant), where that can be
-    # solved: not where every linearisation away from the start fails
-    assert step.restart == (where == "finish")
-    if step.restart:
-        assert np.allclose(control.resultant(tracker.current), step.force, rtol=1e-10)
-    else:
-        assert np.array_equal(tracker.current, start)
+    assert np.array_equal(step.control, start) and np.array_equal(tracker.current, start)
+    assert np.allclose(step.force, control.resultant(start)) and not step.restart
     model.start_from(np.zeros_like(model.u.x.array), None)
     model.solve(control.load(start))  # the state reported is the start's equilibrium
     ref = model.body.to_input_order(model.u.x.array.reshape(-1, 3))
