@@ -509,7 +509,8 @@ class Tracker:
         finish = ""  # why L-BFGS-B on Phi itself finishes the frame, if it does
         while True:
             if gn <= tol:
-                reason, converged = rule + (" at the start" if trials == 0 else ""), True
+                at_start = trials == 0 and not restarted
+                reason, converged = rule + (" at the start" if at_start else ""), True
                 break
             if trials >= MAX_TRIALS:
                 new = None if restarted or not can_restart else self._smoothed(k, c, lin.state)
@@ -635,6 +636,8 @@ class Tracker:
                           f"solved again ({e}), so the frame ends at its starting control")
                 self.model.start_from(lin.state, ctl.load(c))
             reason = f"{reason} (finished on Phi: {finish})"
+        if restarted:
+            reason += f" (from the control smoothed after {MAX_TRIALS} trial points)"
         self.current, self._radius, self._verified = c, radius, verified
         self._current_state = lin.state
         value, grad = lin.evaluate(c)  # also the projections at c, for the RMS distance

@@ -96,6 +96,7 @@ def test_a_frame_out_of_trial_points_goes_on_from_its_control_smoothed(box_mesh,
     tracker = lr.Tracker(model, control, gtol=1e-6)
     before, bad = _stalled_frame(tracker, clouds, 3, monkeypatch)
     assert not bad.converged and bad.restart and "injected" in bad.reason
+    assert "smoothed" in bad.reason, bad.reason
     assert np.array_equal(tracker.current, bad.control)
     assert not np.allclose(bad.control, before)
     assert np.allclose(bad.force, control.resultant(before), rtol=1e-10, atol=0)
