@@ -90,9 +90,9 @@ def run_sequence(data: Path, model_name: str, seq: str, steps: int | None, first
     t0 = time.perf_counter()
     model = lr.ForwardModel(body, MATERIALS[model_name]())
     if control == "h1":  # the H1 inner product at the loaded zone's mesh scale
-        from liverreg.control import SobolevControl, loaded_edge_length
+        from liverreg.control import SobolevControl
 
-        control = SobolevControl(body, loaded_edge_length(body))
+        control = SobolevControl(body)
     else:
         control = lr.Control(body, control)
     extra = {} if trial_load_steps is None else {"trial_load_steps": trial_load_steps}

@@ -455,9 +455,9 @@ def build_model(st: Settings):
         raise
     with _context(f"--loaded {st.loaded or 'loaded'}"):
         if st.control == "h1":
-            from liverreg.control import SobolevControl, loaded_edge_length
+            from liverreg.control import SobolevControl
 
-            control = SobolevControl(body, loaded_edge_length(body))
+            control = SobolevControl(body)  # at the loaded zone's mesh scale
         else:
             control = lr.Control(body, st.control)
     return body, tets, model, control

@@ -66,6 +66,9 @@ class Control:
         inner_product: ``"l2"`` (traction) or ``"nodal"`` (nodal forces).
     """
 
+    #: whether bounds on c are simple bounds on the optimiser's variable
+    takes_bounds = True
+
     def __init__(self, body: Body, inner_product: str = "l2"):
         if inner_product not in INNER_PRODUCTS:
             raise ValueError(f"inner_product must be one of {INNER_PRODUCTS}, "
@@ -77,8 +80,6 @@ class Control:
             raise ValueError("the loaded zone has no boundary triangle to carry a traction; "
                              "use inner_product='nodal' for a set of isolated nodes")
         self.body, self.inner_product = body, inner_product
-        #: whether bounds on c are simple bounds on the optimiser's variable
-        self.takes_bounds = True
         self.nodes = np.unique(zone.triangles) if inner_product == "l2" else zone.nodes
         fixed = (np.isin(self.nodes, body.zones["fixed"].nodes) if "fixed" in body.zones
                  else np.zeros(len(self.nodes), dtype=bool))
@@ -242,21 +243,23 @@ class SobolevControl(Control):
     L-BFGS-B is given z = L^T c (G = L L^T, a dense Cholesky factor: the control
     lives on one surface, a few thousand dofs at most), whose Euclidean inner
     product is G's. This is not a diagonal scaling, so simple bounds on c are
-    not simple bounds on z: `to_optimizer` refuses finite bounds. A functional
+    not simple bounds on z: `liverreg.control_bounds` refuses them. A functional
     must map its derivative by `optimizer_gradient` (not divide by ``scale``).
 
     Args:
         body: the body; needs a ``loaded`` zone with triangles.
-        length: the length scale (m) of the inner product, > 0.
+        length: the length scale (m) of the inner product, > 0; default the mesh's
+            own scale there, `loaded_edge_length`.
     """
 
-    def __init__(self, body: Body, length: float):
-        if not (np.isfinite(length) and length > 0):
+    takes_bounds = False
+
+    def __init__(self, body: Body, length: float | None = None):
+        if length is not None and not (np.isfinite(length) and length > 0):
             raise ValueError(f"the H1 length scale must be finite and > 0, got {length}")
         super().__init__(body, "l2")
         self.inner_product = "h1"
-        self.takes_bounds = False
-        self.length = float(length)
+        self.length = float(loaded_edge_length(body) if length is None else length)
         #: the Gram matrix of the inner product (dense, identical on every rank)
         self.gram = (self.mass + self.length**2 * self.surface_stiffness).toarray()
         self._chol = scipy.linalg.cholesky(self.gram, lower=True)

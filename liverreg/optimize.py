@@ -98,8 +98,7 @@ def control_bounds(control, bounds, zone_weights=None) -> tuple[np.ndarray, np.n
         # 0 * inf is nan: an unbounded side stays unbounded unless the weight is 0
         lo = np.where(w3 == 0, 0.0, lo * np.where(w3 == 0, 1.0, w3))
         hi = np.where(w3 == 0, 0.0, hi * np.where(w3 == 0, 1.0, w3))
-    if not getattr(control, "takes_bounds", True) and (np.any(np.isfinite(lo))
-                                                       or np.any(np.isfinite(hi))):
+    if not control.takes_bounds and (np.any(np.isfinite(lo)) or np.any(np.isfinite(hi))):
         raise ValueError(f"the {control.inner_product} control takes no bounds nor zone "
                          "weights: they are not simple bounds in its optimiser's variable")
     return lo, hi

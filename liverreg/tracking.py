@@ -544,7 +544,7 @@ class Tracker:
                 finish = "the linearisation gave no decrease"
                 break
             trials += 1
-            step = self._trust_distance(trial, c)
+            step = self._trust_norm(trial - c)
             attempts = self.model.newton_attempts
             _, g_lin = lin.evaluate(trial)
             new, why = None, ""
@@ -587,7 +587,7 @@ class Tracker:
                 # c, reached with a carried S, is unstable: back to the last verified
                 # state, with a radius that excludes c
                 log.debug("step %d: unstable state with a carried S; back", k)
-                radius = 0.25 * self._trust_distance(c, verified.c0)
+                radius = 0.25 * self._trust_norm(c - verified.c0)
                 c, lin = verified.c0.copy(), verified
                 self._lin = lin
                 phi, g = lin.evaluate(c)
@@ -597,7 +597,7 @@ class Tracker:
                 # a poor prediction, a failed solve or an unstable state: the next step
                 # stays within a quarter of this one
                 radius = 0.25 * step
-                if radius <= 1e-12 * max(self._trust_distance(c, 0 * c), 1e-300):
+                if radius <= 1e-12 * max(self._trust_norm(c), 1e-300):
                     trials = MAX_TRIALS  # no step left: L-BFGS-B on Phi finishes
                 continue
             if self.model.newton_attempts - attempts > 1:
@@ -711,9 +711,10 @@ class Tracker:
         z = self.control.to_optimizer(c)
         return {"optimizer_bounds": (z - radius, z + radius)}
 
-    def _trust_distance(self, a: np.ndarray, b: np.ndarray) -> float:
-        """The inf-norm of a - b in the trust region's variable (see `_trust_box`)."""
-        d = a - b if self.control.takes_bounds else self.control.to_optimizer(a - b)
+    def _trust_norm(self, dc: np.ndarray) -> float:
+        """The inf-norm of a control change in the trust region's variable (see
+        `_trust_box`)."""
+        d = dc if self.control.takes_bounds else self.control.to_optimizer(dc)
         return float(np.max(np.abs(d)))
 
     def _first_step(self, c0: np.ndarray, rf=None, box=None) -> float | None:

@@ -59,7 +59,8 @@ def test_an_h1_control_tracks_a_hyperelastic_body(box_mesh):
     recovers every step as the l2 one does; bounds, which are no simple bounds in
     that variable, are refused when the tracker is built."""
     model, control, truths, clouds = _sequence(box_mesh, "neohookean")
-    h1 = SobolevControl(model.body, loaded_edge_length(model.body))
+    h1 = SobolevControl(model.body)  # at the loaded zone's mesh scale by default
+    assert h1.length == loaded_edge_length(model.body)
     assert 0.5 * 0.0125 < h1.length < 2 * 0.0125  # the box mesh's size
     tracker = lr.Tracker(model, h1, gtol=1e-6)
     assert tracker.linearised
