@@ -645,10 +645,6 @@ def _register_sparse(st, body, tets, model, control, tmp) -> int:
     s = st.length_scale
     extra = {"sparse": {"noise": sp.noise / s if sp.noise is not None else None,
                         "noise_estimated": bool(sp.noise_estimated),
-                        "noise_raw": sp.noise_raw / s if sp.noise_raw is not None else None,
-                        "shape_noise": sp.shape_noise / s if sp.shape_noise is not None
-                        else None,
-                        "facet_rms": sr.facet_rms / s,
                         "discrepancy": sp.discrepancy / s if sp.discrepancy else None,
                         "rms_history": [r / s for r in sp.rms_history], "reason": sp.reason}}
     if sp.rigid is not None:

@@ -13,14 +13,9 @@ The pipeline (`SparseRegistration.register`):
    gradient-type iteration is itself a regularisation, whose parameter (the
    iteration count) this rule chooses from the data. ``sigma`` is the noise
    given by the user, or else estimated from the cloud's own roughness
-   (`estimate_noise`) less, in quadrature, what that estimate reads in the
-   organ's shape alone (`SparseRegistration.shape_noise`: the same estimate on
-   noise-free points of the model's surface at the cloud's density; the
-   quadrics cannot follow a curved organ over their neighbourhoods, so a clean
-   cloud of a liver reads 0.2-0.3 mm). It is combined in quadrature with the
-   model's own facets (`facet_error`: how far its flat triangles cannot follow
-   the smooth surface through their vertices): sigma_eff, the RMS distance the
-   true deformation itself would leave. The rule:
+   (`estimate_noise`), combined in quadrature with the roughness of the model's
+   own faceted surface (`SparseRegistration.discretisation_error`): sigma_eff,
+   the RMS distance the true deformation itself would leave. The rule:
 
    * stop at the first iterate whose RMS distance is at most tau sigma_eff,
      tau = 1.15 (the estimate's own error, a few per cent for a few hundred
@@ -83,14 +78,9 @@ from .misfit import Misfit, load_points
 from .optimize import RegistrationResult, minimize
 from .reduced import ReducedFunctional
 from .rigid import RigidResult, apply_transform, as_transform, icp, invert
-from .synthetic import (
-    input_tetrahedra,
-    sample_on_triangles,
-    triangle_areas,
-    vertex_normal_sums,
-)
+from .synthetic import sample_on_triangles, triangle_areas
 from .targets import TargetInterpolator
-from .zones import boundary_triangles, outward_normals, triangle_keys
+from .zones import boundary_triangles, outward_normals
 
 #: Discrepancy-principle factor: stop at RMS distance <= TAU * sigma.
 TAU = 1.15
@@ -185,33 +175,6 @@ def estimate_noise(cloud: np.ndarray, k: int = NOISE_NEIGHBOURS) -> float:
     dof = k - 6
     s2 = rss / dof
     return float(np.sqrt(np.median(s2) / (chi2.median(dof) / dof)))
-
-
-def facet_error(points: np.ndarray, triangles: np.ndarray, normals: np.ndarray) -> float:
-    """How far flat triangles cannot follow the smooth surface through their vertices (m).
-
-    The irreducible misfit of a faceted model of a smooth organ. Over a triangle the
-    smooth surface is taken as the quadratic through its vertices with their normals:
-    its height above the flat triangle is ``e = sum_{i<j} a_ij l_i l_j`` (l the
-    barycentric coordinates), ``a_ij = (n_j - n_i) . (x_j - x_i) / 2`` (half the
-    edge's normal curvature times its squared length), with mean ``sum a_ij / 12``
-    and mean square ``(sum a_ij^2 + (sum a_ij)^2) / 180`` over the triangle. The mean
-    is an offset of the whole triangle, which moving its vertices (a deformation, a
-    pose) can take up; what no vertex motion removes is e's spread within the
-    triangle. The result is that spread's area-weighted RMS.
-
-    Args:
-        points: (n, 3) vertices.
-        triangles: (k, 3) vertex indices.
-        normals: (n, 3) unit vertex normals, consistently oriented.
-    """
-    x, n = np.asarray(points, float)[triangles], np.asarray(normals, float)[triangles]
-    a = np.stack([0.5 * np.einsum("ij,ij->i", n[:, j] - n[:, i], x[:, j] - x[:, i])
-                  for i, j in ((0, 1), (1, 2), (0, 2))], axis=1)
-    total = np.sum(a, axis=1)
-    var = (np.sum(a * a, axis=1) + total**2) / 180.0 - (total / 12.0) ** 2
-    area = 0.5 * np.linalg.norm(np.cross(x[:, 1] - x[:, 0], x[:, 2] - x[:, 0]), axis=1)
-    return float(np.sqrt(np.sum(area * var) / np.sum(area)))
 
 
 class SparseFunctional(ReducedFunctional):
@@ -363,9 +326,7 @@ class SparseResult:
         displacement: (n_input, 3) elastic displacement in the model frame.
         positions: (n_input, 3) registered node positions in the cloud frame.
         noise: the noise level used by the stopping rule (m), and whether it
-            was estimated from the cloud (``noise_estimated``): then the cloud's
-            estimate ``noise_raw`` less, in quadrature, the part of it the organ's
-            shape explains (``shape_noise``, `SparseRegistration.shape_noise`).
+            was estimated from the cloud (``noise_estimated``).
         discrepancy: the upper edge of the noise band (m): the RMS distance below
             which the elastic stage stops once its residuals are white.
         whiteness: Moran's z of the residuals at each iterate inside the noise band.
@@ -385,8 +346,6 @@ class SparseResult:
     positions: np.ndarray
     noise: float | None = None
     noise_estimated: bool = False
-    noise_raw: float | None = None
-    shape_noise: float | None = None
     discrepancy: float | None = None
     whiteness: list[float] = field(default_factory=list)
     rms_history: list[float] = field(default_factory=list)
@@ -462,19 +421,14 @@ class SparseRegistration:
         self._spring_ksp = None
         self._K = None
         self._roughness: dict[float, float] = {}
-        #: the model's own irreducible misfit (m): how far its flat triangles cannot
-        #: follow the smooth surface through their vertices (`facet_error`)
-        self.facet_rms = self._facet_error()
 
-    def shape_noise(self, cloud: np.ndarray) -> float:
-        """What `estimate_noise` reads as noise in the organ's shape alone at this density (m).
+    def discretisation_error(self, cloud: np.ndarray) -> float:
+        """How far the model's flat triangles are from a smooth surface, seen as noise (m).
 
-        The estimator's local quadrics cannot follow a curved organ over their
-        neighbourhoods (24 points: about a centimetre here), so even a noise-free
-        cloud of it has an estimate above zero. The model has the organ's shape, so
-        the estimate on points sampled (a fixed seed) on its matching surface at the
-        cloud's density is that bias: `register` removes it from the cloud's
-        estimate in quadrature (the shape and the noise are independent).
+        `estimate_noise` of points sampled (a fixed seed) on the matching surface
+        at the cloud's density: what a perfect registration of noise-free data of
+        the smooth organ would still leave, which the stopping rule adds to the
+        noise (in quadrature) rather than ask the model to fit below it.
         """
         k = min(NOISE_NEIGHBOURS, len(cloud))
         r, _ = cKDTree(cloud).query(cloud, k=k)
@@ -488,21 +442,6 @@ class SparseRegistration:
             pts = sample_on_triangles(P, tris, n, np.random.default_rng(0))
             self._roughness[key] = estimate_noise(pts)
         return self._roughness[key]
-
-    def _facet_error(self) -> float:
-        """`facet_error` of the matching zone, with its outward vertex normals."""
-        P, tris = self.body.input_points, self.body.zones["matching"].triangles
-        bnd, opp = boundary_triangles(input_tetrahedra(self.body))
-        normal = outward_normals(P, bnd, opp)
-        keys = triangle_keys(bnd, len(P))
-        order = np.argsort(keys)
-        at = order[np.searchsorted(keys[order], triangle_keys(tris, len(P)))]
-        if not np.array_equal(keys[at], triangle_keys(tris, len(P))):
-            raise ValueError("the matching zone has triangles that are not on the boundary")
-        vn = vertex_normal_sums(P, tris, normal[at])
-        used = np.unique(tris)
-        vn[used] /= np.linalg.norm(vn[used], axis=1, keepdims=True)
-        return facet_error(P, tris, vn)
 
     # -- stages -----------------------------------------------------------------
     def align(self, cloud: np.ndarray, rigid=True, **icp_options) -> tuple[np.ndarray,
@@ -578,19 +517,14 @@ class SparseRegistration:
         T, r = self.align(cloud, rigid, **(icp_options or {}))
         t1 = time.perf_counter()
         estimated = noise is None
-        raw = estimate_noise(cloud) if estimated else float(noise)
-        if not raw >= 0:
+        sigma = estimate_noise(cloud) if estimated else float(noise)
+        if sigma < 0:
             raise ValueError(f"noise must be >= 0, got {noise}")
-        # the estimate also reads the organ's curvature as noise: remove what it reads
-        # on the noise-free model at this density
-        shape = self.shape_noise(cloud) if estimated else 0.0
-        sigma = float(np.sqrt(max(raw**2 - shape**2, 0.0)))
-        stops = estimated or raw > 0  # noise=0 given: no noise stop
-        # the RMS distance the true deformation would leave: the noise and the facets
-        sigma_eff = float(np.hypot(sigma, self.facet_rms))
+        delta_h = self.discretisation_error(cloud) if sigma > 0 else 0.0
+        sigma_eff = float(np.hypot(sigma, delta_h))
         target = tau * sigma_eff
         rigid_rms = None
-        if stops and rigid_bound:
+        if sigma > 0 and rigid_bound:
             # the rigid fit's residual bounds the noise floor from above: 6 parameters
             # fit m points, so E[RMS^2] >= sigma^2 (1 - 6/m); a registration that fits
             # worse than that has not yet reached the noise
@@ -611,7 +545,7 @@ class SparseRegistration:
             rf = SparseFunctional(self.model, self.control, misfit, **share)
         rms_hist: list[float] = []
         lower = sigma_eff / tau  # below the noise band: closer can only fit noise
-        white = ResidualWhiteness(cloud) if stops and whiteness else None
+        white = ResidualWhiteness(cloud) if sigma > 0 and whiteness else None
         zs: list[float] = []
 
         def stop(it) -> str | None:
@@ -620,12 +554,11 @@ class SparseRegistration:
             rms = misfit.rms_of(it.objective)
             rms = misfit.rms() if rms is None else rms
             rms_hist.append(float(rms))
-            if not stops or rms > target:
+            if sigma <= 0 or rms > target:
                 return None
             level = (f"{tau:g} x {sigma_eff * 1e3:.3g} mm (noise {sigma * 1e3:.3g} mm"
-                     + (f" estimated: {raw * 1e3:.3g} mm less the organ's shape "
-                        f"{shape * 1e3:.2g} mm" if estimated else "")
-                     + f"; the model's facets {self.facet_rms * 1e3:.2g} mm)")
+                     + (" estimated" if estimated else "")
+                     + f", surface discretisation {delta_h * 1e3:.2g} mm)")
             if white is None:
                 bound = (f"the rigid fit's {rigid_rms * 1e3:.3g} mm <= " if rigid_rms is not None
                          and rigid_rms <= tau * sigma_eff else "")
@@ -648,7 +581,6 @@ class SparseRegistration:
         t3 = time.perf_counter()
         return self._result(
             "optimal-control", T, r, res.displacement, noise=sigma, noise_estimated=estimated,
-            noise_raw=raw, shape_noise=shape,
             discrepancy=target, whiteness=zs,
             rms_history=rms_hist, reason=res.reason, control=res.control,
             nodal_forces=res.nodal_forces, force=res.force, iterations=res.iterations,
@@ -791,4 +723,4 @@ def _barycentric(p, a, b, c) -> np.ndarray:
 
 __all__ = ["MAX_ITERATIONS", "TAU", "WHITENESS_Z", "PoseProjectedFunctional",
            "ResidualWhiteness", "SparseFunctional", "SparseRegistration",
-           "SparseResult", "estimate_noise", "facet_error", "seen_thickness", "view_zones"]
+           "SparseResult", "estimate_noise", "seen_thickness", "view_zones"]

@@ -17,7 +17,6 @@ from liverreg.sparse import (
     SparseFunctional,
     SparseRegistration,
     estimate_noise,
-    facet_error,
     seen_thickness,
     view_zones,
 )
@@ -52,8 +51,6 @@ def test_optimal_control_beats_rigid_on_a_clean_case(setting):
     oc = tre(res.map(interp), case.targets_true)
     none = tre(case.targets, case.targets_true)
     assert oc.mean < 0.5 * rigid.mean < 0.5 * none.mean, (oc.mean, rigid.mean, none.mean)
-    # a clean cloud: what its roughness reads is the organ's curvature, not noise
-    assert res.noise_estimated and res.noise < 0.5 * res.noise_raw, (res.noise, res.noise_raw)
     assert res.displacement.shape == (sr.body.n_input, 3)
     assert np.allclose(res.positions, sr.body.input_points + res.displacement)
     assert np.allclose(res.nodal_forces.sum(axis=0), res.force)
@@ -69,13 +66,8 @@ def test_noise_aware_stop_ends_before_fitting_the_noise(setting, whiteness):
     assert abs(est - sigma) < 0.15 * sigma, est
     stopped = sr.register(case.cloud, rigid=False, whiteness=whiteness)  # noise estimated
     assert stopped.reason.startswith("discrepancy principle"), stopped.reason
-    # the estimate less what the organ's shape alone reads as noise at this density
-    shape = sr.shape_noise(case.cloud)
-    assert 0 < shape < est
-    assert stopped.noise_estimated and stopped.noise_raw == pytest.approx(est)
-    assert stopped.shape_noise == shape
-    assert stopped.noise == pytest.approx(np.sqrt(est**2 - shape**2))
-    sigma_eff = np.hypot(stopped.noise, sr.facet_rms)
+    assert stopped.noise_estimated and stopped.noise == pytest.approx(est)
+    sigma_eff = np.hypot(est, sr.discretisation_error(case.cloud))
     if not whiteness:
         # the first iterate at the noise level (tau sigma_eff, or the rigid fit's bound)
         assert stopped.discrepancy <= 1.15 * sigma_eff * (1 + 1e-12)
@@ -192,43 +184,6 @@ def test_misaligned_clean_case_pose_and_deformation_together(setting):
     assert np.array_equal(kept.transform, rigid.transform)
     assert np.allclose(res.positions, lr.rigid.apply_transform(
         res.transform, sr.body.input_points + res.displacement))
-
-
-def fibonacci_sphere(n: int, radius: float) -> tuple[np.ndarray, np.ndarray]:
-    """A triangulated sphere: n nearly uniform points on it and their convex hull."""
-    from scipy.spatial import ConvexHull
-
-    k = np.arange(n) + 0.5
-    z = 1 - 2 * k / n
-    phi = np.pi * (1 + 5**0.5) * k
-    r = np.sqrt(1 - z * z)
-    X = radius * np.column_stack([r * np.cos(phi), r * np.sin(phi), z])
-    return X, ConvexHull(X).simplices
-
-
-@pytest.mark.parametrize("n", [200, 800])
-def test_facet_error_is_the_spread_of_flat_triangles_about_the_sphere(n):
-    R = 0.05
-    X, tris = fibonacci_sphere(n, R)
-    got = facet_error(X, tris, X / R)
-    # the sphere's height above each flat triangle, sampled: its spread within the
-    # triangle (about the triangle's own mean), area-weighted RMS
-    rng = np.random.default_rng(1)
-    lam = rng.dirichlet(np.ones(3), size=400)  # uniform on a triangle
-    pts = np.einsum("sk,tkj->tsj", lam, X[tris])
-    h = R - np.linalg.norm(pts, axis=2)
-    var = h.var(axis=1)
-    p = X[tris]
-    area = 0.5 * np.linalg.norm(np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), axis=1)
-    want = np.sqrt(np.sum(area * var) / area.sum())
-    assert got == pytest.approx(want, rel=0.1)
-    # a quarter of the size for twice the points per length: h^2 scaling
-    assert facet_error(*fibonacci_sphere(4 * n, R), fibonacci_sphere(4 * n, R)[0] / R) \
-        == pytest.approx(got / 4, rel=0.15)
-    # flat triangles of a plane follow it exactly
-    Y = X.copy()
-    Y[:, 2] = 0.0
-    assert facet_error(Y, tris, np.tile([0.0, 0.0, 1.0], (len(Y), 1))) == 0.0
 
 
 def test_view_zones_split_the_boundary():
