@@ -207,9 +207,10 @@ class PoseProjectedFunctional(SparseFunctional):
     Variable projection (Golub & Pereyra) of the joint problem in (pose, load):
     the pose has a flat prior (a misalignment is anything up to a few degrees and
     centimetres), so it is minimised fully, by ICP of the *deformed* matching
-    surface onto the cloud at every evaluation (always from the initial pose, so
-    that Phi is a function of the control alone); only the load is regularised
-    (by the early stop). The ICP
+    surface onto the cloud at every evaluation (from the pose of the last accepted
+    iterate, `accept`, so that within a line search Phi is a function of the
+    control alone and along the path the pose is followed continuously); only
+    the load is regularised (by the early stop). The ICP
     minimises the same sum of squared closest-point distances as the misfit
     (no trimming, unless the misfit trims), so by the envelope theorem the
     derivative of Phi is that of J at the optimal pose: the ordinary adjoint
@@ -229,6 +230,9 @@ class PoseProjectedFunctional(SparseFunctional):
         self.cloud = np.asarray(cloud, dtype=float)
         self.pose = as_transform(pose)
         self.initial_pose = self.pose.copy()
+        #: where every ICP starts: the initial pose, then the pose of the last iterate
+        #: `accept` was given (a continuation along the optimiser's path)
+        self.start_pose = self.pose.copy()
         trim = misfit.trim if misfit.loss == "trimmed" else 0.0
         self.icp_options = {"trim": trim, "max_iterations": 30, "rtol": 1e-10, "tol": 1e-12,
                             **(icp_options or {})}
@@ -244,11 +248,13 @@ class PoseProjectedFunctional(SparseFunctional):
             value, grad, self.pose = self._poses[key]
             return value, grad.copy()
         X = self.model.body.input_points[self._nodes] + self.surface_displacement(c)
-        # always from the initial pose, never from the last evaluation's: the ICP stops
-        # at a tolerance, so a warm start from wherever the last evaluation left it made
-        # Phi depend on the order of the evaluations, and L-BFGS-B's line search, seeing
-        # no consistent decrease, quit after 2-3 iterations on clean clouds
-        self.pose = icp(self.cloud, X, self._tris, init=self.initial_pose,
+        # from the last accepted iterate's pose, never from the last evaluation's: a warm
+        # start from wherever the last trial point left it made Phi depend on the order
+        # of the evaluations (L-BFGS-B's line search, seeing no consistent decrease,
+        # quit after 2-3 iterations on clean clouds); from the initial pose every time,
+        # the ICP of a surface deformed far from it can end in another basin, and Phi
+        # jumps between nearby controls (34 evaluations in one line search)
+        self.pose = icp(self.cloud, X, self._tris, init=self.start_pose,
                         **self.icp_options).matrix
         self.set_points(apply_transform(invert(self.pose), self.cloud))
         value, grad = super().evaluate(c)
@@ -256,6 +262,15 @@ class PoseProjectedFunctional(SparseFunctional):
         if len(self._poses) > 4 * self._cache_size:
             self._poses.pop(next(iter(self._poses)))
         return value, grad
+
+    def accept(self, c: np.ndarray) -> None:
+        """Start the next evaluations' ICPs from the pose at c (an accepted iterate).
+
+        Within one line search every trial starts from the same pose, so Phi is a
+        function of the control there; along the path the pose is followed
+        continuously instead of being found again from the initial one.
+        """
+        self.start_pose = self.pose_of(c)
 
     def pose_of(self, c: np.ndarray) -> np.ndarray:
         """The optimal pose (4x4, model -> cloud) at control c."""
@@ -549,6 +564,8 @@ class SparseRegistration:
         zs: list[float] = []
 
         def stop(it) -> str | None:
+            if refine_pose:  # the next line search's ICPs start from this iterate's pose
+                rf.accept(rf.last_control)
             # from Phi = J at the iterate itself where it gives it, else from the last
             # evaluation (the iterate L-BFGS-B's line search just accepted)
             rms = misfit.rms_of(it.objective)

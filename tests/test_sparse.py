@@ -169,6 +169,47 @@ def test_pose_projected_value_does_not_depend_on_the_evaluation_order(setting):
     assert np.array_equal(a.pose_of(c1), b.pose_of(c1))
 
 
+def test_pose_projection_follows_the_accepted_iterates(setting, monkeypatch):
+    """After `accept(c)` every ICP starts from the pose at c, and Phi is again a
+    function of the control: the same values whatever is evaluated in between."""
+    import liverreg.sparse as sparse
+
+    gen, gm, sr = setting
+    case = generate_sparse_case(gen, MATERIAL, seed=7, coverage=(0.36, 0.44), misalign=True,
+                                model=gm, n_targets=10)
+    T = sr.rigid_only(case.cloud).transform
+    y = lr.rigid.apply_transform(lr.rigid.invert(T), case.cloud)
+    starts = []
+    icp = sparse.icp
+
+    def recording_icp(*args, init=None, **kw):
+        starts.append(np.array(init))
+        return icp(*args, init=init, **kw)
+
+    monkeypatch.setattr(sparse, "icp", recording_icp)
+
+    def fresh():
+        return PoseProjectedFunctional(sr.model, sr.control, lr.Misfit(sr.body, y),
+                                       case.cloud, T, reduced_operator=False)
+
+    rng = np.random.default_rng(9)
+    c1, c2, c3 = (200.0 * rng.standard_normal(sr.control.size) for _ in range(3))
+    a = fresh()
+    a.evaluate(c1)
+    assert np.array_equal(starts[-1], T)  # before any accepted iterate: the initial pose
+    a.accept(c1)
+    P1 = a.pose_of(c1)
+    assert not np.allclose(P1, T)
+    v2, g2 = a.evaluate(c2)
+    assert np.array_equal(starts[-1], P1)
+    b = fresh()
+    b.evaluate(c1)
+    b.accept(c1)
+    b.evaluate(c3)  # another history after the same accepted iterate
+    w2, h2 = b.evaluate(c2)
+    assert v2 == w2 and np.array_equal(g2, h2)
+
+
 def test_misaligned_clean_case_pose_and_deformation_together(setting):
     gen, gm, sr = setting
     case = generate_sparse_case(gen, MATERIAL, seed=8, coverage=(0.36, 0.44), misalign=True,
