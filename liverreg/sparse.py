@@ -593,7 +593,9 @@ class SparseRegistration:
             return None
 
         res = minimize(rf, bounds=bounds, gtol=gtol, maxiter=maxiter, callback=stop)
-        if refine_pose:
+        if refine_pose and res.iterations > 0:
+            # (stopped at its start, the elastic stage made no step: the answer is the
+            # rigid stage's, not the untrimmed refit of it that evaluated Phi there)
             T = rf.pose_of(res.control)
         t3 = time.perf_counter()
         return self._result(

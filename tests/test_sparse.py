@@ -210,6 +210,20 @@ def test_pose_projection_follows_the_accepted_iterates(setting, monkeypatch):
     assert v2 == w2 and np.array_equal(g2, h2)
 
 
+def test_a_registration_that_stops_at_its_start_is_the_rigid_one(setting):
+    """A noisy misaligned cloud that the rigid fit already explains to the noise level:
+    no elastic step, and the answer is the rigid stage's (not a refit of its pose)."""
+    gen, gm, sr = setting
+    case = generate_sparse_case(gen, MATERIAL, seed=10, coverage=(0.28, 0.36), noise=0.001,
+                                misalign=True, model=gm, n_targets=10)
+    res = sr.register(case.cloud)
+    rigid = sr.rigid_only(case.cloud)
+    assert res.iterations == 0 and "rigid fit" in res.reason, res.reason
+    assert np.array_equal(res.transform, rigid.transform)
+    assert np.array_equal(res.positions, rigid.positions)
+    assert not res.displacement.any()
+
+
 def test_misaligned_clean_case_pose_and_deformation_together(setting):
     gen, gm, sr = setting
     case = generate_sparse_case(gen, MATERIAL, seed=8, coverage=(0.36, 0.44), misalign=True,
