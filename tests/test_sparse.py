@@ -145,6 +145,12 @@ def test_pose_projected_gradient_is_exact(setting):
     assert np.abs(again.matrix - pose0).max() < 1e-7
 
 
+def same(a, b) -> bool:
+    """Equal to round-off: relative 1e-12 of the larger entry."""
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    return bool(np.max(np.abs(a - b)) <= 1e-12 * max(np.max(np.abs(a)), np.max(np.abs(b))))
+
+
 def test_pose_projected_value_does_not_depend_on_the_evaluation_order(setting):
     """Phi(c) is a function of c: the same whatever was evaluated before (L-BFGS-B's line
     search compares values of different trial points)."""
@@ -165,8 +171,10 @@ def test_pose_projected_value_does_not_depend_on_the_evaluation_order(setting):
     b = fresh()
     b.evaluate(c2)  # another history: a far-away state first
     w1, h1 = b.evaluate(c1)
-    assert v1 == w1 and np.array_equal(g1, h1)
-    assert np.array_equal(a.pose_of(c1), b.pose_of(c1))
+    # to round-off (on several ranks the order of the sums depends on the history): a
+    # warm start from the last evaluation differed by the ICP's tolerance, 1e-10
+    assert same(v1, w1) and same(g1, h1)
+    assert same(a.pose_of(c1), b.pose_of(c1))
 
 
 def test_pose_projection_follows_the_accepted_iterates(setting, monkeypatch):
@@ -207,7 +215,7 @@ def test_pose_projection_follows_the_accepted_iterates(setting, monkeypatch):
     b.accept(c1)
     b.evaluate(c3)  # another history after the same accepted iterate
     w2, h2 = b.evaluate(c2)
-    assert v2 == w2 and np.array_equal(g2, h2)
+    assert same(v2, w2) and same(g2, h2)
 
 
 def test_a_registration_that_stops_at_its_start_is_the_rigid_one(setting):
