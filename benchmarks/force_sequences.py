@@ -89,12 +89,7 @@ def run_sequence(data: Path, model_name: str, seq: str, steps: int | None, first
     t_mesh = time.perf_counter() - t0
     t0 = time.perf_counter()
     model = lr.ForwardModel(body, MATERIALS[model_name]())
-    if control == "h1":  # the H1 inner product at the loaded zone's mesh scale
-        from liverreg.control import SobolevControl
-
-        control = SobolevControl(body)
-    else:
-        control = lr.Control(body, control)
+    control = lr.control.make_control(body, control)
     extra = {} if trial_load_steps is None else {"trial_load_steps": trial_load_steps}
     tracker = lr.Tracker(model, control, first_step=first_step,
                          linearised=LINEARISED[linearised], **extra)
@@ -193,7 +188,7 @@ def main(argv=None):
     p.add_argument("--first-step", default="gauss-newton", choices=lr.tracking.FIRST_STEPS)
     p.add_argument("--linearised", default="auto", choices=sorted(LINEARISED))
     p.add_argument("--control", default="auto",
-                   choices=("auto", *lr.control.INNER_PRODUCTS, "h1"),
+                   choices=("auto", *lr.control.CONTROLS),
                    help="the control's inner product (h1: liverreg.control.SobolevControl at "
                    "the loaded zone's mean edge length; default auto: nodal, the paper's, for "
                    "the linear model, l2 for the neo-Hookean one)")

@@ -130,10 +130,11 @@ def _scene_options(p: argparse.ArgumentParser, track: bool) -> None:
                    "solver, e.g. \"-pc_factor_mat_solver_type superlu_dist\"")
 
 
+#: --control: liverreg.control.CONTROLS, spelt out here so that building the parser
+#: imports no dolfinx
+CONTROLS = ("l2", "nodal", "h1")
 # max_iter: None leaves the library's default (minimize 200, Tracker 1000, the sparse
 # pipeline's time budget liverreg.sparse.MAX_ITERATIONS)
-#: --control: the control's inner product (liverreg.control)
-CONTROLS = ("l2", "nodal", "h1")
 DEFAULTS = {"material": "linear", "poisson": 0.45, "control": "l2", "rigid": "none",
             "gtol_rel": 5e-4, "units": "m", "force": False, "png": False,
             "quiet": False, "verbose": False, "resume": False}
@@ -454,12 +455,7 @@ def build_model(st: Settings):
                            f"{_petsc_message(e)}") from e
         raise
     with _context(f"--loaded {st.loaded or 'loaded'}"):
-        if st.control == "h1":
-            from liverreg.control import SobolevControl
-
-            control = SobolevControl(body)  # at the loaded zone's mesh scale
-        else:
-            control = lr.Control(body, st.control)
+        control = lr.control.make_control(body, st.control)
     return body, tets, model, control
 
 

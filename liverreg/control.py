@@ -35,6 +35,8 @@ from . import _compat
 from .mesh import Body
 
 INNER_PRODUCTS = ("l2", "nodal")
+#: the controls `make_control` builds: those two and ``h1`` (`SobolevControl`)
+CONTROLS = (*INNER_PRODUCTS, "h1")
 
 log = logging.getLogger("liverreg")
 
@@ -286,3 +288,13 @@ class SobolevControl(Control):
     def riesz(self, g: np.ndarray) -> np.ndarray:
         """The gradient in the H1 inner product, G^-1 g."""
         return scipy.linalg.cho_solve((self._chol, True), g)
+
+
+def make_control(body: Body, name: str) -> Control:
+    """The control called ``name`` (one of `CONTROLS`): ``l2`` or ``nodal``, or ``h1``,
+    a `SobolevControl` at the loaded zone's mesh scale (`loaded_edge_length`)."""
+    if name == "h1":
+        return SobolevControl(body)
+    if name not in INNER_PRODUCTS:
+        raise ValueError(f"control must be one of {CONTROLS}, got {name!r}")
+    return Control(body, name)

@@ -211,6 +211,17 @@ def test_track_with_the_h1_control(case):
     assert "h1" in json.dumps(rep), "the report names the control"
 
 
+def test_the_cli_offers_the_controls_the_library_builds(box_mesh):
+    # the parser spells them out (it imports no dolfinx); the library builds them
+    assert cli.CONTROLS == lr.control.CONTROLS
+    body = make_body(box_mesh(*BOX, 0.0125))
+    built = {name: lr.control.make_control(body, name) for name in cli.CONTROLS}
+    assert isinstance(built["h1"], lr.control.SobolevControl)
+    assert [c.inner_product for c in built.values()] == list(cli.CONTROLS)
+    with pytest.raises(ValueError, match="control must be one of"):
+        lr.control.make_control(body, "h2")
+
+
 def test_a_failed_run_leaves_out_untouched(case, run_m):
     d = case["dir"]
     before = {p.name: results.file_hash(p) for p in (d / "m").iterdir()}
