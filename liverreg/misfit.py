@@ -286,12 +286,16 @@ class Misfit:
         self._size = body_size(body.input_points)
         self.set_points(points, weights)
 
-    def set_points(self, points, weights=None) -> None:
+    def set_points(self, points, weights=None, check: bool = True) -> None:
         """Observe another cloud (e.g. the next camera frame), keeping the surface set-up.
 
         Args:
             points: (m, 3) observed points (metres), or a file of them.
             weights: optional per-point weights (m,), >= 0, not all zero.
+            check: check the cloud against the reference surface (`check_cloud`:
+                refuses a cloud far from it). False for the same cloud moved by an
+                optimiser (a pose fitted to a deformed surface may lie far from the
+                undeformed one); the warnings of the last check are kept.
         """
         pts = load_points(points)
         m = len(pts)
@@ -302,8 +306,10 @@ class Misfit:
             if w.shape != (m,) or np.any(w < 0) or not w.any() or not np.all(np.isfinite(w)):
                 raise ValueError(f"weights must be {m} finite values >= 0, not all zero")
         #: warnings on the cloud (duplicated points); bad clouds raise `CloudError`
-        self.warnings = check_cloud(pts, self.reference, self.triangles, self.body.input_points,
-                                    tree=self._node_tree, reach=self._reach, size=self._size)
+        if check or not hasattr(self, "warnings"):
+            self.warnings = check_cloud(pts, self.reference, self.triangles,
+                                        self.body.input_points, tree=self._node_tree,
+                                        reach=self._reach, size=self._size)
         self.points, self.weights = np.ascontiguousarray(pts), w
         near = self._near
         if near is not None:

@@ -256,7 +256,10 @@ class PoseProjectedFunctional(SparseFunctional):
         # jumps between nearby controls (34 evaluations in one line search)
         self.pose = icp(self.cloud, X, self._tris, init=self.start_pose,
                         **self.icp_options).matrix
-        self.set_points(apply_transform(invert(self.pose), self.cloud))
+        # the user's cloud, checked once, moved by a pose fitted to a deformed surface: a
+        # trial load far off can put it far from the undeformed one, which is no error
+        self.set_points(apply_transform(invert(self.pose), self.cloud), self.misfit.weights,
+                        check=False)
         value, grad = super().evaluate(c)
         self._poses[key] = (value, grad.copy(), self.pose.copy())
         if len(self._poses) > 4 * self._cache_size:

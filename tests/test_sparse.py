@@ -145,6 +145,26 @@ def test_pose_projected_gradient_is_exact(setting):
     assert np.abs(again.matrix - pose0).max() < 1e-7
 
 
+def test_pose_projection_keeps_the_weights_and_takes_far_trials(setting):
+    """The cloud moved by the fitted pose keeps the user's weights, and a trial load far
+    off (which carries the fitted cloud far from the undeformed surface) is a value for
+    the line search, not a refused cloud."""
+    gen, gm, sr = setting
+    case = generate_sparse_case(gen, MATERIAL, seed=7, coverage=(0.36, 0.44), misalign=True,
+                                model=gm, n_targets=10)
+    T = sr.rigid_only(case.cloud).transform
+    y = lr.rigid.apply_transform(lr.rigid.invert(T), case.cloud)
+    w = np.linspace(0.5, 2.0, len(y))
+    rf = PoseProjectedFunctional(sr.model, sr.control, lr.Misfit(sr.body, y, weights=w),
+                                 case.cloud, T, reduced_operator=False)
+    rf.evaluate(np.zeros(sr.control.size))
+    assert np.array_equal(rf.misfit.weights, w)
+    far = np.tile([0.0, 0.0, 4e4], sr.control.size // 3)  # 40 kPa: moves the organ by metres
+    value, grad = rf.evaluate(far)
+    assert np.isfinite(value) and np.all(np.isfinite(grad))
+    assert value > 10 * rf.evaluate(np.zeros(sr.control.size))[0]
+
+
 def same(a, b) -> bool:
     """Equal to round-off: relative 1e-12 of the larger entry."""
     a, b = np.asarray(a, float), np.asarray(b, float)
