@@ -91,7 +91,11 @@ def case_spec(mesh_index: int, i: int, seed_offset: int = 0) -> dict:
             "noise": 0.001 if (i // 3) % 2 else 0.0}
 
 
-def run_methods(sr, case, interp, stiffness, misaligned, methods=METHODS, whiteness=True):
+#: the benchmark's --stop choices, as `SparseRegistration.register` options
+STOP_OPTIONS = {"plain": {}, "white": {"whiteness": True}, "cv": {"stop": "cv"}}
+
+
+def run_methods(sr, case, interp, stiffness, misaligned, methods=METHODS, stop="plain"):
     rigid = True if misaligned else False
     out = {}
     r = sr.rigid_only(case.cloud)
@@ -99,7 +103,7 @@ def run_methods(sr, case, interp, stiffness, misaligned, methods=METHODS, whiten
     if stiffness is not None and "springs" in methods:
         r = sr.spring_baseline(case.cloud, stiffness, rigid=rigid, max_iterations=15, tol=1e-2)
         out["springs"] = (r, tre(r.map(interp), case.targets_true))
-    r = sr.register(case.cloud, rigid=rigid, whiteness=whiteness)  # noise estimated
+    r = sr.register(case.cloud, rigid=rigid, **STOP_OPTIONS[stop])  # noise never given
     out["optimal-control"] = (r, tre(r.map(interp), case.targets_true))
     return out
 
@@ -129,7 +133,7 @@ def summarise(rows, method) -> dict:
 
 
 def run_mesh(name, index, gen, reg, misaligned, log, methods=METHODS, seed_offset=0,
-             inner_product=None, whiteness=True):
+             inner_product=None, stop="plain"):
     t = time.perf_counter()
     gm = lr.ForwardModel(gen, MATERIAL)
     sr = SparseRegistration(reg, MATERIAL, **({"inner_product": inner_product}
@@ -150,7 +154,7 @@ def run_mesh(name, index, gen, reg, misaligned, log, methods=METHODS, seed_offse
                                     noise=spec["noise"], misalign=misaligned, model=gm,
                                     source=name)
         interp = TargetInterpolator(reg, case.targets)
-        res = run_methods(sr, case, interp, stiffness, misaligned, methods, whiteness)
+        res = run_methods(sr, case, interp, stiffness, misaligned, methods, stop)
         row = {"seed": spec["seed"], "band": list(spec["coverage"]), "coverage": case.coverage,
                "noise": spec["noise"], "points": len(case.cloud),
                "peak": case.metadata["peak"],
@@ -164,8 +168,10 @@ def run_mesh(name, index, gen, reg, misaligned, log, methods=METHODS, seed_offse
                 row[m]["noise_estimate"] = r.noise
         rows.append(row)
         oc = row["optimal-control"]
+        est = ("" if oc["noise_estimate"] is None  # (a cross-validated stop estimates none)
+               else f" (est. {oc['noise_estimate'] * 1e3:.2f})")
         log(f"[{name}] seed {spec['seed']} cover {case.coverage:.2f} noise "
-            f"{spec['noise'] * 1e3:.0f} mm (est. {oc['noise_estimate'] * 1e3:.2f}): TRE "
+            f"{spec['noise'] * 1e3:.0f} mm{est}: TRE "
             + "  ".join(f"{m} {row[m]['mean'] * 1e3:.2f}" for m in METHODS if m in row)
             + f" mm; OC {oc['time']:.2f} s, {oc['iterations']} it")
     groups = {}
@@ -223,9 +229,10 @@ def main(argv=None) -> int:
                     help="offset the seeds by this (another set made the same way)")
     ap.add_argument("--inner-product", choices=["l2", "h1", "nodal"], default=None,
                     help="the optimal control's inner product (default: the package's)")
-    ap.add_argument("--stop", choices=["white", "plain"], default="plain",
+    ap.add_argument("--stop", choices=sorted(STOP_OPTIONS), default="plain",
                     help="the optimal control's stop: the plain discrepancy principle (the "
-                    "default: the band's upper edge) or white residuals in the noise band")
+                    "default: the band's upper edge), white residuals in the noise band, "
+                    "or cross-validation over spatial folds (cv)")
     ap.add_argument("--data", default=os.environ.get(
         "LIVERREG_DATA", str(ROOT.parent / "shared" / "data" / "mestdagh2022")))
     args = ap.parse_args(argv)
@@ -258,7 +265,7 @@ def main(argv=None) -> int:
         methods = tuple(m for m in METHODS
                         if m in args.methods or m in ("rigid", "optimal-control"))
         result = run_mesh(name, index, gen, reg, args.misaligned, log, methods, offset,
-                          args.inner_product, args.stop == "white")
+                          args.inner_product, args.stop)
         result["targets"] = check_targets(result)
         print_table(result, log)
         log("targets: " + json.dumps(result["targets"], default=float))

@@ -101,11 +101,13 @@ def _scene_options(p: argparse.ArgumentParser, track: bool) -> None:
     else:
         g.add_argument("--cloud", metavar="FILE",
                        help="point cloud (.txt .xyz .csv .npy .ply .vtk .vtp .vtu)")
-        g.add_argument("--noise", metavar="auto|SIGMA",
+        g.add_argument("--noise", metavar="auto|cv|SIGMA",
                        help="a partial, noisy cloud (sparse data): stop the elastic stage at "
                        "the noise level (discrepancy principle), SIGMA per coordinate in "
-                       "--units or auto (estimated from the cloud); with --rigid icp the pose "
-                       "is refined with the load (see liverreg.sparse)")
+                       "--units or auto (estimated from the cloud); or cv: no noise level, "
+                       "the iteration count cross-validated on 5 patches of the cloud (about "
+                       "6 times slower); with --rigid icp the pose is refined with the load "
+                       "(see liverreg.sparse)")
     g.add_argument("--units", choices=sorted(UNITS), help="length unit of every file in and "
                    "out (default m); forces stay in N, tractions in Pa")
     g.add_argument("--mesh-units", choices=sorted(UNITS), help="the mesh's unit, if not --units")
@@ -357,16 +359,16 @@ class Settings:
             raise CLIError(f"--max-iter must be >= 1, got {self.max_iter}")
         if not self.gtol_rel > 0:
             raise CLIError(f"--gtol-rel must be > 0, got {self.gtol_rel}")
-        self.noise_m = None  # --noise in metres; "auto": estimated
+        self.noise_m = None  # --noise in metres; "auto": estimated; "cv": cross-validated
         if not track and values.get("noise") is not None:
             text = str(self.noise).strip().lower()
-            if text == "auto":
-                self.noise_m = "auto"
+            if text in ("auto", "cv"):
+                self.noise_m = text
             else:
                 try:
                     self.noise_m = float(text) * self.length_scale
                 except ValueError:
-                    raise CLIError(f"--noise {self.noise!r}: give auto or a number") from None
+                    raise CLIError(f"--noise {self.noise!r}: give auto, cv or a number") from None
                 if not (np.isfinite(self.noise_m) and self.noise_m >= 0):
                     raise CLIError(f"--noise {self.noise!r}: must be >= 0")
         if self.max_traction is not None and not self.max_traction > 0:
@@ -633,8 +635,9 @@ def _register_sparse(st, body, tets, model, control, tmp) -> int:
         # one cloud: direct solves (a precomputed response pays off over many clouds)
         sr = SparseRegistration(body, model.material, inner_product=st.control,
                                 petsc_options=st.petsc, reduced_operator=False)
-        sp = sr.register(raw, noise=None if st.noise_m == "auto" else st.noise_m, rigid=rigid,
-                         bounds=st.max_traction,
+        stop = ({"stop": "cv"} if st.noise_m == "cv" else
+                {"noise": None if st.noise_m == "auto" else st.noise_m})
+        sp = sr.register(raw, rigid=rigid, bounds=st.max_traction, **stop,
                          **({"maxiter": st.max_iter} if st.max_iter else {}))
     result = sp.registration
     cloud = apply_transform(invert(sp.transform), raw)  # the model's frame
@@ -642,7 +645,9 @@ def _register_sparse(st, body, tets, model, control, tmp) -> int:
     extra = {"sparse": {"noise": sp.noise / s if sp.noise is not None else None,
                         "noise_estimated": bool(sp.noise_estimated),
                         "discrepancy": sp.discrepancy / s if sp.discrepancy else None,
-                        "rms_history": [r / s for r in sp.rms_history], "reason": sp.reason}}
+                        "rms_history": [r / s for r in sp.rms_history], "reason": sp.reason,
+                        "cross_validation": (None if sp.cross_validation is None else
+                                             [r / s for r in sp.cross_validation])}}
     if sp.rigid is not None:
         extra["rigid"] = {"method": "icp", "rms": sp.rigid.rms / s,
                           "iterations": sp.rigid.iterations,
@@ -658,8 +663,9 @@ def _register_sparse(st, body, tets, model, control, tmp) -> int:
     if comm.rank == 0 and not st.quiet:
         f = np.asarray(result.force)
         print(f"mesh {st.mesh}: {body.n_input} nodes; cloud {st.cloud}: {len(raw)} points")
-        print(f"  noise {sp.noise / s:.3g} {st.units}"
-              + (" (estimated)" if sp.noise_estimated else "") + f"; stop: {sp.reason}")
+        print((f"  noise {sp.noise / s:.3g} {st.units}"
+               + (" (estimated)" if sp.noise_estimated else "") + "; " if sp.noise is not None
+               else "  ") + f"stop: {sp.reason}")
         print(f"  force [{f[0]:.4g} {f[1]:.4g} {f[2]:.4g}] N, {sp.iterations} iterations, "
               f"{sp.time:.2f} s; results in {st.out}/")
     return 0

@@ -36,6 +36,11 @@ The pipeline (`SparseRegistration.register`):
      so on clean clouds the test never passes and the time budget decides
      (measured mixed: better on the phantom and on the aligned liver
      development sets, worse on the seeded liver sets; see the README).
+   * or (``stop="cv"``) no noise level at all: the iteration count whose
+     registration best predicts held-out patches of the cloud, by 5-fold
+     cross-validation (`SparseRegistration.cross_validate`). Lower TRE on every
+     set measured, but six runs of the stage: not the default within the time
+     budget.
 
    * when the pose is unknown (the rigid stage is an ICP), it is estimated with
      the load rather than frozen at the ICP of the undeformed surface, which
@@ -95,6 +100,12 @@ WHITENESS_NEIGHBOURS = 8
 #: One-sided significance (in standard deviations) of the whiteness test: residuals are
 #: called white unless their neighbour correlation is this many s.d. above chance.
 WHITENESS_Z = 2.0
+#: Folds of the cross-validated stop (``stop="cv"``): each holds out a fifth of the cloud.
+CV_FOLDS = 5
+#: Fewest points a fold may hold out.
+CV_MIN_POINTS = 10
+#: The stopping rules of `SparseRegistration.register`.
+STOPS = ("discrepancy", "cv")
 
 
 class ResidualWhiteness:
@@ -177,9 +188,48 @@ def estimate_noise(cloud: np.ndarray, k: int = NOISE_NEIGHBOURS) -> float:
     return float(np.sqrt(np.median(s2) / (chi2.median(dof) / dof)))
 
 
+def spatial_folds(points: np.ndarray, k: int, iterations: int = 50) -> np.ndarray:
+    """Split a cloud into k compact patches: labels 0..k-1 (k-means, deterministic).
+
+    Farthest-point seeding, then Lloyd iterations: the same cloud always gives the
+    same folds (no random seed), and each fold is a contiguous piece of the seen
+    surface, so that holding it out asks the model to extrapolate, as the targets
+    inside the organ do, rather than to interpolate between neighbouring points.
+    """
+    P = np.asarray(points, dtype=float)
+    k = int(k)
+    if not 1 <= k <= len(P):
+        raise ValueError(f"cannot split {len(P)} points into {k} folds")
+    centres = [int(np.argmax(np.linalg.norm(P - P.mean(axis=0), axis=1)))]
+    d = np.linalg.norm(P - P[centres[0]], axis=1)
+    for _ in range(k - 1):
+        centres.append(int(np.argmax(d)))
+        d = np.minimum(d, np.linalg.norm(P - P[centres[-1]], axis=1))
+    C = P[centres]
+    labels = np.full(len(P), -1)
+    for _ in range(iterations):
+        new = cKDTree(C).query(P)[1]
+        if np.array_equal(new, labels):
+            break
+        labels = new
+        C = np.array([P[labels == j].mean(axis=0) if np.any(labels == j) else C[j]
+                      for j in range(k)])
+    return labels
+
+
 class SparseFunctional(ReducedFunctional):
     """A `ReducedFunctional` that remembers the control of its last call (for the stop)
-    and gives the closest-point residuals there."""
+    and gives the closest-point residuals there.
+
+    Args:
+        model, control, misfit: as for `ReducedFunctional`.
+        pose: 4x4 transform model -> cloud frame of the misfit's points (fixed here;
+            `PoseProjectedFunctional` fits it at every evaluation).
+    """
+
+    def __init__(self, model, control, misfit, pose=None, **kw):
+        super().__init__(model, control, misfit, **kw)
+        self.pose = np.eye(4) if pose is None else as_transform(pose)
 
     def __call__(self, z: np.ndarray) -> tuple[float, np.ndarray]:
         c = self.control.from_optimizer(np.asarray(z, dtype=float))
@@ -199,6 +249,19 @@ class SparseFunctional(ReducedFunctional):
     def observed(self, c: np.ndarray) -> np.ndarray:
         """The cloud in the model frame at control c (fixed here; see the pose projection)."""
         return self.misfit.points
+
+    def pose_of(self, c: np.ndarray) -> np.ndarray:
+        """The pose (4x4, model -> cloud) at control c: fixed here."""
+        return self.pose.copy()
+
+    def squared_distances(self, c: np.ndarray, points: np.ndarray) -> np.ndarray:
+        """Squared distances of other points (cloud frame) to the surface at control c,
+        in its pose there: how well the registration at c predicts points it was not
+        fitted to."""
+        X = np.ascontiguousarray(self.misfit.reference + self.surface_displacement(c))
+        y = np.ascontiguousarray(apply_transform(invert(self.pose_of(c)), points))
+        d2, _, _ = igl.point_mesh_squared_distance(y, X, self.misfit.triangles)
+        return np.asarray(d2, dtype=float)
 
 
 class PoseProjectedFunctional(SparseFunctional):
@@ -348,6 +411,8 @@ class SparseResult:
         discrepancy: the upper edge of the noise band (m): the RMS distance below
             which the elastic stage stops once its residuals are white.
         whiteness: Moran's z of the residuals at each iterate inside the noise band.
+        cross_validation: with ``stop="cv"``, the held-out RMS distance per
+            iteration count (m; see `SparseRegistration.cross_validate`).
         rms_history: RMS distance of the cloud to the surface per iteration (m).
         reason: why the elastic stage stopped.
         control, traction, nodal_forces, force: the load found (optimal control:
@@ -366,6 +431,7 @@ class SparseResult:
     noise_estimated: bool = False
     discrepancy: float | None = None
     whiteness: list[float] = field(default_factory=list)
+    cross_validation: np.ndarray | None = None
     rms_history: list[float] = field(default_factory=list)
     reason: str = ""
     control: np.ndarray | None = None
@@ -493,7 +559,8 @@ class SparseRegistration:
                  maxiter: int = MAX_ITERATIONS, gtol: float = 1e-6, bounds=None,
                  icp_options: dict | None = None, refine_pose: bool | None = None,
                  rigid_bound: bool = True, whiteness: bool = False,
-                 whiteness_z: float = WHITENESS_Z, **misfit_options) -> SparseResult:
+                 whiteness_z: float = WHITENESS_Z, stop: str = "discrepancy",
+                 folds: int = CV_FOLDS, **misfit_options) -> SparseResult:
         """Rigid pre-alignment, then optimal control stopped at the noise level.
 
         Args:
@@ -526,16 +593,29 @@ class SparseRegistration:
                 close its RMS is to the noise level. False (default): the plain
                 discrepancy principle (stop at the band's upper edge).
             whiteness_z: the whiteness test's one-sided level (standard deviations).
+            stop: ``"discrepancy"`` (default: the noise band above) or ``"cv"``: the
+                iteration count chosen by cross-validation on the cloud itself, no
+                noise level needed (`cross_validate`: ``folds`` + 1 runs of the
+                elastic stage, so about that many times slower).
+            folds: the cross-validation's folds (``stop="cv"``).
             misfit_options: passed to `Misfit` (weights, loss, delta, trim).
         """
         t0 = time.perf_counter()
         cloud = load_points(cloud)
         if not tau >= 1:
             raise ValueError(f"tau must be >= 1 (the discrepancy principle), got {tau}")
+        if stop not in STOPS:
+            raise ValueError(f"stop must be one of {', '.join(STOPS)}, got {stop!r}")
+        cv = stop == "cv"
+        if cv and (whiteness or noise is not None):
+            raise ValueError("stop='cv' uses no noise level and no whiteness test: those are "
+                             "the discrepancy stop's")
+        if cv:
+            _check_folds(len(cloud), folds)
         T, r = self.align(cloud, rigid, **(icp_options or {}))
         t1 = time.perf_counter()
-        estimated = noise is None
-        sigma = estimate_noise(cloud) if estimated else float(noise)
+        estimated = noise is None and not cv
+        sigma = 0.0 if cv else estimate_noise(cloud) if estimated else float(noise)
         if sigma < 0:
             raise ValueError(f"noise must be >= 0, got {noise}")
         delta_h = self.discretisation_error(cloud) if sigma > 0 else 0.0
@@ -549,18 +629,15 @@ class SparseRegistration:
             fit = r if r is not None else self.align(cloud, True, **(icp_options or {}))[1]
             rigid_rms = fit.rms_all * np.sqrt(len(cloud) / max(len(cloud) - 6, 1))
             target = min(target, rigid_rms)
-        t2 = time.perf_counter()
-        y = apply_transform(invert(T), cloud)
-        misfit = Misfit(self.body, y, **misfit_options)
         if refine_pose is None:
             refine_pose = rigid is True
-        # the precomputed response, when there is one, is shared by every cloud's functional
-        share = {"share": self._operator} if self._operator is not None else {
-            "reduced_operator": False}
-        if refine_pose:
-            rf = PoseProjectedFunctional(self.model, self.control, misfit, cloud, T, **share)
-        else:
-            rf = SparseFunctional(self.model, self.control, misfit, **share)
+        cv_rms = None
+        if cv:
+            k_cv, cv_rms = self.cross_validate(cloud, T, refine_pose, folds, maxiter, gtol,
+                                               bounds, **misfit_options)
+        t2 = time.perf_counter()
+        rf = self._functional(cloud, T, refine_pose, **misfit_options)
+        misfit = rf.misfit
         rms_hist: list[float] = []
         lower = sigma_eff / tau  # below the noise band: closer can only fit noise
         white = ResidualWhiteness(cloud) if sigma > 0 and whiteness else None
@@ -574,6 +651,12 @@ class SparseRegistration:
             rms = misfit.rms_of(it.objective)
             rms = misfit.rms() if rms is None else rms
             rms_hist.append(float(rms))
+            if cv:
+                if it.iteration < k_cv:
+                    return None
+                return (f"cross-validation: iteration {k_cv} of {maxiter} predicts held-out "
+                        f"points best ({folds} spatial folds: held-out RMS distance "
+                        f"{cv_rms[k_cv] * 1e3:.3g} mm, {cv_rms[0] * 1e3:.3g} mm at the start)")
             if sigma <= 0 or rms > target:
                 return None
             level = (f"{tau:g} x {sigma_eff * 1e3:.3g} mm (noise {sigma * 1e3:.3g} mm"
@@ -602,12 +685,71 @@ class SparseRegistration:
             T = rf.pose_of(res.control)
         t3 = time.perf_counter()
         return self._result(
-            "optimal-control", T, r, res.displacement, noise=sigma, noise_estimated=estimated,
-            discrepancy=target, whiteness=zs,
+            "optimal-control", T, r, res.displacement, noise=None if cv else sigma,
+            noise_estimated=estimated, discrepancy=None if cv else target, whiteness=zs,
+            cross_validation=cv_rms,
             rms_history=rms_hist, reason=res.reason, control=res.control,
             nodal_forces=res.nodal_forces, force=res.force, iterations=res.iterations,
             time=t3 - t0, registration=res,
             timings={"rigid": t1 - t0, "noise": t2 - t1, "elastic": t3 - t2})
+
+    def _functional(self, cloud, T, refine_pose, **misfit_options) -> SparseFunctional:
+        """The elastic stage's functional for a cloud (cloud frame), from pose T."""
+        misfit = Misfit(self.body, apply_transform(invert(T), cloud), **misfit_options)
+        # the precomputed response, when there is one, is shared by every cloud's functional
+        share = {"share": self._operator} if self._operator is not None else {
+            "reduced_operator": False}
+        if refine_pose:
+            return PoseProjectedFunctional(self.model, self.control, misfit, cloud, T, **share)
+        return SparseFunctional(self.model, self.control, misfit, pose=T, **share)
+
+    def cross_validate(self, cloud, T=None, refine_pose: bool = False, folds: int = CV_FOLDS,
+                       maxiter: int = MAX_ITERATIONS, gtol: float = 1e-6, bounds=None,
+                       **misfit_options) -> tuple[int, np.ndarray]:
+        """The iteration count of the elastic stage that best predicts unseen points.
+
+        K-fold cross-validation over compact patches of the cloud (`spatial_folds`):
+        the elastic stage is run on the cloud less each patch, from pose T (refitted
+        along the way when ``refine_pose``), for ``maxiter`` iterations, and the
+        held-out patch's squared distances to the surface are summed at every
+        iterate. The count with the least total is the one whose registration
+        predicts data it was not fitted to best; an iteration's worth of fitting
+        beyond it fits what the held-out patches say is not the organ (noise, or
+        the faceted model's own error), with no noise level needed. Patches, not
+        random points: a random point's neighbours are fitted, so it rewards
+        fitting the surface locally; a patch asks the model to extrapolate, as it
+        must to the targets inside the organ.
+
+        Args:
+            cloud: (m, 3) points, cloud frame.
+            T: 4x4 pose model -> cloud (identity: aligned).
+            refine_pose, maxiter, gtol, bounds, misfit_options: as for `register`.
+
+        Returns:
+            (k, rms): the chosen iteration count and the held-out RMS distance per
+            iteration (m), ``maxiter + 1`` values (a run that stops early keeps its
+            answer for the remaining counts).
+        """
+        cloud = load_points(cloud)
+        _check_folds(len(cloud), folds)
+        T = np.eye(4) if T is None else as_transform(T)
+        labels = spatial_folds(cloud, folds)
+        total = np.zeros(int(maxiter) + 1)
+        for k in range(folds):
+            held = cloud[labels == k]
+            rf = self._functional(cloud[labels != k], T, refine_pose, **misfit_options)
+            path: list[float] = []
+
+            def record(it, rf=rf, held=held, path=path):
+                if refine_pose:
+                    rf.accept(rf.last_control)
+                path.append(float(rf.squared_distances(rf.last_control, held).sum()))
+
+            minimize(rf, bounds=bounds, gtol=gtol, maxiter=maxiter, callback=record)
+            path = path[: len(total)]
+            total += np.concatenate([path, np.full(len(total) - len(path), path[-1])])
+        rms = np.sqrt(total / len(cloud))
+        return int(np.argmin(rms)), rms
 
     # -- the fictive-spring baseline -----------------------------------------------
     def spring_baseline(self, cloud, stiffness: float, rigid=True, max_iterations: int = 30,
@@ -735,6 +877,15 @@ class SparseRegistration:
             ksp.setFromOptions()
             self._spring_ksp = ksp
         return self._spring_ksp
+
+
+def _check_folds(m: int, folds: int) -> None:
+    if int(folds) != folds or folds < 2:
+        raise ValueError(f"folds must be an integer >= 2, got {folds}")
+    if m < folds * CV_MIN_POINTS:
+        raise ValueError(f"cross-validation over {folds} folds needs at least "
+                         f"{folds * CV_MIN_POINTS} points ({CV_MIN_POINTS} per fold); the "
+                         f"cloud has {m}")
 
 
 def _barycentric(p, a, b, c) -> np.ndarray:

@@ -372,6 +372,17 @@ def test_synth_then_register_with_icp(tmp_path):
     assert np.allclose(res["positions"], (X + u) @ R[:3, :3].T + R[:3, 3])
     # it stops at the noise, not below it
     assert rep["rms_end"] > 0.5 * rep["sparse"]["noise"]
+    # no noise level: the iteration count cross-validated on patches of the cloud
+    proc = liverreg("register", "--mesh", ROOT / "meshes" / "phantom.msh", "--cloud",
+                    tmp_path / "case" / "cloud.xyz", "--units", "mm", "--mesh-units", "m",
+                    "--young", 4500, "--rigid", "icp", "--noise", "cv", "--max-iter", 8,
+                    "--out", tmp_path / "cv")
+    assert proc.returncode == 0, proc.stderr
+    sp = lr.read_result(tmp_path / "cv")["report"]["sparse"]
+    assert sp["reason"].startswith("cross-validation") and sp["noise"] is None
+    cv = np.asarray(sp["cross_validation"])  # mm, one per iteration count 0..8
+    assert cv.shape == (9,) and len(sp["rms_history"]) == int(np.argmin(cv)) + 1
+    assert f"iteration {int(np.argmin(cv))} of 8" in sp["reason"]
     bad = liverreg("register", "--mesh", ROOT / "meshes" / "phantom.msh", "--cloud",
                    tmp_path / "case" / "cloud.xyz", "--units", "mm", "--young", 4500,
                    "--noise", "loud", "--out", tmp_path / "t")

@@ -381,3 +381,69 @@ def test_spring_stiffness_is_the_models(setting):
     free = sr.model.free
     assert np.allclose(y.array[free], f[free], atol=1e-9 * np.abs(f).max())
     assert np.allclose(u[~free], 0.0)
+
+
+def test_spatial_folds_are_compact_balanced_and_deterministic():
+    from liverreg.sparse import spatial_folds
+
+    g = np.linspace(0.0, 0.1, 21)
+    P = np.column_stack([a.ravel() for a in np.meshgrid(g, g)] + [np.zeros(g.size**2)])
+    labels = spatial_folds(P, 4)
+    assert np.array_equal(labels, spatial_folds(P, 4))  # no random seed
+    assert sorted(set(labels)) == [0, 1, 2, 3]
+    counts = np.bincount(labels)
+    assert counts.min() > 0.6 * len(P) / 4, counts
+    # a k-means fixed point: every point in the patch of its nearest centre, so each patch
+    # is a convex (Voronoi) piece of the cloud, not scattered points
+    C = np.array([P[labels == j].mean(axis=0) for j in range(4)])
+    nearest = np.argmin(np.linalg.norm(P[:, None] - C[None], axis=2), axis=1)
+    assert np.array_equal(nearest, labels)
+    with pytest.raises(ValueError, match="folds"):
+        spatial_folds(P[:3], 4)
+
+
+def test_cross_validated_stop_predicts_the_held_out_patches(setting):
+    import igl
+
+    from liverreg.sparse import spatial_folds
+
+    gen, gm, sr = setting
+    case = generate_sparse_case(gen, MATERIAL, seed=5, coverage=(0.28, 0.36), noise=0.001,
+                                model=gm)
+    y, n = case.cloud, 6
+    k, rms = sr.cross_validate(y, maxiter=n)
+    assert rms.shape == (n + 1,) and k == int(np.argmin(rms))
+    # the curve is what it says: held-out distances of each patch, first at rest ...
+    zone = sr.body.zones["matching"].triangles
+    P = sr.body.input_points
+
+    def held_out_sq(positions, pts):
+        d2, _, _ = igl.point_mesh_squared_distance(pts, positions, zone)
+        return float(np.sum(d2))
+
+    assert rms[0] == pytest.approx(np.sqrt(held_out_sq(P, y) / len(y)), rel=1e-9)
+    # ... then after n iterations of a registration on the other patches
+    labels = spatial_folds(y, 5)
+    total = 0.0
+    for j in range(5):
+        r = sr.register(y[labels != j], rigid=False, noise=0.0, maxiter=n)
+        total += held_out_sq(r.positions, y[labels == j])
+    assert rms[n] == pytest.approx(np.sqrt(total / len(y)), rel=1e-6)
+    assert rms[k] < rms[0]  # the elastic stage predicts unseen points better than none
+    res = sr.register(y, rigid=False, stop="cv", maxiter=n)
+    assert res.iterations == k and res.reason.startswith("cross-validation"), res.reason
+    assert np.array_equal(res.cross_validation, rms)
+    assert res.noise is None and res.discrepancy is None
+
+
+def test_cross_validated_stop_refuses_bad_input(setting):
+    _, _, sr = setting
+    y = sr.body.input_points[sr.surface_nodes[:40]]
+    with pytest.raises(ValueError, match="stop must be"):
+        sr.register(y, stop="gcv")
+    with pytest.raises(ValueError, match="folds must be"):
+        sr.register(y, stop="cv", folds=1)
+    with pytest.raises(ValueError, match="at least 50 points"):
+        sr.register(y, stop="cv")
+    with pytest.raises(ValueError, match="no noise level"):
+        sr.register(y, stop="cv", noise=0.001)
