@@ -432,7 +432,7 @@ def test_cross_validated_stop_predicts_the_held_out_patches(setting):
     assert rms[k] < rms[0]  # the elastic stage predicts unseen points better than none
     res = sr.register(y, rigid=False, stop="cv", maxiter=n)
     assert res.iterations == k and res.reason.startswith("cross-validation"), res.reason
-    assert np.array_equal(res.cross_validation, rms)
+    assert np.allclose(res.cross_validation, rms, rtol=1e-8, atol=0)  # (2 ranks: round-off)
     assert res.noise is None and res.discrepancy is None
 
 
