@@ -138,7 +138,10 @@ class ReducedFunctional:
     def set_points(self, points, weights=None, check: bool = True) -> None:
         """Observe another cloud: the misfit's points change, everything else is kept
         (factorisation, reduced operator, the model's state as a warm start).
-        ``check``: as for `Misfit.set_points`."""
+
+        Args:
+            points, weights, check: as for `Misfit.set_points`.
+        """
         self.misfit.set_points(points, weights, check)
         self._cache.clear()  # the cached values are those of the old cloud
 

@@ -65,6 +65,7 @@ closest points are taken again, and so on until the surface stops moving.
 
 from __future__ import annotations
 
+import numbers
 import time
 from dataclasses import dataclass, field
 
@@ -195,6 +196,14 @@ def spatial_folds(points: np.ndarray, k: int, iterations: int = 50) -> np.ndarra
     same folds (no random seed), and each fold is a contiguous piece of the seen
     surface, so that holding it out asks the model to extrapolate, as the targets
     inside the organ do, rather than to interpolate between neighbouring points.
+
+    Args:
+        points: (m, 3) the cloud.
+        k: the number of folds, 1 <= k <= m.
+        iterations: at most this many Lloyd iterations.
+
+    Returns:
+        (m,) the fold of each point.
     """
     P = np.asarray(points, dtype=float)
     k = int(k)
@@ -227,7 +236,7 @@ class SparseFunctional(ReducedFunctional):
             `PoseProjectedFunctional` fits it at every evaluation).
     """
 
-    def __init__(self, model, control, misfit, pose=None, **kw):
+    def __init__(self, model, control, misfit, *, pose=None, **kw):
         super().__init__(model, control, misfit, **kw)
         self.pose = np.eye(4) if pose is None else as_transform(pose)
 
@@ -561,7 +570,8 @@ class SparseRegistration:
                  rigid_bound: bool = True, whiteness: bool = False,
                  whiteness_z: float = WHITENESS_Z, stop: str = "discrepancy",
                  folds: int = CV_FOLDS, **misfit_options) -> SparseResult:
-        """Rigid pre-alignment, then optimal control stopped at the noise level.
+        """Rigid pre-alignment, then optimal control stopped at the noise level (or by
+        cross-validation, ``stop="cv"``).
 
         Args:
             cloud: (m, 3) observed points (cloud frame), or a file of them.
@@ -596,7 +606,9 @@ class SparseRegistration:
             stop: ``"discrepancy"`` (default: the noise band above) or ``"cv"``: the
                 iteration count chosen by cross-validation on the cloud itself, no
                 noise level needed (`cross_validate`: ``folds`` + 1 runs of the
-                elastic stage, so about that many times slower).
+                elastic stage, so about that many times slower; ``noise`` and
+                ``whiteness`` are refused with it, ``tau`` and ``rigid_bound``
+                play no part).
             folds: the cross-validation's folds (``stop="cv"``).
             misfit_options: passed to `Misfit` (weights, loss, delta, trim).
         """
@@ -632,6 +644,7 @@ class SparseRegistration:
         if refine_pose is None:
             refine_pose = rigid is True
         cv_rms = None
+        t_cv = time.perf_counter()
         if cv:
             k_cv, cv_rms = self.cross_validate(cloud, T, refine_pose, folds, maxiter, gtol,
                                                bounds, **misfit_options)
@@ -691,7 +704,8 @@ class SparseRegistration:
             rms_history=rms_hist, reason=res.reason, control=res.control,
             nodal_forces=res.nodal_forces, force=res.force, iterations=res.iterations,
             time=t3 - t0, registration=res,
-            timings={"rigid": t1 - t0, "noise": t2 - t1, "elastic": t3 - t2})
+            timings={"rigid": t1 - t0, "noise": t_cv - t1, "cross_validation": t2 - t_cv,
+                     "elastic": t3 - t2})
 
     def _functional(self, cloud, T, refine_pose, **misfit_options) -> SparseFunctional:
         """The elastic stage's functional for a cloud (cloud frame), from pose T."""
@@ -720,6 +734,11 @@ class SparseRegistration:
         fitting the surface locally; a patch asks the model to extrapolate, as it
         must to the targets inside the organ.
 
+        The held-out points are scored with the fit's own loss and weights (a
+        trimmed loss trims each held-out patch alike, Huber's is applied to it).
+        With ``refine_pose`` each fold's pose is refitted to its own points, at
+        count 0 too (where `register` returns the rigid stage's pose).
+
         Args:
             cloud: (m, 3) points, cloud frame.
             T: 4x4 pose model -> cloud (identity: aligned).
@@ -727,28 +746,42 @@ class SparseRegistration:
 
         Returns:
             (k, rms): the chosen iteration count and the held-out RMS distance per
-            iteration (m), ``maxiter + 1`` values (a run that stops early keeps its
-            answer for the remaining counts).
+            iteration (m; for the Huber loss sqrt(2 rho)), ``maxiter + 1`` values (a
+            run that stops early keeps its answer for the remaining counts).
         """
         cloud = load_points(cloud)
         _check_folds(len(cloud), folds)
+        folds = int(folds)
         T = np.eye(4) if T is None else as_transform(T)
+        options = dict(misfit_options)
+        w = options.pop("weights", None)
+        w = np.ones(len(cloud)) if w is None else np.asarray(w, dtype=float).ravel()
+        if w.shape != (len(cloud),) or np.any(w < 0) or not np.all(np.isfinite(w)):
+            raise ValueError(f"weights must be {len(cloud)} finite values >= 0")
         labels = spatial_folds(cloud, folds)
+        sizes = np.bincount(labels, minlength=folds)
+        if sizes.min() < CV_MIN_POINTS:
+            raise ValueError(f"a spatial fold of the cloud holds {sizes.min()} points, fewer "
+                             f"than {CV_MIN_POINTS}: use fewer folds")
         total = np.zeros(int(maxiter) + 1)
         for k in range(folds):
-            held = cloud[labels == k]
-            rf = self._functional(cloud[labels != k], T, refine_pose, **misfit_options)
+            held, wh = cloud[labels == k], w[labels == k]
+            if not np.any(w[labels != k]) or not np.any(wh):
+                raise ValueError(f"fold {k} has no weighted point to fit or to hold out")
+            rf = self._functional(cloud[labels != k], T, refine_pose, weights=w[labels != k],
+                                  **options)
             path: list[float] = []
 
-            def record(it, rf=rf, held=held, path=path):
+            def record(it, rf=rf, held=held, wh=wh, path=path):
                 if refine_pose:
                     rf.accept(rf.last_control)
-                path.append(float(rf.squared_distances(rf.last_control, held).sum()))
+                d2 = rf.squared_distances(rf.last_control, held)
+                path.append(_held_out_loss(d2, wh, rf.misfit))
 
             minimize(rf, bounds=bounds, gtol=gtol, maxiter=maxiter, callback=record)
             path = path[: len(total)]
             total += np.concatenate([path, np.full(len(total) - len(path), path[-1])])
-        rms = np.sqrt(total / len(cloud))
+        rms = np.sqrt(total / w.sum())
         return int(np.argmin(rms)), rms
 
     # -- the fictive-spring baseline -----------------------------------------------
@@ -879,9 +912,25 @@ class SparseRegistration:
         return self._spring_ksp
 
 
-def _check_folds(m: int, folds: int) -> None:
-    if int(folds) != folds or folds < 2:
-        raise ValueError(f"folds must be an integer >= 2, got {folds}")
+def _held_out_loss(d2: np.ndarray, w: np.ndarray, misfit: Misfit) -> float:
+    """Twice the misfit's loss of held-out points (their squared distances d2 and
+    weights w), summed: the squared distances themselves for the l2 loss."""
+    r = np.sqrt(np.maximum(d2, 0.0))
+    w = np.asarray(w, dtype=float).copy()
+    if misfit.loss == "trimmed":
+        keep = int(np.ceil((1 - misfit.trim) * len(r)))
+        w[np.argsort(r, kind="stable")[keep:]] = 0.0
+    if misfit.loss == "huber":
+        dl = misfit.delta
+        rho2 = np.where(r > dl, 2 * dl * r - dl**2, r**2)
+    else:
+        rho2 = r**2
+    return float(w @ rho2)
+
+
+def _check_folds(m: int, folds) -> None:
+    if isinstance(folds, bool) or not isinstance(folds, numbers.Integral) or folds < 2:
+        raise ValueError(f"folds must be an integer >= 2, got {folds!r}")
     if m < folds * CV_MIN_POINTS:
         raise ValueError(f"cross-validation over {folds} folds needs at least "
                          f"{folds * CV_MIN_POINTS} points ({CV_MIN_POINTS} per fold); the "

@@ -402,7 +402,8 @@ def test_spatial_folds_are_compact_balanced_and_deterministic():
         spatial_folds(P[:3], 4)
 
 
-def test_cross_validated_stop_predicts_the_held_out_patches(setting):
+@pytest.mark.parametrize("refine_pose", [False, True])
+def test_cross_validated_stop_predicts_the_held_out_patches(setting, refine_pose):
     import igl
 
     from liverreg.sparse import spatial_folds
@@ -411,9 +412,9 @@ def test_cross_validated_stop_predicts_the_held_out_patches(setting):
     case = generate_sparse_case(gen, MATERIAL, seed=5, coverage=(0.28, 0.36), noise=0.001,
                                 model=gm)
     y, n = case.cloud, 6
-    k, rms = sr.cross_validate(y, maxiter=n)
+    pose = {"rigid": np.eye(4), "refine_pose": True} if refine_pose else {"rigid": False}
+    k, rms = sr.cross_validate(y, refine_pose=refine_pose, maxiter=n)
     assert rms.shape == (n + 1,) and k == int(np.argmin(rms))
-    # the curve is what it says: held-out distances of each patch, first at rest ...
     zone = sr.body.zones["matching"].triangles
     P = sr.body.input_points
 
@@ -421,19 +422,44 @@ def test_cross_validated_stop_predicts_the_held_out_patches(setting):
         d2, _, _ = igl.point_mesh_squared_distance(pts, positions, zone)
         return float(np.sum(d2))
 
-    assert rms[0] == pytest.approx(np.sqrt(held_out_sq(P, y) / len(y)), rel=1e-9)
-    # ... then after n iterations of a registration on the other patches
+    if not refine_pose:  # the curve is what it says: held-out distances, first at rest ...
+        assert rms[0] == pytest.approx(np.sqrt(held_out_sq(P, y) / len(y)), rel=1e-9)
+    # ... then after n iterations of a registration on the other patches (its pose, when
+    # refined, followed along the iterates as `register` does)
     labels = spatial_folds(y, 5)
     total = 0.0
     for j in range(5):
-        r = sr.register(y[labels != j], rigid=False, noise=0.0, maxiter=n)
+        r = sr.register(y[labels != j], noise=0.0, maxiter=n, **pose)
         total += held_out_sq(r.positions, y[labels == j])
-    assert rms[n] == pytest.approx(np.sqrt(total / len(y)), rel=1e-6)
+    # (on 2 ranks round-off moves the pose-projected paths apart: the ICPs amplify it)
+    rel = 1e-6 if sr.body.comm.size == 1 or not refine_pose else 1e-2
+    assert rms[n] == pytest.approx(np.sqrt(total / len(y)), rel=rel)
     assert rms[k] < rms[0]  # the elastic stage predicts unseen points better than none
-    res = sr.register(y, rigid=False, stop="cv", maxiter=n)
+    res = sr.register(y, stop="cv", maxiter=n, **pose)
     assert res.iterations == k and res.reason.startswith("cross-validation"), res.reason
-    assert np.allclose(res.cross_validation, rms, rtol=1e-8, atol=0)  # (2 ranks: round-off)
+    assert np.allclose(res.cross_validation, rms, rtol=1e-8 if rel < 1e-3 else rel,
+                       atol=0)  # (2 ranks: round-off)
     assert res.noise is None and res.discrepancy is None
+
+
+def test_cross_validated_stop_weighs_points_as_the_fit_does(setting):
+    gen, gm, sr = setting
+    case = generate_sparse_case(gen, MATERIAL, seed=5, coverage=(0.28, 0.36), noise=0.001,
+                                model=gm)
+    y = case.cloud
+    w = np.ones(len(y))
+    w[::4] = 0.0  # a quarter of the points count neither in the fit nor in the score
+    k, rms = sr.cross_validate(y, maxiter=4, weights=w)
+    import igl
+
+    d2, _, _ = igl.point_mesh_squared_distance(y, sr.body.input_points,
+                                               sr.body.zones["matching"].triangles)
+    assert rms[0] == pytest.approx(np.sqrt(w @ d2 / w.sum()), rel=1e-9)
+    res = sr.register(y, rigid=False, stop="cv", maxiter=4, weights=w)
+    assert res.iterations == k
+    # a trimmed loss scores each held-out patch trimmed alike: never above the l2 score
+    _, trimmed = sr.cross_validate(y, maxiter=4, loss="trimmed", trim=0.2)
+    assert trimmed[0] < sr.cross_validate(y, maxiter=1)[1][0]
 
 
 def test_cross_validated_stop_refuses_bad_input(setting):
@@ -443,6 +469,8 @@ def test_cross_validated_stop_refuses_bad_input(setting):
         sr.register(y, stop="gcv")
     with pytest.raises(ValueError, match="folds must be"):
         sr.register(y, stop="cv", folds=1)
+    with pytest.raises(ValueError, match="folds must be"):
+        sr.register(y, stop="cv", folds=2.0)
     with pytest.raises(ValueError, match="at least 50 points"):
         sr.register(y, stop="cv")
     with pytest.raises(ValueError, match="no noise level"):
