@@ -778,7 +778,10 @@ class SparseRegistration:
                 d2 = rf.squared_distances(rf.last_control, held)
                 path.append(_held_out_loss(d2, wh, rf.misfit))
 
-            minimize(rf, bounds=bounds, gtol=gtol, maxiter=maxiter, callback=record)
+            # (the answers of the folds are not kept: their checks would only repeat the
+            # full run's warnings, five times)
+            minimize(rf, bounds=bounds, gtol=gtol, maxiter=maxiter, callback=record,
+                     plausibility=False, bound_checks=False)
             path = path[: len(total)]
             total += np.concatenate([path, np.full(len(total) - len(path), path[-1])])
         rms = np.sqrt(total / w.sum())
