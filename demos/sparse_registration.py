@@ -83,6 +83,17 @@ e_rigid_a = tre(sr.rigid_only(aligned.cloud).map(interp_a), aligned.targets_true
 e_el_a = tre(sr.register(aligned.cloud, rigid=False).map(interp_a), aligned.targets_true)
 print(f"aligned frames: rigid ICP only {e_rigid_a.mean * 1e3:.2f} mm, "
       f"elastic alone {e_el_a.mean * 1e3:.2f} mm (mean TRE)")
+
+# %% [markdown]
+# Without any noise level: `stop="cv"` runs the elastic stage on the cloud less
+# each of 5 compact patches of it and stops the full run at the iteration count
+# whose registration best predicts the held-out patches (cross-validation). More
+# accurate on the benchmark's sets, about 6 times slower.
+
+# %%
+cv = sr.register(aligned.cloud, rigid=False, stop="cv")
+e_cv = tre(cv.map(interp_a), aligned.targets_true)
+print(f"aligned frames, cross-validated stop: {e_cv.mean * 1e3:.2f} mm (mean TRE); {cv.reason}")
 print(f"total {time.perf_counter() - t0:.1f} s")
 
 # %% [markdown]
