@@ -79,7 +79,7 @@ RECIPES = {"neohookean": {},
 
 def run_sequence(data: Path, model_name: str, seq: str, steps: int | None, first_step: str,
                  linearised: str = "auto", sdir: Path | None = None, control: str = "nodal",
-                 trial_load_steps: int | None = None):
+                 trial_load_steps: int | None = None, gtol: float | None = None):
     mesh = data / "liver" / "mesh-remeshed"
     sdir = sdir or data / "liver" / "sequences" / model_name / seq
     t0 = time.perf_counter()
@@ -91,6 +91,8 @@ def run_sequence(data: Path, model_name: str, seq: str, steps: int | None, first
     model = lr.ForwardModel(body, MATERIALS[model_name]())
     control = lr.control.make_control(body, control)
     extra = {} if trial_load_steps is None else {"trial_load_steps": trial_load_steps}
+    if gtol is not None:
+        extra["gtol"] = gtol
     tracker = lr.Tracker(model, control, first_step=first_step,
                          linearised=LINEARISED[linearised], **extra)
     t_model = time.perf_counter() - t0
@@ -112,7 +114,7 @@ def run_sequence(data: Path, model_name: str, seq: str, steps: int | None, first
     upd = out[1:] if len(out) > 1 else out
     return {
         "model": model_name, "sequence": seq, "steps": len(out),
-        "control": control.inner_product,
+        "control": control.inner_product, "gtol": tracker.gtol,
         "ms_per_update": 1e3 * float(np.mean([s.time for s in upd])),
         "ms_max_update": 1e3 * float(np.max([s.time for s in upd])),
         "cpu_ms_per_update": 1e3 * cpu if len(out) > 1 else None,
@@ -194,6 +196,8 @@ def main(argv=None):
                    "the linear model, l2 for the neo-Hookean one)")
     p.add_argument("--trial-load-steps", type=int, default=None, metavar="N",
                    help="the Tracker's trial_load_steps (default: the Tracker's, 1)")
+    p.add_argument("--gtol", type=float, default=None, metavar="G",
+                   help="the sequence rule's factor (default: the Tracker's, the paper's 5e-4)")
     p.add_argument("--held-out", type=int, default=0, metavar="N",
                    help="N sequences made like the published ones instead of them")
     p.add_argument("--seed", type=int, default=1, help="first seed of --held-out")
@@ -233,7 +237,7 @@ def main(argv=None):
             r = run_sequence(data, model_name, seq, args.steps, args.first_step,
                              args.linearised, sdir,
                              AUTO_CONTROL[model_name] if args.control == "auto" else args.control,
-                             args.trial_load_steps)
+                             args.trial_load_steps, args.gtol)
             rows.append(r)
             a = AUTHORS.get(model_name)
             i = int(seq[1:]) - 1 if sdir is None else -1
