@@ -398,18 +398,14 @@ class Misfit:
             return value, surface.S.T @ g.ravel()
         return value, self._near.rows.T @ g.ravel()
 
-    def _value_and_gradient(self, tri, proj, f, Xn, nodes):
-        """J and its derivative on the nodes Xn (their indices ``nodes``, None: all),
-        given each point's closest triangle (global index), point and local corners."""
-        y = self.points
-        res = proj - y
-        r = np.linalg.norm(res, axis=1)
-        w = self.weights.copy()
-        m = len(y)
+    def loss_terms(self, r: np.ndarray, weights: np.ndarray):
+        """The loss of distances r: (weights after trimming, rho(r), rho'(r) / r, the
+        count J divides by), so that J = sum(w rho) / m."""
+        w = np.array(weights, dtype=float)
+        m = len(r)
         if self.loss == "trimmed":
             keep = int(np.ceil((1 - self.trim) * m))
-            drop = np.argsort(r, kind="stable")[keep:]
-            w[drop] = 0.0
+            w[np.argsort(r, kind="stable")[keep:]] = 0.0
             m = keep
         if self.loss == "huber":
             far = r > self.delta
@@ -417,6 +413,15 @@ class Misfit:
             scale = np.where(far, self.delta / np.maximum(r, 1e-300), 1.0)
         else:
             rho, scale = r**2 / 2, np.ones_like(r)
+        return w, rho, scale, m
+
+    def _value_and_gradient(self, tri, proj, f, Xn, nodes):
+        """J and its derivative on the nodes Xn (their indices ``nodes``, None: all),
+        given each point's closest triangle (global index), point and local corners."""
+        y = self.points
+        res = proj - y
+        r = np.linalg.norm(res, axis=1)
+        w, rho, scale, m = self.loss_terms(r, self.weights)
         value = float(w @ rho) / m
         if value <= self._best:
             self._farthest, self._best = float(r.max()), value

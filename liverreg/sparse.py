@@ -622,8 +622,6 @@ class SparseRegistration:
         if cv and (whiteness or noise is not None):
             raise ValueError("stop='cv' uses no noise level and no whiteness test: those are "
                              "the discrepancy stop's")
-        if cv:
-            _check_folds(len(cloud), folds)
         T, r = self.align(cloud, rigid, **(icp_options or {}))
         t1 = time.perf_counter()
         estimated = noise is None and not cv
@@ -918,17 +916,8 @@ class SparseRegistration:
 def _held_out_loss(d2: np.ndarray, w: np.ndarray, misfit: Misfit) -> float:
     """Twice the misfit's loss of held-out points (their squared distances d2 and
     weights w), summed: the squared distances themselves for the l2 loss."""
-    r = np.sqrt(np.maximum(d2, 0.0))
-    w = np.asarray(w, dtype=float).copy()
-    if misfit.loss == "trimmed":
-        keep = int(np.ceil((1 - misfit.trim) * len(r)))
-        w[np.argsort(r, kind="stable")[keep:]] = 0.0
-    if misfit.loss == "huber":
-        dl = misfit.delta
-        rho2 = np.where(r > dl, 2 * dl * r - dl**2, r**2)
-    else:
-        rho2 = r**2
-    return float(w @ rho2)
+    w, rho, _, _ = misfit.loss_terms(np.sqrt(np.maximum(d2, 0.0)), w)
+    return float(2.0 * (w @ rho))
 
 
 def _check_folds(m: int, folds) -> None:
