@@ -248,12 +248,17 @@ class SparseFunctional(ReducedFunctional):
         value, grad = self.evaluate(c)
         return value, self.control.optimizer_gradient(grad)
 
+    def _closest(self, c: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Squared distances and closest points of y (model frame) on the surface at c."""
+        X = np.ascontiguousarray(self.misfit.reference + self.surface_displacement(c))
+        d2, _, proj = igl.point_mesh_squared_distance(np.ascontiguousarray(y), X,
+                                                      self.misfit.triangles)
+        return np.asarray(d2, dtype=float), proj
+
     def residuals(self, c: np.ndarray) -> np.ndarray:
         """Closest-point residuals (m, 3), surface point minus cloud point, at control c."""
-        X = np.ascontiguousarray(self.misfit.reference + self.surface_displacement(c))
-        y = np.ascontiguousarray(self.observed(c))
-        _, _, proj = igl.point_mesh_squared_distance(y, X, self.misfit.triangles)
-        return proj - y
+        y = self.observed(c)
+        return self._closest(c, y)[1] - y
 
     def observed(self, c: np.ndarray) -> np.ndarray:
         """The cloud in the model frame at control c (fixed here; see the pose projection)."""
@@ -267,10 +272,7 @@ class SparseFunctional(ReducedFunctional):
         """Squared distances of other points (cloud frame) to the surface at control c,
         in its pose there: how well the registration at c predicts points it was not
         fitted to."""
-        X = np.ascontiguousarray(self.misfit.reference + self.surface_displacement(c))
-        y = np.ascontiguousarray(apply_transform(invert(self.pose_of(c)), points))
-        d2, _, _ = igl.point_mesh_squared_distance(y, X, self.misfit.triangles)
-        return np.asarray(d2, dtype=float)
+        return self._closest(c, apply_transform(invert(self.pose_of(c)), points))[0]
 
 
 class PoseProjectedFunctional(SparseFunctional):
