@@ -61,9 +61,9 @@ MESHES = ("phantom", "liver")
 
 
 def phantom_bodies():
-    from phantom import build_phantom
+    from phantom import load_phantom
 
-    gen = lr.load_mesh(build_phantom(0.006))
+    gen = load_phantom(0.006)
     reg = lr.load_mesh(ROOT / "meshes" / "phantom.msh")
     return gen, reg
 

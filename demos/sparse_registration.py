@@ -24,7 +24,7 @@ from liverreg.targets import TargetInterpolator, tre
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "meshes"))
-from phantom import build_phantom  # noqa: E402
+from phantom import load_phantom  # noqa: E402
 
 out = Path(sys.argv[1]) if len(sys.argv) > 1 else ROOT / "output"
 material = lr.LinearElastic(E=20e3, nu=0.45)
@@ -36,7 +36,7 @@ material = lr.LinearElastic(E=20e3, nu=0.45)
 
 # %%
 t0 = time.perf_counter()
-gen = lr.load_mesh(build_phantom(0.0065))
+gen = load_phantom(0.0065)
 body = lr.load_mesh(ROOT / "meshes" / "phantom.msh")
 case = generate_sparse_case(gen, material, seed=11, coverage=(0.28, 0.36), noise=0.001,
                             misalign=True, source="phantom 6.5 mm")

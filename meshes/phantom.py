@@ -215,6 +215,25 @@ def build_phantom(size: float = DEFAULT_SIZE, output: str | None = None, *,
         return mesh_and_write(GROUPS, _build_geometry(), output, verbose)
 
 
+def load_phantom(size: float = DEFAULT_SIZE, **load_options):
+    """Mesh the phantom at ``size`` and load it as a `liverreg.Body`, leaving no file.
+
+    Args:
+        size: Target tetrahedron edge length in metres.
+        **load_options: Passed to `liverreg.load_mesh`.
+
+    Returns:
+        The body (its zones from the mesh's groups).
+    """
+    import liverreg as lr
+
+    path = build_phantom(size)
+    try:
+        return lr.load_mesh(path, **load_options)
+    finally:
+        os.unlink(path)  # build_phantom's temporary file: the body no longer needs it
+
+
 #: where the demos' tool faces the anterior surface (in front of the right lobe, m)
 TOOL = (-0.04, 0.2, 0.0)
 

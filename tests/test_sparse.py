@@ -28,9 +28,9 @@ MATERIAL = lr.LinearElastic(20e3, 0.45)
 
 def built_phantom(size: float) -> lr.Body:
     """A phantom remeshed at ``size`` by gmsh."""
-    from phantom import build_phantom
+    from phantom import load_phantom
 
-    return lr.load_mesh(build_phantom(size))
+    return load_phantom(size)
 
 
 @pytest.fixture(scope="module")
