@@ -268,6 +268,25 @@ class SparseFunctional(ReducedFunctional):
         """The pose (4x4, model -> cloud) at control c: fixed here."""
         return self.pose.copy()
 
+    def squared_distances_along(self, controls: list[np.ndarray],
+                                points: list[np.ndarray]) -> list[np.ndarray]:
+        """Squared distances of points (model frame, one array per control) to the
+        surface at each control: on a precomputed response the surfaces of all the
+        controls come from one matrix product (a path of iterates scored after the
+        run, many times cheaper than a product per iterate)."""
+        if not self.dense or not controls:
+            return [self._closest(c, y)[0] for c, y in zip(controls, points, strict=True)]
+        surface = self._surface
+        U = surface.S @ np.column_stack([self.control.check(c) for c in controls])
+        X0 = self.misfit.reference + surface.u0
+        out = []
+        for j, y in enumerate(points):
+            X = np.ascontiguousarray(X0 + U[:, j].reshape(-1, 3))
+            d2, _, _ = igl.point_mesh_squared_distance(np.ascontiguousarray(y), X,
+                                                       self.misfit.triangles)
+            out.append(np.asarray(d2, dtype=float))
+        return out
+
     def squared_distances(self, c: np.ndarray, points: np.ndarray) -> np.ndarray:
         """Squared distances of other points (cloud frame) to the surface at control c,
         in its pose there: how well the registration at c predicts points it was not
@@ -770,19 +789,25 @@ class SparseRegistration:
                 raise ValueError(f"fold {k} has no weighted point to fit or to hold out")
             rf = self._functional(cloud[labels != k], T, refine_pose, weights=w[labels != k],
                                   **options)
-            path: list[float] = []
+            # each iterate with the held-out patch in its pose; the patch is scored
+            # after the run (`squared_distances_along`: one product for the whole path)
+            iterates: list[np.ndarray] = []
+            seen: list[np.ndarray] = []
 
-            def record(it, rf=rf, held=held, wh=wh, path=path):
+            def record(it, rf=rf, held=held, iterates=iterates, seen=seen):
+                c = rf.last_control.copy()
                 if refine_pose:
-                    rf.accept(rf.last_control)
-                d2 = rf.squared_distances(rf.last_control, held)
-                path.append(_held_out_loss(d2, wh, rf.misfit))
+                    rf.accept(c)
+                iterates.append(c)
+                seen.append(apply_transform(invert(rf.pose_of(c)), held))
 
             # (the answers of the folds are not kept: their checks would only repeat the
             # full run's warnings, five times)
             minimize(rf, bounds=bounds, gtol=gtol, maxiter=maxiter, callback=record,
                      plausibility=False, bound_checks=False)
-            path = path[: len(total)]
+            path = [_held_out_loss(d2, wh, rf.misfit)
+                    for d2 in rf.squared_distances_along(iterates[: len(total)],
+                                                         seen[: len(total)])]
             total += np.concatenate([path, np.full(len(total) - len(path), path[-1])])
         rms = np.sqrt(total / w.sum())
         return int(np.argmin(rms)), rms

@@ -442,6 +442,34 @@ def test_cross_validated_stop_predicts_the_held_out_patches(setting, refine_pose
     assert res.noise is None and res.discrepancy is None
 
 
+def test_held_out_path_on_the_precomputed_response_is_each_iterates_query(setting):
+    """The cross-validation scores a fold's held-out patch along its whole path at once
+    on a precomputed response (one product): the same squared distances as a query of
+    the surface at each control, moved by the model's own displacement."""
+    import igl
+
+    gen, gm, _ = setting
+    sr = SparseRegistration(built_phantom(0.011), MATERIAL)  # the precomputed response
+    case = generate_sparse_case(gen, MATERIAL, seed=6, coverage=(0.28, 0.36), noise=0.001,
+                                model=gm)
+    rf = sr._functional(case.cloud, np.eye(4), False)
+    assert rf.dense
+    c1 = sr.register(case.cloud, rigid=False, noise=0.0, maxiter=8).control
+    rng = np.random.default_rng(0)
+    controls = [t * c1 + 0.1 * t * np.abs(c1).max() * rng.standard_normal(c1.shape)
+                for t in (0.0, 0.3, 1.0, 4.0, 20.0)]
+    points = [case.cloud[rng.choice(len(case.cloud), 40, replace=False)] + 1e-3 * j
+              for j in range(len(controls))]  # other points at each control (a pose)
+    got = rf.squared_distances_along(controls, points)
+    zone = sr.body.zones["matching"].triangles
+    for c, y, d2 in zip(controls, points, got, strict=True):
+        u = rf.displacement(c).x.array.reshape(-1, 3)  # the whole body's, another product
+        X = sr.body.input_points + sr.body.to_input_order(u)
+        ref, _, _ = igl.point_mesh_squared_distance(y, X, zone)
+        assert np.allclose(d2, ref, rtol=1e-9, atol=1e-18)
+    assert rf.squared_distances_along([], []) == []
+
+
 def test_cross_validated_stop_weighs_points_as_the_fit_does(setting):
     gen, gm, sr = setting
     case = generate_sparse_case(gen, MATERIAL, seed=5, coverage=(0.28, 0.36), noise=0.001,
