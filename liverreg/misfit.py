@@ -109,10 +109,25 @@ class LinearSurface:
         blocks = self.S.reshape(len(self.u0), 3, -1)
         G = np.einsum("nik,njk->nij", blocks, blocks)
         self.gain = np.sqrt(np.maximum(np.linalg.eigvalsh(G)[:, -1], 0.0))
+        self._last: tuple[bytes, np.ndarray] | None = None
 
     def displacement(self, c: np.ndarray) -> np.ndarray:
-        """u0 + S c as (n_match, 3)."""
-        return self.u0 + (self.S @ c).reshape(-1, 3)
+        """u0 + S c as (n_match, 3), read-only.
+
+        The last answer is kept: a pose-projected evaluation forms the whole surface
+        for its ICP and the misfit's proof may need it again at the same control.
+        (One tuple, replaced whole: functionals on threads sharing the surface at
+        worst miss it.)
+        """
+        c = np.asarray(c, dtype=float)
+        key = c.tobytes()
+        last = self._last
+        if last is not None and last[0] == key:
+            return last[1]
+        u = self.u0 + (self.S @ c).reshape(-1, 3)
+        u.flags.writeable = False
+        self._last = (key, u)
+        return u
 
 
 def _balls(X: np.ndarray, triangles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

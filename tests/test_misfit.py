@@ -284,6 +284,22 @@ def test_linear_surface_gain_bounds_the_motion(cap):
         lr.LinearSurface(np.zeros((n, 3)), S[:-1])
 
 
+def test_linear_surface_keeps_only_the_last_controls_displacement():
+    rng = np.random.default_rng(7)
+    n, k = 30, 5
+    u0, S = rng.standard_normal((n, 3)), rng.standard_normal((3 * n, k))
+    surface = lr.LinearSurface(u0, S)
+    c = rng.standard_normal(k)
+    a = surface.displacement(c)
+    assert np.allclose(a, u0 + (S @ c).reshape(n, 3)) and surface.displacement(c) is a
+    c[2] += 1.0  # the same array, other values: not the kept answer
+    b = surface.displacement(c)
+    assert np.allclose(b, u0 + (S @ c).reshape(n, 3))
+    assert np.allclose(surface.displacement(c - 0.5), u0 + (S @ (c - 0.5)).reshape(n, 3))
+    with pytest.raises(ValueError, match="read-only"):
+        b[0, 0] = 0.0  # a kept answer cannot be changed under its next caller
+
+
 def test_linear_surface_nodes_far_from_the_cloud_moving_in(cap):
     """Triangles left out of the subset that move in front of the cloud are found:
     their motion (bounded, then computed) voids the subset's proof."""
