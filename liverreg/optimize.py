@@ -34,7 +34,8 @@ class RegistrationResult:
     Attributes:
         control: the optimal control (traction or nodal forces, see `Control`).
         force: resultant force (N) of the control.
-        displacement: (n_input, 3) displacement in the node order of the input file.
+        displacement: (n_input, 3) displacement in the node order of the input file
+            (None from a run asked not to form it, ``minimize(displacement=False)``).
         nodal_forces: (n_input, 3) nodal loads in input order.
         objective, misfit: Phi and J at the control.
         reason: why it stopped; ``success`` is True when on a convergence criterion.
@@ -45,7 +46,7 @@ class RegistrationResult:
 
     control: np.ndarray
     force: np.ndarray
-    displacement: np.ndarray
+    displacement: np.ndarray | None
     nodal_forces: np.ndarray
     objective: float
     misfit: float
@@ -145,7 +146,7 @@ def minimize(rf: ReducedFunctional, c0: np.ndarray | None = None, bounds=None,
              memory: int = 10, factr: float = 1e-15 / np.finfo(float).eps,
              norm: str = "l2", first_step: float | None = None,
              objective_scale: float = 1.0, plausibility: bool = True,
-             bound_checks: bool = True,
+             bound_checks: bool = True, displacement: bool = True,
              optimizer_bounds: tuple[np.ndarray, np.ndarray] | None = None) -> RegistrationResult:
     """Minimise Phi with L-BFGS-B.
 
@@ -177,6 +178,10 @@ def minimize(rf: ReducedFunctional, c0: np.ndarray | None = None, bounds=None,
             tens of ms on a liver mesh) and put what is doubtful in ``warnings``.
         bound_checks: warn when bounds are active at the answer (off for a run whose
             bounds are a solver's own, e.g. a trust region).
+        displacement: form the answer's displacement (False: None in the result, for a
+            run whose answer is not kept; with a precomputed response such a run then
+            writes nothing to the model, so that several can run at once on threads,
+            as the cross-validation's folds do). False needs ``plausibility=False``.
         optimizer_bounds: (lower, upper) bounds on L-BFGS-B's variable z itself, used
             instead of ``bounds`` (a trust region's box about a point in the control's
             own inner product, which for `SobolevControl` is no box in c); the
@@ -187,6 +192,8 @@ def minimize(rf: ReducedFunctional, c0: np.ndarray | None = None, bounds=None,
     """
     if not gtol > 0:
         raise ValueError(f"gtol must be > 0, got {gtol}")
+    if plausibility and not displacement:
+        raise ValueError("plausibility checks the displacement: it needs displacement=True")
     if gtol_abs is not None and not gtol_abs > 0:
         raise ValueError(f"gtol_abs must be > 0, got {gtol_abs}")
     if norm not in ("l2", "inf"):
@@ -331,9 +338,11 @@ def minimize(rf: ReducedFunctional, c0: np.ndarray | None = None, bounds=None,
     c = ctl.from_optimizer(z)
     c = np.clip(c, clo, chi)  # undo rounding of z / scale at an active bound
     value, grad = rf.evaluate(c)
-    u = rf.displacement(c)
     body = rf.model.body
-    displacement = body.to_input_order(u.x.array.reshape(-1, 3))
+    if displacement:
+        displacement = body.to_input_order(rf.displacement(c).x.array.reshape(-1, 3))
+    else:
+        displacement = None
     warnings = trial_warnings + (bound_warnings(
         ctl.to_optimizer(c), ctl.optimizer_gradient(grad), lo, hi) if bound_checks else [])
     if plausibility:

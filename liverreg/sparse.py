@@ -66,7 +66,9 @@ closest points are taken again, and so on until the surface stops moving.
 from __future__ import annotations
 
 import numbers
+import os
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import igl
@@ -738,7 +740,7 @@ class SparseRegistration:
 
     def cross_validate(self, cloud, T=None, refine_pose: bool = False, folds: int = CV_FOLDS,
                        maxiter: int = MAX_ITERATIONS, gtol: float = 1e-6, bounds=None,
-                       **misfit_options) -> tuple[int, np.ndarray]:
+                       threads: int | None = None, **misfit_options) -> tuple[int, np.ndarray]:
         """The iteration count of the elastic stage that best predicts unseen points.
 
         K-fold cross-validation over compact patches of the cloud (`spatial_folds`):
@@ -762,6 +764,10 @@ class SparseRegistration:
             cloud: (m, 3) points, cloud frame.
             T: 4x4 pose model -> cloud (identity: aligned).
             refine_pose, maxiter, gtol, bounds, misfit_options: as for `register`.
+            threads: how many folds run at once on the precomputed response in a
+                serial process (default: one per available core, `available_cores`);
+                under MPI or with direct solves they run one after another. The
+                answer does not depend on it.
 
         Returns:
             (k, rms): the chosen iteration count and the held-out RMS distance per
@@ -771,6 +777,11 @@ class SparseRegistration:
         cloud = load_points(cloud)
         _check_folds(len(cloud), folds)
         folds = int(folds)
+        if threads is None:
+            threads = available_cores()
+        if isinstance(threads, bool) or not isinstance(threads, numbers.Integral) or threads < 1:
+            raise ValueError(f"threads must be an integer >= 1, got {threads!r}")
+        threads = min(int(threads), folds)
         T = np.eye(4) if T is None else as_transform(T)
         options = dict(misfit_options)
         w = options.pop("weights", None)
@@ -782,11 +793,13 @@ class SparseRegistration:
         if sizes.min() < CV_MIN_POINTS:
             raise ValueError(f"a spatial fold of the cloud holds {sizes.min()} points, fewer "
                              f"than {CV_MIN_POINTS}: use fewer folds")
-        total = np.zeros(int(maxiter) + 1)
         for k in range(folds):
-            held, wh = cloud[labels == k], w[labels == k]
-            if not np.any(w[labels != k]) or not np.any(wh):
+            if not np.any(w[labels != k]) or not np.any(w[labels == k]):
                 raise ValueError(f"fold {k} has no weighted point to fit or to hold out")
+        total = np.zeros(int(maxiter) + 1)
+
+        def held_out_path(k: int) -> list[float]:
+            held, wh = cloud[labels == k], w[labels == k]
             rf = self._functional(cloud[labels != k], T, refine_pose, weights=w[labels != k],
                                   **options)
             # each iterate with the held-out patch in its pose; the patch is scored
@@ -794,7 +807,7 @@ class SparseRegistration:
             iterates: list[np.ndarray] = []
             seen: list[np.ndarray] = []
 
-            def record(it, rf=rf, held=held, iterates=iterates, seen=seen):
+            def record(it):
                 c = rf.last_control.copy()
                 if refine_pose:
                     rf.accept(c)
@@ -802,12 +815,24 @@ class SparseRegistration:
                 seen.append(apply_transform(invert(rf.pose_of(c)), held))
 
             # (the answers of the folds are not kept: their checks would only repeat the
-            # full run's warnings, five times)
+            # full run's warnings, five times, and their displacement is not formed, so
+            # that on a precomputed response they leave the model alone)
             minimize(rf, bounds=bounds, gtol=gtol, maxiter=maxiter, callback=record,
-                     plausibility=False, bound_checks=False)
-            path = [_held_out_loss(d2, wh, rf.misfit)
+                     plausibility=False, bound_checks=False, displacement=False)
+            return [_held_out_loss(d2, wh, rf.misfit)
                     for d2 in rf.squared_distances_along(iterates[: len(total)],
                                                          seen[: len(total)])]
+
+        # the folds are independent runs: on the precomputed response in one process
+        # they run on threads at once (the products and queries release the GIL, and
+        # each fold has its own functional); under MPI every rank takes part in each
+        # fold's collectives in turn, and direct solves share the model's state
+        if threads > 1 and self._operator is not None and self.body.comm.size == 1:
+            with ThreadPoolExecutor(threads, thread_name_prefix="liverreg-fold") as pool:
+                paths = list(pool.map(held_out_path, range(folds)))
+        else:
+            paths = [held_out_path(k) for k in range(folds)]
+        for path in paths:
             total += np.concatenate([path, np.full(len(total) - len(path), path[-1])])
         rms = np.sqrt(total / w.sum())
         return int(np.argmin(rms)), rms
@@ -940,6 +965,13 @@ class SparseRegistration:
         return self._spring_ksp
 
 
+def available_cores() -> int:
+    """The cores this process may run on (its CPU affinity where the system tells)."""
+    if hasattr(os, "sched_getaffinity"):
+        return max(len(os.sched_getaffinity(0)), 1)
+    return os.cpu_count() or 1
+
+
 def _held_out_loss(d2: np.ndarray, w: np.ndarray, misfit: Misfit) -> float:
     """Twice the misfit's loss of held-out points (their squared distances d2 and
     weights w), summed: the squared distances themselves for the l2 loss."""
@@ -964,4 +996,5 @@ def _barycentric(p, a, b, c) -> np.ndarray:
 
 __all__ = ["MAX_ITERATIONS", "TAU", "WHITENESS_Z", "PoseProjectedFunctional",
            "ResidualWhiteness", "SparseFunctional", "SparseRegistration",
-           "SparseResult", "estimate_noise", "seen_thickness", "view_zones"]
+           "SparseResult", "available_cores", "estimate_noise", "seen_thickness",
+           "spatial_folds", "view_zones"]

@@ -442,14 +442,20 @@ def test_cross_validated_stop_predicts_the_held_out_patches(setting, refine_pose
     assert res.noise is None and res.discrepancy is None
 
 
-def test_held_out_path_on_the_precomputed_response_is_each_iterates_query(setting):
+@pytest.fixture(scope="module")
+def dense(setting):
+    """The registering mesh of ``setting`` with the precomputed response."""
+    return SparseRegistration(built_phantom(0.011), MATERIAL)
+
+
+def test_held_out_path_on_the_precomputed_response_is_each_iterates_query(setting, dense):
     """The cross-validation scores a fold's held-out patch along its whole path at once
     on a precomputed response (one product): the same squared distances as a query of
     the surface at each control, moved by the model's own displacement."""
     import igl
 
     gen, gm, _ = setting
-    sr = SparseRegistration(built_phantom(0.011), MATERIAL)  # the precomputed response
+    sr = dense
     case = generate_sparse_case(gen, MATERIAL, seed=6, coverage=(0.28, 0.36), noise=0.001,
                                 model=gm)
     rf = sr._functional(case.cloud, np.eye(4), False)
@@ -468,6 +474,34 @@ def test_held_out_path_on_the_precomputed_response_is_each_iterates_query(settin
         ref, _, _ = igl.point_mesh_squared_distance(y, X, zone)
         assert np.allclose(d2, ref, rtol=1e-9, atol=1e-18)
     assert rf.squared_distances_along([], []) == []
+
+
+def test_folds_on_threads_give_the_same_curve_and_leave_the_model_alone(setting, dense):
+    gen, gm, _ = setting
+    case = generate_sparse_case(gen, MATERIAL, seed=7, coverage=(0.36, 0.44), noise=0.001,
+                                model=gm)
+    sr, y = dense, case.cloud
+    state = sr.model.u.x.array.copy()
+    for pose in (False, True):
+        one = sr.cross_validate(y, refine_pose=pose, maxiter=6, threads=1)
+        many = sr.cross_validate(y, refine_pose=pose, maxiter=6, threads=3)
+        assert one[0] == many[0] and np.array_equal(one[1], many[1])
+    # the folds formed no displacement: the model's state is the one before
+    assert np.array_equal(sr.model.u.x.array, state)
+    for bad in (0, 1.5, True):
+        with pytest.raises(ValueError, match="threads must be"):
+            sr.cross_validate(y, maxiter=2, threads=bad)
+
+
+def test_a_run_without_its_displacement(dense):
+    from liverreg.optimize import minimize
+
+    y = dense.body.input_points[dense.surface_nodes[::3]]
+    rf = dense._functional(y, np.eye(4), False)
+    with pytest.raises(ValueError, match="displacement=True"):
+        minimize(rf, maxiter=2, displacement=False)
+    res = minimize(rf, maxiter=2, displacement=False, plausibility=False)
+    assert res.displacement is None and res.iterations >= 0 and np.isfinite(res.objective)
 
 
 def test_cross_validated_stop_weighs_points_as_the_fit_does(setting):
