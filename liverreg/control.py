@@ -187,13 +187,13 @@ class Control:
 
     def resultant(self, c: np.ndarray) -> np.ndarray:
         """Resultant force (N) of a control."""
-        return self.body.comm.allreduce(self.load(c).reshape(-1, 3).sum(axis=0), op=MPI.SUM)
+        return _sum_over_ranks(self.body.comm, self.load(c).reshape(-1, 3).sum(axis=0))
 
     def moment(self, c: np.ndarray, point=(0.0, 0.0, 0.0)) -> np.ndarray:
         """Resultant moment (N m) of a control about a point, in the reference configuration."""
         f = self.load(c).reshape(-1, 3)
         arm = self._owned_nodes_x - np.asarray(point, dtype=float)
-        return self.body.comm.allreduce(np.cross(arm, f).sum(axis=0), op=MPI.SUM)
+        return _sum_over_ranks(self.body.comm, np.cross(arm, f).sum(axis=0))
 
     # -- regularisation -----------------------------------------------------------
     def regularisation(self, reg: Regularisation | None, c: np.ndarray) -> tuple[float, np.ndarray]:
@@ -213,6 +213,12 @@ class Control:
     def optimizer_gradient(self, g: np.ndarray) -> np.ndarray:
         """The gradient in the optimiser's variable z from the derivative g = dPhi/dc."""
         return g / self.scale
+
+
+def _sum_over_ranks(comm: MPI.Comm, value: np.ndarray) -> np.ndarray:
+    # no collective on one rank: runs on threads (the cross-validation's folds) may
+    # then share the communicator, which concurrent collectives may not
+    return value if comm.size == 1 else comm.allreduce(value, op=MPI.SUM)
 
 
 def loaded_edge_length(body: Body) -> float:

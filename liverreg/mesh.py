@@ -117,7 +117,9 @@ class Body:
         """
         values = np.asarray(values).reshape(len(values), -1)
         own = slice(0, self.n_owned)
-        parts = self.comm.allgather((self.dof_input[own], values[own]))
+        mine = (self.dof_input[own], values[own])
+        # (no collective on one rank: runs on threads may share the communicator)
+        parts = [mine] if self.comm.size == 1 else self.comm.allgather(mine)
         out = np.full((self.n_input, values.shape[1]), fill, dtype=values.dtype)
         for idx, val in parts:
             out[idx] = val

@@ -42,6 +42,7 @@ is small) and returns the derivative on the dofs it owns.
 from __future__ import annotations
 
 import copy
+import threading
 
 import igl
 import numpy as np
@@ -109,24 +110,23 @@ class LinearSurface:
         blocks = self.S.reshape(len(self.u0), 3, -1)
         G = np.einsum("nik,njk->nij", blocks, blocks)
         self.gain = np.sqrt(np.maximum(np.linalg.eigvalsh(G)[:, -1], 0.0))
-        self._last: tuple[bytes, np.ndarray] | None = None
+        self._kept = threading.local()  # the last answer, one per thread
 
     def displacement(self, c: np.ndarray) -> np.ndarray:
         """u0 + S c as (n_match, 3), read-only.
 
-        The last answer is kept: a pose-projected evaluation forms the whole surface
-        for its ICP and the misfit's proof may need it again at the same control.
-        (One tuple, replaced whole: functionals on threads sharing the surface at
-        worst miss it.)
+        The last answer is kept (one per thread: functionals on threads share the
+        surface): a pose-projected evaluation forms the whole surface for its ICP, and
+        the misfit's proof may need it again at the same control.
         """
         c = np.asarray(c, dtype=float)
         key = c.tobytes()
-        last = self._last
+        last = getattr(self._kept, "last", None)
         if last is not None and last[0] == key:
             return last[1]
         u = self.u0 + (self.S @ c).reshape(-1, 3)
         u.flags.writeable = False
-        self._last = (key, u)
+        self._kept.last = (key, u)
         return u
 
 

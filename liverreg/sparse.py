@@ -275,15 +275,16 @@ class SparseFunctional(ReducedFunctional):
         """Squared distances of points (model frame, one array per control) to the
         surface at each control: on a precomputed response the surfaces of all the
         controls come from one matrix product (a path of iterates scored after the
-        run, many times cheaper than a product per iterate)."""
+        run, many times cheaper than a product per iterate); without one, from each
+        control's state (solved again if it is not the model's: score a path as it
+        goes there)."""
         if not self.dense or not controls:
             return [self._closest(c, y)[0] for c, y in zip(controls, points, strict=True)]
         surface = self._surface
         U = surface.S @ np.column_stack([self.control.check(c) for c in controls])
-        X0 = self.misfit.reference + surface.u0
         out = []
         for j, y in enumerate(points):
-            X = np.ascontiguousarray(X0 + U[:, j].reshape(-1, 3))
+            X = np.ascontiguousarray(self.misfit.reference + (surface.u0 + U[:, j].reshape(-1, 3)))
             d2, _, _ = igl.point_mesh_squared_distance(np.ascontiguousarray(y), X,
                                                        self.misfit.triangles)
             out.append(np.asarray(d2, dtype=float))
@@ -802,26 +803,33 @@ class SparseRegistration:
             held, wh = cloud[labels == k], w[labels == k]
             rf = self._functional(cloud[labels != k], T, refine_pose, weights=w[labels != k],
                                   **options)
-            # each iterate with the held-out patch in its pose; the patch is scored
-            # after the run (`squared_distances_along`: one product for the whole path)
+            # each iterate with the held-out patch in its pose; on a precomputed
+            # response the patch is scored after the run (`squared_distances_along`:
+            # one product for the whole path), else at once, from the iterate's state
+            # (after the run it would have to be solved again)
             iterates: list[np.ndarray] = []
             seen: list[np.ndarray] = []
+            scored: list[np.ndarray] = []
 
             def record(it):
                 c = rf.last_control.copy()
                 if refine_pose:
                     rf.accept(c)
-                iterates.append(c)
-                seen.append(apply_transform(invert(rf.pose_of(c)), held))
+                y = apply_transform(invert(rf.pose_of(c)), held)
+                if rf.dense:
+                    iterates.append(c)
+                    seen.append(y)
+                else:
+                    scored.append(rf.squared_distances_along([c], [y])[0])
 
             # (the answers of the folds are not kept: their checks would only repeat the
             # full run's warnings, five times, and their displacement is not formed, so
             # that on a precomputed response they leave the model alone)
             minimize(rf, bounds=bounds, gtol=gtol, maxiter=maxiter, callback=record,
                      plausibility=False, bound_checks=False, displacement=False)
-            return [_held_out_loss(d2, wh, rf.misfit)
-                    for d2 in rf.squared_distances_along(iterates[: len(total)],
-                                                         seen[: len(total)])]
+            if rf.dense:
+                scored = rf.squared_distances_along(iterates[: len(total)], seen[: len(total)])
+            return [_held_out_loss(d2, wh, rf.misfit) for d2 in scored[: len(total)]]
 
         # the folds are independent runs: on the precomputed response in one process
         # they run on threads at once (the products and queries release the GIL, and

@@ -402,13 +402,17 @@ def test_spatial_folds_are_compact_balanced_and_deterministic():
         spatial_folds(P[:3], 4)
 
 
+@pytest.mark.parametrize("solves", ["direct", "precomputed"])
 @pytest.mark.parametrize("refine_pose", [False, True])
-def test_cross_validated_stop_predicts_the_held_out_patches(setting, refine_pose):
+def test_cross_validated_stop_predicts_the_held_out_patches(setting, refine_pose, solves,
+                                                            request):
     import igl
 
     from liverreg.sparse import spatial_folds
 
     gen, gm, sr = setting
+    if solves == "precomputed":  # its folds on threads, their paths scored after the run
+        sr = request.getfixturevalue("dense")
     case = generate_sparse_case(gen, MATERIAL, seed=5, coverage=(0.28, 0.36), noise=0.001,
                                 model=gm)
     y, n = case.cloud, 6
@@ -476,16 +480,28 @@ def test_held_out_path_on_the_precomputed_response_is_each_iterates_query(settin
     assert rf.squared_distances_along([], []) == []
 
 
-def test_folds_on_threads_give_the_same_curve_and_leave_the_model_alone(setting, dense):
+def test_folds_on_threads_give_the_same_curve_and_leave_the_model_alone(setting, dense,
+                                                                       monkeypatch):
     gen, gm, _ = setting
     case = generate_sparse_case(gen, MATERIAL, seed=7, coverage=(0.36, 0.44), noise=0.001,
                                 model=gm)
+    import liverreg.sparse as lsp
+
     sr, y = dense, case.cloud
+    pools = []
+
+    class Pool(lsp.ThreadPoolExecutor):  # records that the folds did run on threads
+        def __init__(self, workers, **kw):
+            pools.append(workers)
+            super().__init__(workers, **kw)
+
+    monkeypatch.setattr(lsp, "ThreadPoolExecutor", Pool)
     state = sr.model.u.x.array.copy()
     for pose in (False, True):
         one = sr.cross_validate(y, refine_pose=pose, maxiter=6, threads=1)
         many = sr.cross_validate(y, refine_pose=pose, maxiter=6, threads=3)
         assert one[0] == many[0] and np.array_equal(one[1], many[1])
+    assert pools == ([3, 3] if sr.body.comm.size == 1 else []), pools
     # the folds formed no displacement: the model's state is the one before
     assert np.array_equal(sr.model.u.x.array, state)
     for bad in (0, 1.5, True):
