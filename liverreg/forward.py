@@ -263,7 +263,8 @@ class ForwardModel:
 
     Attributes:
         solves: counts the calls that may have changed the state ``u`` (also
-            the failed ones), so that a cached state can be recognised.
+            the failed ones, and a `ReducedFunctional`'s exact write of a linear
+            state), so that a cached state can be recognised.
         residual_history: residual norms of the last Newton solve (the last
             load step), the first one at the starting state.
         newton_iterations, factorisations, krylov_iterations, tangent_actions,

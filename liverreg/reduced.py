@@ -232,6 +232,9 @@ class ReducedFunctional:
                 u = self.model.u
                 u.x.array[: self._X.shape[0]] = self._u0_owned + self._X @ c
                 u.x.scatter_forward()
+                # a new state of the model: another functional on it (`share`) that
+                # wrote its own before must not take this one for it
+                self.model.solves += 1
             elif c.tobytes() in self._states:  # an equilibrium solved here before
                 self.model.start_from(self._states[c.tobytes()], self.control.load(c))
             else:

@@ -432,6 +432,10 @@ def test_a_shared_reduced_operator_gives_the_same_functional(box_mesh):
     (v1, g1), (v2, g2) = shared.evaluate(c), own.evaluate(c)
     assert v1 == pytest.approx(v2, rel=1e-12) and np.allclose(g1, g2, rtol=1e-10, atol=0)
     assert np.allclose(shared.displacement(c).x.array, own.displacement(c).x.array)
+    # two functionals writing the one model's state in turn: each gets its own back
+    u_c = own.displacement(c).x.array.copy()
+    shared.displacement(2 * c)
+    assert np.allclose(own.displacement(c).x.array, u_c)
     with pytest.raises(ValueError, match="share"):
         lr.ReducedFunctional(model, lr.Control(model.body, "nodal"),
                              lr.Misfit(model.body, clouds[3]), share=first)
