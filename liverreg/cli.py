@@ -105,9 +105,9 @@ def _scene_options(p: argparse.ArgumentParser, track: bool) -> None:
                        help="a partial, noisy cloud (sparse data): stop the elastic stage at "
                        "the noise level (discrepancy principle), SIGMA per coordinate in "
                        "--units or auto (estimated from the cloud); or cv: no noise level, "
-                       "the iteration count cross-validated on 5 patches of the cloud (about "
-                       "6 times slower); with --rigid icp the pose is refined with the load "
-                       "(see liverreg.sparse)")
+                       "the iteration count cross-validated on 5 patches of the cloud (6 runs "
+                       "of the elastic stage, the folds on every core); with --rigid icp the "
+                       "pose is refined with the load (see liverreg.sparse)")
     g.add_argument("--units", choices=sorted(UNITS), help="length unit of every file in and "
                    "out (default m); forces stay in N, tractions in Pa")
     g.add_argument("--mesh-units", choices=sorted(UNITS), help="the mesh's unit, if not --units")

@@ -630,7 +630,7 @@ class SparseRegistration:
             stop: ``"discrepancy"`` (default: the noise band above) or ``"cv"``: the
                 iteration count chosen by cross-validation on the cloud itself, no
                 noise level needed (`cross_validate`: ``folds`` + 1 runs of the
-                elastic stage, so about that many times slower; ``noise`` and
+                elastic stage, the folds on threads at once where they can; ``noise`` and
                 ``whiteness`` are refused with it, ``tau`` and ``rigid_bound``
                 play no part).
             folds: the cross-validation's folds (``stop="cv"``).
