@@ -166,6 +166,8 @@ def run_mesh(name, index, gen, reg, misaligned, log, methods=METHODS, seed_offse
                       "reason": r.reason, "rms": r.rms}
             if m == "optimal-control":
                 row[m]["noise_estimate"] = r.noise
+                # where a case's time goes (rigid stage, noise estimate, folds, elastic)
+                row[m]["timings"] = dict(r.timings)
         rows.append(row)
         oc = row["optimal-control"]
         est = ("" if oc["noise_estimate"] is None  # (a cross-validated stop estimates none)
