@@ -130,6 +130,20 @@ class LinearSurface:
         return u
 
 
+def point_weights(weights, m: int) -> np.ndarray:
+    """Per-point weights of a cloud of m points as an array (ones when None).
+
+    Raises:
+        ValueError: unless m finite values >= 0, not all zero.
+    """
+    if weights is None:
+        return np.ones(m)
+    w = np.asarray(weights, dtype=float).ravel()
+    if w.shape != (m,) or np.any(w < 0) or not w.any() or not np.all(np.isfinite(w)):
+        raise ValueError(f"weights must be {m} finite values >= 0, not all zero")
+    return w
+
+
 def _balls(X: np.ndarray, triangles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Each triangle's centroid and radius (centroid to farthest corner) at X."""
     corners = X[triangles]
@@ -314,12 +328,7 @@ class Misfit:
         """
         pts = load_points(points)
         m = len(pts)
-        if weights is None:
-            w = np.ones(m)
-        else:
-            w = np.asarray(weights, dtype=float).ravel()
-            if w.shape != (m,) or np.any(w < 0) or not w.any() or not np.all(np.isfinite(w)):
-                raise ValueError(f"weights must be {m} finite values >= 0, not all zero")
+        w = point_weights(weights, m)
         #: warnings on the cloud (duplicated points); bad clouds raise `CloudError`
         if check or not hasattr(self, "warnings"):
             self.warnings = check_cloud(pts, self.reference, self.triangles,
@@ -555,4 +564,4 @@ class Misfit:
         return float(np.sqrt(np.mean(self.last["distances"] ** 2)))
 
 
-__all__ = ["LOSSES", "TREE_MARGIN", "LinearSurface", "Misfit", "load_points"]
+__all__ = ["LOSSES", "TREE_MARGIN", "LinearSurface", "Misfit", "load_points", "point_weights"]

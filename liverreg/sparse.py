@@ -82,7 +82,7 @@ from .control import Control, SobolevControl
 from .forward import LINEAR_SOLVER, ForwardModel, _set_options
 from .materials import LinearElastic, Material
 from .mesh import Body
-from .misfit import Misfit, load_points
+from .misfit import Misfit, load_points, point_weights
 from .optimize import RegistrationResult, minimize
 from .reduced import ReducedFunctional
 from .rigid import RigidResult, apply_transform, as_transform, icp, invert
@@ -252,7 +252,11 @@ class SparseFunctional(ReducedFunctional):
 
     def _closest(self, c: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Squared distances and closest points of y (model frame) on the surface at c."""
-        X = np.ascontiguousarray(self.misfit.reference + self.surface_displacement(c))
+        return self._closest_on(self.surface_displacement(c), y)
+
+    def _closest_on(self, u: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The same on the matching surface moved by u (n_match, 3)."""
+        X = np.ascontiguousarray(self.misfit.reference + u)
         d2, _, proj = igl.point_mesh_squared_distance(np.ascontiguousarray(y), X,
                                                       self.misfit.triangles)
         return np.asarray(d2, dtype=float), proj
@@ -282,13 +286,8 @@ class SparseFunctional(ReducedFunctional):
             return [self._closest(c, y)[0] for c, y in zip(controls, points, strict=True)]
         surface = self._surface
         U = surface.S @ np.column_stack([self.control.check(c) for c in controls])
-        out = []
-        for j, y in enumerate(points):
-            X = np.ascontiguousarray(self.misfit.reference + (surface.u0 + U[:, j].reshape(-1, 3)))
-            d2, _, _ = igl.point_mesh_squared_distance(np.ascontiguousarray(y), X,
-                                                       self.misfit.triangles)
-            out.append(np.asarray(d2, dtype=float))
-        return out
+        return [self._closest_on(surface.u0 + U[:, j].reshape(-1, 3), y)[0]
+                for j, y in enumerate(points)]
 
     def squared_distances(self, c: np.ndarray, points: np.ndarray) -> np.ndarray:
         """Squared distances of other points (cloud frame) to the surface at control c,
@@ -785,10 +784,7 @@ class SparseRegistration:
         threads = min(int(threads), folds)
         T = np.eye(4) if T is None else as_transform(T)
         options = dict(misfit_options)
-        w = options.pop("weights", None)
-        w = np.ones(len(cloud)) if w is None else np.asarray(w, dtype=float).ravel()
-        if w.shape != (len(cloud),) or np.any(w < 0) or not np.all(np.isfinite(w)):
-            raise ValueError(f"weights must be {len(cloud)} finite values >= 0")
+        w = point_weights(options.pop("weights", None), len(cloud))
         labels = spatial_folds(cloud, folds)
         sizes = np.bincount(labels, minlength=folds)
         if sizes.min() < CV_MIN_POINTS:
