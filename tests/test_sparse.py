@@ -449,7 +449,7 @@ def test_cross_validated_stop_predicts_the_held_out_patches(setting, refine_pose
 @pytest.fixture(scope="module")
 def dense(setting):
     """The registering mesh of ``setting`` with the precomputed response."""
-    return SparseRegistration(built_phantom(0.011), MATERIAL)
+    return SparseRegistration(setting[2].body, MATERIAL)
 
 
 def test_held_out_path_on_the_precomputed_response_is_each_iterates_query(setting, dense):
