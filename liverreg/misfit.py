@@ -179,8 +179,8 @@ class _Near:
         self.slack = np.zeros(cloud_tree.n)  # each point's distance to that cloud
         tris = triangles[subset]
         self.nodes = np.unique(tris)
-        self.local = np.searchsorted(self.nodes, tris)  # corners as indices into nodes
-        self.E = np.arange(3 * len(subset), dtype=np.int64).reshape(-1, 3)
+        # corners as indices into nodes: the tree's element i is the triangle local[i]
+        self.local = np.ascontiguousarray(np.searchsorted(self.nodes, tris), dtype=np.int64)
         k = len(subset)  # the stand-ins' corners: all low corners, all high, all centres
         self.E_boxes = np.arange(3 * k, dtype=np.int64).reshape(3, k).T.copy()
         self.corner = [np.ascontiguousarray(self.local[:, i]) for i in range(3)]
@@ -465,8 +465,8 @@ class Misfit:
             # the tree's boxes, grown by rho, no longer hold the triangles
             near.build_tree(Xs)
             self.queries["tree"] += 1
-        corners = np.ascontiguousarray(Xs[near.local].reshape(-1, 3))
-        sq, t, p = self._closest(lambda y: near.tree.squared_distance(corners, near.E, y))
+        Xs = np.ascontiguousarray(Xs)
+        sq, t, p = self._closest(lambda y: near.tree.squared_distance(Xs, near.local, y))
         self.queries["subset"] += 1
         return near.subset[t], p, near.local[t], Xs, near.nodes, sq
 
