@@ -117,10 +117,24 @@ class Body:
         """
         values = np.asarray(values).reshape(len(values), -1)
         own = slice(0, self.n_owned)
-        mine = (self.dof_input[own], values[own])
-        # (no collective on one rank: runs on threads may share the communicator)
-        parts = [mine] if self.comm.size == 1 else self.comm.allgather(mine)
         out = np.full((self.n_input, values.shape[1]), fill, dtype=values.dtype)
+        return self.gather_rows(out, self.dof_input[own], values[own])
+
+    def gather_rows(self, out: np.ndarray, rows: np.ndarray, values: np.ndarray) -> np.ndarray:
+        """Write each rank's ``values`` into rows ``rows`` of ``out``, on every rank.
+
+        No collective on one rank: runs on threads (the cross-validation's folds)
+        may then share the communicator, which concurrent collectives may not.
+
+        Args:
+            out: the array to fill, the same shape on every rank.
+            rows: this rank's row indices into ``out``.
+            values: this rank's rows, ``out[rows]``'s shape.
+
+        Returns:
+            ``out``.
+        """
+        parts = [(rows, values)] if self.comm.size == 1 else self.comm.allgather((rows, values))
         for idx, val in parts:
             out[idx] = val
         return out

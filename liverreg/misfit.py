@@ -365,12 +365,10 @@ class Misfit:
         Args:
             u_local: local block values of the displacement, (n_local, 3).
         """
-        if self._serial:
+        if self._serial:  # (every matching node is this rank's, in order)
             return u_local[self._dofs]
-        out = np.empty((len(self.nodes), 3))
-        for pos, val in self.body.comm.allgather((self._pos, u_local[self._dofs])):
-            out[pos] = val
-        return out
+        return self.body.gather_rows(np.empty((len(self.nodes), 3)), self._pos,
+                                     u_local[self._dofs])
 
     def surface_value_and_gradient(self, u_match: np.ndarray) -> tuple[float, np.ndarray]:
         """J and dJ/du on the matching nodes (n_match, 3), given their displacement."""

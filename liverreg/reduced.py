@@ -109,12 +109,7 @@ class ReducedFunctional:
         columns X (3 n_owned, k)."""
         body, mf = self.model.body, self.misfit
         S = np.empty((len(mf.nodes), 3, X.shape[1]))
-        local = X.reshape(body.n_owned, 3, -1)[mf._dofs]
-        parts = (body.comm.allgather((mf._pos, local)) if body.comm.size > 1
-                 else [(mf._pos, local)])
-        for pos, val in parts:
-            S[pos] = val
-        return S
+        return body.gather_rows(S, mf._pos, X.reshape(body.n_owned, 3, -1)[mf._dofs])
 
     def tangent_operator(self, c: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The state at c and its first-order response to the control.
