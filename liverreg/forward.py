@@ -200,15 +200,15 @@ class ForwardModel:
             a huge degree for non-polynomial expressions).
         max_load_steps: how many load increments a failed Newton solve may be
             split into before `ConvergenceError` is raised.
-        warm_load_steps: of ``"newton"``: the same for a solve whose first attempt
-            started near equilibrium (residual at most `WARM_START_RESIDUAL` of the
-            load).
+        warm_load_steps: of ``"newton"``: the same for a solve that starts from an
+            equilibrium under load (the current state or a remembered one, not rest).
             Default None: ``max_load_steps``. 1 rejects such a load at once
-            (``Tracker(trial_load_steps=1)``, an option, see `liverreg.tracking`):
-            from a nearby equilibrium, Newton's failure marks a load beyond a limit
-            point of the load path more often than a small basin, and load steps
-            cannot pass a limit point; shortening the step is then the optimiser's
-            job, which knows the objective.
+            (``Tracker(trial_load_steps=1)``, see `liverreg.tracking`): a trial point
+            that Newton cannot reach from an equilibrium is beyond a limit point of
+            the load path, or beyond where the optimiser's model of the state holds,
+            and load steps cannot pass a limit point; shortening the step is then
+            the optimiser's job, which knows the objective. A solve from rest keeps
+            ``max_load_steps``.
         load_rtol: Newton also stops when the residual is below this fraction of
             the norm of the loads (sought and current): a warm start's first
             residual can be so small that ``snes_rtol`` alone would ask for less
@@ -932,6 +932,8 @@ class ForwardModel:
                     return
                 self.u.x.array[:] = base  # load stepping from the equilibrium instead
         start, done, step = self._state_load.copy(), 0.0, 1.0
+        # from an equilibrium under load (not from rest): `warm_load_steps` applies
+        loaded = self.body.comm.allreduce(float(start @ start), op=MPI.SUM) > 0
         last = self.u.x.array.copy()
         steps = self.max_load_steps
         while done < 1.0:
@@ -942,15 +944,15 @@ class ForwardModel:
                 if done >= 1.0:
                     self._remember(target)
                 continue
-            if done == 0.0 and theta == 1.0 and self._warm and self.warm_load_steps:
-                steps = self.warm_load_steps  # the whole load, from near equilibrium
+            if done == 0.0 and theta == 1.0 and loaded and self.warm_load_steps:
+                steps = self.warm_load_steps  # the whole load, from an equilibrium
             self.u.x.array[:] = last
             step /= 2
             if step < 1.0 / steps:
                 self._state_load = start + done * (target - start)
                 how = f"even with load steps of 1/{steps}" if steps > 1 else "in one step"
                 if steps != self.max_load_steps:
-                    how = f"from a nearby equilibrium {how} (warm_load_steps)"
+                    how = f"from an equilibrium under load {how} (warm_load_steps)"
                 raise ConvergenceError(
                     f"Newton did not converge ({self.newton_reason}) {how}; the state is "
                     f"left at the last converged one ({done:.3g} of the load). Try a smaller load, "

@@ -24,11 +24,17 @@ matching surface's displacement with respect to the control (one factorisation o
 the tangent and one multi-right-hand-side solve) gives Phi_lin(c') = J(s(c) +
 S (c' - c)) + R(c'), which has Phi's value and gradient at c and costs a product and
 a closest-point query. L-BFGS-B runs on it from c with the frame's stopping rule,
-memory and first step, and its answer c* is a trial point, where one Newton solve
-gives Phi(c*). The trial is taken when Phi fell by at least `ACCEPT_RATIO` of the
-decrease Phi_lin predicted and the state there is a stable equilibrium (the
-factorisation at c*, which the next linearisation needs anyway, has no negative
-pivot; an unstable state is not one a body shows). Otherwise the next trial stays
+memory and first step, for at most n iterations (n the control's size: a
+full-memory quasi-Newton method minimises a quadratic model in n variables in about
+n, and beyond them the closest points' kinks set its pace: one first frame took 709
+iterations, 15 s, for a trial then rejected), and never past a prediction below zero
+(Phi >= 0; a rebased linearisation's linear term is unbounded below, and one run
+crawled 742 iterations to a prediction of -3e-4 against 1.4e-7 at its start). Its
+answer c* is a trial point, where one Newton solve gives Phi(c*). The trial is
+taken when Phi fell by at least `ACCEPT_RATIO` of the decrease Phi_lin predicted and
+the state there is a stable equilibrium (the factorisation at c*, which the next
+linearisation needs anyway, has no negative pivot; an unstable state is not one a
+body shows). Otherwise the next trial stays
 within a trust radius, a quarter of the rejected step (a box about c, which L-BFGS-B
 takes as bounds; for the h1 control, a box in L-BFGS-B's variable z = L^T c, since a
 box in c is none in z); the radius doubles after a good prediction up to it, shrinks
@@ -66,16 +72,19 @@ first cloud's; if that fails, or is unstable, the frame is finished by L-BFGS-B 
 as before. A frame that needs fewer trial points changes nothing.
 
 Trial points beyond a limit point (``trial_load_steps``, a nonlinear model, on by
-default): a trial's solve starts from a nearby equilibrium, and when Newton fails
+default): a trial's solve starts from an equilibrium under load, and when Newton fails
 from there the load is, more often than not, beyond a limit point of the path from
-that equilibrium. On the published neo-Hookean sequences (first 13-20 frames each),
+that equilibrium, or beyond where the linearisation holds. (Until 2026-12-16 only a
+start within `WARM_START_RESIDUAL` of the load in residual was meant; a trial 77 % of
+the load away, on a held-out sequence, then took 30 load steps and 9.5 s to fail.)
+On the published neo-Hookean sequences (first 13-20 frames each),
 load steps rescued at most 8 of the 41 trial solves whose first attempt failed;
 the other 33 failed after 8-13 attempts (2-4 s each). At two of them, on s4, the
 estimate's nodal forces (which partly cancel one another) have a limit point within
 1-2 % of the load, and Newton with a fresh factorisation at every step cycles for
 30 iterations from a residual of 3e-5 N. Load steps cannot pass a limit point.
 With ``trial_load_steps=1`` (the model's ``warm_load_steps`` during the update) a
-trial whose solve from near equilibrium fails is rejected at once and the trust
+trial whose solve from an equilibrium fails is rejected at once and the trust
 region, or L-BFGS-B's line search, shortens the step; a solve from rest keeps its
 load steps. With the nodal control and ``refactor_iterations=20`` it made s4 4.4
 times faster with every step converged (with the timed refactorisation rule two runs
@@ -150,6 +159,14 @@ MAX_TRIALS = 10
 #: a trial point is accepted when Phi fell by at least this fraction of the decrease
 #: its linearisation predicted (a trust-region test, see the module)
 ACCEPT_RATIO = 0.1
+
+
+def _impossible_prediction(it: Iteration) -> str | None:
+    """`minimize`'s callback on a linearisation: stop where it predicts Phi < 0 (a
+    rebased one's linear term is unbounded below), beyond where it holds."""
+    if it.objective < 0:
+        return "the linearisation predicts a negative Phi"
+    return None
 
 
 @dataclass
@@ -249,7 +266,7 @@ class Tracker:
             a nonlinear material with a control of at most `DENSE_LIMIT` values (a
             linear model's reduced operator is already exact).
         trial_load_steps: the model's ``warm_load_steps`` during an update: how
-            many load steps a solve that starts near equilibrium may take (1: none,
+            many load steps a solve from an equilibrium under load may take (1: none,
             the trial is rejected at Newton's first failure; see the module).
             Default 1; None: the model's own setting (load steps as for any solve).
         smooth_restart: in ``linearised`` mode with a traction control (``l2``,
@@ -530,10 +547,13 @@ class Tracker:
             box = self._trust_box(c, radius)
             first = (self._first_step(c, lin, box)
                      if self.first_step == "gauss-newton" else None)
-            res = minimize(lin, c0=c, maxiter=self.maxiter, **box,
+            # at most n iterations, n the control's size (see the module), and never
+            # past a prediction below zero, which Phi cannot take
+            res = minimize(lin, c0=c, maxiter=min(self.maxiter, ctl.size), **box,
                            memory=self.memory, factr=self.factr, first_step=first,
                            objective_scale=self.objective_scale, plausibility=False,
-                           bound_checks=False, gtol_abs=tol, norm="inf")
+                           bound_checks=False, gtol_abs=tol, norm="inf",
+                           callback=_impossible_prediction)
             iterations += res.iterations
             trial, predicted = res.control, phi - res.objective
             if not predicted > 0:

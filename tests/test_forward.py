@@ -83,27 +83,31 @@ def test_load_stepping_rescues_a_large_load(beam):
     assert np.allclose(model.u.x.array, ref.u.x.array, atol=1e-9)
 
 
-def test_warm_load_steps_rejects_a_nearby_load_in_one_attempt(beam):
-    # a load 6 % from an equilibrium that three Newton iterations cannot reach: the
-    # model's load steps get there; warm_load_steps=1 fails at the first attempt and
-    # leaves the equilibrium, which the next solve starts from
+@pytest.mark.parametrize("change", [180.0, 1000.0])
+def test_warm_load_steps_rejects_a_load_from_an_equilibrium_in_one_attempt(beam, change):
+    # a load 6 % (near: within WARM_START_RESIDUAL in residual) or 33 % (far) from an
+    # equilibrium that three Newton iterations cannot reach: the model's load steps get
+    # there; warm_load_steps=1 fails at the first attempt either way and leaves the
+    # equilibrium, which the next solve starts from
     options = {"snes_max_it": 3}
-    base, near = _patch_load(beam, (0, 0, 3000.0)), _patch_load(beam, (0, 0, 3180.0))
+    base = _patch_load(beam, (0, 0, 3000.0))
+    other = _patch_load(beam, (0, 0, 3000.0 + change))
     stepped = lr.ForwardModel(beam, MATERIALS["neohookean"])
     stepped.solve(base)
     u_base = stepped.u.x.array.copy()
     stepped = lr.ForwardModel(beam, MATERIALS["neohookean"], petsc_options=options)
     stepped.start_from(u_base, base)
     attempts = stepped.newton_attempts
-    stepped.solve(near)
+    stepped.solve(other)
     assert stepped.newton_attempts - attempts > 1  # it needed load steps
-    assert stepped.residual_history[-1] <= 1e-9 * _norm(beam.comm, near)
+    assert stepped.residual_history[-1] <= 1e-9 * _norm(beam.comm, other)
     model = lr.ForwardModel(beam, MATERIALS["neohookean"], petsc_options=options,
                             warm_load_steps=1)
     model.start_from(u_base, base)
     attempts = model.newton_attempts
-    with pytest.raises(lr.ConvergenceError, match="from a nearby equilibrium in one step"):
-        model.solve(near)
+    with pytest.raises(lr.ConvergenceError,
+                       match="from an equilibrium under load in one step"):
+        model.solve(other)
     assert model.newton_attempts - attempts == 1
     assert np.array_equal(model.u.x.array, u_base)
     model.solve(base)  # the state is the equilibrium of base: nothing to do
