@@ -20,39 +20,40 @@ of up to `DENSE_LIMIT` values): an evaluation of Phi for a hyperelastic model is
 Newton solve and an adjoint solve (0.3 s on the liver), and L-BFGS-B asks for 5 to 45
 of them per frame. Each frame is minimised instead on linearisations of Phi
 (`liverreg.surrogate`): at the current control c, the exact derivative S of the
-matching surface's displacement with respect to the control (one factorisation of
-the tangent and one multi-right-hand-side solve) gives Phi_lin(c') = J(s(c) +
-S (c' - c)) + R(c'), which has Phi's value and gradient at c and costs a product and
-a closest-point query. L-BFGS-B runs on it from c with the frame's stopping rule,
-memory and first step, for at most n iterations (n the control's size: a
-full-memory quasi-Newton method minimises a quadratic model in n variables in about
-n, and beyond them the closest points' kinks set its pace: one first frame took 709
-iterations, 15 s, for a trial then rejected), and never past a prediction below zero
-(Phi >= 0; a rebased linearisation's linear term is unbounded below, and one run
-crawled 742 iterations to a prediction of -3e-4 against 1.4e-7 at its start). Its
-answer c* is a trial point, where one Newton solve gives Phi(c*). The trial is
-taken when Phi fell by at least `ACCEPT_RATIO` of the decrease Phi_lin predicted and
-the state there is a stable equilibrium (the factorisation at c*, which the next
-linearisation needs anyway, has no negative pivot; an unstable state is not one a
-body shows). Otherwise the next trial stays
-within a trust radius, a quarter of the rejected step (a box about c, which L-BFGS-B
-takes as bounds; for the h1 control, a box in L-BFGS-B's variable z = L^T c, since a
-box in c is none in z); the radius doubles after a good prediction up to it, shrinks
-to half the step when Newton needed load steps to reach the trial, and is carried from
-frame to frame. Each trial's solve starts from the current control's own state.
-A factorisation costs as much as a few Newton iterations, so S is carried to a
-taken trial point when Phi's gradient there (an adjoint solve) differs from the
-linearisation's by less than the stopping threshold: the linearisation is moved to
-the new state and corrected to first order (`LinearisedFunctional.rebased`). It is
-computed anew otherwise, and, before the trust region shrinks, at a current control
-reached with a carried S; if that control's state proves unstable the frame goes back
-to the last state known to be stable. The frame ends when Phi's projected gradient at
-the current control meets the stopping rule: the test L-BFGS-B on Phi itself would
-apply, so the early stopping that regularises the problem is kept. For a linear
-model Phi_lin is Phi, which is why the mode is for nonlinear ones. A frame that
-needs more than `MAX_TRIALS` trial points, or whose linearisation offers no decrease
-that round-off resolves, is finished by L-BFGS-B on Phi itself; if that answer cannot
-be solved again (near a limit point), the frame ends, not converged, at its start.
+matching surface's displacement with respect to the control (one factorisation of the
+tangent and one multi-right-hand-side solve) gives Phi_lin(c') = J(s(c) + S (c' - c))
++ R(c'), which has Phi's value and gradient at c and costs a product and a
+closest-point query. L-BFGS-B runs on it from c with the frame's stopping rule, memory
+and first step, for at most n iterations (n the control's size: a full-memory
+quasi-Newton method minimises a quadratic model in n variables in about n, and beyond
+them the closest points' kinks set its pace: one first frame took 709 iterations, 15
+s, for a trial then rejected), and never past a prediction below zero (Phi >= 0; a
+rebased linearisation's linear term is unbounded below, and one run crawled 742
+iterations to a prediction of -3e-4 against 1.4e-7 at its start; the first cloud,
+from zero control, then takes more trials, 30-50 % longer). Its answer c* is a
+trial point, where one Newton solve gives Phi(c*). The trial is taken when Phi fell by
+at least `ACCEPT_RATIO` of the decrease Phi_lin predicted and the state there is a
+stable equilibrium (the factorisation at c*, which the next linearisation needs
+anyway, has no negative pivot; an unstable state is not one a body shows). Otherwise
+the next trial stays within a trust radius, a quarter of the rejected step (a box
+about c, which L-BFGS-B takes as bounds; for the h1 control, a box in L-BFGS-B's
+variable z = L^T c, since a box in c is none in z); the radius doubles after a good
+prediction up to it, shrinks to half the step when Newton needed load steps to reach
+the trial, and is carried from frame to frame. Each trial's solve starts from the
+current control's own state. A factorisation costs as much as a few Newton iterations,
+so S is carried to a taken trial point when Phi's gradient there (an adjoint solve)
+differs from the linearisation's by less than the stopping threshold: the
+linearisation is moved to the new state and corrected to first order
+(`LinearisedFunctional.rebased`). It is computed anew otherwise, and, before the trust
+region shrinks, at a current control reached with a carried S; if that control's state
+proves unstable the frame goes back to the last state known to be stable. The frame
+ends when Phi's projected gradient at the current control meets the stopping rule: the
+test L-BFGS-B on Phi itself would apply, so the early stopping that regularises the
+problem is kept. For a linear model Phi_lin is Phi, which is why the mode is for
+nonlinear ones. A frame that needs more than `MAX_TRIALS` trial points, or whose
+linearisation offers no decrease that round-off resolves, is finished by L-BFGS-B on
+Phi itself; if that answer cannot be solved again (near a limit point), the frame
+ends, not converged, at its start.
 
 A frame out of trial points (``smooth_restart``, on by default, linearised mode with a
 traction control): on the published neo-Hookean sequences such frames sit at states
