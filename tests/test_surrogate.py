@@ -126,3 +126,26 @@ def test_a_rebased_linearisation_has_phis_value_and_gradient(box_mesh):
     rates, rem = taylor_rates(moved.evaluate, c1, dc, 4e-3)
     assert rates.min() >= 1.9, (rates, rem)
     assert moved.misfit_value(c1) == pytest.approx(rf.misfit_value(c1), rel=1e-10)
+
+
+def test_a_search_on_a_rebased_linearisation_stops_at_a_negative_prediction(box_mesh):
+    """A rebased linearisation's linear correction is unbounded below: the tracker's
+    search on it stops at the first iterate where it predicts Phi < 0, which Phi
+    cannot take."""
+    from liverreg.tracking import _impossible_prediction
+
+    rf, c_true = _scene(box_mesh)
+    lin = LinearisedFunctional(rf, 0.5 * c_true)
+    c1 = 0.9 * c_true
+    _, g1 = rf.evaluate(c1)
+    # a gradient far from the linearisation's own: the correction then dominates
+    moved = lin.rebased(c1, g1 + 1e3 * np.abs(g1).max() * np.sign(g1))
+    options = {"c0": c1, "plausibility": False, "bound_checks": False,
+               "displacement": False, "maxiter": 50, "gtol_abs": 1e-300}
+    free = lr.minimize(moved, **options)
+    assert free.objective < 0  # nothing stops it there
+    res = lr.minimize(moved, callback=_impossible_prediction, **options)
+    assert res.reason == "the linearisation predicts a negative Phi"
+    values = [it.objective for it in res.history]
+    assert values[-1] < 0 and min(values[:-1]) >= 0
+    assert res.iterations < free.iterations, (res.iterations, free.iterations)
