@@ -29,7 +29,6 @@ import scipy.linalg
 import scipy.sparse as sp
 import ufl
 from dolfinx.fem import petsc as fem_petsc
-from mpi4py import MPI
 
 from . import _compat
 from .mesh import Body
@@ -170,7 +169,7 @@ class Control:
 
     def gradient(self, p_owned: np.ndarray) -> np.ndarray:
         """B^T p: the derivative of a functional of the load, as a control vector."""
-        return self.body.comm.allreduce(self.BT @ p_owned, op=MPI.SUM)
+        return self.body.sum_over_ranks(self.BT @ p_owned)
 
     def riesz(self, g: np.ndarray) -> np.ndarray:
         """The gradient in the control's (lumped) inner product, from the derivative g."""
@@ -187,13 +186,13 @@ class Control:
 
     def resultant(self, c: np.ndarray) -> np.ndarray:
         """Resultant force (N) of a control."""
-        return _sum_over_ranks(self.body.comm, self.load(c).reshape(-1, 3).sum(axis=0))
+        return self.body.sum_over_ranks(self.load(c).reshape(-1, 3).sum(axis=0))
 
     def moment(self, c: np.ndarray, point=(0.0, 0.0, 0.0)) -> np.ndarray:
         """Resultant moment (N m) of a control about a point, in the reference configuration."""
         f = self.load(c).reshape(-1, 3)
         arm = self._owned_nodes_x - np.asarray(point, dtype=float)
-        return _sum_over_ranks(self.body.comm, np.cross(arm, f).sum(axis=0))
+        return self.body.sum_over_ranks(np.cross(arm, f).sum(axis=0))
 
     # -- regularisation -----------------------------------------------------------
     def regularisation(self, reg: Regularisation | None, c: np.ndarray) -> tuple[float, np.ndarray]:
@@ -213,12 +212,6 @@ class Control:
     def optimizer_gradient(self, g: np.ndarray) -> np.ndarray:
         """The gradient in the optimiser's variable z from the derivative g = dPhi/dc."""
         return g / self.scale
-
-
-def _sum_over_ranks(comm: MPI.Comm, value: np.ndarray) -> np.ndarray:
-    # no collective on one rank: runs on threads (the cross-validation's folds) may
-    # then share the communicator, which concurrent collectives may not
-    return value if comm.size == 1 else comm.allreduce(value, op=MPI.SUM)
 
 
 def loaded_edge_length(body: Body) -> float:

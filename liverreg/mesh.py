@@ -120,11 +120,15 @@ class Body:
         out = np.full((self.n_input, values.shape[1]), fill, dtype=values.dtype)
         return self.gather_rows(out, self.dof_input[own], values[own])
 
+    # The two collectives below make none on one rank: runs on threads (the
+    # cross-validation's folds) may then share the communicator, which concurrent
+    # collectives may not.
+    def sum_over_ranks(self, value: np.ndarray) -> np.ndarray:
+        """The sum over the ranks of each rank's ``value``, on every rank."""
+        return value if self.comm.size == 1 else self.comm.allreduce(value, op=MPI.SUM)
+
     def gather_rows(self, out: np.ndarray, rows: np.ndarray, values: np.ndarray) -> np.ndarray:
         """Write each rank's ``values`` into rows ``rows`` of ``out``, on every rank.
-
-        No collective on one rank: runs on threads (the cross-validation's folds)
-        may then share the communicator, which concurrent collectives may not.
 
         Args:
             out: the array to fill, the same shape on every rank.
