@@ -138,6 +138,11 @@ def test_track_killed_then_resumed(tmp_path):
     rows, files = robustness._completed_steps(out)
     assert 3 <= files < 12 and files >= rows, (rows, files)  # killed mid-run, nothing lost
     assert not out.exists()
+    # other inputs: refused, and the completed steps stay
+    bad = subprocess.run(_cmd(args[:-1] + ["--resume"]), capture_output=True, text=True,
+                         env=env, timeout=300)
+    assert bad.returncode != 0 and "--resume" in bad.stderr and "clouds" in bad.stderr
+    assert robustness._completed_steps(out)[1] == files
     # resumed, then interrupted by Ctrl-C (SIGINT): exit 130, the steps kept and named
     p = subprocess.Popen(_cmd(args + ["--resume"]), stdout=subprocess.DEVNULL,
                          stderr=subprocess.PIPE, env=env, text=True)
@@ -146,18 +151,14 @@ def test_track_killed_then_resumed(tmp_path):
         time.sleep(0.002)
     p.send_signal(signal.SIGINT)
     _, err = p.communicate(timeout=120)
-    rows, files = robustness._completed_steps(out)
-    if files < 12:  # (else it had finished before the signal)
+    # (on a busy machine the run can end before the signal arrives: then it is complete)
+    if not (p.returncode == 0 and out.exists()):
         assert p.returncode == 130 and "--resume" in err, err
+        rows, files = robustness._completed_steps(out)
         assert files >= rows and not out.exists()
-    # other inputs: refused, and the completed steps stay
-    bad = subprocess.run(_cmd(args[:-1] + ["--resume"]), capture_output=True, text=True,
-                         env=env, timeout=300)
-    assert bad.returncode != 0 and "--resume" in bad.stderr and "clouds" in bad.stderr
-    assert robustness._completed_steps(out)[1] == files
-    p = subprocess.run(_cmd(args + ["--resume"]), capture_output=True, text=True, env=env,
-                       timeout=300)
-    assert p.returncode == 0, p.stderr
+        p = subprocess.run(_cmd(args + ["--resume"]), capture_output=True, text=True,
+                           env=env, timeout=300)
+        assert p.returncode == 0, p.stderr
     a, b = results.read_forces_csv(ref / "forces.csv"), results.read_forces_csv(
         out / "forces.csv")
     assert list(b["step"]) == list(range(12))
