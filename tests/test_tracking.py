@@ -15,6 +15,7 @@ from scenes import BOX, MATERIALS, make_body, observed_cloud, true_traction
 import liverreg as lr
 from liverreg import tracking
 from liverreg.control import SobolevControl, loaded_edge_length
+from liverreg.surrogate import LinearisedFunctional
 
 STEPS = 8
 
@@ -261,6 +262,27 @@ def test_linearised_tracking_needs_fewer_solves_for_the_same_forces(box_mesh):
     with pytest.raises(ValueError, match="linearised"):
         lr.Tracker(model, control, linearised="yes")
     assert not lr.Tracker(lr.ForwardModel(model.body, MATERIALS["linear"]), control).linearised
+
+
+def test_a_search_on_a_linearisation_runs_at_most_n_iterations(box_mesh, monkeypatch):
+    """L-BFGS-B on a linearisation gets at most n iterations, n the control's size (a
+    full-memory quasi-Newton method minimises a quadratic in about n; beyond them the
+    closest points' kinks set its pace), and the frames still meet the rule on Phi."""
+    model, control, truths, clouds = _sequence(box_mesh, "neohookean")
+    runs, minimize = [], tracking.minimize
+
+    def recording(rf, **kw):
+        res = minimize(rf, **kw)
+        if isinstance(rf, LinearisedFunctional):
+            runs.append((kw["maxiter"], res.iterations))
+        return res
+
+    monkeypatch.setattr(tracking, "minimize", recording)
+    tracker = lr.Tracker(model, control, gtol=1e-6)
+    assert control.size < tracker.maxiter  # (else the cap would be the tracker's own)
+    steps = tracker.run(clouds[:3], progress=False)
+    assert runs and all(s.converged for s in steps), [s.reason for s in steps]
+    assert all(m == control.size and it <= control.size for m, it in runs), runs
 
 
 def test_a_linearised_step_whose_solves_fail_keeps_the_last_good_control(box_mesh,
