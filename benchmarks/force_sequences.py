@@ -202,7 +202,8 @@ def main(argv=None):
                    help="N sequences made like the published ones instead of them")
     p.add_argument("--seed", type=int, default=1, help="first seed of --held-out")
     p.add_argument("--held-out-dir", default=None, metavar="DIR",
-                   help="where --held-out writes its sequences (default a temporary folder)")
+                   help="where --held-out writes its sequences, one folder per model "
+                   "(DIR/MODEL/hSEED; default a temporary folder)")
     p.add_argument("--json", default=None, help="write the figures to this file")
     args = p.parse_args(argv)
     say = print if COMM.rank == 0 else (lambda *a, **k: None)
