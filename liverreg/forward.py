@@ -932,8 +932,6 @@ class ForwardModel:
                     return
                 self.u.x.array[:] = base  # load stepping from the equilibrium instead
         start, done, step = self._state_load.copy(), 0.0, 1.0
-        # from an equilibrium under load (not from rest): `warm_load_steps` applies
-        loaded = self.body.comm.allreduce(float(start @ start), op=MPI.SUM) > 0
         last = self.u.x.array.copy()
         steps = self.max_load_steps
         while done < 1.0:
@@ -944,8 +942,12 @@ class ForwardModel:
                 if done >= 1.0:
                     self._remember(target)
                 continue
-            if done == 0.0 and theta == 1.0 and loaded and self.warm_load_steps:
-                steps = self.warm_load_steps  # the whole load, from an equilibrium
+            # the whole load failed from an equilibrium under load (not from rest):
+            # `warm_load_steps` applies (asked only then: a collective, made alike on
+            # every rank, since Newton fails on all of them at once)
+            if (done == 0.0 and theta == 1.0 and self.warm_load_steps
+                    and self.body.comm.allreduce(float(start @ start), op=MPI.SUM) > 0):
+                steps = self.warm_load_steps
             self.u.x.array[:] = last
             step /= 2
             if step < 1.0 / steps:
