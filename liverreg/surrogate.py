@@ -65,6 +65,7 @@ class LinearisedFunctional:
         self.h = np.zeros(self.control.size)  # the first-order correction of `rebase`
         self.evaluations = 0
         self._u: fem.Function | None = None
+        self._last = None  # the last evaluation (see `evaluate`)
 
     def rebased(self, c: np.ndarray, grad: np.ndarray) -> LinearisedFunctional:
         """The linearisation at the solved state of c with the same S (see the
@@ -81,14 +82,24 @@ class LinearisedFunctional:
         S = self.surface.S
         out.surface = LinearSurface(s - (S @ c).reshape(-1, 3), S)
         out.c0, out.h, out.evaluations, out._u = c.copy(), np.zeros_like(self.h), 0, None
+        out._last = None  # this one's, with another surface
         _, g = out.evaluate(c)
         out.h = np.asarray(grad, dtype=float) - g
-        out.exact, out.stable = False, None
+        out.exact, out.stable, out._last = False, None, None  # kept before h was
         return out
 
     def evaluate(self, c: np.ndarray) -> tuple[float, np.ndarray]:
-        """Phi_lin(c) and its derivative (Euclidean, control vector)."""
+        """Phi_lin(c) and its derivative (Euclidean, control vector).
+
+        The last evaluation is kept: L-BFGS-B's callback asks again for the iterate
+        it has just evaluated (4 in 10 of the evaluations of a linearised search).
+        It answers only while the misfit's last evaluation is still that one (the
+        same cloud, and its projections at c, which callers read afterwards).
+        """
         c = self.control.check(c)
+        key, last = c.tobytes(), self._last
+        if last is not None and last[0] == key and last[1] is self.misfit.last:
+            return last[2], last[3].copy()
         value, grad = self.misfit.linear_value_and_gradient(self.surface, c)
         r, dr = self.control.regularisation(self.regularisation, c)
         value, grad = value + r + self.h @ (c - self.c0), grad + dr + self.h
@@ -96,6 +107,7 @@ class LinearisedFunctional:
         if comm.size > 1:  # bit-identical on every rank, so that L-BFGS-B runs in step
             value, grad = comm.bcast((value, grad), root=0)
         self.evaluations += 1
+        self._last = (key, self.misfit.last, value, grad.copy())
         return value, grad
 
     #: Phi_lin and its gradient in the variable z that L-BFGS-B sees (as for Phi)

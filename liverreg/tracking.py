@@ -758,7 +758,9 @@ class Tracker:
         dz = -pg / gn
         dc = ctl.from_optimizer(dz)
         mf = rf.misfit
-        if rf.evaluations == computed:  # from the cache: the projections at c0 anew
+        if rf.evaluations == computed and not isinstance(rf, LinearisedFunctional):
+            # from the cache: the projections at c0 anew (a linearisation answers from
+            # its cache only while the misfit's last projections are its own at c0)
             mf.surface_value_and_gradient(rf.surface_displacement(c0))
         last = mf.last
         du = rf.linearised_surface_response(c0, dc)

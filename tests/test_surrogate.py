@@ -128,6 +128,29 @@ def test_a_rebased_linearisation_has_phis_value_and_gradient(box_mesh):
     assert moved.misfit_value(c1) == pytest.approx(rf.misfit_value(c1), rel=1e-10)
 
 
+def test_a_linearisation_answers_its_last_point_again_while_the_misfit_is_there(box_mesh):
+    """L-BFGS-B's callback asks again for the point just evaluated: the linearisation
+    answers from its last evaluation (a copy), but not once the misfit has evaluated
+    elsewhere or has another cloud, whose projections callers would then read."""
+    rf, c_true = _scene(box_mesh)
+    lin = LinearisedFunctional(rf, 0.5 * c_true)
+    c = 0.7 * c_true
+    v, g = lin.evaluate(c)
+    n = lin.evaluations
+    v2, g2 = lin.evaluate(c)
+    assert lin.evaluations == n and v2 == v and np.array_equal(g2, g)
+    g2[:] = 0.0
+    assert np.array_equal(lin.evaluate(c)[1], g)  # the kept gradient is not the caller's
+    projections = rf.misfit.last["projections"].copy()
+    rf.evaluate(c_true)  # the misfit's projections are now another state's
+    v3, _ = lin.evaluate(c)
+    assert lin.evaluations == n + 1 and v3 == pytest.approx(v, rel=1e-12)
+    assert np.allclose(rf.misfit.last["projections"], projections, rtol=0, atol=1e-15)
+    rf.misfit.set_points(rf.misfit.points + np.array([0.0, 0.0, 1e-3]))  # another cloud
+    v4, _ = lin.evaluate(c)
+    assert lin.evaluations == n + 2 and v4 != v3
+
+
 def test_a_search_on_a_rebased_linearisation_stops_at_a_negative_prediction(box_mesh):
     """A rebased linearisation's linear correction is unbounded below: the tracker's
     search on it stops at the first iterate where it predicts Phi < 0, which Phi
