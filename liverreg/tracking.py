@@ -189,7 +189,8 @@ class TrackingStep:
             NaN and the tracker goes on from the last good control.
         error: the failure's message, if any.
         history: the L-BFGS-B iterations of this frame.
-        warnings: what a careful user should read (cloud, bounds, plausibility).
+        warnings: what a careful user should read (cloud, bounds, plausibility, and
+            the forward solves that failed at trial points of the frame).
         forward_reason: why the last nonlinear solve of the step stopped ("" if linear).
         linearisations, linearised_evaluations: in ``linearised`` mode, the
             linearisations built in this frame (factorisations) and the evaluations
@@ -524,6 +525,8 @@ class Tracker:
         # the smoothed restart (see the module), at most once per frame
         restarted, can_restart = False, self.smooth_restart and ctl.inner_product in ("l2", "h1")
         failed = []  # the errors of the solves that failed in a row
+        trial_failures = []  # every trial whose solve failed, for the step's warnings
+        finish_warnings: list[str] = []
         finish = ""  # why L-BFGS-B on Phi itself finishes the frame, if it does
         while True:
             if gn <= tol:
@@ -589,6 +592,7 @@ class Tracker:
                 log.info("step %d: the solve failed at a trial point (%s)", k, e)
                 value, why = np.inf, " (the solve failed)"
                 failed.append(str(e))
+                trial_failures.append(str(e))
                 if len(failed) > MAX_FAILED_TRIALS:
                     reason = (f"stopped at the last iterate: the forward solve failed at "
                               f"{len(failed)} trial points in a row ({failed[-1]})")
@@ -640,7 +644,7 @@ class Tracker:
         if finish:
             c_start, reason = c, ""
             try:
-                c, reason, converged, extra = self._finish_on_phi(c, tol)
+                c, reason, converged, extra, finish_warnings = self._finish_on_phi(c, tol)
                 iterations += extra
                 if not np.array_equal(c, lin.c0):  # at c's own equilibrium, when kept
                     lin = self._lin = LinearisedFunctional(rf, c)
@@ -670,7 +674,12 @@ class Tracker:
             reused.evaluations - e_start if reused is not None else 0)
         body = self.model.body
         displacement = body.to_input_order(lin.state.reshape(-1, 3))
-        warnings = list(mf.warnings) + bound_warnings(
+        warnings = list(mf.warnings)
+        if trial_failures:  # what the trust region stepped back from (logged at INFO)
+            warnings.append(f"the forward solve failed at {len(trial_failures)} of this "
+                            f"frame's trial points, whose steps were then shortened (last: "
+                            f"{trial_failures[-1]})")
+        warnings += finish_warnings + bound_warnings(
             ctl.to_optimizer(c), ctl.optimizer_gradient(grad), zlo, zhi)
         if self.plausibility:
             warnings += deformation_warnings(body.input_points, body.input_cells,
@@ -710,16 +719,18 @@ class Tracker:
         self.model.start_from(state, ctl.load(c))
         return None
 
-    def _finish_on_phi(self, c: np.ndarray, tol: float) -> tuple[np.ndarray, str, bool, int]:
+    def _finish_on_phi(self, c: np.ndarray, tol: float
+                       ) -> tuple[np.ndarray, str, bool, int, list[str]]:
         """L-BFGS-B on Phi from c down to the frame's threshold: (control, reason,
-        converged, iterations)."""
+        converged, iterations, warnings: its line search's failed solves)."""
         lo, hi = self.bounds
         res = minimize(self.rf, c0=c, bounds=(lo, hi), maxiter=self.maxiter,
                        memory=self.memory, factr=self.factr,
                        objective_scale=self.objective_scale, plausibility=False,
                        bound_checks=False, gtol_abs=tol, norm="inf")
         failed_trial = res.reason.startswith("stopped at the last iterate")
-        return res.control, res.reason, res.success and not failed_trial, res.iterations
+        return (res.control, res.reason, res.success and not failed_trial, res.iterations,
+                list(res.warnings))
 
     def _trust_box(self, c: np.ndarray, radius: float) -> dict:
         """The trust region about c, as `minimize`'s bounds: a box in c (each node's
