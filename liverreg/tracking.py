@@ -189,8 +189,9 @@ class TrackingStep:
             NaN and the tracker goes on from the last good control.
         error: the failure's message, if any.
         history: the L-BFGS-B iterations of this frame.
-        warnings: what a careful user should read (cloud, bounds, plausibility, and
-            the forward solves that failed at trial points of the frame).
+        warnings: what a careful user should read (cloud, bounds, plausibility; the
+            forward solves that failed in a line search on Phi, and those at the trial
+            points of a frame that did not converge).
         forward_reason: why the last nonlinear solve of the step stopped ("" if linear).
         linearisations, linearised_evaluations: in ``linearised`` mode, the
             linearisations built in this frame (factorisations) and the evaluations
@@ -675,7 +676,9 @@ class Tracker:
         body = self.model.body
         displacement = body.to_input_order(lin.state.reshape(-1, 3))
         warnings = list(mf.warnings)
-        if trial_failures:  # what the trust region stepped back from (logged at INFO)
+        if trial_failures and not converged:
+            # why the trials fell short (logged at INFO; routine in a converged frame,
+            # whose trust region stepped back from them)
             warnings.append(f"the forward solve failed at {len(trial_failures)} of this "
                             f"frame's trial points, whose steps were then shortened (last: "
                             f"{trial_failures[-1]})")

@@ -286,36 +286,43 @@ def test_a_search_on_a_linearisation_runs_at_most_n_iterations(box_mesh, monkeyp
     assert all(m == control.size and it <= control.size for m, it in runs), runs
 
 
-@pytest.mark.parametrize("where", ["trial", "on Phi"])
+@pytest.mark.parametrize("where", ["trials", "on Phi"])
 def test_a_frames_failed_solves_are_in_its_warnings(box_mesh, monkeypatch, where):
-    """A solve that fails at a trial point of a linearised frame, or in the line search
-    of the L-BFGS-B run on Phi that finishes a frame, is in the step's warnings, not
-    only in the log: a live user reads the steps."""
+    """The solves that failed at the trial points of a frame that did not converge, and
+    in the line search of the L-BFGS-B run on Phi that finishes a frame, are in the
+    step's warnings, not only in the log (a live user reads the steps); a trial the
+    trust region stepped back from in a frame that converged is not."""
     model, control, truths, clouds = _sequence(box_mesh, "neohookean")
     tracker = lr.Tracker(model, control, gtol=1e-6, smooth_restart=False)
     tracker.update(clouds[0])
     start, evaluate, failures = tracker.current.copy(), tracker.rf.evaluate, []
+    limit = {"failures": 1}
 
-    def failing_once(c):  # the first solve away from the frame's start fails
-        if not failures and not np.array_equal(c, start):
+    def failing(c):  # the first solves away from the frame's start fail
+        if len(failures) < limit["failures"] and not np.array_equal(c, start):
             failures.append(c.copy())
             raise lr.ConvergenceError("Newton did not converge (injected)")
         return evaluate(c)
 
-    monkeypatch.setattr(tracker.rf, "evaluate", failing_once)
+    monkeypatch.setattr(tracker.rf, "evaluate", failing)
     if where == "on Phi":
         monkeypatch.setattr(tracking, "MAX_TRIALS", 0)  # straight to L-BFGS-B on Phi
-    step = tracker.update(clouds[STEPS - 1])
-    assert failures and not step.failed, step.reason
-    if where == "trial":
-        assert step.converged, step.reason
-        said = [w for w in step.warnings if "1 of this frame's trial points" in w]
-    else:
+        step = tracker.update(clouds[STEPS - 1])
         assert "finished on Phi" in step.reason, step.reason
         said = [w for w in step.warnings if "1 trial point(s) of the line search" in w]
-    assert len(said) == 1 and "injected" in said[0], step.warnings
-    err = np.linalg.norm(step.force - truths[-1]) / np.linalg.norm(truths[-1])
-    assert err < 0.03, (err, step.reason)
+    else:
+        step = tracker.update(clouds[2])
+        assert failures and step.converged, step.reason
+        assert not any("trial points" in w for w in step.warnings), step.warnings
+        # every trial of the next frame fails: it stops, not converged, at its start
+        start[:], failures[:], limit["failures"] = tracker.current, [], 10**6
+        step = tracker.update(clouds[STEPS - 1])
+        assert not step.converged and not step.failed, step.reason
+        said = [w for w in step.warnings if "of this frame's trial points" in w]
+    assert failures and len(said) == 1 and "injected" in said[0], step.warnings
+    if where == "on Phi":
+        err = np.linalg.norm(step.force - truths[-1]) / np.linalg.norm(truths[-1])
+        assert err < 0.03, (err, step.reason)
 
 
 def test_a_linearised_step_whose_solves_fail_keeps_the_last_good_control(box_mesh,
