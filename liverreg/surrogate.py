@@ -92,7 +92,7 @@ class LinearisedFunctional:
         """Phi_lin(c) and its derivative (Euclidean, control vector).
 
         The last evaluation is kept: L-BFGS-B's callback asks again for the iterate
-        it has just evaluated (4 in 10 of the evaluations of a linearised search).
+        it has just evaluated (about half the evaluations of a linearised search).
         It answers only while the misfit's last evaluation is still that one (the
         same cloud, and its projections at c, which callers read afterwards).
         """

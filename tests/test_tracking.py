@@ -314,7 +314,7 @@ def test_a_frames_failed_solves_are_in_its_warnings(box_mesh, monkeypatch, where
         step = tracker.update(clouds[2])
         assert failures and step.converged, step.reason
         assert not any("trial points" in w for w in step.warnings), step.warnings
-        # every trial of the next frame fails: it stops, not converged, at its start
+        # every solve of the next frame fails but its start's: it ends not converged
         start[:], failures[:], limit["failures"] = tracker.current, [], 10**6
         step = tracker.update(clouds[STEPS - 1])
         assert not step.converged and not step.failed, step.reason
