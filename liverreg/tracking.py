@@ -679,9 +679,11 @@ class Tracker:
         if trial_failures and not converged:
             # why the trials fell short (logged at INFO; routine in a converged frame,
             # whose trust region stepped back from them)
-            warnings.append(f"the forward solve failed at {len(trial_failures)} of this "
-                            f"frame's trial points, whose steps were then shortened (last: "
-                            f"{trial_failures[-1]})")
+            w = (f"step {k}: the forward solve failed at {len(trial_failures)} of this "
+                 f"frame's trial points, whose steps were then shortened (last: "
+                 f"{trial_failures[-1]})")
+            log.warning(w)  # as L-BFGS-B's own failed trial points are
+            warnings.append(w)
         warnings += finish_warnings + bound_warnings(
             ctl.to_optimizer(c), ctl.optimizer_gradient(grad), zlo, zhi)
         if self.plausibility:
