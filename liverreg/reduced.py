@@ -64,7 +64,8 @@ class ReducedFunctional:
         self.regularisation = regularisation
         self.evaluations = 0
         self.timings = {"setup": 0.0, "forward": 0.0, "misfit": 0.0, "adjoint": 0.0}
-        self._cache: OrderedDict[bytes, tuple[float, np.ndarray]] = OrderedDict()
+        # value, gradient and the misfit's details (`Misfit.last`) the evaluation left
+        self._cache: OrderedDict[bytes, tuple[float, np.ndarray, dict]] = OrderedDict()
         self._cache_size = cache_size
         self._state = None  # the control the model's state was last solved for
         # the equilibria of the recent evaluations (nonlinear model): they do not
@@ -168,7 +169,7 @@ class ReducedFunctional:
             self._states.move_to_end(key)  # an iterate asked for again stays kept
         if key in self._cache:
             self._cache.move_to_end(key)
-            value, grad = self._cache[key]
+            value, grad, _ = self._cache[key]
             return value, grad.copy()
         t0 = time.perf_counter()
         if self.dense:
@@ -200,7 +201,7 @@ class ReducedFunctional:
         self.timings["misfit"] += t2 - t1
         self.timings["adjoint"] += t3 - t2
         self.evaluations += 1
-        self._cache[key] = (value, grad.copy())
+        self._cache[key] = (value, grad.copy(), self.misfit.last)
         if len(self._cache) > self._cache_size:
             self._cache.popitem(last=False)
         return value, grad
@@ -209,6 +210,20 @@ class ReducedFunctional:
         """Phi and its gradient in the variable z = sqrt(w) c that L-BFGS-B sees."""
         value, grad = self.evaluate(self.control.from_optimizer(np.asarray(z, dtype=float)))
         return value, self.control.optimizer_gradient(grad)
+
+    def projections(self, c: np.ndarray) -> dict:
+        """The misfit's details at c (`Misfit.last`: closest points, triangles,
+        barycentric coordinates, weights), as an evaluation at c leaves them.
+
+        An answer from the cache leaves the misfit's details of whatever was evaluated
+        last; they are formed again only then (one closest-point query).
+        """
+        c = self.control.check(c)
+        self.evaluate(c)
+        entry = self._cache.get(c.tobytes())
+        if entry is None or entry[2] is not self.misfit.last:
+            self.misfit.surface_value_and_gradient(self.surface_displacement(c))
+        return self.misfit.last
 
     def misfit_value(self, c: np.ndarray) -> float:
         """J alone at c (without the regularisation)."""

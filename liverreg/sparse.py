@@ -361,6 +361,14 @@ class PoseProjectedFunctional(SparseFunctional):
             self._poses.pop(next(iter(self._poses)))
         return value, grad
 
+    def projections(self, c: np.ndarray) -> dict:
+        """The misfit's details at c, with the cloud moved by c's own pose (evaluated
+        again: a kept answer leaves the points of whatever pose came last)."""
+        c = self.control.check(c)
+        self._poses.pop(c.tobytes(), None)
+        self.evaluate(c)
+        return self.misfit.last
+
     def accept(self, c: np.ndarray) -> None:
         """Start the next evaluations' ICPs from the pose at c (an accepted iterate).
 

@@ -110,6 +110,12 @@ class LinearisedFunctional:
         self._last = (key, self.misfit.last, value, grad.copy())
         return value, grad
 
+    def projections(self, c: np.ndarray) -> dict:
+        """The misfit's details at c (`Misfit.last`), as an evaluation at c leaves them
+        (evaluated again only if another evaluation has replaced them)."""
+        self.evaluate(c)
+        return self.misfit.last
+
     #: Phi_lin and its gradient in the variable z that L-BFGS-B sees (as for Phi)
     __call__ = ReducedFunctional.__call__
 

@@ -761,8 +761,10 @@ class Tracker:
         rf = self.rf if rf is None else rf
         ctl = self.control
         z0 = ctl.to_optimizer(c0)
-        computed = rf.evaluations
         _, g = rf(z0)
+        # the control evaluated, which may differ from c0 by round-off: its projections
+        # and state are the evaluation's
+        c0 = ctl.from_optimizer(z0)
         if box is None or "bounds" in box:
             lo, hi = (ctl.to_optimizer(b) for b in (self.bounds if box is None else box["bounds"]))
         else:
@@ -774,11 +776,7 @@ class Tracker:
         dz = -pg / gn
         dc = ctl.from_optimizer(dz)
         mf = rf.misfit
-        if rf.evaluations == computed and not isinstance(rf, LinearisedFunctional):
-            # from the cache: the projections at c0 anew (a linearisation answers from
-            # its cache only while the misfit's last projections are its own at c0)
-            mf.surface_value_and_gradient(rf.surface_displacement(c0))
-        last = mf.last
+        last = rf.projections(c0)  # formed again only if the evaluation's are gone
         du = rf.linearised_surface_response(c0, dc)
         f = mf.triangles[last["triangles"]]
         du_p = np.einsum("jk,jkd->jd", last["barycentric"], du[f])  # the projections' motion

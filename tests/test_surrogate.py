@@ -151,6 +151,30 @@ def test_a_linearisation_answers_its_last_point_again_while_the_misfit_is_there(
     assert lin.evaluations == n + 2 and v4 != v3
 
 
+@pytest.mark.parametrize("functional", ["reduced", "linearised"])
+def test_the_projections_at_a_control_are_its_own_after_evaluations_elsewhere(box_mesh,
+                                                                              functional):
+    """`projections(c)` gives the misfit's details at c, as a fresh evaluation there
+    leaves them, after the functional has answered c from its cache while the misfit
+    last evaluated elsewhere; while they are still c's it queries nothing."""
+    rf, c_true = _scene(box_mesh)
+    f = rf if functional == "reduced" else LinearisedFunctional(rf, 0.5 * c_true)
+    c = 0.7 * c_true
+    f.evaluate(c)
+    mine = {k: np.copy(v) for k, v in rf.misfit.last.items()}
+    queries = dict(rf.misfit.queries)
+    assert f.projections(c) is rf.misfit.last  # still c's: nothing is queried
+    assert rf.misfit.queries == queries
+    f.evaluate(0.2 * c_true)  # elsewhere: the misfit's details are another state's
+    assert not np.allclose(rf.misfit.last["projections"], mine["projections"])
+    n = f.evaluations
+    last = f.projections(c)
+    if functional == "reduced":
+        assert f.evaluations == n  # c's value came from the cache, its details anew
+    for k in ("projections", "triangles", "barycentric", "weights"):
+        assert np.allclose(last[k], mine[k], rtol=0, atol=1e-14), k
+
+
 def test_a_search_on_a_rebased_linearisation_stops_at_a_negative_prediction(box_mesh):
     """A rebased linearisation's linear correction is unbounded below: the tracker's
     search on it stops at the first iterate where it predicts Phi < 0, which Phi
