@@ -1,130 +1,94 @@
 """Force tracking over a sequence of point clouds: one registration per frame, warm-started.
 
 A tool pulls on the organ, a camera delivers a cloud per frame, and the force is
-estimated frame after frame. `Tracker` is built once per sequence and keeps what
-does not change between frames: the model with its factorisation (and, for a
-linear model with a small control, the reduced operator), the control, the
-misfit's surface structures and the last state. Each `Tracker.update` swaps the
-points in and runs L-BFGS-B from the previous frame's control.
+estimated frame after frame. `Tracker` is built once per sequence and keeps what does
+not change between frames: the model and its factorisation (for a linear model with a
+small control, the reduced operator), the control, the misfit's surface structures and
+the last state. `Tracker.update` swaps the points in and registers from the previous
+frame's control.
 
-Stopping rule of a sequence (the paper's, ``rule="sequence"``, the default): stop
-when the inf-norm of the projected gradient falls below ``gtol`` times that of the
-gradient at zero control for the FIRST cloud, a threshold then held fixed for the
-whole sequence. A rule relative to each run's own start (``rule="relative"``)
-would ask a warm start, whose first gradient is already small, for ever smaller
-gradients and run it to the iteration limit. Stopping early is also what keeps
-this ill-posed problem from fitting the noise of each frame.
+Stopping rule (``rule="sequence"``, the paper's, the default): the inf-norm of the
+projected gradient below ``gtol`` times its value at zero control for the FIRST cloud,
+a threshold held fixed for the whole sequence. A rule relative to each run's start
+(``"relative"``) would ask a warm start, whose gradient is already small, for ever
+smaller gradients and run it to the iteration limit. Stopping early is also what keeps
+this ill-posed problem from fitting each frame's noise.
 
-Linearised steps (``linearised``, by default for a nonlinear material with a control
-of up to `DENSE_LIMIT` values): an evaluation of Phi for a hyperelastic model is a
-Newton solve and an adjoint solve (0.3 s on the liver), and L-BFGS-B asks for 5 to 45
-of them per frame. Each frame is minimised instead on linearisations of Phi
-(`liverreg.surrogate`): at the current control c, the exact derivative S of the
-matching surface's displacement with respect to the control (one factorisation of the
-tangent and one multi-right-hand-side solve) gives Phi_lin(c') = J(s(c) + S (c' - c))
-+ R(c'), which has Phi's value and gradient at c and costs a product and a
-closest-point query. L-BFGS-B runs on it from c with the frame's stopping rule, memory
-and first step, for at most n iterations (n the control's size: a full-memory
-quasi-Newton method minimises a quadratic model in n variables in about n, and beyond
-them the closest points' kinks set its pace: one first frame took 709 iterations, 15
-s, for a trial then rejected), and never past a prediction below zero (Phi >= 0; a
-rebased linearisation's linear term is unbounded below, and one run crawled 742
-iterations to a prediction of -3e-4 against 1.4e-7 at its start; the first cloud,
-from zero control, then takes more trials, 30-50 % longer). Its answer c* is a
-trial point, where one Newton solve gives Phi(c*). The trial is taken when Phi fell by
-at least `ACCEPT_RATIO` of the decrease Phi_lin predicted and the state there is a
-stable equilibrium (the factorisation at c*, which the next linearisation needs
-anyway, has no negative pivot; an unstable state is not one a body shows). Otherwise
-the next trial stays within a trust radius, a quarter of the rejected step (a box
-about c, which L-BFGS-B takes as bounds; for the h1 control, a box in L-BFGS-B's
-variable z = L^T c, since a box in c is none in z); the radius doubles after a good
-prediction up to it, shrinks to half the step when Newton needed load steps to reach
-the trial, and is carried from frame to frame. Each trial's solve starts from the
-current control's own state. A factorisation costs as much as a few Newton iterations,
-so S is carried to a taken trial point when Phi's gradient there (an adjoint solve)
-differs from the linearisation's by less than the stopping threshold: the
-linearisation is moved to the new state and corrected to first order
-(`LinearisedFunctional.rebased`). It is computed anew otherwise, and, before the trust
-region shrinks, at a current control reached with a carried S; if that control's state
-proves unstable the frame goes back to the last state known to be stable. The frame
-ends when Phi's projected gradient at the current control meets the stopping rule: the
-test L-BFGS-B on Phi itself would apply, so the early stopping that regularises the
-problem is kept. For a linear model Phi_lin is Phi, which is why the mode is for
-nonlinear ones. A frame that needs more than `MAX_TRIALS` trial points, or whose
-linearisation offers no decrease that round-off resolves, is finished by L-BFGS-B on
-Phi itself; if that answer cannot be solved again (near a limit point), the frame
-ends, not converged, at its start.
+First step (``first_step="gauss-newton"``, the default): L-BFGS-B's first step has
+unit length in its variable whatever the problem's scale (a 1 N trial for a 0.5 N
+force, which a hyperelastic model pays for with hundreds of Newton iterations). The
+tracker sets it to the minimiser, along the steepest descent direction, of the
+Gauss-Newton point-to-plane model of the misfit (exact for a linear model).
 
-A frame out of trial points (``smooth_restart``, on by default, linearised mode with a
-traction control): on the published neo-Hookean sequences such frames sit at states
-near a local stability limit. The estimate's traction pinches a few cells (on s3, 27 kPa
-peaks for a 3 kPa mean, det F from 0.78 to 1.47 in a material with nu = 0.49), and the
-tangent's softest mode there, 11 to 17 nodes wide, softens frame after frame
-(eigenvalue 0.15, 0.12, 0.041, 0.022 over frames 3-6 of s3, while the global modes stay
-at 0.038 and 0.055). Newton from the frame's own equilibrium then fails for load
-changes of 0.05 Pa, exactly solved or not, and every later trial is rejected
-(benchmarks/README.md). So, once per frame, when `MAX_TRIALS` trial points have not
-reached the tolerance, the frame goes on from its control smoothed at the mesh's scale,
-s with (M + h^2 K) s = M c (M the boundary mass, K the surface stiffness, h
-`liverreg.control.loaded_edge_length`), with a new budget of trial points. The
-traction's resultant is kept exactly (unless a bound clips s), the node-to-node
-pinching, damped by about 1 / (1 + pi^2), is not. Its state is solved from rest, as the
-first cloud's; if that fails, or is unstable, the frame is finished by L-BFGS-B on Phi
-as before. A frame that needs fewer trial points changes nothing.
+Linearised steps (``linearised``; by default for a nonlinear material with at most
+`DENSE_LIMIT` control values). An evaluation of Phi for a hyperelastic model is a
+Newton and an adjoint solve (0.3 s on the liver), and L-BFGS-B asks for 5 to 45 per
+frame. A frame is minimised instead on linearisations Phi_lin(c') = J(s(c) + S (c' - c))
++ R(c') (`liverreg.surrogate`; S the exact derivative of the matching surface at c,
+from one factorisation and one multi-right-hand-side solve), as a trust-region method:
 
-Trial points beyond a limit point (``trial_load_steps``, a nonlinear model, on by
-default): a trial's solve starts from an equilibrium under load, and when Newton fails
-from there the load is, more often than not, beyond a limit point of the path from
-that equilibrium, or beyond where the linearisation holds. (Until 2026-12-16 only a
-start within `WARM_START_RESIDUAL` of the load in residual was meant; a trial 77 % of
-the load away, on a held-out sequence, then took 30 load steps and 9.5 s to fail.)
-On the published neo-Hookean sequences (first 13-20 frames each),
-load steps rescued at most 8 of the 41 trial solves whose first attempt failed;
-the other 33 failed after 8-13 attempts (2-4 s each). At two of them, on s4, the
-estimate's nodal forces (which partly cancel one another) have a limit point within
-1-2 % of the load, and Newton with a fresh factorisation at every step cycles for
-30 iterations from a residual of 3e-5 N. Load steps cannot pass a limit point.
-With ``trial_load_steps=1`` (the model's ``warm_load_steps`` during the update) a
-trial whose solve from an equilibrium fails is rejected at once and the trust
-region, or L-BFGS-B's line search, shortens the step; a solve from rest keeps its
-load steps. With the nodal control and ``refactor_iterations=20`` it made s4 4.4
-times faster with every step converged (with the timed refactorisation rule two runs
-were mixed). With the l2 control and the counted rule it changed the path of 3 of 8
-sequences (s3, s4 and a held-out one) and all three for the better: 1.6 against 5.6,
-2.6 against 3.4 and 3.3 against 4.2 s per update, 47 against 46, 50 against 50 and 50
-against 49 converged steps (benchmarks/README.md). ``trial_load_steps=None`` gives the
-model's own load steps.
+- L-BFGS-B runs on Phi_lin from c with the frame's rule, memory and first step, for at
+  most n iterations (n the control's size: a full-memory quasi-Newton method minimises
+  a quadratic in about n; beyond them the closest points' kinks set its pace), and never
+  past a prediction below zero, which Phi cannot take (a rebased linearisation's linear
+  term is unbounded below). Its answer is a trial point, where one Newton solve, from
+  c's own state, gives Phi.
+- The trial is taken when Phi fell by at least `ACCEPT_RATIO` of the predicted
+  decrease and its state is a stable equilibrium (no negative pivot in the
+  factorisation the next linearisation needs anyway: an unstable state is not one a
+  body shows). Otherwise the next trial stays within a quarter of the step: a box about
+  c, which L-BFGS-B takes as bounds (for the h1 control a box in its variable z = L^T c,
+  since a box in c is none in z). The radius doubles after a good prediction that
+  reached it, is set to half the step when Newton needed load steps to reach the
+  trial, and is carried from frame to frame.
+- A factorisation costs a few Newton iterations, so S is carried to a taken trial while
+  Phi's gradient there differs from the linearisation's by less than the threshold
+  (`LinearisedFunctional.rebased`), and is computed anew otherwise; a state reached
+  with a carried S that proves unstable sends the frame back to the last state known
+  to be stable.
+- The frame ends when Phi's own projected gradient meets the rule: the test L-BFGS-B on
+  Phi would apply, so early stopping's regularisation is kept (for a linear model
+  Phi_lin is Phi). After `MAX_TRIALS` trial points, or when the linearisation offers no
+  decrease round-off resolves, L-BFGS-B on Phi finishes the frame; if its answer cannot
+  be solved again (near a limit point), the frame ends, not converged, at its start.
 
-The control of a hyperelastic model: prefer ``Control(body, "l2")``. With
-``"nodal"`` L-BFGS-B's steps are forces on single nodes, and a point force on a
-hyperelastic body has no finite-energy equilibrium: near one the discrete body has
-limit points, where every trial solve fails (on a held-out sequence, an estimate
-with 1.4 of its 3.2 N on one node failed every frame; see benchmarks/README.md).
+Smoothed restart (``smooth_restart``, linearised mode with a traction control): frames
+out of trial points sit, on the published neo-Hookean sequences, near a local
+stability limit: the estimate's traction pinches a few cells, a local mode of the
+tangent softens frame after frame, and Newton from the frame's equilibrium fails for
+load changes of a fraction of a pascal. Once per frame such a frame goes on, with a new
+trial budget, from its traction smoothed at the mesh's scale, s with (M + h^2 K) s =
+M c (M the boundary mass, K the surface stiffness, h
+`liverreg.control.loaded_edge_length`): the resultant is kept exactly (unless a bound
+clips s), the node-to-node pinching is damped by about 1 / (1 + pi^2). Its state is
+solved from rest; if that fails or is unstable, L-BFGS-B on Phi finishes the frame.
 
-First trial step (``first_step="gauss-newton"``, the default): L-BFGS-B's first
-step of each run has unit length in its variable whatever the problem's scale (a
-1 N trial for a 0.5 N force), which a hyperelastic model pays for with hundreds
-of Newton iterations. The tracker sets it instead to the minimiser, along the
-steepest descent direction, of the Gauss-Newton point-to-plane model of the
-misfit: one linearised solve per frame, exact for a linear model.
+Trial points beyond a limit point (``trial_load_steps=1``, the default, a nonlinear
+model): when Newton fails from an equilibrium under load, the load is, more often than
+not, beyond a limit point of the path from it, or beyond where the linearisation holds,
+and load steps cannot pass a limit point. Such a trial is rejected at once (the model's
+``warm_load_steps`` during the update) and the trust region, or L-BFGS-B's line
+search, shortens the step; a solve from rest keeps its load steps.
+``trial_load_steps=None`` gives the model's own.
+
+The control of a hyperelastic model: prefer ``Control(body, "l2")``. With ``"nodal"``
+the steps are forces on single nodes, and a point force on a hyperelastic body has no
+finite-energy equilibrium: near one the discrete body has limit points, where every
+trial solve fails.
 
 Accuracy of the solves (``solve_accuracy``, a nonlinear model under the sequence
-rule): the Newton and adjoint solves of an evaluation need only be accurate
-enough that the errors they put in the gradient and in Phi are far below what
-the stopping rule and the line search resolve. An adjoint residual r changes the
-gradient by about |r| / |rhs| relative to the gradient's own scale, and the
-threshold is ``gtol`` times the gradient at zero control: so the adjoint is
-solved to a relative residual ``solve_accuracy * gtol`` (5e-6 with the defaults,
-against the model's own 1e-10, chosen for a model used alone). Phi is more
-sensitive: a relative state error e moves the surface by about e U (U the
-displacement, about the cloud's RMS distance rms0 at zero control) and changes
-J = rms^2 / 2 by about rms e U, a relative change of 2 e rms0 / rms, where rms
-is the fit's (the first frame's). So Newton stops, from the second frame on, at
-a residual of ``solve_accuracy * gtol * rms / (2 rms0)`` times the load (about
-5e-8 on the published s2, against the model's 1e-11). Loosening
-Newton as far as the adjoint instead made L-BFGS-B's line search fail to find a
-decrease near the stopping point (measured). The tests check the gradient
-against exact solves.
+rule): the errors the solves put in the gradient and in Phi need only be far below
+what the rule and the line search resolve. An adjoint residual r changes the gradient
+by about |r| / |rhs| of its scale, so the adjoint is solved to a relative residual
+``solve_accuracy * gtol`` (5e-6 with the defaults, against the model's own 1e-10).
+A relative state error e moves the surface by about e U (U the displacement, about
+rms0, the cloud's RMS distance at zero control) and changes J = rms^2 / 2 by about
+rms e U, a relative 2 e rms0 / rms (rms: the first frame's fit), so Newton stops, from
+the second frame on, at ``solve_accuracy * gtol * rms / (2 rms0)`` of the load. Loosening Newton as far as the adjoint made the line
+search fail near the stopping point. The tests check the gradient against exact solves.
+
+Each choice above was measured; the figures are in benchmarks/README.md ("Neo-Hookean"
+sections of force_sequences.py, and "Why the tracker is built as it is").
 """
 
 from __future__ import annotations
