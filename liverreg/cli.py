@@ -881,6 +881,7 @@ def _resume(st: Settings, checkpoint, inputs: dict, tracker, first_cloud) -> lis
         return []
     # the tracker as after those steps (its functional built on the first cloud)
     tracker.restore({"tolerance": state["tolerance"], "objective_scale": state["objective_scale"],
+                     "first_rms": state.get("first_rms"), "steps": len(done),
                      "current": done[-1][0]["current"]}, first_cloud)
     return done
 

@@ -220,9 +220,15 @@ class ReducedFunctional:
         """
         c = self.control.check(c)
         self.evaluate(c)
-        entry = self._cache.get(c.tobytes())
+        key = c.tobytes()
+        entry = self._cache.get(key)
         if entry is None or entry[2] is not self.misfit.last:
-            self.misfit.surface_value_and_gradient(self.surface_displacement(c))
+            if self.dense:  # (keeps the misfit's subset on the linear surface)
+                self.misfit.linear_value_and_gradient(self._surface, c)
+            else:
+                self.misfit.surface_value_and_gradient(self.surface_displacement(c))
+            if entry is not None:  # c's details are these now
+                self._cache[key] = (entry[0], entry[1], self.misfit.last)
         return self.misfit.last
 
     def misfit_value(self, c: np.ndarray) -> float:

@@ -362,12 +362,18 @@ class PoseProjectedFunctional(SparseFunctional):
         return value, grad
 
     def projections(self, c: np.ndarray) -> dict:
-        """The misfit's details at c, with the cloud moved by c's own pose (evaluated
-        again: a kept answer leaves the points of whatever pose came last)."""
+        """The misfit's details at c, with the cloud moved by the pose c was evaluated
+        with (a kept answer leaves the points of whatever pose came last; fitting the
+        pose again could find another, since the ICP's start follows `accept`)."""
         c = self.control.check(c)
-        self._poses.pop(c.tobytes(), None)
-        self.evaluate(c)
-        return self.misfit.last
+        kept = self._poses.get(c.tobytes())
+        if kept is None:
+            self.evaluate(c)
+            return self.misfit.last
+        self.pose = kept[2].copy()
+        self.set_points(apply_transform(invert(self.pose), self.cloud), self.misfit.weights,
+                        check=False)
+        return super().projections(c)
 
     def accept(self, c: np.ndarray) -> None:
         """Start the next evaluations' ICPs from the pose at c (an accepted iterate).

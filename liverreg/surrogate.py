@@ -55,7 +55,9 @@ class LinearisedFunctional:
         self.regularisation = rf.regularisation
         self.c0 = self.control.check(c0).copy()
         s0, S, self._X = rf.tangent_operator(self.c0)
-        self.state = rf.model.u.x.array.copy()
+        # the model's state at c0 (a product for a precomputed operator, which does not
+        # put the model there by itself)
+        self.state = rf.displacement(self.c0).x.array.copy()
         self.surface = LinearSurface(s0 - (S @ self.c0).reshape(-1, 3), S)
         #: whether the state at c0 is a stable equilibrium (a positive definite
         #: tangent); None when not known (not a symmetric factorisation, or rebased)
@@ -78,7 +80,7 @@ class LinearisedFunctional:
         c = self.control.check(c)
         out = copy.copy(self)
         s = self.rf.surface_displacement(c)
-        out.state = self.model.u.x.array.copy()
+        out.state = self.rf.displacement(c).x.array.copy()
         S = self.surface.S
         out.surface = LinearSurface(s - (S @ c).reshape(-1, 3), S)
         out.c0, out.h, out.evaluations, out._u = c.copy(), np.zeros_like(self.h), 0, None

@@ -84,8 +84,9 @@ by about |r| / |rhs| of its scale, so the adjoint is solved to a relative residu
 A relative state error e moves the surface by about e U (U the displacement, about
 rms0, the cloud's RMS distance at zero control) and changes J = rms^2 / 2 by about
 rms e U, a relative 2 e rms0 / rms (rms: the first frame's fit), so Newton stops, from
-the second frame on, at ``solve_accuracy * gtol * rms / (2 rms0)`` of the load. Loosening Newton as far as the adjoint made the line
-search fail near the stopping point. The tests check the gradient against exact solves.
+the second frame on, at ``solve_accuracy * gtol * rms / (2 rms0)`` of the load.
+Loosening Newton as far as the adjoint made the line search fail near the stopping
+point. The tests check the gradient against exact solves.
 
 Each choice above was measured; the figures are in benchmarks/README.md ("Neo-Hookean"
 sections of force_sequences.py, and "Why the tracker is built as it is").
@@ -293,6 +294,8 @@ class Tracker:
         self.tolerance: float | None = None
         self.current = np.zeros(control.size)  # the last good control
         self.steps: list[TrackingStep] = []
+        self.frames = 0  # frames registered in this sequence (restored ones included)
+        self._first_rms: float | None = None  # the first good frame's RMS distance
         self.setup_time = 0.0
         self.objective_scale = 1.0
         self.rms0 = 0.0  # RMS distance of the first cloud at zero control
@@ -336,7 +339,7 @@ class Tracker:
                 self._set_solve_accuracy()
         else:
             self.rf.set_points(points, weights)
-        rf, k = self.rf, len(self.steps)
+        rf, k = self.rf, self.frames
         evals0, newton0 = rf.evaluations, self.model.newton_iterations
         try:
             step = (self._register_linearised(k, t0) if self.linearised
@@ -357,18 +360,23 @@ class Tracker:
         step.evaluations = rf.evaluations - evals0
         step.newton_iterations = self.model.newton_iterations - newton0
         step.forward_reason = getattr(self.model, "newton_reason", "") or ""
-        if k == 0 and not step.failed:
+        if self._first_rms is None and not step.failed:
+            self._first_rms = step.rms
             self._set_solve_accuracy(step.rms)
         self.steps.append(step)
+        self.frames += 1
         return step
 
     def _setup(self, points: np.ndarray, weights=None) -> tuple[float, np.ndarray]:
         """The functional on the sequence's first cloud (and its RMS distance at zero
         control); Phi and its gradient at zero."""
         misfit = Misfit(self.model.body, points, weights=weights, **self.misfit_options)
-        self.rf = ReducedFunctional(self.model, self.control, misfit, self.regularisation,
-                                    reduced_operator=self.reduced_operator)
-        phi0, g = self.rf(np.zeros(self.control.size))
+        rf = ReducedFunctional(self.model, self.control, misfit, self.regularisation,
+                               reduced_operator=self.reduced_operator)
+        phi0, g = rf(np.zeros(self.control.size))
+        # kept only once evaluated: a failure here leaves the tracker as it was, so that
+        # the next cloud sets the sequence up again rather than run without a threshold
+        self.rf = rf
         self.rms0 = float(np.sqrt(2.0 * phi0))  # J = rms^2 / 2 (l2, unit weights)
         return phi0, g
 
@@ -392,7 +400,7 @@ class Tracker:
             raise RuntimeError("no cloud registered yet: nothing to save")
         return {"tolerance": self.tolerance, "objective_scale": self.objective_scale,
                 "current": self.current.tolist(),
-                "first_rms": self.steps[0].rms if self.steps else None,
+                "first_rms": self._first_rms, "steps": self.frames,
                 "radius": None if not np.isfinite(self._radius) else self._radius}
 
     def restore(self, state: dict, first_cloud, weights=None) -> None:
@@ -403,7 +411,9 @@ class Tracker:
         to the stopping rule's accuracy, not to round-off.
 
         Args:
-            state: from `state` (``current`` may come from a later step than the rest).
+            state: from `state` (``current`` may come from a later step than the rest,
+                and ``steps``, the frames registered so far, with it: the next step's
+                number follows them).
             first_cloud: the sequence's first cloud, on which the functional is built
                 (as `update` builds it).
             weights: the first cloud's weights, if any.
@@ -414,9 +424,17 @@ class Tracker:
         current = np.asarray(state["current"], dtype=float)
         if current.shape != (self.control.size,) or not np.all(np.isfinite(current)):
             raise ValueError(f"state's control must be {self.control.size} finite values")
+        first_rms, frames = state.get("first_rms"), int(state.get("steps", 0))
+        if first_rms is not None and not (np.isfinite(first_rms) and first_rms >= 0):
+            raise ValueError(f"state's first_rms must be a distance >= 0, got {first_rms}")
+        if frames < 0:
+            raise ValueError(f"state's steps must be >= 0, got {frames}")
         self._setup(load_points(first_cloud), weights)
         self.tolerance = None if state["tolerance"] is None else float(state["tolerance"])
-        self._set_solve_accuracy(state.get("first_rms"))
+        # the first frame's fit sets Newton's tolerance, as in the uninterrupted run
+        self._first_rms = None if first_rms is None else float(first_rms)
+        self._set_solve_accuracy(self._first_rms)
+        self.frames = frames
         self.objective_scale = float(state["objective_scale"])
         self.current = current
         # linearised steps: the next frame linearises at the restored control
@@ -747,7 +765,10 @@ class Tracker:
         res = last["projections"] - mf.points
         r = np.linalg.norm(res, axis=1)
         normal = np.divide(res, r[:, None], out=np.zeros_like(res), where=r[:, None] > 0)
-        w = last["weights"] / max(np.count_nonzero(last["weights"]), 1)
+        # J = sum(w rho(r)) / m: the Gauss-Newton weights of its loss (rho'(r) / r, 1 for
+        # l2), and the count it divides by (the points kept, when trimmed)
+        w, _, scale, m = mf.loss_terms(r, mf.weights)
+        w = w * scale / m
         slope = float(g @ dz)  # the exact derivative along dz
         curvature = float(w @ np.einsum("jd,jd->j", normal, du_p) ** 2)
         if rf.regularisation is not None:

@@ -197,6 +197,30 @@ def test_pose_projected_value_does_not_depend_on_the_evaluation_order(setting):
     assert same(a.pose_of(c1), b.pose_of(c1))
 
 
+def test_pose_projected_projections_are_those_of_the_pose_evaluated(setting):
+    """`projections(c)` after evaluations elsewhere and a moved ICP start gives the
+    misfit's details as c's own evaluation left them (its pose, not a new fit)."""
+    gen, gm, sr = setting
+    case = generate_sparse_case(gen, MATERIAL, seed=7, coverage=(0.36, 0.44), misalign=True,
+                                model=gm, n_targets=10)
+    T = sr.rigid_only(case.cloud).transform
+    y = lr.rigid.apply_transform(lr.rigid.invert(T), case.cloud)
+    rf = PoseProjectedFunctional(sr.model, sr.control, lr.Misfit(sr.body, y), case.cloud, T,
+                                 reduced_operator=False)
+    rng = np.random.default_rng(9)
+    c1, c2 = (200.0 * rng.standard_normal(sr.control.size) for _ in range(2))
+    rf.evaluate(c1)
+    mine = {k: np.copy(v) for k, v in rf.misfit.last.items()}
+    pose = rf.pose_of(c1).copy()
+    rf.evaluate(c2)
+    rf.accept(c2)  # the next ICPs start elsewhere
+    assert not np.allclose(rf.misfit.last["projections"], mine["projections"])
+    last = rf.projections(c1)
+    assert np.array_equal(rf.pose_of(c1), pose)
+    for k in ("projections", "triangles", "barycentric"):
+        assert np.allclose(last[k], mine[k], rtol=0, atol=1e-12), k
+
+
 def test_pose_projection_follows_the_accepted_iterates(setting, monkeypatch):
     """After `accept(c)` every ICP starts from the pose at c, and Phi is again a
     function of the control: the same values whatever is evaluated in between."""

@@ -151,13 +151,16 @@ def test_a_linearisation_answers_its_last_point_again_while_the_misfit_is_there(
     assert lin.evaluations == n + 2 and v4 != v3
 
 
-@pytest.mark.parametrize("functional", ["reduced", "linearised"])
-def test_the_projections_at_a_control_are_its_own_after_evaluations_elsewhere(box_mesh,
-                                                                              functional):
+@pytest.mark.parametrize("functional, material", [("reduced", "neohookean"),
+                                                   ("reduced", "linear"),
+                                                   ("linearised", "neohookean")])
+def test_the_projections_at_a_control_are_its_own_after_evaluations_elsewhere(
+        box_mesh, functional, material):
     """`projections(c)` gives the misfit's details at c, as a fresh evaluation there
     leaves them, after the functional has answered c from its cache while the misfit
     last evaluated elsewhere; while they are still c's it queries nothing."""
-    rf, c_true = _scene(box_mesh)
+    rf, c_true = _scene(box_mesh, material)
+    assert rf.dense == (material == "linear")
     f = rf if functional == "reduced" else LinearisedFunctional(rf, 0.5 * c_true)
     c = 0.7 * c_true
     f.evaluate(c)
@@ -173,6 +176,8 @@ def test_the_projections_at_a_control_are_its_own_after_evaluations_elsewhere(bo
         assert f.evaluations == n  # c's value came from the cache, its details anew
     for k in ("projections", "triangles", "barycentric", "weights"):
         assert np.allclose(last[k], mine[k], rtol=0, atol=1e-14), k
+    queries = dict(rf.misfit.queries)
+    assert f.projections(c) is last and rf.misfit.queries == queries  # kept with c now
 
 
 def test_a_search_on_a_rebased_linearisation_stops_at_a_negative_prediction(box_mesh):

@@ -165,6 +165,35 @@ def test_warm_starts_need_far_fewer_evaluations(box_mesh):
     assert np.mean(warm) < 0.5 * np.mean(cold), (warm, cold)
 
 
+@pytest.mark.parametrize("loss, weighted", [("l2", False), ("l2", True), ("huber", False)])
+def test_the_gauss_newton_first_step_minimises_the_misfit_along_its_direction(
+        box_mesh, loss, weighted):
+    """For a linear model the first step is the minimiser of Phi along the steepest
+    descent direction, to the closest points' changes: whatever the loss, and with
+    weights that leave points out (J divides by all of them)."""
+    model, control, truths, clouds = _sequence(box_mesh)
+    m = len(clouds[0])
+    weights = np.where(np.arange(m) % 2 == 0, 1.0, 0.0) if weighted else None
+    extra = {"delta": 2e-4} if loss == "huber" else {}
+    tracker = lr.Tracker(model, control, loss=loss, **extra)
+    tracker.update(clouds[0], weights=weights)  # sets up the functional
+    rf, ctl = tracker.rf, control
+    rf.set_points(clouds[1], weights)
+    c0 = np.zeros(ctl.size)
+    t = tracker._first_step(c0)
+    z0 = ctl.to_optimizer(c0)
+    _, g = rf(z0)
+    dz = -g / np.linalg.norm(g)
+
+    def phi(s):
+        return rf(z0 + s * t * dz)[0]
+
+    if loss == "huber":
+        assert np.mean(rf.misfit.last["distances"] > 2e-4) > 0.1  # the loss bends
+    values = [phi(s) for s in (0.8, 1.0, 1.25)]
+    assert values[1] < values[0] and values[1] < values[2], values
+
+
 def _failing_frame(tracker, clouds, k, monkeypatch):
     """Frames 0..k-1, then frame k with every solve failing, then frame k+1 with
     solves working again: the last good control before frame k, and the two steps."""
@@ -227,6 +256,47 @@ def test_trial_solves_take_the_trackers_load_steps_and_the_model_keeps_its_own(
     assert seen and set(seen) == {5}  # the model's own
     with pytest.raises(ValueError, match="trial_load_steps"):
         lr.Tracker(model, control, trial_load_steps=0)
+
+
+def test_a_first_cloud_that_cannot_be_evaluated_leaves_the_tracker_unset(box_mesh,
+                                                                         monkeypatch):
+    """The first cloud's evaluation at zero control sets the sequence's threshold: when
+    it fails, the error is raised and the next cloud sets the sequence up again (not a
+    functional without a threshold, run by another rule)."""
+    model, control, truths, clouds = _sequence(box_mesh, "neohookean")
+    solve = model.solve
+
+    def broken(*args, **kwargs):
+        monkeypatch.setattr(model, "solve", solve)  # once
+        raise lr.ConvergenceError("Newton did not converge (injected)")
+
+    monkeypatch.setattr(model, "solve", broken)
+    tracker = lr.Tracker(model, control, reduced_operator=False)
+    with pytest.raises(lr.ConvergenceError, match="injected"):
+        tracker.update(clouds[0])
+    assert tracker.rf is None and tracker.tolerance is None and not tracker.steps
+    step = tracker.update(clouds[0])
+    assert tracker.tolerance is not None and tracker.tolerance > 0
+    assert step.converged and step.reason.startswith("projected gradient below"), step.reason
+    assert step.step == 0
+
+
+@pytest.mark.parametrize("linearised", [True, False])
+def test_each_steps_displacement_is_its_controls(box_mesh, linearised):
+    """A step's displacement is the model's state at the step's control, whichever
+    way the frame was minimised (a linear model's precomputed operator puts no state
+    in the model by itself)."""
+    model, control, truths, clouds = _sequence(box_mesh)
+    tracker = lr.Tracker(model, control, gtol=1e-6, linearised=linearised)
+    for cloud in clouds[:2]:
+        step = tracker.update(cloud)
+        assert step.converged, step.reason
+        ref = lr.ForwardModel(model.body, model.material)
+        ref.solve(control.load(step.control))
+        u = model.body.to_input_order(ref.u.x.array[: 3 * model.body.n_owned].reshape(-1, 3))
+        scale = np.abs(u).max()
+        assert scale > 0
+        assert np.allclose(step.displacement, u, rtol=0, atol=1e-8 * scale)
 
 
 def test_linearised_tracking_needs_fewer_solves_for_the_same_forces(box_mesh):
@@ -520,6 +590,30 @@ def test_a_restored_tracker_goes_on_as_the_first_would(box_mesh):
         assert np.allclose(a.force, b.force, rtol=1e-9, atol=0), (a.force, b.force)
         assert a.evaluations == b.evaluations
     for bad, message in [({"tolerance": 1.0}, "lacks"),
-                         ({**saved, "current": saved["current"][:-1]}, "finite values")]:
+                         ({**saved, "current": saved["current"][:-1]}, "finite values"),
+                         ({**saved, "first_rms": -1.0}, "first_rms"),
+                         ({**saved, "steps": -1}, "steps")]:
         with pytest.raises(ValueError, match=message):
             lr.Tracker(model, control).restore(bad, clouds[0])
+
+
+def test_a_restored_nonlinear_tracker_solves_as_accurately_and_numbers_on(box_mesh):
+    """A hyperelastic tracker's Newton tolerance comes from the first frame's fit: a
+    tracker restored on a fresh model takes it from the state, not from the frame it
+    resumes with, and numbers its steps after the restored ones."""
+    model, control, _, clouds = _sequence(box_mesh, "neohookean")
+    first = lr.Tracker(model, control)
+    first.run(clouds[:3], progress=False)
+    saved = json.loads(json.dumps(first.state()))
+    assert saved["steps"] == 3 and saved["first_rms"] == first.steps[0].rms
+    fresh = lr.ForwardModel(model.body, model.material)
+    default = fresh.load_rtol
+    again = lr.Tracker(fresh, control)
+    again.restore(saved, clouds[0])
+    assert fresh.load_rtol == pytest.approx(model.load_rtol, rel=1e-9)
+    assert not fresh.load_rtol == pytest.approx(default, rel=1e-3)
+    step = again.update(clouds[3])
+    assert step.step == 3 and step.converged, step.reason
+    # the resumed frame's own fit changes nothing
+    assert fresh.load_rtol == pytest.approx(model.load_rtol, rel=1e-9)
+    assert again.state()["steps"] == 4 and again.state()["first_rms"] == saved["first_rms"]
