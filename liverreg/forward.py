@@ -19,6 +19,7 @@ import contextlib
 import itertools
 import logging
 import time
+import weakref
 from collections.abc import Callable
 
 import numpy as np
@@ -95,6 +96,27 @@ def _set_options(prefix: str, options: dict) -> None:
         opts[prefix + k] = "" if v is None else v
 
 
+def _weakly(method: Callable) -> Callable:
+    """A PETSc callback that does not keep its model alive: the garbage collector does
+    not see references held by PETSc objects, so a cycle through them (model -> SNES ->
+    callback -> model) would never be freed."""
+    ref = weakref.WeakMethod(method)
+
+    def call(*args, **kwargs):
+        return ref()(*args, **kwargs)
+
+    return call
+
+
+def _forget_options(prefix: str) -> None:
+    """Free a model's slots in PETSc's options table (bounded in PETSc 3.18: a process
+    that builds hundreds of models would run out of them)."""
+    opts = PETSc.Options()
+    for k in list(opts.getAll()):
+        if k.startswith(prefix):
+            opts.delValue(k)
+
+
 class _TangentAction:
     """PETSc Python matrix: y = K(u) x with the tangent at the model's current state.
 
@@ -105,7 +127,7 @@ class _TangentAction:
     """
 
     def __init__(self, model: ForwardModel):
-        self.model = model
+        self.model = weakref.proxy(model)  # (see `_weakly`)
 
     def mult(self, mat, x, y) -> None:
         m = self.model
@@ -363,6 +385,9 @@ class ForwardModel:
         self._A_at = self.u.x.array.copy()  # the state the tangent was assembled at
         self._pc_ready = False  # whether the KSP's PC holds a factorisation of _A
         self.prefix = f"liverreg_{next(_prefixes)}_"
+        # the options the solvers read at each factorisation stay while the model does
+        done = weakref.finalize(self, _forget_options, self.prefix)
+        done.atexit = False  # (PETSc may be finalised by then)
         self.residual_history: list[float] = []
         self.newton_iterations = 0
         self.newton_attempts = 0
@@ -424,11 +449,11 @@ class ForwardModel:
         _set_options(self.prefix, opts)
         self.snes = PETSc.SNES().create(body.comm)
         self.snes.setOptionsPrefix(self.prefix)
-        self.snes.setFunction(self._eval_residual, self._F)
+        self.snes.setFunction(_weakly(self._eval_residual), self._F)
         self.ksp = self.snes.getKSP()
         self._warm = False  # whether the last attempt started near equilibrium
         if not self._lagged:
-            self.snes.setJacobian(self._eval_tangent, self._A)
+            self.snes.setJacobian(_weakly(self._eval_tangent), self._A)
             self.snes.setFromOptions()
             self._rtol, self._atol_option = self.snes.getTolerances()[:2]
             return
@@ -444,13 +469,13 @@ class ForwardModel:
         self._J.setUp()
         # the energy line search: PETSc's bt fits the objective, when one is set,
         # with the residual (the energy's gradient) as its slope
-        self.snes.setObjective(self._eval_energy)
-        self.snes.setJacobian(self._eval_lagged_tangent, self._J, self._A)
-        self.snes.setUpdate(self._forcing_term)
+        self.snes.setObjective(_weakly(self._eval_energy))
+        self.snes.setJacobian(_weakly(self._eval_lagged_tangent), self._J, self._A)
+        self.snes.setUpdate(_weakly(self._forcing_term))
         self.snes.setFromOptions()
         self._rtol, self._atol_option = self.snes.getTolerances()[:2]
         self._fnorm0 = 0.0  # the attempt's first residual
-        self.snes.setConvergenceTest(self._converged)
+        self.snes.setConvergenceTest(_weakly(self._converged))
         # SNES and KSP have read their options: free their slots (PETSc 3.18's
         # options table is bounded); PC and MUMPS read theirs at factorisation
         for k in opts:
@@ -478,7 +503,7 @@ class ForwardModel:
         self._cost_factor = 0.0
         self._cost_iteration = 0.0
         self._tick = 0.0
-        self.ksp.setMonitor(self._monitor)
+        self.ksp.setMonitor(_weakly(self._monitor))
         self._eta_ref = self._eta_scale = self._eta_tol = 0.0  # forcing term, set per solve
 
     # -- callbacks for SNES -------------------------------------------------------

@@ -463,6 +463,25 @@ def test_stiffness_is_the_tangent_at_rest_and_leaves_the_state(beam):
     assert np.allclose(z.array[lin.free], f[lin.free], atol=1e-9 * biggest(f))
 
 
+@pytest.mark.parametrize("name", ["linear", "neohookean"])
+def test_a_model_frees_its_petsc_options_when_it_goes(beam, name):
+    """The options its solvers read stay in PETSc's (bounded) table while the model
+    lives, and go with it: a process building hundreds of models does not run out."""
+    import gc
+
+    model = lr.ForwardModel(beam, MATERIALS[name])
+    prefix = model.prefix
+    model.solve(_patch_load(beam, (0, 0, 100.0)))
+
+    def mine():
+        return [k for k in PETSc.Options().getAll() if k.startswith(prefix)]
+
+    assert mine()
+    del model
+    gc.collect()  # (its solvers' callbacks hold it in a cycle)
+    assert not mine()
+
+
 def test_a_warm_newton_attempt_is_abandoned_when_its_residual_grows(beam):
     """SNES's convergence test: PETSc's tolerances, and an attempt that starts near
     equilibrium (residual <= WARM_START_RESIDUAL of the load) stopped as diverged once
