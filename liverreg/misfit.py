@@ -561,5 +561,19 @@ class Misfit:
             raise RuntimeError("no evaluation yet")
         return float(np.sqrt(np.mean(self.last["distances"] ** 2)))
 
+    def fit_rms(self) -> float:
+        """Root mean square distance of the points the loss fits, at the last evaluation
+        (metres): weighted, without the points trimming leaves out or those beyond
+        Huber's threshold (its linear, outlier part). `rms` for the l2 loss with unit
+        weights; what a robust noise level is to be compared with otherwise."""
+        if self.last is None:
+            raise RuntimeError("no evaluation yet")
+        r, w = self.last["distances"], np.array(self.last["weights"], dtype=float)
+        if self.loss == "huber":
+            w[r > self.delta] = 0.0
+        if not w.any():  # every point beyond Huber's threshold: all of them, then
+            return self.rms()
+        return float(np.sqrt(w @ r**2 / w.sum()))
+
 
 __all__ = ["LOSSES", "TREE_MARGIN", "LinearSurface", "Misfit", "load_points", "point_weights"]

@@ -148,15 +148,20 @@ def _inliers(d: np.ndarray, trim, floor: float = 0.0) -> np.ndarray:
     return keep
 
 
-def _point_to_plane_step(y, p, n, scale: float = 1.0) -> np.ndarray | None:
+def _point_to_plane_step(y, p, n, scale: float = 1.0, w=None) -> np.ndarray | None:
     """Linearised rigid step (4x4) moving points y onto the planes (p, n), or None.
 
-    ``scale`` < 1 shortens the step (rotation vector and translation alike).
+    ``scale`` < 1 shortens the step (rotation vector and translation alike); ``w``:
+    the points' weights in the least squares (ones by default).
     """
-    c = y.mean(axis=0)  # rotate about the cloud's centre: better conditioned
+    # rotate about the cloud's centre: better conditioned
+    c = y.mean(axis=0) if w is None else w @ y / w.sum()
     y, p = y - c, p - c
     A = np.hstack([np.cross(y, n), n])
     b = np.einsum("ij,ij->i", p - y, n)
+    if w is not None:
+        sw = np.sqrt(w)
+        A, b = sw[:, None] * A, sw * b
     H = A.T @ A
     # scale rotations by the cloud's size so that the condition number is unit-free
     L = max(np.sqrt(np.mean(np.sum(y**2, axis=1))), 1e-300)
@@ -175,7 +180,7 @@ STEP_HALVINGS = 4
 
 def icp(cloud: np.ndarray, vertices: np.ndarray, triangles: np.ndarray, init=None,
         trim="auto", max_iterations: int = 100, tol: float = 1e-10, rtol: float = 1e-6,
-        method: str = "point_to_plane") -> RigidResult:
+        method: str = "point_to_plane", weights=None) -> RigidResult:
     """Rigid alignment of a triangulated model surface onto a point cloud.
 
     Args:
@@ -191,6 +196,9 @@ def icp(cloud: np.ndarray, vertices: np.ndarray, triangles: np.ndarray, init=Non
             fraction in an iteration (a noisy cloud never fits exactly).
         method: ``"point_to_plane"`` (with point-to-point fallback) or
             ``"point_to_point"``.
+        weights: optional per-point weights (m,) >= 0 of the squared distances (a
+            point of weight 0 plays no part; trimming is among the others); the RMS
+            distances reported are weighted alike.
 
     Returns:
         A `RigidResult`.
@@ -204,6 +212,12 @@ def icp(cloud: np.ndarray, vertices: np.ndarray, triangles: np.ndarray, init=Non
         raise ValueError(f"trim must be 'auto' or in [0, 1), got {trim!r}")
     if int(max_iterations) < 1:
         raise ValueError(f"max_iterations must be >= 1, got {max_iterations}")
+    w = None if weights is None else np.asarray(weights, dtype=float).ravel()
+    if w is not None and (w.shape != (len(cloud),) or not np.all(np.isfinite(w))
+                          or np.any(w < 0) or np.count_nonzero(w) < 3):
+        raise ValueError(f"ICP weights must be {len(cloud)} finite values >= 0, at least 3 of "
+                         "them positive")
+    active = np.ones(len(cloud), bool) if w is None else w > 0
     V = np.ascontiguousarray(vertices, dtype=float)
     F = np.ascontiguousarray(triangles, dtype=np.int64)
     normals = _surface_normals(V, F)
@@ -220,10 +234,23 @@ def icp(cloud: np.ndarray, vertices: np.ndarray, triangles: np.ndarray, init=Non
         d2, tri, p = tree.squared_distance(V, F, y)
         return y, np.sqrt(np.maximum(d2, 0.0)), np.asarray(tri, dtype=np.int64), p
 
+    def inliers(d):
+        keep = np.zeros(len(d), bool)
+        keep[active] = _inliers(d[active], trim, 1e-9 * size)
+        return keep
+
+    def rms(d, keep):
+        if w is None:
+            return float(np.sqrt(np.mean(d[keep] ** 2)))
+        return float(np.sqrt(w[keep] @ d[keep] ** 2 / w[keep].sum()))
+
+    def wk(keep):
+        return None if w is None else w[keep]
+
     y, d, tri, p = closest(A)
-    keep = _inliers(d, trim, 1e-9 * size)
+    keep = inliers(d)
     for it in range(1, int(max_iterations) + 1):  # noqa: B007 - the count is returned
-        err = float(np.sqrt(np.mean(d[keep] ** 2)))
+        err = rms(d, keep)
         history.append(err)
         step = None
         if method == "point_to_plane":
@@ -237,30 +264,29 @@ def icp(cloud: np.ndarray, vertices: np.ndarray, triangles: np.ndarray, init=Non
             n_k = np.where(dist > 1e-9 * size, res / np.maximum(dist, 1e-300),
                            normals[tri[keep]])
             for k in range(STEP_HALVINGS + 1):
-                step = _point_to_plane_step(y[keep], p[keep], n_k, 0.5**k)
+                step = _point_to_plane_step(y[keep], p[keep], n_k, 0.5**k, wk(keep))
                 if step is None:
                     break
                 A_try = step @ A
                 y2, d2, tri2, p2 = closest(A_try)
-                if np.sqrt(np.mean(d2[keep] ** 2)) <= err * (1 + 1e-12) + 1e-300:
+                if rms(d2, keep) <= err * (1 + 1e-12) + 1e-300:
                     break
                 step = None
         if step is None:
-            step = kabsch(y[keep], p[keep])
+            step = kabsch(y[keep], p[keep], wk(keep))
             A_try = step @ A
             y2, d2, tri2, p2 = closest(A_try)
-        move = np.max(np.linalg.norm(y2 - y, axis=1))
-        gain = err - float(np.sqrt(np.mean(d2[keep] ** 2)))
+        move = np.max(np.linalg.norm(y2[active] - y[active], axis=1))
+        gain = err - rms(d2, keep)
         A, y, d, tri, p = A_try, y2, d2, tri2, p2
-        keep = _inliers(d, trim, 1e-9 * size)
+        keep = inliers(d)
         if move <= tol * size or gain <= rtol * err:
             converged = True
             break
     T = invert(A)
     T[3] = [0, 0, 0, 1]
-    return RigidResult(matrix=T, rms=float(np.sqrt(np.mean(d[keep] ** 2))),
-                       rms_all=float(np.sqrt(np.mean(d**2))), inliers=keep, iterations=it,
-                       converged=converged, history=history)
+    return RigidResult(matrix=T, rms=rms(d, keep), rms_all=rms(d, active), inliers=keep,
+                       iterations=it, converged=converged, history=history)
 
 
 __all__ = ["RigidResult", "apply_transform", "as_transform", "compose", "icp", "invert",

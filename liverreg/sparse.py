@@ -84,6 +84,7 @@ from .materials import LinearElastic, Material
 from .mesh import Body
 from .misfit import Misfit, load_points, point_weights
 from .optimize import RegistrationResult, minimize
+from .pointcloud import CloudError
 from .reduced import ReducedFunctional
 from .rigid import RigidResult, apply_transform, as_transform, icp, invert
 from .synthetic import sample_on_triangles, triangle_areas
@@ -321,6 +322,11 @@ class PoseProjectedFunctional(SparseFunctional):
     """
 
     def __init__(self, model, control, misfit, cloud, pose, icp_options=None, **kw):
+        if misfit.loss == "huber":
+            # the pose minimises the misfit only if the ICP fits the same sum
+            raise ValueError("a pose fitted with the load (refine_pose) is a weighted least "
+                             "squares fit: loss='huber' cannot go with it; use loss='trimmed', "
+                             "or give the pose (rigid=T)")
         super().__init__(model, control, misfit, **kw)
         self.cloud = np.asarray(cloud, dtype=float)
         self.pose = as_transform(pose)
@@ -349,8 +355,12 @@ class PoseProjectedFunctional(SparseFunctional):
         # quit after 2-3 iterations on clean clouds); from the initial pose every time,
         # the ICP of a surface deformed far from it can end in another basin, and Phi
         # jumps between nearby controls (34 evaluations in one line search)
+        # weighted as the misfit is (e.g. a cross-validation fold's held-out points play
+        # no part in its pose): the pose is then the misfit's minimiser, as the gradient
+        # (the envelope theorem) needs
+        w = self.misfit.weights
         self.pose = icp(self.cloud, X, self._tris, init=self.start_pose,
-                        **self.icp_options).matrix
+                        weights=None if np.all(w == w[0]) else w, **self.icp_options).matrix
         # the user's cloud, checked once, moved by a pose fitted to a deformed surface: a
         # trial load far off can put it far from the undeformed one, which is no error
         self.set_points(apply_transform(invert(self.pose), self.cloud), self.misfit.weights,
@@ -651,8 +661,12 @@ class SparseRegistration:
         """
         t0 = time.perf_counter()
         cloud = load_points(cloud)
-        if not tau >= 1:
-            raise ValueError(f"tau must be >= 1 (the discrepancy principle), got {tau}")
+        if len(cloud) < 3:
+            raise CloudError(f"the cloud has {len(cloud)} point(s): at least 3 are needed to "
+                             "register anything")
+        if not (np.isfinite(tau) and tau >= 1):
+            raise ValueError(f"tau must be finite and >= 1 (the discrepancy principle), "
+                             f"got {tau}")
         if stop not in STOPS:
             raise ValueError(f"stop must be one of {', '.join(STOPS)}, got {stop!r}")
         cv = stop == "cv"
@@ -663,8 +677,8 @@ class SparseRegistration:
         t1 = time.perf_counter()
         estimated = noise is None and not cv
         sigma = 0.0 if cv else estimate_noise(cloud) if estimated else float(noise)
-        if sigma < 0:
-            raise ValueError(f"noise must be >= 0, got {noise}")
+        if not (np.isfinite(sigma) and sigma >= 0):
+            raise ValueError(f"noise must be finite and >= 0, got {noise}")
         delta_h = self.discretisation_error(cloud) if sigma > 0 else 0.0
         sigma_eff = float(np.hypot(sigma, delta_h))
         target = tau * sigma_eff
@@ -674,7 +688,11 @@ class SparseRegistration:
             # fit m points, so E[RMS^2] >= sigma^2 (1 - 6/m); a registration that fits
             # worse than that has not yet reached the noise
             fit = r if r is not None else self.align(cloud, True, **(icp_options or {}))[1]
-            rigid_rms = fit.rms_all * np.sqrt(len(cloud) / max(len(cloud) - 6, 1))
+            robust = (misfit_options.get("loss", "l2") != "l2"
+                      or misfit_options.get("weights") is not None)
+            # (with a robust loss the ICP's own inliers, as the stop counts only the fitted)
+            rigid_rms = ((fit.rms if robust else fit.rms_all)
+                         * np.sqrt(len(cloud) / max(len(cloud) - 6, 1)))
             target = min(target, rigid_rms)
         if refine_pose is None:
             refine_pose = rigid is True
@@ -697,7 +715,9 @@ class SparseRegistration:
             # from Phi = J at the iterate itself where it gives it, else from the last
             # evaluation (the iterate L-BFGS-B's line search just accepted)
             rms = misfit.rms_of(it.objective)
-            rms = misfit.rms() if rms is None else rms
+            # (robust losses and weights: over the points the loss fits, as the noise
+            # level is estimated robustly)
+            rms = misfit.fit_rms() if rms is None else rms
             rms_hist.append(float(rms))
             if cv:
                 if it.iteration < k_cv:
@@ -898,10 +918,11 @@ class SparseRegistration:
             hist.append(float(np.sqrt(np.mean(d2))))
             f = tris[tri]
             lam = _barycentric(proj, Xs[f[:, 0]], Xs[f[:, 1]], Xs[f[:, 2]])
-            lam[fixed[f]] = 0.0  # a fixed node takes no spring
-            # springs k/2 |sum_a lam_a (X0_a + u_a) - y|^2: stiffness k lam_a lam_b,
-            # load k lam_a (y - sum_b lam_b X0_b)
+            # springs k/2 |sum_a lam_a (X0_a + u_a) - y|^2, u = 0 on the fixed nodes:
+            # stiffness k lam_a lam_b and load k lam_a (y - sum_b lam_b X0_b) for the free
+            # a, b (the gap over every corner: a fixed one's position still counts)
             gap = y - np.einsum("ij,ijk->ik", lam, X0[f])
+            lam[fixed[f]] = 0.0  # a fixed node takes no spring
             rhs = np.zeros((len(nodes), 3))
             for a in range(3):
                 np.add.at(rhs, f[:, a], stiffness * lam[:, a:a + 1] * gap)

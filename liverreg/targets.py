@@ -12,7 +12,8 @@ displacement interpolated in the tetrahedron that contains ``x``:
   same organ, a little outside this one) is given the cell it is least outside
   of among the nearest cells, and the affine field of that cell is extrapolated:
   exact for an affine displacement, and within a cell size of the surface it is
-  as good as the closest-point value;
+  as good as the closest-point value; a target more than `FAR_OUTSIDE` cell sizes
+  out is refused (another frame or unit, not another mesh);
 * the values are gathered, so every rank gets every target, in the given order.
 """
 
@@ -29,6 +30,9 @@ from .mesh import Body
 
 #: A point is inside a cell when its smallest barycentric coordinate is above -INSIDE_TOL.
 INSIDE_TOL = 1e-10
+#: Farthest a target may lie outside the mesh (barycentric units, about cell sizes):
+#: beyond, it is refused, not extrapolated.
+FAR_OUTSIDE = 10.0
 #: How many nearest cells (by centroid) are tried for a target outside every cell.
 NEAREST_CELLS = 32
 
@@ -144,6 +148,14 @@ class TargetInterpolator:
         self._dofs = _compat.dofmap_list(body.V)[cell[mine]]
         self.outside = best < -INSIDE_TOL
         self.distance_outside = np.where(self.outside, -best, 0.0)
+        far = self.distance_outside > FAR_OUTSIDE
+        if far.any():
+            # extrapolation is for points a little outside (another mesh of the organ);
+            # this far, the targets are in another frame or unit than the mesh
+            raise ValueError(
+                f"{int(far.sum())} of {k} targets lie outside the mesh by more than "
+                f"{FAR_OUTSIDE:g} cell sizes (up to {self.distance_outside.max():.3g}): are they "
+                "in the model's frame and units?")
 
     @staticmethod
     def _pick(pt, cand, targets, X, geo, score, cell, lam) -> None:

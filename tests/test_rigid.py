@@ -58,6 +58,14 @@ def test_trimming_survives_twenty_percent_outliers(surface):
     # without trimming the outliers pull it away
     plain = icp(noisy, points, tris, trim=0.0)
     assert np.abs(plain.matrix - T).max() > 1e-3
+    # ... unless they weigh nothing; the other weights change nothing on a clean fit
+    w = np.r_[np.random.default_rng(3).uniform(0.5, 2.0, len(cloud)), np.zeros(n_out)]
+    weighted = icp(noisy, points, tris, trim=0.0, weights=w)
+    assert np.abs(weighted.matrix - T).max() < 1e-6, np.abs(weighted.matrix - T).max()
+    assert weighted.rms_all < 1e-9 and not weighted.inliers[len(cloud):].any()
+    for bad in (w[:-1], -w, np.r_[w[:2], np.zeros(len(w) - 2)], np.full(len(w), np.nan)):
+        with pytest.raises(ValueError, match="weights"):
+            icp(noisy, points, tris, weights=bad)
 
 
 def test_kabsch_and_transform_helpers():

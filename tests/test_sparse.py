@@ -116,16 +116,23 @@ def test_springs_and_misaligned_case_round_trip(setting, tmp_path):
     assert np.array_equal(springs.transform, rigid.transform)
 
 
-def test_pose_projected_gradient_is_exact(setting):
+@pytest.mark.parametrize("weighted", [False, True])
+def test_pose_projected_gradient_is_exact(setting, weighted):
     """Taylor test of the variable-projection functional (rate 2): by the envelope
-    theorem its derivative is the adjoint one at the optimal pose."""
+    theorem its derivative is the adjoint one at the optimal pose, which with weights
+    is the weighted fit's (a cross-validation fold's held-out points weigh 0)."""
     gen, gm, sr = setting
     case = generate_sparse_case(gen, MATERIAL, seed=7, coverage=(0.36, 0.44), misalign=True,
                                 model=gm, n_targets=10)
     T = sr.rigid_only(case.cloud).transform
     y = lr.rigid.apply_transform(lr.rigid.invert(T), case.cloud)
+    w = None
+    if weighted:
+        w = np.random.default_rng(4).uniform(0.2, 2.0, len(y))
+        w[::5] = 0.0
     # the pose converged to round-off (the remainders go down to 1e-16 of J ~ 1e-8)
-    rf = PoseProjectedFunctional(sr.model, sr.control, lr.Misfit(sr.body, y), case.cloud, T,
+    rf = PoseProjectedFunctional(sr.model, sr.control, lr.Misfit(sr.body, y, weights=w),
+                                 case.cloud, T,
                                  icp_options={"rtol": 0.0, "tol": 1e-15, "max_iterations": 60},
                                  reduced_operator=False)
     rng = np.random.default_rng(3)
@@ -141,7 +148,7 @@ def test_pose_projected_gradient_is_exact(setting):
     assert 1.75 <= rates.min() and rates.max() <= 2.5, (rates, rem)
     # the pose is optimal: the ICP of the deformed surface moves it no further
     X = sr.body.input_points[sr.surface_nodes] + rf.surface_displacement(c)
-    again = lr.rigid.icp(case.cloud, X, sr.surface_triangles, init=pose0, trim=0.0)
+    again = lr.rigid.icp(case.cloud, X, sr.surface_triangles, init=pose0, trim=0.0, weights=w)
     assert np.abs(again.matrix - pose0).max() < 1e-7
 
 
@@ -307,10 +314,42 @@ def test_view_zones_split_the_boundary():
     assert len(input_tetrahedra(body)) == len(tets)
 
 
+@pytest.mark.parametrize("loss", [{"loss": "trimmed", "trim": 0.1},
+                                  {"loss": "huber", "delta": 3e-3}, "weights"])
+def test_the_noise_stop_counts_the_points_the_loss_fits(setting, loss):
+    """With outliers left out by the loss (trimmed, Huber's linear part, zero weights),
+    the RMS distance the stop compares with the (robust) noise level is that of the
+    points fitted: the stop is reached, as on the clean cloud, not the budget."""
+    gen, gm, sr = setting
+    case = generate_sparse_case(gen, MATERIAL, seed=5, coverage=(0.28, 0.36), noise=0.001,
+                                model=gm, n_targets=10)
+    cloud = case.cloud.copy()
+    rng = np.random.default_rng(0)
+    far = rng.choice(len(cloud), len(cloud) // 20, replace=False)
+    n = cloud[far] - cloud.mean(axis=0)
+    cloud[far] += 0.01 * n / np.linalg.norm(n, axis=1, keepdims=True)  # 1 cm off
+    if loss == "weights":
+        w = np.ones(len(cloud))
+        w[far] = 0.0
+        options = {"weights": w}
+    else:
+        options = loss
+    res = sr.register(cloud, rigid=False, **options)
+    assert res.iterations < lr.sparse.MAX_ITERATIONS and "discrepancy principle" in res.reason, (
+        res.iterations, res.reason)
+
+
 def test_bad_input_is_refused(setting):
     _, _, sr = setting
-    with pytest.raises(ValueError, match="tau"):
-        sr.register(sr.body.input_points[:50], tau=0.5)
+    pts = sr.body.input_points[sr.surface_nodes][:50]
+    for tau in (0.5, np.nan, np.inf):
+        with pytest.raises(ValueError, match="tau"):
+            sr.register(pts, tau=tau, rigid=False)
+    for noise in (-1e-3, np.nan, np.inf):
+        with pytest.raises(ValueError, match="noise must be"):
+            sr.register(pts, noise=noise, rigid=False)
+    with pytest.raises(lr.CloudError, match="1 point"):
+        sr.register(pts[:1], noise=1e-3, rigid=False)
     with pytest.raises(ValueError, match="stiffness"):
         sr.spring_baseline(sr.body.input_points[:50], stiffness=0.0)
     with pytest.raises(ValueError, match="coverage"):
@@ -389,6 +428,36 @@ def test_sobolev_functional_gradient_in_the_optimiser_variable(box_mesh, materia
     dc = np.abs(c_true).max() * rng.standard_normal(c_true.size)
     rates, rem = taylor_rates(rf, ctl.to_optimizer(c), ctl.to_optimizer(dc), 4e-3)
     assert rates.min() >= 1.9, f"rates {rates}, remainders {rem}"
+
+
+def test_spring_baseline_does_not_depend_on_where_the_body_is(box_mesh):
+    """Moving the body and its cloud together moves the answer with them: a spring on a
+    triangle with a fixed corner pulls by the gap, whatever the coordinates (the beam's
+    top face touches its clamped end)."""
+    from scenes import BOX, PATCH
+
+    from liverreg.synthetic import sample_on_triangles
+
+    path = box_mesh(*BOX, 0.0125)
+    points, tets, groups, tags = lr.read_mesh_file(path)
+    material = lr.LinearElastic(5000.0, 0.45)
+    shifted = (0.0, 0.0, 0.0), (1.0, 2.0, -1.5)
+
+    def body(off):
+        box = lr.Box(tuple(np.add(PATCH.lower, off)), tuple(np.add(PATCH.upper, off)))
+        return lr.create_body(points + off, tets, fixed="left", loaded=box, matching="top",
+                              groups=groups, group_tags=tags)
+
+    b0 = body(shifted[0])
+    tris = b0.zones["matching"].triangles
+    assert np.isin(tris, b0.zones["fixed"].nodes).any(axis=1).sum() > 0
+    cloud = sample_on_triangles(points, tris, 300, np.random.default_rng(0)) + [0, 0, 0.002]
+    u = [SparseRegistration(body(off), material, reduced_operator=False).spring_baseline(
+        cloud + off, stiffness=3.0, rigid=False, max_iterations=3).displacement
+        for off in shifted]
+    scale = np.abs(u[0]).max()
+    assert 0 < scale < 0.01  # a 2 mm lift, no spurious pull
+    assert np.allclose(u[1], u[0], rtol=0, atol=1e-6 * scale)
 
 
 def test_spring_stiffness_is_the_models(setting):

@@ -58,6 +58,12 @@ def test_barycentric_and_tre():
 def test_bad_targets_are_refused(body):
     with pytest.raises(ValueError, match="targets"):
         TargetInterpolator(body, np.zeros((4, 2)))
+    # in millimetres on a mesh in metres: far outside, not extrapolated
+    inside = interior_points(body.input_points, input_tetrahedra(body), 5,
+                             np.random.default_rng(1), depth=0.0)
+    TargetInterpolator(body, inside)
+    with pytest.raises(ValueError, match="frame and units"):
+        TargetInterpolator(body, 1e3 * inside)
 
 
 @pytest.mark.mpi
