@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import json
 import logging
 import os
 import shlex
@@ -97,7 +98,8 @@ def _scene_options(p: argparse.ArgumentParser, track: bool) -> None:
                        help="continue an interrupted run of the same command from its last "
                        "completed step (kept in the hidden .OUT.partial-* folder)")
         g.add_argument("--truth", metavar="FILE",
-                       help="true forces (k x 3, .npy or text) drawn with --png")
+                       help="true forces (k x 3, .npy or text; in the clouds' frame, as the "
+                            "forces written are) drawn with --png")
     else:
         g.add_argument("--cloud", metavar="FILE",
                        help="point cloud (.txt .xyz .csv .npy .ply .vtk .vtp .vtu)")
@@ -342,6 +344,10 @@ class Settings:
             if values.get(k) is None:
                 values[k] = v
         self.__dict__.update(values)
+        for key in ("units", "mesh_units"):
+            if values.get(key) is not None and values[key] not in UNITS:
+                raise CLIError(f"{key.replace('_', '-')} must be one of "
+                               f"{', '.join(UNITS)}, got {values[key]!r}")
         self.length_scale = UNITS[self.units]
         self.mesh_scale = UNITS[values.get("mesh_units") or self.units]
         if not self.mesh:
@@ -396,6 +402,20 @@ class Settings:
         return {k: self.__dict__.get(k) for k in keys if self.__dict__.get(k) is not None}
 
 
+#: the sizes (bounding-box diagonal, m) a body may have: outside, the units are off
+BODY_SIZES = (1e-3, 10.0)
+
+
+def _input_files(values) -> list[str]:
+    """The files among option values (paths, lists of them), for `output_dir`."""
+    out = []
+    for v in values:
+        for p in (v if isinstance(v, (list, tuple)) else [v]):
+            if isinstance(p, (str, os.PathLike)) and os.path.isfile(p):
+                out.append(os.fspath(p))
+    return out
+
+
 def _context(label: str):
     """Prefix the message of a ValueError/OSError with the input it is about."""
     @contextlib.contextmanager
@@ -428,6 +448,14 @@ def build_model(st: Settings):
         raise CLIError(str(data))
     points, tets, groups, tags = data
     points = points * st.mesh_scale
+    size = float(np.linalg.norm(points.max(axis=0) - points.min(axis=0))) if len(points) else 0.0
+    if not BODY_SIZES[0] <= size <= BODY_SIZES[1]:
+        # a consistent mislabel (mesh and clouds in metres, said to be in mm) passes every
+        # other check, and the forces come out scaled by the unit's square
+        unit = st.__dict__.get("mesh_units") or st.units
+        raise CLIError(f"--mesh {st.mesh}: the body is {size:.3g} m across in {unit} (an organ "
+                       f"or phantom is {BODY_SIZES[0] * 1e3:g} mm to {BODY_SIZES[1]:g} m): are "
+                       "--units/--mesh-units right?")
     zones = {z: parse_zone(getattr(st, z), f"--{z}", st.length_scale)
              for z in ("fixed", "loaded", "matching")}
     try:
@@ -575,7 +603,8 @@ def cmd_register(args) -> int:
 
     st = Settings(args, track=False)
     comm = MPI.COMM_WORLD
-    with results.output_dir(st.out, force=st.force) as tmp:
+    with results.output_dir(st.out, force=st.force,
+                            inputs=_input_files(st.inputs().values())) as tmp:
         body, tets, model, control = build_model(st)
         if st.noise_m is not None:
             return _register_sparse(st, body, tets, model, control, tmp)
@@ -737,13 +766,23 @@ def cmd_track(args) -> int:
     out = Path(st.out).absolute()
     partial = comm.bcast(results.find_partial(out) if comm.rank == 0 else None, root=0)
     if st.resume and partial is None and out.exists() and not st.force:
+        # complete: of this command only if its inputs are these
+        done = None
+        if comm.rank == 0 and (out / "report.json").is_file():
+            done = json.loads((out / "report.json").read_text()).get("inputs")
+        done = comm.bcast(done, root=0)
+        if done is None:
+            raise CLIError(f"--resume: {st.out} is no result of liverreg track (no report.json)"
+                           "; drop --resume, or give another --out")
+        _same_inputs(st, done, _jsonified(results.describe_inputs(st.inputs())), out)
         if comm.rank == 0 and not st.quiet:
             print(f"--resume: {st.out} is complete (no interrupted run of it); nothing to do")
         return 0
     if partial is not None and not st.resume and comm.rank == 0 and not st.quiet:
         print(f"note: an interrupted run of {st.out} is in {partial}; --resume continues it",
               file=sys.stderr)
-    with results.output_dir(st.out, force=st.force, resume=st.resume) as tmp:
+    with results.output_dir(st.out, force=st.force, resume=st.resume,
+                            inputs=_input_files(st.inputs().values())) as tmp:
         body, tets, model, control = build_model(st)
         rigid = resolve_rigid(st, body, st.clouds[0])
         clouds = [read_cloud_model_frame(p, st, rigid) for p in st.clouds]
@@ -763,8 +802,9 @@ def cmd_track(args) -> int:
                                                 + np.nan_to_num(arrays["displacement"]))
             fields.append({"displacement": (positions - body.input_points) / s,
                            "positions": positions / s,
-                           "nodal_forces": np.asarray(arrays["nodal_forces"], float),
-                           "traction": results.traction_field(control, arrays["control"])})
+                           "nodal_forces": results.to_cloud_frame(rigid, arrays["nodal_forces"]),
+                           "traction": results.to_cloud_frame(
+                               rigid, results.traction_field(control, arrays["control"]))})
             csv.append(entry["step"], np.array(entry["force"], dtype=float),
                        entry["evaluations"], entry["iterations"], _float(entry["time_s"]),
                        _float(entry["misfit"]), entry["converged"])
@@ -780,7 +820,9 @@ def cmd_track(args) -> int:
             if k == 0:  # what a restart needs, before the first step is on disk
                 checkpoint.save_state({"inputs": inputs, **tracker.state()})
             entry = _jsonified({
-                "step": k, "cloud": path, "force": step.force, "moment": step.moment,
+                # in the clouds' frame, as the positions are (about its origin)
+                "step": k, "cloud": path, "force": results.to_cloud_frame(rigid, step.force),
+                "moment": results.moment_to_cloud_frame(rigid, step.moment, step.force),
                 "misfit": step.misfit, "rms": step.rms / s if step.rms is not None else None,
                 "evaluations": step.evaluations, "iterations": step.iterations,
                 "time_s": step.time, "reason": step.reason, "converged": bool(step.converged),
@@ -818,6 +860,7 @@ def cmd_track(args) -> int:
                       "warnings": warnings,
                       "units": {"length": st.units, "force": "N", "moment": "N m",
                                 "traction": "Pa"},
+                      "frame": "model" if rigid is None else "cloud",
                       "inputs": inputs, "versions": results.versions()}
             if done:
                 report["resumed_at_step"] = len(done)
@@ -863,19 +906,24 @@ def cmd_track(args) -> int:
     return 0
 
 
+def _same_inputs(st: Settings, old: dict, new: dict, where, what: str = "") -> None:
+    """Refuse to resume a run of other inputs (the scene file's name aside)."""
+    old = {k: v for k, v in old.items() if k != "scene"}
+    new = {k: v for k, v in new.items() if k != "scene"}
+    if old != new:
+        differ = sorted(k for k in old.keys() | new.keys() if old.get(k) != new.get(k))
+        raise CLIError(f"--resume: the {what}run in {where} had other inputs "
+                       f"({', '.join(differ)} differ); give the same command, or drop "
+                       "--resume to start again")
+
+
 def _resume(st: Settings, checkpoint, inputs: dict, tracker, first_cloud) -> list:
     """The completed steps of an interrupted run, with the tracker put back as it was."""
 
     state = checkpoint.load_state()
     if state is None:
         return []
-    old = {k: v for k, v in state["inputs"].items() if k != "scene"}
-    new = {k: v for k, v in inputs.items() if k != "scene"}
-    if old != new:
-        differ = sorted(k for k in old.keys() | new.keys() if old.get(k) != new.get(k))
-        raise CLIError(f"--resume: the interrupted run in {checkpoint.dir.parent} had other "
-                       f"inputs ({', '.join(differ)} differ); give the same command, or drop "
-                       "--resume to start again")
+    _same_inputs(st, state["inputs"], inputs, checkpoint.dir.parent, "interrupted ")
     done = checkpoint.load_steps()[:len(st.clouds)]
     if not done:
         return []
@@ -903,10 +951,11 @@ def cmd_synth(args) -> int:
     s = UNITS[args.units]
     mesh = args.mesh or str(ROOT / "meshes" / "phantom.msh")
     lo, hi = parse_floats(args.coverage, 2, "--coverage")
-    if args.noise < 0:
-        raise CLIError(f"--noise must be >= 0, got {args.noise}")
+    if not (np.isfinite(args.noise) and args.noise >= 0):
+        raise CLIError(f"--noise must be finite and >= 0, got {args.noise}")
     comm = MPI.COMM_WORLD
-    with results.output_dir(args.out, force=args.force) as tmp:
+    with results.output_dir(args.out, force=args.force,
+                            inputs=_input_files(vars(args).values())) as tmp:
         with _context(f"--mesh {mesh}"):
             body = lr.load_mesh(mesh)
         with _context("--material/--young/--poisson"):

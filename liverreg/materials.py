@@ -12,6 +12,7 @@ import logging
 import numbers
 from dataclasses import dataclass
 
+import numpy as np
 import ufl
 
 log = logging.getLogger("liverreg")
@@ -41,8 +42,8 @@ class Material:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, numbers.Real):
                 raise ValueError(f"{name} must be a number, got {v!r}")
-        if not self.E > 0:
-            raise ValueError(f"Young's modulus E must be positive, got {self.E}")
+        if not (self.E > 0 and np.isfinite(self.E)):
+            raise ValueError(f"Young's modulus E must be positive and finite, got {self.E}")
         if not 0 <= self.nu < 0.5:
             raise ValueError(f"Poisson's ratio nu must be in [0, 0.5), got {self.nu}")
         if self.nu > NEARLY_INCOMPRESSIBLE:

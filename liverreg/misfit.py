@@ -371,8 +371,14 @@ class Misfit:
                                      u_local[self._dofs])
 
     def surface_value_and_gradient(self, u_match: np.ndarray) -> tuple[float, np.ndarray]:
-        """J and dJ/du on the matching nodes (n_match, 3), given their displacement."""
+        """J and dJ/du on the matching nodes (n_match, 3), given their displacement.
+
+        Raises:
+            ValueError: on a displacement that is not finite (no closest point).
+        """
         X = np.ascontiguousarray(self.reference + u_match)
+        if not np.all(np.isfinite(X)):
+            raise ValueError("the matching surface's displacement is not finite")
         near, hit = self._near, None
         if near is not None:
             delta = _moved(X, near.Xa)

@@ -103,7 +103,8 @@ _SPLIT = re.compile(r"[\s,;]+")
 
 def _read_text(path: str) -> np.ndarray:
     rows, header, first = [], None, None
-    with open(path, encoding="utf-8", errors="replace") as f:
+    # (utf-8-sig: a byte-order mark, as spreadsheets write, is no part of the first line)
+    with open(path, encoding="utf-8-sig", errors="replace") as f:
         for lineno, line in enumerate(f, 1):
             s = line.strip()
             if not s or s.startswith("#") or s.startswith("//"):
@@ -112,7 +113,8 @@ def _read_text(path: str) -> np.ndarray:
             try:
                 values = [float(t) for t in fields]
             except ValueError:
-                if rows or header is not None:
+                # a header names columns: a line with a number in it is a bad data line
+                if rows or header is not None or any(_is_number(t) for t in fields):
                     raise CloudError(f"line {lineno} is not numbers: {s[:60]!r}") from None
                 header = [t.strip().strip('"').lower() for t in fields]
                 continue
@@ -125,12 +127,24 @@ def _read_text(path: str) -> np.ndarray:
     if not rows:
         raise CloudError("the point cloud is empty (no data line)")
     data = np.array(rows, dtype=float)
+    if header is not None and {"x", "y", "z"} <= set(header):
+        # the header's order, whatever the column count (z y x is no x y z)
+        if len(header) != data.shape[1]:
+            raise CloudError(f"the header names {len(header)} columns, the data lines have "
+                             f"{data.shape[1]}")
+        return data[:, [header.index(c) for c in "xyz"]]
     if data.shape[1] == 3:
         return data
-    if header is not None and {"x", "y", "z"} <= set(header) and len(header) == data.shape[1]:
-        return data[:, [header.index(c) for c in "xyz"]]
     raise CloudError(f"{data.shape[1]} columns; expected 3 (x y z), or a header line naming "
                      "the x, y and z columns")
+
+
+def _is_number(t: str) -> bool:
+    try:
+        float(t)
+    except ValueError:
+        return False
+    return True
 
 
 # -- PLY -------------------------------------------------------------------------------

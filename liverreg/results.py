@@ -38,7 +38,7 @@ import shutil
 import sys
 import tempfile
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -59,7 +59,8 @@ class OutputExistsError(FileExistsError):
 # -- the folder ------------------------------------------------------------------------
 @contextlib.contextmanager
 def output_dir(path: str | os.PathLike, force: bool = False,
-               comm: MPI.Comm = MPI.COMM_WORLD, resume: bool = False) -> Iterator[Path]:
+               comm: MPI.Comm = MPI.COMM_WORLD, resume: bool = False,
+               inputs: Iterable[str | os.PathLike] = ()) -> Iterator[Path]:
     """Write a result folder atomically: yields a temporary folder, renamed to ``path``.
 
     On an exception the temporary folder is removed and ``path`` is left as it
@@ -71,10 +72,14 @@ def output_dir(path: str | os.PathLike, force: bool = False,
     Args:
         resume: continue in the newest partial folder of ``path`` that holds a
             checkpoint (`find_partial`), if there is one; else start a new one.
+        inputs: the files the run reads: ``force`` never replaces a folder that
+            holds one of them.
 
     Raises:
         OutputExistsError: ``path`` exists (and is not an empty folder) and
-            ``force`` is False; checked before anything is written.
+            ``force`` is False; or ``force`` would replace a folder that is not a
+            result folder (no `RESULT_MARKERS` file), that holds an input, or that
+            holds the working folder. Checked before anything is written.
     """
     path = Path(path).absolute()
     tmp, error = None, None
@@ -84,12 +89,14 @@ def output_dir(path: str | os.PathLike, force: bool = False,
             if old is not None:
                 tmp = str(old)
             else:
-                if path.exists() and not force and not (path.is_dir()
-                                                        and not any(path.iterdir())):
+                empty = path.is_dir() and not any(path.iterdir())
+                if path.exists() and not force and not empty:
                     raise OutputExistsError(f"{path} exists; replace it with --force "
                                             "(force=True in Python)")
                 if path.exists() and not path.is_dir():
                     raise OutputExistsError(f"{path} exists and is not a folder")
+                if path.exists() and not empty:
+                    _check_replaceable(path, inputs)
                 path.parent.mkdir(parents=True, exist_ok=True)
                 tmp = tempfile.mkdtemp(prefix=f".{path.name}.partial-", dir=path.parent)
         except OSError as e:
@@ -132,6 +139,26 @@ def output_dir(path: str | os.PathLike, force: bool = False,
 
 #: the subfolder of a partial result folder that holds the completed steps of a sequence
 CHECKPOINT = "checkpoint"
+#: a folder holding one of these is a result folder, which ``force`` may replace
+RESULT_MARKERS = ("report.json", "case.json")
+
+
+def _check_replaceable(path: Path, inputs) -> None:
+    """Refuse to replace (``force``) anything but a result folder that holds neither an
+    input of the run nor the working folder: its whole content goes."""
+    real = path.resolve()
+    here = Path.cwd().resolve()
+    if here == real or real in here.parents:
+        raise OutputExistsError(f"{path} holds the working folder: it is never replaced; "
+                                "give another output folder")
+    for f in inputs:
+        if real in Path(f).resolve().parents:
+            raise OutputExistsError(f"{path} holds an input of this run ({f}): it is never "
+                                    "replaced; give another output folder")
+    if not any((path / m).is_file() for m in RESULT_MARKERS):
+        raise OutputExistsError(f"{path} is not a liverreg result folder (no "
+                                f"{' or '.join(RESULT_MARKERS)}): --force replaces only "
+                                "those; give another output folder")
 
 
 def _has_checkpoint(d: Path) -> bool:
@@ -336,6 +363,23 @@ def write_series_xdmf(path: str | os.PathLike, points: np.ndarray, tets: np.ndar
 
 
 # -- one registration ------------------------------------------------------------------
+def to_cloud_frame(rigid: np.ndarray | None, vectors) -> np.ndarray:
+    """Vectors (..., 3) of the model's frame (forces, tractions) in the cloud's: turned
+    by the rotation of the model-to-cloud ``rigid``; as they are without one."""
+    v = np.asarray(vectors, dtype=float)
+    return v if rigid is None else v @ np.asarray(rigid, dtype=float)[:3, :3].T
+
+
+def moment_to_cloud_frame(rigid: np.ndarray | None, moment, force) -> np.ndarray:
+    """A moment about the model frame's origin (of the resultant ``force``) as the
+    moment about the cloud frame's origin: R m + t x R f for ``rigid`` = (R, t)."""
+    m = np.asarray(moment, dtype=float)
+    if rigid is None:
+        return m
+    T = np.asarray(rigid, dtype=float)
+    return T[:3, :3] @ m + np.cross(T[:3, 3], T[:3, :3] @ np.asarray(force, dtype=float))
+
+
 def registration_report(result, control, cloud: np.ndarray | None = None,
                         rigid: np.ndarray | None = None, length_scale: float = 1.0,
                         length_unit: str = "m", inputs: dict | None = None,
@@ -344,14 +388,18 @@ def registration_report(result, control, cloud: np.ndarray | None = None,
 
     Args:
         cloud: the registered cloud in the model's frame (metres), for the RMS.
-        rigid: the 4x4 model-to-cloud transform composed into the positions.
+        rigid: the 4x4 model-to-cloud transform composed into every output: positions,
+            force, moment (about the cloud frame's origin) and tractions are in the
+            cloud's frame; ``elastic_displacement`` stays in the model's.
         length_scale: metres per output unit (1e-3 for mm).
     """
     body = control.body
     s = 1.0 / length_scale
+    force = to_cloud_frame(rigid, result.force)
     report = {
-        "force": result.force, "force_norm": float(np.linalg.norm(result.force)),
-        "moment": control.moment(result.control),
+        "force": force, "force_norm": float(np.linalg.norm(result.force)),
+        "moment": moment_to_cloud_frame(rigid, control.moment(result.control), result.force),
+        "frame": "model" if rigid is None else "cloud (elastic_displacement: model)",
         "misfit_start": result.history[0].objective if result.history else None,
         "misfit_end": result.misfit, "objective_end": result.objective,
         "iterations": result.iterations, "evaluations": result.evaluations,
@@ -393,8 +441,8 @@ def result_fields(result, control, rigid: np.ndarray | None = None,
         "displacement": (positions - X) / length_scale,
         "positions": positions / length_scale,
         "elastic_displacement": u / length_scale,
-        "nodal_forces": np.asarray(result.nodal_forces, dtype=float),
-        "traction": traction_field(control, result.control),
+        "nodal_forces": to_cloud_frame(rigid, result.nodal_forces),
+        "traction": to_cloud_frame(rigid, traction_field(control, result.control)),
     }
 
 

@@ -473,7 +473,9 @@ class SparseResult:
         reason: why the elastic stage stopped.
         control, traction, nodal_forces, force: the load found (optimal control:
             traction on the control nodes, nodal forces in input order, resultant;
-            springs: the spring forces).
+            springs: the spring forces), in the model frame, as ``displacement``
+            (`liverreg.results.to_cloud_frame` turns them into the cloud's, as the
+            command line writes them).
         time, timings: wall-clock seconds, in total and per stage.
         registration: the `RegistrationResult` of the elastic stage, if any.
     """

@@ -284,8 +284,8 @@ def generate_sparse_case(body: Body, material: Material, seed: int,
     lo, hi = coverage
     if not 0 < lo <= hi <= 1:
         raise ValueError(f"coverage must be a band 0 < low <= high <= 1, got {coverage}")
-    if noise < 0 or not 0 < peak[0] <= peak[1]:
-        raise ValueError("noise must be >= 0 and peak a positive band")
+    if not (np.isfinite(noise) and noise >= 0) or not 0 < peak[0] <= peak[1]:
+        raise ValueError("noise must be finite and >= 0, and peak a positive band")
     if peak_of not in ("deformation", "displacement"):
         raise ValueError(f"peak_of must be 'deformation' or 'displacement', got {peak_of!r}")
     for z in ("fixed", "loaded", "matching"):
@@ -310,10 +310,12 @@ def generate_sparse_case(body: Body, material: Material, seed: int,
     s_prev, p_prev = 0.0, 0.0
     for _ in range(20):
         p = measure(s)
-        if abs(p - target_peak) <= 1e-3 * target_peak:
-            break
+        if abs(p - target_peak) <= 1e-3 * target_peak or p == p_prev:
+            break  # (at the peak sought, or no secant to take)
         s_new = s + (target_peak - p) * (s - s_prev) / (p - p_prev)
         s_prev, p_prev, s = s, p, max(s_new, 0.5 * s)
+    else:
+        measure(s)  # the state of the last scale, which the case is made of
     c = s * c
     u = body.to_input_order(model.u.x.array.reshape(-1, 3))
     X = P + u

@@ -133,8 +133,18 @@ def test_permuted_mesh_and_rigid_transform(case, run_m):
     expected = ref["positions"][perm] @ T[:3, :3].T + T[:3, 3]
     assert np.allclose(got["positions"], expected, atol=1e-9)
     assert np.allclose(got["displacement"], expected - case["points"][perm], atol=1e-9)
-    assert np.allclose(got["nodal_forces"], ref["nodal_forces"][perm], atol=1e-9)
-    assert np.allclose(got["report"]["force"], ref["report"]["force"], atol=1e-9)
+    # forces, moment and tractions in the cloud's frame too: the same, turned (the moment
+    # about the cloud frame's origin)
+    R, t = T[:3, :3], T[:3, 3]
+    assert np.allclose(got["nodal_forces"], ref["nodal_forces"][perm] @ R.T, atol=1e-9)
+    f = np.array(ref["report"]["force"])
+    assert np.allclose(got["report"]["force"], R @ f, atol=1e-9)
+    assert np.allclose(got["report"]["moment"], R @ np.array(ref["report"]["moment"])
+                       + np.cross(t, R @ f), atol=1e-9)
+    x = meshio.read(d / "p" / "result.xdmf").point_data["traction"]
+    x_ref = meshio.read(d / "m" / "result.xdmf").point_data["traction"]
+    assert np.allclose(x, x_ref[perm] @ R.T, atol=1e-6)
+    assert got["report"]["frame"].startswith("cloud") and ref["report"]["frame"] == "model"
     assert np.allclose(got["report"]["rigid_transform"], T)
 
 
@@ -247,8 +257,15 @@ def test_error_messages(case, capsys, tmp_path):
     base = ["register", "--mesh", mesh, "--loaded", LOADED, "--fixed", "left", "--matching",
             "top", "--cloud", d / "cloud.txt", "--young", 5000]
     (tmp_path / "T.txt").write_text("1 0 0 0\n0 2 0 0\n0 0 1 0\n0 0 0 1\n")
+    (tmp_path / "cm.toml").write_text(f'mesh = "{mesh}"\ncloud = "{d / "cloud.txt"}"\n'
+                                      'units = "cm"\nyoung = 5000\n')
     for args, words in [
         (base + ["--out", d / "m"], ["exists", "--force"]),
+        (base + ["--out", d, "--force"], ["holds an input"]),  # the cloud is in it
+        # metres said to be millimetres: consistent, but the body is 0.1 mm across
+        (base + ["--out", tmp_path / "a", "--units", "mm"], ["--units/--mesh-units"]),
+        (["register", "--scene", tmp_path / "cm.toml", "--out", tmp_path / "a"],
+         ["units must be one of", "'cm'"]),
         (base[:-2] + ["--out", tmp_path / "a"], ["--young"]),
         (base + ["--out", tmp_path / "a", "--fixed", "lft"], ["lft", "physical group"]),
         (base + ["--out", tmp_path / "a", "--fixed", "tag:99"], ["tag 99"]),

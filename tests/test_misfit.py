@@ -136,6 +136,17 @@ def test_bad_inputs(cap, kwargs, message):
         lr.Misfit(cap, **kwargs)
 
 
+@pytest.mark.parametrize("bad", [np.nan, np.inf])
+def test_a_displacement_that_is_not_finite_is_refused(cap, bad):
+    """(It used to send the subset's choice into an endless doubling of its radius.)"""
+    tris = cap.zones["matching"].triangles
+    mf = lr.Misfit(cap, cap.input_points[np.unique(tris)][:20])
+    u = np.zeros((len(mf.nodes), 3))
+    u[0, 0] = bad
+    with pytest.raises(ValueError, match="not finite"):
+        mf.surface_value_and_gradient(u)
+
+
 def test_missing_cloud_file(cap, tmp_path):
     with pytest.raises(FileNotFoundError):
         lr.Misfit(cap, tmp_path / "none.txt")

@@ -96,7 +96,13 @@ def test_every_format_reads_back(tmp_path):
     (tmp_path / "d.csv").write_text("id,z,x,y,intensity\n" + "\n".join(
         f"{i},{r[2]!r},{r[0]!r},{r[1]!r},7" for i, r in enumerate(PL)))
     np.save(tmp_path / "e.npy", P)
-    cases.update({n: 1e-15 for n in ("a.txt", "b.csv", "c.xyz", "d.csv", "e.npy")})
+    # three columns in another order, and a spreadsheet's byte-order mark
+    (tmp_path / "f.csv").write_text("z,y,x\n" + "\n".join(
+        f"{r[2]!r},{r[1]!r},{r[0]!r}" for r in PL))
+    (tmp_path / "g.csv").write_bytes(b"\xef\xbb\xbf" + "\n".join(
+        ",".join(map(repr, r)) for r in PL).encode())
+    cases.update({n: 1e-15 for n in ("a.txt", "b.csv", "c.xyz", "d.csv", "e.npy", "f.csv",
+                                     "g.csv")})
     for fmt in ("ascii", "binary_little_endian", "binary_big_endian"):
         _ply(tmp_path / f"{fmt}.ply", fmt, extra_face=True)
         _ply(tmp_path / f"{fmt}-ff.ply", fmt, face_first=True)
@@ -133,6 +139,8 @@ def test_every_format_reads_back(tmp_path):
     ("1 2 3\nnan 1 2\n", "non-finite"),
     ("1 2 3\n1 inf 2\n", "non-finite"),
     ("1 2 3 4 5 6\n", "6 columns"),
+    ("1 2 n/a\n4 5 6\n", "line 1 is not numbers"),  # a bad first line, no header
+    ("x y z i\n1 2 3\n", "header names 4 columns"),
 ])
 def test_bad_text_clouds(tmp_path, content, message):
     path = tmp_path / "bad.txt"

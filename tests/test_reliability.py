@@ -176,6 +176,11 @@ def test_track_killed_then_resumed(tmp_path):
                            capture_output=True, text=True, env=env, timeout=300)
     assert again.returncode == 0 and "nothing to do" in again.stdout, again.stderr
     assert results.file_hash(out / "report.json") == before
+    # complete, but of other inputs: refused, not called done
+    other = subprocess.run(_cmd(args[:-1] + ["--resume"]), capture_output=True, text=True,
+                           env=env, timeout=300)
+    assert other.returncode != 0 and "other inputs" in other.stderr, other.stderr
+    assert results.file_hash(out / "report.json") == before
 
 
 # -- MPI -----------------------------------------------------------------------------------

@@ -41,10 +41,14 @@ def test_saved_result_reads_back(registration, tmp_path):
     pos = (X + result.displacement) @ rigid[:3, :3].T + rigid[:3, 3]
     assert np.allclose(back["positions"], 1e3 * pos)
     assert np.allclose(back["displacement"], 1e3 * (pos - X))
-    assert np.allclose(back["nodal_forces"], result.nodal_forces)
+    # forces, moment (about the origin) and tractions in the cloud's frame, as positions
+    R, t = rigid[:3, :3], rigid[:3, 3]
+    assert np.allclose(back["nodal_forces"], result.nodal_forces @ R.T)
     rep = back["report"]
-    assert np.allclose(rep["force"], result.force)
-    assert np.allclose(rep["moment"], control.moment(result.control))
+    assert np.allclose(rep["force"], R @ result.force)
+    assert np.allclose(rep["moment"], R @ control.moment(result.control)
+                       + np.cross(t, R @ result.force))
+    assert rep["frame"].startswith("cloud")
     assert rep["success"] is result.success and rep["iterations"] == result.iterations
     assert rep["misfit_start"] > rep["misfit_end"] == pytest.approx(result.misfit)
     assert rep["rms_end"] < 1e-2 * rep["rms_start"]  # mm, the elastic fit is near exact
@@ -57,9 +61,9 @@ def test_saved_result_reads_back(registration, tmp_path):
     m = meshio.read(out / "result.xdmf")
     assert np.allclose(m.points, 1e3 * X)
     assert np.allclose(m.point_data["displacement"], back["displacement"])
-    assert np.allclose(m.point_data["nodal_forces"], result.nodal_forces)
-    t = m.point_data["traction"]
-    assert np.allclose(t[control.nodes], result.control.reshape(-1, 3))
+    assert np.allclose(m.point_data["nodal_forces"], result.nodal_forces @ R.T)
+    traction = m.point_data["traction"]
+    assert np.allclose(traction[control.nodes], result.control.reshape(-1, 3) @ R.T)
     zones = m.point_data["zones"]
     assert np.all(zones[body.zones["fixed"].nodes] & 1) and np.all(zones[control.nodes] & 2)
     file_tets = lr.read_mesh_file(path)[1]
@@ -85,6 +89,38 @@ def test_output_folder_is_atomic(registration, tmp_path):
     lr.save_result(out, result, control, force=True)
     assert not (out / "stale.txt").exists()  # replaced as a whole
     assert sorted(p.name for p in tmp_path.iterdir()) == ["r"]
+
+
+def test_force_replaces_only_a_result_folder_without_inputs(tmp_path, monkeypatch):
+    """``force`` replaces a folder as a whole: never one that is not a result folder,
+    holds an input of the run, or holds the working folder (the user's data would go)."""
+    data = tmp_path / "data"
+    data.mkdir()
+    (data / "cloud.txt").write_text("0 0 0\n")
+    (data / "notes.txt").write_text("mine")
+
+    def replace(path, **kw):
+        with results.output_dir(path, force=True, **kw) as tmp:
+            (tmp / "report.json").write_text("{}")
+
+    (tmp_path / "report.json").write_text("{}")  # a result folder, holding data/
+    for path, kw, words in [
+        (data, {}, "not a liverreg result folder"),
+        (tmp_path, {"inputs": [data / "cloud.txt"]}, "holds an input"),
+    ]:
+        with pytest.raises(results.OutputExistsError, match=words):
+            replace(path, **kw)
+        assert (data / "cloud.txt").exists() and (data / "notes.txt").exists()
+    monkeypatch.chdir(data)
+    (data / "report.json").write_text("{}")
+    with pytest.raises(results.OutputExistsError, match="working folder"):
+        replace(data)
+    with pytest.raises(results.OutputExistsError, match="working folder"):
+        replace(tmp_path)
+    assert (data / "notes.txt").exists()
+    monkeypatch.chdir(tmp_path.parent)
+    replace(data)  # a result folder now, holding no input of this run: replaced
+    assert sorted(p.name for p in data.iterdir()) == ["report.json"]
 
 
 def test_write_xdmf_is_in_input_order(registration, tmp_path):
