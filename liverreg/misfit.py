@@ -358,6 +358,8 @@ class Misfit:
         self._gather = (5 * counts, 5 * starts)
         self._near = near  # the triangles near the cloud, with their tree (chosen at first use)
         self.last = None  # details of the last evaluation, for diagnostics
+        #: counts the clouds observed: a functional's cached values are this one's
+        self.version = getattr(self, "version", -1) + 1
 
     def surface_displacement(self, u_local: np.ndarray) -> np.ndarray:
         """Displacement (n_match, 3) of the matching nodes, on every rank.

@@ -61,12 +61,13 @@ class ReducedFunctional:
         if reduced_operator is True and not model.material.is_linear:
             raise ValueError("the reduced operator is exact only for a linear material")
         self.model, self.control, self.misfit = model, control, misfit
-        self.regularisation = regularisation
+        self._regularisation = regularisation
         self.evaluations = 0
         self.timings = {"setup": 0.0, "forward": 0.0, "misfit": 0.0, "adjoint": 0.0}
         # value, gradient and the misfit's details (`Misfit.last`) the evaluation left
         self._cache: OrderedDict[bytes, tuple[float, np.ndarray, dict]] = OrderedDict()
         self._cache_size = cache_size
+        self._cloud = misfit.version  # the misfit's cloud the cache is of
         self._state = None  # the control the model's state was last solved for
         # the equilibria of the recent evaluations (nonlinear model): they do not
         # depend on the cloud, so a new cloud keeps them; `evaluate` and `displacement`
@@ -161,9 +162,22 @@ class ReducedFunctional:
         local[: du.size] = du
         return self.misfit.surface_displacement(local.reshape(-1, 3))
 
+    @property
+    def regularisation(self):
+        """The regularisation R of Phi = J + R (None: none)."""
+        return self._regularisation
+
+    @regularisation.setter
+    def regularisation(self, value) -> None:
+        self._regularisation = value
+        self._cache.clear()  # the cached values are those of the old Phi
+
     def evaluate(self, c: np.ndarray) -> tuple[float, np.ndarray]:
         """Phi(c) and its derivative dPhi/dc (Euclidean, control vector)."""
         c = self.control.check(c)
+        if self.misfit.version != self._cloud:  # another cloud, set on the misfit itself
+            self._cache.clear()
+            self._cloud = self.misfit.version
         key = c.tobytes()
         if key in self._states:
             self._states.move_to_end(key)  # an iterate asked for again stays kept

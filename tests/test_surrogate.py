@@ -180,6 +180,24 @@ def test_the_projections_at_a_control_are_its_own_after_evaluations_elsewhere(
     assert f.projections(c) is last and rf.misfit.queries == queries  # kept with c now
 
 
+@pytest.mark.parametrize("material", ["neohookean", "linear"])
+def test_a_reduced_functional_answers_for_its_current_cloud_and_regularisation(box_mesh,
+                                                                              material):
+    """Its cache holds values of one Phi: a cloud set on the misfit itself, or another
+    regularisation, gives the new Phi's values, as a fresh functional does."""
+    rf, c_true = _scene(box_mesh, material)
+    c = 0.7 * c_true
+    v0, _ = rf.evaluate(c)
+    moved = rf.misfit.points + np.array([0.0, 0.0, 1e-3])
+    rf.misfit.set_points(moved)  # not through rf.set_points
+    fresh = lr.ReducedFunctional(rf.model, rf.control, lr.Misfit(rf.model.body, moved))
+    assert rf.evaluate(c)[0] == pytest.approx(fresh.evaluate(c)[0], rel=1e-12) != v0
+    v1 = rf.evaluate(c)[0]
+    rf.regularisation = lr.Regularisation(alpha=1e-3)
+    r, _ = rf.control.regularisation(rf.regularisation, c)
+    assert r > 0 and rf.evaluate(c)[0] == pytest.approx(v1 + r, rel=1e-12)
+
+
 def test_a_search_on_a_rebased_linearisation_stops_at_a_negative_prediction(box_mesh):
     """A rebased linearisation's linear correction is unbounded below: the tracker's
     search on it stops at the first iterate where it predicts Phi < 0, which Phi
