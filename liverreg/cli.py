@@ -958,6 +958,11 @@ def cmd_synth(args) -> int:
                             inputs=_input_files(vars(args).values())) as tmp:
         with _context(f"--mesh {mesh}"):
             body = lr.load_mesh(mesh)
+            missing = [z for z in ("fixed", "loaded", "matching") if z not in body.zones]
+            if missing:  # the generator needs them, named by the mesh's physical groups
+                raise CLIError(f"--mesh {mesh}: no {', '.join(missing)} zone (no physical "
+                               f"group of that name): synth needs fixed, loaded (the hidden "
+                               "face) and matching (the seen face)")
         with _context("--material/--young/--poisson"):
             mat = lr.material(MATERIAL_NAMES[args.material], args.young, args.poisson)
         with _context("--coverage/--noise"):

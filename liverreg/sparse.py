@@ -689,7 +689,9 @@ class SparseRegistration:
             # the rigid fit's residual bounds the noise floor from above: 6 parameters
             # fit m points, so E[RMS^2] >= sigma^2 (1 - 6/m); a registration that fits
             # worse than that has not yet reached the noise
-            fit = r if r is not None else self.align(cloud, True, **(icp_options or {}))[1]
+            # (from the given pose, when there is one: an ICP from afar can end elsewhere)
+            fit = r if r is not None else self.align(
+                cloud, True, **{"init": T, **(icp_options or {})})[1]
             robust = (misfit_options.get("loss", "l2") != "l2"
                       or misfit_options.get("weights") is not None)
             # (with a robust loss the ICP's own inliers, as the stop counts only the fitted)

@@ -280,6 +280,7 @@ def test_error_messages(case, capsys, tmp_path):
          ["--max-traction", "h1"]),
         (["register", "--scene", tmp_path / "none.toml", "--out", tmp_path / "a"], ["none.toml"]),
         (["demo", "nosuch"], ["unknown demo"]),
+        (["synth", "--mesh", mesh, "--out", tmp_path / "a"], ["no fixed, loaded, matching zone"]),
     ]:
         code, err = _main(capsys, *args)
         assert code != 0, args
