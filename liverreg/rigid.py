@@ -26,6 +26,7 @@ outliers (spurious points, instruments) do not pull the alignment.
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass, field
 
 import igl
@@ -118,7 +119,12 @@ def kabsch(source: np.ndarray, target: np.ndarray, weights=None) -> np.ndarray:
     ct = w @ target / w.sum()
     if len(source) < 3:
         return compose(np.eye(3), ct - cs)
-    rot, _ = Rotation.align_vectors(target - ct, source - cs, weights=w)
+    with warnings.catch_warnings():
+        # point sets on a line (an ICP's far trial) have no unique rotation: scipy says
+        # so (>= 1.11) and returns one of the least-squares answers, which serves
+        warnings.filterwarnings("ignore", "Optimal rotation is not uniquely",
+                                category=UserWarning)
+        rot, _ = Rotation.align_vectors(target - ct, source - cs, weights=w)
     R = rot.as_matrix()
     return compose(R, ct - R @ cs)
 
