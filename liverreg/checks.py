@@ -99,7 +99,8 @@ def check_cloud(cloud: np.ndarray, surface_points: np.ndarray, triangles: np.nda
     if not (1 / SCALE_MISMATCH**2 <= ratio <= SCALE_MISMATCH):
         guess = ""
         if 300 <= ratio <= 3000:
-            guess = " (is it in millimetres while the mesh is in metres? give units='mm')"
+            guess = (" (is it in millimetres while the mesh is in metres? say so: units='mm',"
+                     " or --units mm with --mesh-units m)")
         elif 1 / 3000 <= ratio <= 1 / 300:
             guess = " (is it in metres while the mesh is in millimetres?)"
         raise CloudError(f"{name} is {ratio:.3g} times the size of the matching surface"

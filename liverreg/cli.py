@@ -399,7 +399,10 @@ class Settings:
         keys = ["scene", "mesh", "fixed", "loaded", "matching", "cloud", "clouds", "truth",
                 "material", "young", "poisson", "control", "max_traction", "rigid", "max_iter",
                 "gtol_rel", "petsc_options", "units", "mesh_units"]
-        return {k: self.__dict__.get(k) for k in keys if self.__dict__.get(k) is not None}
+        out = {k: self.__dict__.get(k) for k in keys if self.__dict__.get(k) is not None}
+        if out.get("mesh_units") == out.get("units"):  # said or not, the same run
+            out.pop("mesh_units", None)
+        return out
 
 
 #: the sizes (bounding-box diagonal, m) a body may have: outside, the units are off

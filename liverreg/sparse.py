@@ -608,7 +608,14 @@ class SparseRegistration:
         cloud = load_points(cloud)
         T, r = self.align(cloud, rigid, **icp_options)
         u = np.zeros((self.body.n_input, 3))
-        hist = [r.rms_all] if r is not None else []
+        if r is not None:
+            hist = [r.rms_all]
+        else:  # the pose given (or none): the cloud's distance to the surface there
+            y = apply_transform(invert(T), cloud)
+            d2, _, _ = igl.point_mesh_squared_distance(
+                y, np.ascontiguousarray(self.body.input_points[self.surface_nodes]),
+                self.surface_triangles)
+            hist = [float(np.sqrt(np.mean(d2)))]
         dt = time.perf_counter() - t
         return self._result("rigid", T, r, u, rms_history=hist, time=dt,
                             timings={"rigid": dt}, reason="rigid only")

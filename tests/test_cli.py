@@ -293,6 +293,19 @@ def test_error_messages(case, capsys, tmp_path):
     assert cli.main(["--version"]) == 0 and lr.__version__ in capsys.readouterr().out
 
 
+def test_a_mesh_unit_said_or_not_is_the_same_run(tmp_path):
+    """--mesh-units equal to --units changes nothing: the inputs a resume compares (and
+    the report keeps) are the same either way."""
+    base = ["track", "--mesh", "m.msh", "--clouds", "c.txt", "--young", "5000",
+            "--out", str(tmp_path / "o"), "--units", "mm"]
+    said, unsaid = (cli.Settings(cli.build_parser().parse_args(a), track=True).inputs()
+                    for a in (base + ["--mesh-units", "mm"], base))
+    assert said == unsaid
+    other = cli.Settings(cli.build_parser().parse_args(base + ["--mesh-units", "m"]),
+                         track=True).inputs()
+    assert other != unsaid and other["mesh_units"] == "m"
+
+
 def test_help_and_mesh_command(capsys, tmp_path):
     for sub in ("register", "track", "synth", "mesh", "demo"):
         assert cli.main([sub, "--help"]) == 0

@@ -56,6 +56,18 @@ def test_optimal_control_beats_rigid_on_a_clean_case(setting):
     assert np.allclose(res.nodal_forces.sum(axis=0), res.force)
 
 
+def test_rigid_only_reports_its_rms_distance_for_any_pose(setting):
+    """With the pose given (or none), the rigid-only result still has the cloud's RMS
+    distance to the surface there; the ICP's fit is at least as close."""
+    gen, gm, sr = setting
+    case = generate_sparse_case(gen, MATERIAL, seed=4, coverage=(0.36, 0.44), model=gm)
+    none = sr.rigid_only(case.cloud, rigid=False).rms
+    given = sr.rigid_only(case.cloud, rigid=np.eye(4)).rms
+    fitted = sr.rigid_only(case.cloud).rms
+    assert np.isfinite(none) and none > 0 and given == none
+    assert fitted <= none
+
+
 @pytest.mark.parametrize("whiteness", [False, True])
 def test_noise_aware_stop_ends_before_fitting_the_noise(setting, whiteness):
     gen, gm, sr = setting
