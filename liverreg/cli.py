@@ -456,9 +456,9 @@ def build_model(st: Settings):
         # a consistent mislabel (mesh and clouds in metres, said to be in mm) passes every
         # other check, and the forces come out scaled by the unit's square
         unit = st.__dict__.get("mesh_units") or st.units
-        raise CLIError(f"--mesh {st.mesh}: the body is {size:.3g} m across in {unit} (an organ "
-                       f"or phantom is {BODY_SIZES[0] * 1e3:g} mm to {BODY_SIZES[1]:g} m): are "
-                       "--units/--mesh-units right?")
+        raise CLIError(f"--mesh {st.mesh}: read in {unit}, the body is {size:.3g} m across (an "
+                       f"organ or phantom is {BODY_SIZES[0] * 1e3:g} mm to {BODY_SIZES[1]:g} m): "
+                       "are --units/--mesh-units right?")
     zones = {z: parse_zone(getattr(st, z), f"--{z}", st.length_scale)
              for z in ("fixed", "loaded", "matching")}
     try:
