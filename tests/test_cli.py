@@ -252,7 +252,7 @@ def _main(capsys, *args) -> tuple[int, str]:
     return code, err
 
 
-def test_error_messages(case, capsys, tmp_path):
+def test_error_messages(case, run_m, capsys, tmp_path):  # (d / "m" exists: run_m)
     d, mesh = case["dir"], case["mesh"]
     base = ["register", "--mesh", mesh, "--loaded", LOADED, "--fixed", "left", "--matching",
             "top", "--cloud", d / "cloud.txt", "--young", 5000]
