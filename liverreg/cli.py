@@ -1034,6 +1034,9 @@ def cmd_mesh(args) -> int:
         else:
             _mesh_script("sphere_cap").build_sphere_cap(args.radius, args.cut_height,
                                                         args.size or 0.012, tmp)
+        from liverreg.results import _usual_mode
+
+        _usual_mode(tmp)  # (a temporary file's 0600 would stay)
         os.replace(tmp, out)
     except BaseException:
         with contextlib.suppress(OSError):

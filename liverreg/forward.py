@@ -108,9 +108,11 @@ def _weakly(method: Callable) -> Callable:
     return call
 
 
-def _forget_options(prefix: str) -> None:
-    """Free a model's slots in PETSc's options table (bounded in PETSc 3.18: a process
-    that builds hundreds of models would run out of them)."""
+def _release(prefix: str, objects: list) -> None:
+    """Destroy a model's PETSc objects and free its slots in PETSc's options table
+    (bounded in PETSc 3.18: a process that builds hundreds of models would run out)."""
+    for o in objects:
+        o.destroy()
     opts = PETSc.Options()
     for k in list(opts.getAll()):
         if k.startswith(prefix):
@@ -385,9 +387,6 @@ class ForwardModel:
         self._A_at = self.u.x.array.copy()  # the state the tangent was assembled at
         self._pc_ready = False  # whether the KSP's PC holds a factorisation of _A
         self.prefix = f"liverreg_{next(_prefixes)}_"
-        # the options the solvers read at each factorisation stay while the model does
-        done = weakref.finalize(self, _forget_options, self.prefix)
-        done.atexit = False  # (PETSc may be finalised by then)
         self.residual_history: list[float] = []
         self.newton_iterations = 0
         self.newton_attempts = 0
@@ -405,6 +404,15 @@ class ForwardModel:
         #: whether a solve may start from the secant predictor (see `_secant_prediction`)
         self.secant_predictor = bool(secant_predictor)
         self.predictions = 0  # solves started from the secant predictor
+        # what the model holds in PETSc goes with it: the solvers (their factorisations)
+        # and matrices, which dropping the Python objects does not free (measured: 37 MB
+        # kept per liver model), and the options they read at each factorisation. Only
+        # on one rank: destroying a distributed object is collective, and the garbage
+        # collector runs when it will on each rank (a 2-rank run then hangs)
+        held = [o for o in (getattr(self, "snes", None), self.ksp, getattr(self, "_J", None),
+                            self._A) if o is not None] if body.comm.size == 1 else []
+        done = weakref.finalize(self, _release, self.prefix, held)
+        done.atexit = False  # (PETSc may be finalised by then)
 
     # -- set-up -------------------------------------------------------------------
     def _init_linear(self, options: dict) -> None:

@@ -116,6 +116,11 @@ class Body:
             fill: value of input nodes that no tetrahedron uses.
         """
         values = np.asarray(values).reshape(len(values), -1)
+        im = self.V.dofmap.index_map
+        if len(values) not in (im.size_local, im.size_local + im.num_ghosts):
+            raise ValueError(f"a nodal field of this body has {im.size_local} owned rows "
+                             f"(or {im.size_local + im.num_ghosts} with ghosts) on this rank, "
+                             f"got {len(values)}: is it a P1 field of this mesh?")
         own = slice(0, self.n_owned)
         out = np.full((self.n_input, values.shape[1]), fill, dtype=values.dtype)
         return self.gather_rows(out, self.dof_input[own], values[own])
@@ -191,6 +196,11 @@ def read_mesh_file(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray, dic
         kinds = sorted({c.type for c in m.cells})
         raise MeshError(f"{path} has no linear tetrahedra (cell types: {kinds})")
     tets = np.concatenate(tets).astype(np.int64)
+    # MSH 2.2 writes an element once per physical group: a volume in two groups gives
+    # every tetrahedron twice (kept once, in the order first met)
+    _, first = np.unique(np.sort(tets, axis=1), axis=0, return_index=True)
+    if len(first) < len(tets):
+        tets = tets[np.sort(first)]
     points = np.asarray(m.points, dtype=np.float64)
     if points.shape[1] == 2:
         raise MeshError(f"{path} is a 2-D mesh; liverreg needs 3-D tetrahedra")
@@ -205,8 +215,22 @@ def read_mesh_file(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray, dic
                 name = tag_names.get(int(t), str(int(t)))
                 tag_names.setdefault(int(t), name)
                 groups.setdefault(name, []).append(block.data[tags == t])
-    groups = {k: np.concatenate(v).astype(np.int64) for k, v in groups.items()}
-    return points, tets, groups, tag_names
+    # MSH 4.1: meshio's "gmsh:physical" keeps one tag per surface, so a surface in two
+    # groups (the loaded zone inside the matching one) would be in one only; its cell
+    # sets hold every group's cells
+    surface_names = {n for t, n in tag_names.items()}
+    for name, blocks in (m.cell_sets or {}).items():
+        if name not in surface_names:
+            continue
+        for block, idx in zip(m.cells, blocks, strict=False):
+            if block.type == "triangle" and idx is not None and len(idx):
+                groups.setdefault(name, []).append(block.data[np.asarray(idx, dtype=np.int64)])
+    out = {}
+    for k, v in groups.items():
+        tris = np.concatenate(v).astype(np.int64)
+        _, first = np.unique(np.sort(tris, axis=1), axis=0, return_index=True)
+        out[k] = tris[np.sort(first)]  # each triangle once, in the order first met
+    return points, tets, out, tag_names
 
 
 def load_mesh(

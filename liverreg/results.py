@@ -86,19 +86,22 @@ def output_dir(path: str | os.PathLike, force: bool = False,
     if comm.rank == 0:
         try:
             old = find_partial(path) if resume else None
+            # the result goes in path's place at the end, resumed or not: what is there
+            # is replaced only as a new run would replace it
+            empty = path.is_dir() and not any(path.iterdir())
+            if path.exists() and not force and not empty:
+                raise OutputExistsError(f"{path} exists; replace it with --force "
+                                        "(force=True in Python)")
+            if path.exists() and not path.is_dir():
+                raise OutputExistsError(f"{path} exists and is not a folder")
+            if path.exists() and not empty:
+                _check_replaceable(path, inputs)
             if old is not None:
                 tmp = str(old)
             else:
-                empty = path.is_dir() and not any(path.iterdir())
-                if path.exists() and not force and not empty:
-                    raise OutputExistsError(f"{path} exists; replace it with --force "
-                                            "(force=True in Python)")
-                if path.exists() and not path.is_dir():
-                    raise OutputExistsError(f"{path} exists and is not a folder")
-                if path.exists() and not empty:
-                    _check_replaceable(path, inputs)
                 path.parent.mkdir(parents=True, exist_ok=True)
                 tmp = tempfile.mkdtemp(prefix=f".{path.name}.partial-", dir=path.parent)
+                _usual_mode(tmp, directory=True)
         except OSError as e:
             error = e
     error, tmp = comm.bcast((error, tmp), root=0)
@@ -191,6 +194,18 @@ def durable_write(path: str | os.PathLike, write) -> Path:
     return path
 
 
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+def _usual_mode(path, directory: bool = False) -> None:
+    """The permissions a plain open or mkdir would give (the temporary names' are 0600
+    and 0700, which a rename keeps: results no one else on the machine could read)."""
+    os.chmod(path, (0o777 if directory else 0o666) & ~_umask())
+
+
 def atomic_write(path: str | os.PathLike, write) -> Path:
     """Write one file through ``write(tmp_path)`` to a temporary name, then rename it."""
     path = Path(path)
@@ -198,6 +213,7 @@ def atomic_write(path: str | os.PathLike, write) -> Path:
     os.close(fd)
     try:
         write(tmp)
+        _usual_mode(tmp)
         os.replace(tmp, path)
     except BaseException:
         with contextlib.suppress(OSError):

@@ -14,6 +14,7 @@ the set of boundary triangles whose three nodes are all in it. It can be given a
 from __future__ import annotations
 
 import os
+import re
 from dataclasses import dataclass
 
 import numpy as np
@@ -147,10 +148,37 @@ def triangle_keys(triangles: np.ndarray, n_nodes: int) -> np.ndarray:
     return (t[:, 0] << 42) | (t[:, 1] << 21) | t[:, 2]
 
 
-def _load_array(spec: str) -> np.ndarray:
-    if spec.endswith(".npy"):
-        return np.load(spec)
-    return np.loadtxt(spec, ndmin=1)
+def _load_array(spec: str, name: str) -> np.ndarray:
+    """Indices from a .npy or text file (0-based positions in the mesh file's node order:
+    spaces, commas or semicolons between them, # comments and a header line let be)."""
+    try:
+        if spec.endswith(".npy"):
+            return np.load(spec)
+        rows = []
+        with open(spec, encoding="utf-8-sig") as f:
+            for line in f:
+                s = line.split("#", 1)[0].strip()
+                if s:
+                    rows.append([t for t in re.split(r"[\s,;]+", s) if t])
+        if rows and not all(_number(t) for t in rows[0]):
+            rows = rows[1:]  # a header
+        widths = {len(r) for r in rows}
+        if len(widths) > 1:
+            raise ValueError(f"rows of {sorted(widths)} values")
+        data = np.array([[float(t) for t in r] for r in rows], dtype=float)
+        # one column, or one line (as numpy's loadtxt reads them): node indices
+        return data.ravel() if data.ndim == 2 and 1 in data.shape else data
+    except (OSError, ValueError) as e:
+        raise ZoneError(f"{name} zone: cannot read {spec} as node indices or triangles ({e})"
+                        ) from None
+
+
+def _number(t: str) -> bool:
+    try:
+        float(t)
+    except ValueError:
+        return False
+    return True
 
 
 def resolve_zone(
@@ -192,7 +220,7 @@ def resolve_zone(
             if spec in groups:
                 arr = groups[spec]
             elif os.path.isfile(spec):
-                arr = _load_array(spec)
+                arr = _load_array(spec, name)
             else:
                 raise ZoneError(f"{name} zone: {spec!r} is neither a physical group of the mesh "
                                 f"({sorted(groups) or 'none'}) nor an existing file")

@@ -466,7 +466,8 @@ def test_stiffness_is_the_tangent_at_rest_and_leaves_the_state(beam):
 @pytest.mark.parametrize("name", ["linear", "neohookean"])
 def test_a_model_frees_its_petsc_options_when_it_goes(beam, name):
     """The options its solvers read stay in PETSc's (bounded) table while the model
-    lives, and go with it: a process building hundreds of models does not run out."""
+    lives, and go with it, as do its solvers: a process building hundreds of models runs
+    out of neither options nor memory."""
     import gc
 
     model = lr.ForwardModel(beam, MATERIALS[name])
@@ -477,9 +478,12 @@ def test_a_model_frees_its_petsc_options_when_it_goes(beam, name):
         return [k for k in PETSc.Options().getAll() if k.startswith(prefix)]
 
     assert mine()
+    ksp = model.ksp
     del model
-    gc.collect()  # (its solvers' callbacks hold it in a cycle)
+    gc.collect()
     assert not mine()
+    if beam.comm.size == 1:  # (on several ranks a destroy is collective: left to PETSc)
+        assert ksp.handle == 0  # its solver (and its factorisation) destroyed with it
 
 
 def test_a_warm_newton_attempt_is_abandoned_when_its_residual_grows(beam):

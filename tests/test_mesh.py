@@ -67,6 +67,59 @@ def test_physical_groups_and_identity_roundtrip(box_mesh):
         assert np.isclose(a, area), (zone, a)
 
 
+@pytest.mark.parametrize("version", [2.2, 4.1])
+def test_overlapping_physical_groups_are_read_whole(tmp_path, version):
+    """A surface in two physical groups (the loaded face also seen) is in both, in either
+    gmsh format, and a volume in two physical groups gives each tetrahedron once (MSH
+    2.2 writes it once per group; meshio's 4.1 reader keeps one group per surface)."""
+    if MPI.COMM_WORLD.rank != 0:
+        pytest.skip("gmsh writes on one rank")
+    import gmsh
+
+    path = tmp_path / f"overlap{version}.msh"
+    gmsh.initialize()
+    try:
+        gmsh.option.setNumber("General.Terminal", 0)
+        v = gmsh.model.occ.addBox(0, 0, 0, 0.1, 0.05, 0.05)
+        gmsh.model.occ.synchronize()
+        faces = {}
+        for dim, tag in gmsh.model.getBoundary([(3, v)], oriented=False):
+            faces[tag] = np.array(gmsh.model.occ.getCenterOfMass(dim, tag))
+        top = next(t for t, c in faces.items() if abs(c[2] - 0.05) < 1e-9)
+        front = next(t for t, c in faces.items() if abs(c[1]) < 1e-9)
+        left = next(t for t, c in faces.items() if abs(c[0]) < 1e-9)
+        for name, tags in (("fixed", [left]), ("loaded", [top]), ("matching", [top, front])):
+            gmsh.model.setPhysicalName(2, gmsh.model.addPhysicalGroup(2, tags), name)
+        for name in ("organ", "liver"):
+            gmsh.model.setPhysicalName(3, gmsh.model.addPhysicalGroup(3, [v]), name)
+        gmsh.option.setNumber("Mesh.MeshSizeMax", 0.0125)
+        gmsh.model.mesh.generate(3)
+        gmsh.option.setNumber("Mesh.MshFileVersion", version)
+        gmsh.write(str(path))
+    finally:
+        gmsh.finalize()
+    points, tets, groups, _ = lr.read_mesh_file(path)
+    assert len(np.unique(np.sort(tets, axis=1), axis=0)) == len(tets)
+    z = points[groups["matching"]].mean(axis=1)
+    on_top = np.abs(z[:, 2] - 0.05) < 1e-9
+    on_front = np.abs(z[:, 1]) < 1e-9
+    assert on_top.any() and on_front.any() and np.all(on_top | on_front)
+    assert len(groups["matching"]) == len(groups["loaded"]) + on_front.sum()
+    body = lr.create_body(points, tets, groups=groups, fixed="fixed", loaded="loaded",
+                          matching="matching", comm=MPI.COMM_SELF)
+    assert len(body.zones["matching"].triangles) == len(groups["matching"])
+
+
+def test_a_field_of_another_size_is_refused(box_mesh):
+    """Input order is for the body's P1 fields: a cell-wise one is an error, not rows of
+    meaningless values."""
+    body = make_body(box_mesh(*BOX, 0.0125))
+    n = body.V.dofmap.index_map.size_local
+    assert body.to_input_order(np.zeros((n, 3))).shape == (body.n_input, 3)
+    with pytest.raises(ValueError, match="P1 field of this mesh"):
+        body.to_input_order(np.zeros((n + 7, 3)))
+
+
 def test_zone_specifications_agree(box_mesh, tmp_path):
     path = box_mesh(1.0, 0.5, 0.5, 0.25)
     ref = lr.load_mesh(path, loaded="top").zones["loaded"]
@@ -75,7 +128,14 @@ def test_zone_specifications_agree(box_mesh, tmp_path):
     np.save(d / "nodes.npy", ref.nodes)
     np.savetxt(d / "nodes.txt", ref.nodes, fmt="%d")
     np.save(d / "tris.npy", ref.triangles[:, ::-1])  # orientation does not matter
-    specs = [d / "nodes.npy", str(d / "nodes.txt"), str(d / "tris.npy"), ref.nodes,
+    # triangles as a spreadsheet writes them: a header, commas
+    np.savetxt(d / "tris.csv", ref.triangles, fmt="%d", delimiter=",", header="a,b,c",
+               comments="")
+    (d / "bad.csv").write_text("a,b,c\n1,2,3\n4,5\n")
+    with pytest.raises(lr.ZoneError, match="loaded zone: cannot read .*bad.csv"):
+        lr.load_mesh(path, loaded=str(d / "bad.csv"))
+    specs = [d / "nodes.npy", str(d / "nodes.txt"), str(d / "tris.npy"), str(d / "tris.csv"),
+             ref.nodes,
              lr.Box((-1, -1, 0.5 - 1e-9), (2, 2, 1)), lr.NormalCone((0, 0, 1), 10.0),
              lr.Box((-1, -1, 0.4), (2, 2, 1)) & lr.NormalCone((0, 0, 1), 45.0)]
     for spec in specs:

@@ -91,6 +91,42 @@ def test_output_folder_is_atomic(registration, tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["r"]
 
 
+def test_result_files_have_the_usual_permissions(registration, tmp_path):
+    """A result folder and its files get what mkdir and open would give under the
+    umask (the temporary names' 0700 and 0600 would lock others out)."""
+    import os
+    import stat
+
+    _, _, control, cloud, result = registration
+    old = os.umask(0o022)
+    try:
+        out = lr.save_result(tmp_path / "r", result, control)
+    finally:
+        os.umask(old)
+    assert stat.S_IMODE(out.stat().st_mode) == 0o755
+    for f in out.iterdir():
+        if f.is_file():
+            assert stat.S_IMODE(f.stat().st_mode) == 0o644, f.name
+
+
+def test_resume_replaces_a_result_only_as_a_new_run_would(tmp_path):
+    """Resuming puts the result in place of what is there: without force, as a new run,
+    an existing folder is refused, the interrupted steps kept."""
+    partial = tmp_path / ".res.partial-x"
+    (partial / results.CHECKPOINT).mkdir(parents=True)
+    np.savez(partial / results.CHECKPOINT / "step-00000.npz", a=np.zeros(1))
+    res = tmp_path / "res"
+    res.mkdir()
+    (res / "my_notes.txt").write_text("mine")
+    with pytest.raises(results.OutputExistsError, match="--force"):
+        with results.output_dir(res, resume=True):
+            pass
+    with pytest.raises(results.OutputExistsError, match="not a liverreg result"):
+        with results.output_dir(res, resume=True, force=True):
+            pass
+    assert (res / "my_notes.txt").exists() and partial.exists()
+
+
 def test_force_replaces_only_a_result_folder_without_inputs(tmp_path, monkeypatch):
     """``force`` replaces a folder as a whole: never one that is not a result folder,
     holds an input of the run, or holds the working folder (the user's data would go)."""
