@@ -611,11 +611,10 @@ class SparseRegistration:
         if r is not None:
             hist = [r.rms_all]
         else:  # the pose given (or none): the cloud's distance to the surface there
-            y = apply_transform(invert(T), cloud)
-            d2, _, _ = igl.point_mesh_squared_distance(
-                y, np.ascontiguousarray(self.body.input_points[self.surface_nodes]),
-                self.surface_triangles)
-            hist = [float(np.sqrt(np.mean(d2)))]
+            from .results import rms_distance
+
+            hist = [rms_distance(self.body.input_points, apply_transform(invert(T), cloud),
+                                 self.body.zones["matching"].triangles)]
         dt = time.perf_counter() - t
         return self._result("rigid", T, r, u, rms_history=hist, time=dt,
                             timings={"rigid": dt}, reason="rigid only")

@@ -14,10 +14,11 @@ the set of boundary triangles whose three nodes are all in it. It can be given a
 from __future__ import annotations
 
 import os
-import re
 from dataclasses import dataclass
 
 import numpy as np
+
+from .pointcloud import _SPLIT, _is_number  # (the clouds' text format)
 
 ZONE_NAMES = ("fixed", "loaded", "matching")
 
@@ -159,8 +160,8 @@ def _load_array(spec: str, name: str) -> np.ndarray:
             for line in f:
                 s = line.split("#", 1)[0].strip()
                 if s:
-                    rows.append([t for t in re.split(r"[\s,;]+", s) if t])
-        if rows and not all(_number(t) for t in rows[0]):
+                    rows.append([t for t in _SPLIT.split(s) if t])
+        if rows and not all(_is_number(t) for t in rows[0]):
             rows = rows[1:]  # a header
         widths = {len(r) for r in rows}
         if len(widths) > 1:
@@ -171,14 +172,6 @@ def _load_array(spec: str, name: str) -> np.ndarray:
     except (OSError, ValueError) as e:
         raise ZoneError(f"{name} zone: cannot read {spec} as node indices or triangles ({e})"
                         ) from None
-
-
-def _number(t: str) -> bool:
-    try:
-        float(t)
-    except ValueError:
-        return False
-    return True
 
 
 def resolve_zone(
