@@ -438,18 +438,13 @@ def build_model(st: Settings):
     from mpi4py import MPI
 
     import liverreg as lr
+    from liverreg import results
 
     comm = MPI.COMM_WORLD
-    data = None
-    if comm.rank == 0:
-        try:
-            data = lr.read_mesh_file(st.mesh)
-        except lr.MeshError as e:
-            data = e
-    data = comm.bcast(data, root=0)
-    if isinstance(data, Exception):
-        raise CLIError(str(data))
-    points, tets, groups, tags = data
+    try:
+        points, tets, groups, tags = results.on_root(comm, lr.read_mesh_file, st.mesh)
+    except lr.MeshError as e:
+        raise CLIError(str(e)) from None
     points = points * st.mesh_scale
     size = float(np.linalg.norm(points.max(axis=0) - points.min(axis=0))) if len(points) else 0.0
     if not BODY_SIZES[0] <= size <= BODY_SIZES[1]:
@@ -548,17 +543,13 @@ def read_cloud_model_frame(path: str, st: Settings, rigid: np.ndarray | None) ->
     from mpi4py import MPI
 
     import liverreg as lr
+    from liverreg import results
 
     comm = MPI.COMM_WORLD
-    cloud = None
-    if comm.rank == 0:
-        try:
-            cloud = lr.read_cloud(path, scale=st.length_scale)
-        except lr.CloudError as e:
-            cloud = e
-    cloud = comm.bcast(cloud, root=0)
-    if isinstance(cloud, Exception):
-        raise CLIError(str(cloud))
+    try:
+        cloud = results.on_root(comm, lr.read_cloud, path, scale=st.length_scale)
+    except lr.CloudError as e:
+        raise CLIError(str(e)) from None
     if rigid is not None:
         from .rigid import apply_transform, invert
 
@@ -637,9 +628,9 @@ def cmd_register(args) -> int:
         results.save_result(st.out, result, control, cloud=cloud, rigid=rigid, tets=tets,
                             length_scale=st.length_scale, length_unit=st.units,
                             inputs=st.inputs(), extra=extra, directory=tmp)
-        if st.png and comm.rank == 0:
-            _pictures_register(tmp, body, tets, result, control, cloud, rigid, st)
-        comm.barrier()
+        if st.png:
+            results.on_root(comm, _pictures_register, tmp, body, tets, result, control, cloud,
+                            rigid, st)
     if comm.rank == 0:
         rep = results.read_result(st.out)["report"]
         if not st.quiet:
@@ -689,9 +680,9 @@ def _register_sparse(st, body, tets, model, control, tmp) -> int:
     results.save_result(st.out, result, sr.control, cloud=cloud, rigid=sp.transform, tets=tets,
                         length_scale=s, length_unit=st.units, inputs=st.inputs(), extra=extra,
                         directory=tmp)
-    if st.png and comm.rank == 0:
-        _pictures_register(tmp, body, tets, result, sr.control, cloud, sp.transform, st)
-    comm.barrier()
+    if st.png:
+        results.on_root(comm, _pictures_register, tmp, body, tets, result, sr.control, cloud,
+                        sp.transform, st)
     if comm.rank == 0 and not st.quiet:
         f = np.asarray(result.force)
         print(f"mesh {st.mesh}: {body.n_input} nodes; cloud {st.cloud}: {len(raw)} points")
@@ -767,13 +758,12 @@ def cmd_track(args) -> int:
     if truth is not None and len(truth) != len(st.clouds):
         raise CLIError(f"--truth {st.truth}: {len(truth)} rows for {len(st.clouds)} clouds")
     out = Path(st.out).absolute()
-    partial = comm.bcast(results.find_partial(out) if comm.rank == 0 else None, root=0)
+    partial = results.on_root(comm, results.find_partial, out)
     if st.resume and partial is None and out.exists() and not st.force:
         # complete: of this command only if its inputs are these
-        done = None
-        if comm.rank == 0 and (out / "report.json").is_file():
-            done = json.loads((out / "report.json").read_text()).get("inputs")
-        done = comm.bcast(done, root=0)
+        report = out / "report.json"
+        done = results.on_root(comm, lambda: json.loads(report.read_text()).get("inputs")
+                               if report.is_file() else None)
         if done is None:
             raise CLIError(f"--resume: {st.out} is no result of liverreg track (no report.json)"
                            "; drop --resume, or give another --out")
@@ -845,11 +835,12 @@ def cmd_track(args) -> int:
         if bar is not None:
             bar.close()
         petsc_warnings(model, st)
-        if comm.rank == 0:
+        zones = results.zone_field(body)
+
+        def write() -> None:
             for name in ("displacement", "positions", "nodal_forces"):
                 results.save_npy(tmp / f"{name}.npy", np.stack([f[name] for f in fields]))
             series = [{k: v for k, v in f.items() if k != "positions"} for f in fields]
-            zones = results.zone_field(body)
             for f in series:
                 f["zones"] = zones
             results.write_series_xdmf(tmp / "result.xdmf", body.input_points / s, tets, series)
@@ -880,7 +871,7 @@ def cmd_track(args) -> int:
                 plots.plot_convergence(tmp / "convergence.png",
                                        [Iteration(**h) for h in last["history"]],
                                        title=f"last step: {last['reason']}")
-        comm.barrier()
+        results.on_root(comm, write)
     if comm.rank == 0:  # the result is whole: the checkpoint has done its work
         import shutil
 
@@ -972,7 +963,8 @@ def cmd_synth(args) -> int:
             case = synthetic.generate_sparse_case(body, mat, args.seed, coverage=(lo, hi),
                                                   noise=args.noise * s, misalign=args.misalign,
                                                   source=str(Path(mesh).absolute()))
-        if comm.rank == 0:
+
+        def write() -> None:
             case.save(tmp / "case.npz")  # metres, as liverreg.synthetic writes it
             results.atomic_write(tmp / "cloud.xyz", lambda p: np.savetxt(
                 p, case.cloud / s, header="x y z", comments=""))
@@ -985,7 +977,7 @@ def cmd_synth(args) -> int:
                 "noise": case.noise / s, "coverage": case.coverage, "units": args.units,
                 "points": len(case.cloud), "targets": len(case.targets),
                 "metadata": case.metadata, "versions": results.versions()})
-        comm.barrier()
+        results.on_root(comm, write)
     if comm.rank == 0 and not args.quiet:
         f = case.metadata.get("resultant_force")
         print(f"mesh {mesh}: case seed {args.seed}, {len(case.cloud)} points on "

@@ -2,7 +2,8 @@
 
 Both writers go through meshio, in the node order of the input mesh file, so that
 ``meshio.read`` gives the fields back in that order (dolfinx's own XDMFFile writes
-its partition's order, which a script cannot map back). Rank 0 writes. For a
+its partition's order, which a script cannot map back). Rank 0 writes (an error there
+is raised on every rank). For a
 whole registration result see `liverreg.results.save_result`.
 """
 
@@ -15,7 +16,7 @@ import numpy as np
 from dolfinx import fem
 
 from .mesh import Body
-from .results import write_mesh_xdmf, zone_field
+from .results import on_root, write_mesh_xdmf, zone_field
 
 
 def write_xdmf(path: str | os.PathLike, body: Body, *functions: fem.Function,
@@ -37,10 +38,10 @@ def write_xdmf(path: str | os.PathLike, body: Body, *functions: fem.Function,
     for u in functions:
         bs = u.function_space.dofmap.index_map_bs
         data[u.name] = body.to_input_order(u.x.array.reshape(-1, bs), fill=0.0)
-    if body.comm.rank == 0:
+    def write():
         path.parent.mkdir(parents=True, exist_ok=True)
         write_mesh_xdmf(path, body.input_points, tets, data)
-    body.comm.barrier()
+    on_root(body.comm, write)
     return path
 
 
@@ -59,11 +60,11 @@ def write_deformed_mesh(path: str | os.PathLike, body: Body, displacement: np.nd
     if displacement.shape != (body.n_input, 3):
         raise ValueError(f"displacement must be ({body.n_input}, 3), got {displacement.shape}")
     path = Path(path)
-    if body.comm.rank == 0:
+    def write():
         path.parent.mkdir(parents=True, exist_ok=True)
         data = {"displacement": np.nan_to_num(displacement)}
         data.update(point_data or {})
         meshio.write(path, meshio.Mesh(body.input_points + data["displacement"],
                                        [("tetra", np.asarray(tets))], point_data=data))
-    body.comm.barrier()
+    on_root(body.comm, write)
     return path

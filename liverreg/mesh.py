@@ -245,7 +245,7 @@ def load_mesh(
     if comm.rank == 0:
         try:
             data = read_mesh_file(path)
-        except MeshError as e:
+        except Exception as e:  # noqa: BLE001 - re-raised on every rank below
             data = e
     error = comm.bcast(data if isinstance(data, Exception) else None, root=0)
     if error is not None:

@@ -23,7 +23,8 @@ moments in N m and tractions in Pa.
 
 A folder is written atomically: into a hidden sibling ``.NAME.partial-*`` first,
 renamed to NAME at the end, so a failed run leaves no half-written result and an
-existing folder is only replaced when asked (``force=True``). Rank 0 writes.
+existing folder is only replaced when asked (``force=True``). Rank 0 writes
+(`on_root`: its error is raised on every rank, so none waits for it).
 """
 
 from __future__ import annotations
@@ -33,6 +34,7 @@ import csv
 import hashlib
 import json
 import os
+import pickle
 import platform
 import shutil
 import sys
@@ -54,6 +56,39 @@ FORCE_COLUMNS = ("step", "fx", "fy", "fz", "norm", "evaluations", "iterations", 
 
 class OutputExistsError(FileExistsError):
     """The output folder exists and replacing it was not asked for."""
+
+
+# -- rank 0's file work ----------------------------------------------------------------
+def on_root(comm: MPI.Comm, fn, *args, **kwargs):
+    """``fn(*args, **kwargs)`` on rank 0 alone; its answer, or its error, on every rank.
+
+    Collective. The file system work of a run is rank 0's; had it failed there (a full
+    disk, a folder gone), the other ranks would wait at the next collective call for
+    ever. Here they raise the same error (a copy of it where it cannot be pickled: a
+    RuntimeError naming it), and rank 0 raises its own, traceback included.
+    """
+    value = error = None
+    if comm.rank == 0:
+        try:
+            value = fn(*args, **kwargs)
+        except Exception as e:  # noqa: BLE001 - handed to every rank, raised there
+            error = e
+    if comm.size > 1:
+        sent = None if error is None else _picklable(error)
+        sent, value = comm.bcast((sent, value if error is None else None), root=0)
+        if error is None and sent is not None:
+            error = sent
+    if error is not None:
+        raise error
+    return value
+
+
+def _picklable(e: Exception) -> Exception:
+    try:
+        pickle.loads(pickle.dumps(e))
+        return e
+    except Exception:  # noqa: BLE001 - any failure to round-trip
+        return RuntimeError(f"{type(e).__name__} on rank 0: {e}")
 
 
 # -- the folder ------------------------------------------------------------------------
@@ -82,62 +117,56 @@ def output_dir(path: str | os.PathLike, force: bool = False,
             holds the working folder. Checked before anything is written.
     """
     path = Path(path).absolute()
-    tmp, error = None, None
-    if comm.rank == 0:
-        try:
-            old = find_partial(path) if resume else None
-            # the result goes in path's place at the end, resumed or not: what is there
-            # is replaced only as a new run would replace it
-            empty = path.is_dir() and not any(path.iterdir())
-            if path.exists() and not force and not empty:
-                raise OutputExistsError(f"{path} exists; replace it with --force "
-                                        "(force=True in Python)")
-            if path.exists() and not path.is_dir():
-                raise OutputExistsError(f"{path} exists and is not a folder")
-            if path.exists() and not empty:
-                _check_replaceable(path, inputs)
-            if old is not None:
-                tmp = str(old)
-            else:
-                path.parent.mkdir(parents=True, exist_ok=True)
-                tmp = tempfile.mkdtemp(prefix=f".{path.name}.partial-", dir=path.parent)
-                _usual_mode(tmp, directory=True)
-        except OSError as e:
-            error = e
-    error, tmp = comm.bcast((error, tmp), root=0)
-    if error is not None:
-        raise error
-    tmp = Path(tmp)
+
+    def make() -> str:
+        old = find_partial(path) if resume else None
+        # the result goes in path's place at the end, resumed or not: what is there
+        # is replaced only as a new run would replace it
+        empty = path.is_dir() and not any(path.iterdir())
+        if path.exists() and not force and not empty:
+            raise OutputExistsError(f"{path} exists; replace it with --force "
+                                    "(force=True in Python)")
+        if path.exists() and not path.is_dir():
+            raise OutputExistsError(f"{path} exists and is not a folder")
+        if path.exists() and not empty:
+            _check_replaceable(path, inputs)
+        if old is not None:
+            return str(old)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = tempfile.mkdtemp(prefix=f".{path.name}.partial-", dir=path.parent)
+        _usual_mode(tmp, directory=True)
+        return tmp
+
+    def clean_up(e: BaseException) -> None:
+        kept = _has_checkpoint(tmp)
+        if not kept:
+            shutil.rmtree(tmp, ignore_errors=True)
+        elif isinstance(e, KeyboardInterrupt):
+            print(f"interrupted: the completed steps are in {tmp} (--resume continues)",
+                  file=sys.stderr, flush=True)
+        else:
+            print(f"the completed steps are kept in {tmp} (--resume continues)",
+                  file=sys.stderr, flush=True)
+
+    def rename() -> None:
+        old = None
+        if path.exists():
+            old = Path(tempfile.mkdtemp(prefix=f".{path.name}.old-", dir=path.parent))
+            os.replace(path, old / "x")  # move aside; then the new one in its place
+        os.replace(tmp, path)
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
+
+    tmp = Path(on_root(comm, make))
     try:
         yield tmp
     except BaseException as e:
+        # (not collective: a rank's error need not be every rank's)
         if comm.rank == 0:
-            kept = _has_checkpoint(tmp)
-            if not kept:
-                shutil.rmtree(tmp, ignore_errors=True)
-            elif isinstance(e, KeyboardInterrupt):
-                print(f"interrupted: the completed steps are in {tmp} (--resume continues)",
-                      file=sys.stderr, flush=True)
-            else:
-                print(f"the completed steps are kept in {tmp} (--resume continues)",
-                      file=sys.stderr, flush=True)
+            clean_up(e)
         raise
-    comm.barrier()
-    error = None
-    if comm.rank == 0:
-        try:
-            old = None
-            if path.exists():
-                old = Path(tempfile.mkdtemp(prefix=f".{path.name}.old-", dir=path.parent))
-                os.replace(path, old / "x")  # move aside; then the new one in its place
-            os.replace(tmp, path)
-            if old is not None:
-                shutil.rmtree(old, ignore_errors=True)
-        except OSError as e:
-            error = e
-    error = comm.bcast(error, root=0)
-    if error is not None:
-        raise error
+    comm.barrier()  # every rank's part written (a collective writer's too)
+    on_root(comm, rename)
 
 
 #: the subfolder of a partial result folder that holds the completed steps of a sequence
@@ -499,36 +528,39 @@ def save_result(out: str | os.PathLike, result, control, *, cloud=None, rigid=No
 
 
 def _write_result_files(d: Path, body: Body, tets, fields, report, length_scale) -> None:
-    if body.comm.rank == 0:
+    zones = zone_field(body)
+
+    def write():
         for name in ("displacement", "positions", "nodal_forces"):
             save_npy(d / f"{name}.npy", fields[name])
         data = dict(fields)
         data.pop("positions")
-        data["zones"] = zone_field(body)
+        data["zones"] = zones
         write_mesh_xdmf(d / "result.xdmf", body.input_points / length_scale, tets, data)
         save_json(d / "report.json", report)
-    body.comm.barrier()
+    on_root(body.comm, write)
 
 
 # -- a sequence ------------------------------------------------------------------------
 class ForcesCSV:
-    """forces.csv of a sequence: one row a step, appended and flushed as it ends."""
+    """forces.csv of a sequence: one row a step, appended and flushed as it ends.
+
+    Collective (rank 0 writes, `on_root`)."""
 
     def __init__(self, path: str | os.PathLike, comm: MPI.Comm = MPI.COMM_WORLD):
         self.path, self.comm = Path(path), comm
-        if comm.rank == 0:
-            with open(self.path, "w", newline="") as f:
-                csv.writer(f).writerow(FORCE_COLUMNS)
+        on_root(comm, self._write, "w", FORCE_COLUMNS)
 
     def append(self, step: int, force, evaluations: int, iterations: int, time_s: float,
                misfit: float, converged: bool) -> None:
-        if self.comm.rank != 0:
-            return
         force = np.asarray(force, dtype=float)
-        with open(self.path, "a", newline="") as f:
-            csv.writer(f).writerow([step, *(f"{v:.10g}" for v in force),
-                                    f"{np.linalg.norm(force):.10g}", evaluations, iterations,
-                                    f"{time_s:.4f}", f"{misfit:.10g}", int(bool(converged))])
+        on_root(self.comm, self._write, "a", [
+            step, *(f"{v:.10g}" for v in force), f"{np.linalg.norm(force):.10g}",
+            evaluations, iterations, f"{time_s:.4f}", f"{misfit:.10g}", int(bool(converged))])
+
+    def _write(self, mode: str, row) -> None:
+        with open(self.path, mode, newline="") as f:
+            csv.writer(f).writerow(row)
             f.flush()
             os.fsync(f.fileno())
 
@@ -545,40 +577,35 @@ class Checkpoint:
 
     def __init__(self, folder: str | os.PathLike, comm: MPI.Comm = MPI.COMM_WORLD):
         self.dir, self.comm = Path(folder) / CHECKPOINT, comm
-        if comm.rank == 0:
-            self.dir.mkdir(exist_ok=True)
-        comm.barrier()
+        on_root(comm, self.dir.mkdir, exist_ok=True)
 
     def save_state(self, state: dict) -> None:
-        if self.comm.rank == 0:
-            durable_write(self.dir / "state.json", lambda p: Path(p).write_text(
-                json.dumps(_jsonable(state), indent=1) + "\n"))
+        on_root(self.comm, durable_write, self.dir / "state.json", lambda p: Path(p).write_text(
+            json.dumps(_jsonable(state), indent=1) + "\n"))
 
     def load_state(self) -> dict | None:
-        state = None
-        if self.comm.rank == 0 and (self.dir / "state.json").exists():
-            state = json.loads((self.dir / "state.json").read_text())
-        return self.comm.bcast(state, root=0)
+        def load():
+            f = self.dir / "state.json"
+            return json.loads(f.read_text()) if f.exists() else None
+        return on_root(self.comm, load)
 
     def save_step(self, k: int, arrays: dict[str, np.ndarray], info: dict) -> None:
-        if self.comm.rank != 0:
-            return
-
         def write(tmp):
             with open(tmp, "wb") as f:
                 np.savez(f, info=np.array(json.dumps(_jsonable(info))),
                          **{k: np.asarray(v) for k, v in arrays.items()})
-        durable_write(self.dir / f"step-{k:05d}.npz", write)
+        on_root(self.comm, durable_write, self.dir / f"step-{k:05d}.npz", write)
 
     def load_steps(self) -> list[tuple[dict[str, np.ndarray], dict]]:
         """The completed steps 0, 1, ... (up to the first missing one)."""
-        out = []
-        if self.comm.rank == 0:
+        def load():
+            out = []
             while (self.dir / f"step-{len(out):05d}.npz").exists():
                 with np.load(self.dir / f"step-{len(out):05d}.npz") as z:
                     arrays = {k: z[k] for k in z.files if k != "info"}
                     out.append((arrays, json.loads(str(z["info"]))))
-        return self.comm.bcast(out, root=0)
+            return out
+        return on_root(self.comm, load)
 
 
 def read_forces_csv(path: str | os.PathLike) -> dict[str, np.ndarray]:

@@ -62,3 +62,21 @@ def test_same_answer_on_two_ranks(box_mesh, tmp_path):
         assert np.allclose(a["force"], b["force"], rtol=1e-6), name
         assert np.allclose(a["displacement"], b["displacement"],
                            atol=1e-6 * np.abs(a["displacement"]).max()), name
+
+
+def test_rank_zero_file_errors_reach_every_rank():
+    # rank 0 alone writes; had its error stayed there, rank 1 would wait at the next
+    # collective call for ever (a timeout here)
+    proc = _run(["mpirun", "-n", "2", sys.executable, str(ROOT / "tests" / "mpi_root_errors.py")],
+                timeout=300)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    lines = set(proc.stdout.split("\n"))
+    for rank in (0, 1):
+        for case, error in [("on_root", "NotADirectoryError"), ("checkpoint", "NotADirectoryError"),
+                            ("forces_csv", "NotADirectoryError"),
+                            ("write_xdmf", "FileExistsError"),
+                            ("save_json", "NotADirectoryError")]:
+            assert f"rank {rank}: {case} {error}" in lines, (case, proc.stdout)
+        assert f"rank {rank}: value 41" in lines  # rank 0's answer on every rank
+    assert "rank 0: unpicklable Unpicklable" in lines
+    assert "rank 1: unpicklable RuntimeError" in lines
