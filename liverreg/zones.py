@@ -4,8 +4,8 @@ A zone is resolved, in the node numbering of the input file, to a set of nodes a
 the set of boundary triangles whose three nodes are all in it. It can be given as
 
 * a gmsh physical group (its name, or its integer tag),
-* an array or a ``.npy``/``.txt`` file of node indices (1-D), or a boolean mask
-  over the nodes,
+* an array or a ``.npy``/``.txt`` file of node indices (1-D, 0-based positions in
+  the file's node order), or a boolean (or 0/1) mask over the nodes,
 * an array or a file of surface triangles (``k x 3`` node indices),
 * a geometric selector: `Box`, `Ball`, `NormalCone`, or an intersection of them
   (``Box(...) & NormalCone(...)``), applied to the boundary triangles.
@@ -174,6 +174,23 @@ def _load_array(spec: str, name: str) -> np.ndarray:
                         ) from None
 
 
+def _refuse_one_based(name: str, arr: np.ndarray, bnd: np.ndarray, n: int) -> None:
+    """Refuse triangles that are faces of the mesh only 1-based (gmsh's node numbers).
+
+    (Node lists cannot be told apart so: gmsh numbers a surface's nodes in runs, so
+    that a 1-based list read 0-based is mostly the same surface's nodes.)
+    """
+    if arr.ndim != 2 or arr.shape[1] != 3 or arr.size == 0 or arr.min() < 1:
+        return
+    faces = triangle_keys(bnd, n)
+    if (not np.isin(triangle_keys(arr, n), faces).all()
+            and np.isin(triangle_keys(arr - 1, n), faces).all()):
+        raise ZoneError(
+            f"{name} zone: its triangles are boundary faces of the mesh only when read as "
+            "1-based: the indices look 1-based (gmsh's node numbers?); they are 0-based "
+            "positions in the mesh file's node order here (subtract 1)")
+
+
 def resolve_zone(
     name: str,
     spec,
@@ -228,9 +245,16 @@ def resolve_zone(
         if arr.size and (not np.all(np.isfinite(arr)) or np.any(arr != np.round(arr))):
             raise ZoneError(f"{name} zone: node indices must be integers")
         arr = arr.astype(np.int64)
+        if arr.ndim == 1 and arr.size == n and np.isin(arr, (0, 1)).all():
+            # one 0/1 value per node: a mask written as numbers, not the nodes 0 and 1
+            arr = np.flatnonzero(arr)
         if arr.size and (arr.min() < 0 or arr.max() >= n):
+            hint = (" (1-based, as gmsh numbers nodes? Indices are 0-based positions in "
+                    "the file's node order here: subtract 1)"
+                    if arr.min() >= 1 and arr.max() == n else "")
             raise ZoneError(f"{name} zone: node indices must be in [0, {n}), "
-                            f"got [{arr.min()}, {arr.max()}]")
+                            f"got [{arr.min()}, {arr.max()}]{hint}")
+        _refuse_one_based(name, arr, bnd, n)
         if arr.ndim == 1:
             nodes = np.unique(arr)
             inside = np.zeros(n, bool)

@@ -145,6 +145,27 @@ def test_zone_specifications_agree(box_mesh, tmp_path):
                               np.sort(np.sort(ref.triangles, 1), 0))
 
 
+def test_zone_files_as_masks_or_one_based(box_mesh, tmp_path):
+    """A 0/1 column per node is a mask; triangles or indices that fit only 1-based (gmsh's
+    node numbers) are refused, saying so, not read as other nodes."""
+    path = box_mesh(1.0, 0.5, 0.5, 0.25)
+    ref = lr.load_mesh(path, loaded="top").zones["loaded"]
+    n = len(meshio.read(path).points)
+    d = tmp_path / f"o{MPI.COMM_WORLD.rank}"
+    d.mkdir()
+    mask = np.zeros(n, int)
+    mask[ref.nodes] = 1
+    np.savetxt(d / "mask.txt", mask, fmt="%d")
+    z = lr.load_mesh(path, loaded=str(d / "mask.txt")).zones["loaded"]
+    assert np.array_equal(z.nodes, ref.nodes)
+    np.savetxt(d / "tris1.txt", ref.triangles + 1, fmt="%d")
+    with pytest.raises(lr.ZoneError, match="faces of the mesh only when read as 1-based"):
+        lr.load_mesh(path, loaded=str(d / "tris1.txt"))
+    last = np.array([n - 3, n - 2, n - 1]) + 1  # the last node, 1-based: one past the end
+    with pytest.raises(lr.ZoneError, match=r"got \[\d+, \d+\] \(1-based"):
+        lr.load_mesh(path, loaded=last)
+
+
 def test_ball_and_integer_tag(box_mesh):
     path = box_mesh(1.0, 0.5, 0.5, 0.25)
     m = meshio.read(path)
