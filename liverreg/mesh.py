@@ -297,8 +297,12 @@ def create_body(
 
     msh = _compat.create_mesh(comm, tets if comm.rank == 0 else np.empty((0, 4), np.int64),
                               points if comm.rank == 0 else np.empty((0, 3)))
-    V = _compat.vector_space(msh)
     tdim = msh.topology.dim
+    local_cells = msh.topology.index_map(tdim).size_local
+    if comm.allreduce(local_cells, op=MPI.MIN) == 0:
+        raise MeshError(f"{len(tets)} tetrahedra on {comm.size} ranks: the partition left a "
+                        "rank without any; run this mesh on fewer ranks")
+    V = _compat.vector_space(msh)
 
     # input index of every local geometry node, and of every local block dof
     node_input = np.asarray(msh.geometry.input_global_indices, dtype=np.int64)

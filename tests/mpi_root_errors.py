@@ -59,6 +59,8 @@ cases = {
     "forces_csv": lambda: results.ForcesCSV(blocker / "forces.csv"),
     "write_xdmf": lambda: io.write_xdmf(blocker / "m.xdmf", body),
     "save_json": lambda: results.on_root(comm, results.save_json, blocker / "r.json", {}),
+    # (not rank 0's, but of the same kind: one tetrahedron leaves a rank without a cell)
+    "tiny_mesh": lambda: lr.create_body(np.eye(4, 3, -1), np.array([[0, 1, 2, 3]]), comm=comm),
 }
 said = []
 for name, case in cases.items():

@@ -75,7 +75,7 @@ def test_rank_zero_file_errors_reach_every_rank():
         for case, error in [("on_root", "NotADirectoryError"), ("checkpoint", "NotADirectoryError"),
                             ("forces_csv", "NotADirectoryError"),
                             ("write_xdmf", "FileExistsError"),
-                            ("save_json", "NotADirectoryError")]:
+                            ("save_json", "NotADirectoryError"), ("tiny_mesh", "MeshError")]:
             assert f"rank {rank}: {case} {error}" in lines, (case, proc.stdout)
         assert f"rank {rank}: value 41" in lines  # rank 0's answer on every rank
     assert "rank 0: unpicklable Unpicklable" in lines
