@@ -411,8 +411,38 @@ class ForwardModel:
         # collector runs when it will on each rank (a 2-rank run then hangs)
         held = [o for o in (getattr(self, "snes", None), self.ksp, getattr(self, "_J", None),
                             self._A) if o is not None] if body.comm.size == 1 else []
-        done = weakref.finalize(self, _release, self.prefix, held)
-        done.atexit = False  # (PETSc may be finalised by then)
+        self._finalizer = weakref.finalize(self, _release, self.prefix, held)
+        self._finalizer.atexit = False  # (PETSc may be finalised by then)
+        self.closed = False
+
+    def close(self) -> None:
+        """Destroy the model's PETSc solvers, matrices and vectors now (collective).
+
+        In serial dropping the model does it; on several ranks only this does (a
+        destroy is collective, while the garbage collector runs at its own times on
+        each rank). A closed model solves nothing more. Also ``with ForwardModel(...)
+        as model:``.
+        """
+        if self.closed:
+            return
+        self.closed = True
+        kinds = (PETSc.SNES, PETSc.KSP, PETSc.Mat, PETSc.Vec)  # users before the used
+        held = [o for o in vars(self).values() if isinstance(o, PETSc.Object)]
+        for kind in kinds:
+            for o in held:
+                if isinstance(o, kind):
+                    o.destroy()
+        self._finalizer()  # its options (and, in serial, what it held: destroyed already)
+
+    def __enter__(self) -> ForwardModel:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def _check_open(self) -> None:
+        if self.closed:
+            raise RuntimeError("this ForwardModel is closed (close() destroyed its solvers)")
 
     # -- set-up -------------------------------------------------------------------
     def _init_linear(self, options: dict) -> None:
@@ -578,6 +608,7 @@ class ForwardModel:
                 state is then the last converged one.
             ValueError: on a load of the wrong shape or with non-finite values.
         """
+        self._check_open()
         total = self.dead_load if load is None else self.dead_load + self._check_owned(load)
         self.solves += 1
         if self.material.is_linear:
@@ -1002,6 +1033,7 @@ class ForwardModel:
         Returns:
             p, owned entries (3 n_owned,), zero on the fixed dofs.
         """
+        self._check_open()
         if not self._solved:
             raise RuntimeError("solve() must run before adjoint()")
         rhs = self._check_owned(rhs)
@@ -1026,6 +1058,7 @@ class ForwardModel:
         """The stiffness matrix K: the tangent at the reference state (u = 0), with the
         fixed rows, as a new assembled matrix (the model's own form and quadrature;
         the model's state is left as it was)."""
+        self._check_open()
         state = self.u.x.array.copy()
         self.u.x.array[:] = 0.0
         try:
@@ -1044,6 +1077,7 @@ class ForwardModel:
         Returns:
             Owned displacement entries (3 n_owned, k), zero on the fixed dofs.
         """
+        self._check_open()
         if not self.material.is_linear:
             raise ValueError("the sensitivity matrix is exact only for a linear material")
         loads = np.where(self.free[:, None], np.asarray(loads, dtype=float), 0.0)
@@ -1090,6 +1124,7 @@ class ForwardModel:
         Returns:
             Owned displacement entries (3 n_owned, k), zero on the fixed dofs.
         """
+        self._check_open()
         no = 3 * self.body.n_owned
         if not sp.issparse(loads):
             loads = np.asarray(loads, dtype=float)

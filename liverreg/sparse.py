@@ -68,6 +68,7 @@ from __future__ import annotations
 import numbers
 import os
 import time
+import weakref
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
@@ -563,6 +564,24 @@ class SparseRegistration:
         self._spring_ksp = None
         self._K = None
         self._roughness: dict[float, float] = {}
+        # the spring baseline's solver and stiffness go with the registration in serial
+        # (as the model's do: `ForwardModel.close`); on several ranks with close()
+        self._held: list = []
+        if body.comm.size == 1:
+            weakref.finalize(self, _destroy, self._held).atexit = False
+
+    def close(self) -> None:
+        """Destroy the PETSc objects of the registration and of its model (collective;
+        see `ForwardModel.close`). Also ``with SparseRegistration(...) as sr:``."""
+        _destroy(self._held)
+        self._spring_ksp = self._K = None
+        self.model.close()
+
+    def __enter__(self) -> SparseRegistration:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
 
     def discretisation_error(self, cloud: np.ndarray) -> float:
         """How far the model's flat triangles are from a smooth surface, seen as noise (m).
@@ -1000,6 +1019,7 @@ class SparseRegistration:
         if self._K is None:
             self._K = self.model.stiffness()
             self._K.setOption(PETSc.Mat.Option.SPD, True)
+            self._held.append(self._K)
         return self._K
 
     def _spring_solver(self, A):
@@ -1011,7 +1031,14 @@ class SparseRegistration:
             ksp.setOperators(A)
             ksp.setFromOptions()
             self._spring_ksp = ksp
+            self._held.insert(0, ksp)  # (destroyed before the matrices it uses)
         return self._spring_ksp
+
+
+def _destroy(objects: list) -> None:
+    for o in objects:
+        o.destroy()
+    objects.clear()
 
 
 def available_cores() -> int:

@@ -486,6 +486,24 @@ def test_a_model_frees_its_petsc_options_when_it_goes(beam, name):
         assert ksp.handle == 0  # its solver (and its factorisation) destroyed with it
 
 
+@pytest.mark.parametrize("name", ["linear", "neohookean"])
+def test_close_destroys_the_solvers_on_every_rank(beam, name):
+    """What the garbage collector may not do on several ranks, close() does: the model's
+    PETSc objects and options go, and a closed model refuses to solve."""
+    load = _patch_load(beam, (0, 0, 100.0))
+    with lr.ForwardModel(beam, MATERIALS[name]) as model:
+        model.solve(load)
+        held = [model.ksp, model._A] + ([model.snes] if hasattr(model, "snes") else [])
+        prefix = model.prefix
+    assert model.closed
+    assert all(o.handle == 0 for o in held)
+    assert not [k for k in PETSc.Options().getAll() if k.startswith(prefix)]
+    for call in (lambda: model.solve(load), lambda: model.adjoint(load), model.stiffness):
+        with pytest.raises(RuntimeError, match="closed"):
+            call()
+    model.close()  # twice: nothing more
+
+
 def test_a_warm_newton_attempt_is_abandoned_when_its_residual_grows(beam):
     """SNES's convergence test: PETSc's tolerances, and an attempt that starts near
     equilibrium (residual <= WARM_START_RESIDUAL of the load) stopped as diverged once

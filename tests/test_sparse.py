@@ -472,6 +472,33 @@ def test_spring_baseline_does_not_depend_on_where_the_body_is(box_mesh):
     assert np.allclose(u[1], u[0], rtol=0, atol=1e-6 * scale)
 
 
+def test_a_registration_destroys_its_petsc_objects(box_mesh):
+    """The spring baseline's solver and matrix go with the registration (dropped, in
+    serial), or with close() (on any number of ranks, with its model's)."""
+    import gc
+
+    from scenes import BOX, PATCH
+
+    from liverreg.synthetic import sample_on_triangles
+
+    body = lr.load_mesh(box_mesh(*BOX, 0.0125), fixed="left", loaded=PATCH, matching="top")
+    cloud = sample_on_triangles(body.input_points, body.zones["matching"].triangles, 200,
+                                np.random.default_rng(0)) + [0, 0, 0.001]
+
+    def held(sr):
+        sr.spring_baseline(cloud, stiffness=3.0, rigid=False, max_iterations=2)
+        return [sr._spring_ksp, sr._K, sr.model.ksp]
+
+    with SparseRegistration(body, MATERIAL, reduced_operator=False) as sr:
+        objects = held(sr)
+    assert all(o.handle == 0 for o in objects)
+    with pytest.raises(RuntimeError, match="closed"):
+        sr.spring_baseline(cloud, stiffness=3.0, rigid=False)
+    objects = held(SparseRegistration(body, MATERIAL, reduced_operator=False))
+    gc.collect()
+    assert all(o.handle == 0 for o in objects)
+
+
 def test_spring_stiffness_is_the_models(setting):
     """The spring baseline's K (assembled from the model's public parts) is the model's:
     K u = f for the model's solution u of a load f, on the free dofs."""
