@@ -628,8 +628,9 @@ def cmd_register(args) -> int:
         results.save_result(st.out, result, control, cloud=cloud, rigid=rigid, tets=tets,
                             length_scale=st.length_scale, length_unit=st.units,
                             inputs=st.inputs(), extra=extra, directory=tmp)
-        if st.png:
-            results.on_root(comm, _pictures_register, tmp, body, tets, result, control, cloud,
+        if st.png:  # (the fields on every rank: a traction's is collective)
+            fields = results.result_fields(result, control, rigid, st.length_scale)
+            results.on_root(comm, _pictures_register, tmp, body, tets, result, fields, cloud,
                             rigid, st)
     if comm.rank == 0:
         rep = results.read_result(st.out)["report"]
@@ -680,8 +681,9 @@ def _register_sparse(st, body, tets, model, control, tmp) -> int:
     results.save_result(st.out, result, sr.control, cloud=cloud, rigid=sp.transform, tets=tets,
                         length_scale=s, length_unit=st.units, inputs=st.inputs(), extra=extra,
                         directory=tmp)
-    if st.png:
-        results.on_root(comm, _pictures_register, tmp, body, tets, result, sr.control, cloud,
+    if st.png:  # (the fields on every rank: a traction's is collective)
+        fields = results.result_fields(result, sr.control, sp.transform, s)
+        results.on_root(comm, _pictures_register, tmp, body, tets, result, fields, cloud,
                         sp.transform, st)
     if comm.rank == 0 and not st.quiet:
         f = np.asarray(result.force)
@@ -694,12 +696,11 @@ def _register_sparse(st, body, tets, model, control, tmp) -> int:
     return 0
 
 
-def _pictures_register(d, body, tets, result, control, cloud, rigid, st) -> None:
+def _pictures_register(d, body, tets, result, fields, cloud, rigid, st) -> None:
     from liverreg import plots, results
     from liverreg.zones import boundary_triangles
 
     s = st.length_scale
-    fields = results.result_fields(result, control, rigid, s)
     X = body.input_points / s
     shown_cloud = results.apply_transform(rigid, cloud) / s
     f = np.linalg.norm(result.force)

@@ -21,6 +21,7 @@ from dolfinx import mesh as dmesh
 from mpi4py import MPI
 
 from . import _compat
+from ._mpi import on_root
 from .zones import ZONE_NAMES, Zone, ZoneError, resolve_zone, triangle_keys
 
 #: Bit of each zone in the facet tag values (a facet may be in several zones).
@@ -241,16 +242,10 @@ def load_mesh(
     comm: MPI.Comm = MPI.COMM_WORLD,
 ) -> Body:
     """Read a tetrahedral mesh file and its zones (see `liverreg.zones`)."""
-    data = None
-    if comm.rank == 0:
-        try:
-            data = read_mesh_file(path)
-        except Exception as e:  # noqa: BLE001 - re-raised on every rank below
-            data = e
-    error = comm.bcast(data if isinstance(data, Exception) else None, root=0)
-    if error is not None:
-        raise error
-    points, tets, groups, tag_names = data if comm.rank == 0 else (None, None, None, None)
+    # rank 0 reads, its error raised on every rank; create_body sends the arrays
+    read: dict = {}
+    on_root(comm, lambda: read.update(data=read_mesh_file(path)))
+    points, tets, groups, tag_names = read.get("data", (None,) * 4)
     return create_body(points, tets, fixed=fixed, loaded=loaded, matching=matching,
                        groups=groups, group_tags=tag_names, comm=comm)
 
@@ -282,17 +277,8 @@ def create_body(
     """
     # rank 0 checks the input and resolves the zones (reading zone files there
     # only); every rank then gets the same arrays, or the same error
-    data = None
-    if comm.rank == 0:
-        try:
-            data = _prepare(points, tets, {"fixed": fixed, "loaded": loaded,
-                                           "matching": matching}, groups, group_tags)
-        except Exception as e:  # noqa: BLE001 - re-raised on every rank below
-            data = e
-    data = comm.bcast(data, root=0)
-    if isinstance(data, Exception):
-        raise data
-    points, tets, zones = data
+    points, tets, zones = on_root(comm, _prepare, points, tets, {
+        "fixed": fixed, "loaded": loaded, "matching": matching}, groups, group_tags)
     n_input = len(points)
 
     msh = _compat.create_mesh(comm, tets if comm.rank == 0 else np.empty((0, 4), np.int64),

@@ -34,7 +34,6 @@ import csv
 import hashlib
 import json
 import os
-import pickle
 import platform
 import shutil
 import sys
@@ -47,6 +46,7 @@ import numpy as np
 from mpi4py import MPI
 
 from . import __version__
+from ._mpi import on_root
 from .mesh import ZONE_BITS, Body
 
 #: columns of forces.csv
@@ -56,39 +56,6 @@ FORCE_COLUMNS = ("step", "fx", "fy", "fz", "norm", "evaluations", "iterations", 
 
 class OutputExistsError(FileExistsError):
     """The output folder exists and replacing it was not asked for."""
-
-
-# -- rank 0's file work ----------------------------------------------------------------
-def on_root(comm: MPI.Comm, fn, *args, **kwargs):
-    """``fn(*args, **kwargs)`` on rank 0 alone; its answer, or its error, on every rank.
-
-    Collective. The file system work of a run is rank 0's; had it failed there (a full
-    disk, a folder gone), the other ranks would wait at the next collective call for
-    ever. Here they raise the same error (a copy of it where it cannot be pickled: a
-    RuntimeError naming it), and rank 0 raises its own, traceback included.
-    """
-    value = error = None
-    if comm.rank == 0:
-        try:
-            value = fn(*args, **kwargs)
-        except Exception as e:  # noqa: BLE001 - handed to every rank, raised there
-            error = e
-    if comm.size > 1:
-        sent = None if error is None else _picklable(error)
-        sent, value = comm.bcast((sent, value if error is None else None), root=0)
-        if error is None and sent is not None:
-            error = sent
-    if error is not None:
-        raise error
-    return value
-
-
-def _picklable(e: Exception) -> Exception:
-    try:
-        pickle.loads(pickle.dumps(e))
-        return e
-    except Exception:  # noqa: BLE001 - any failure to round-trip
-        return RuntimeError(f"{type(e).__name__} on rank 0: {e}")
 
 
 # -- the folder ------------------------------------------------------------------------

@@ -33,6 +33,10 @@ def fail():
     raise Unpicklable("cannot", lambda: 0)
 
 
+def _interrupt():
+    raise KeyboardInterrupt
+
+
 # a unit cube of 4 x 4 x 4 cells, 6 tetrahedra each: cells on both ranks
 n = 4
 ijk = np.stack(np.meshgrid(*[np.arange(n + 1)] * 3, indexing="ij"), -1).reshape(-1, 3)
@@ -60,6 +64,8 @@ cases = {
     "write_xdmf": lambda: io.write_xdmf(blocker / "m.xdmf", body),
     "save_json": lambda: results.on_root(comm, results.save_json, blocker / "r.json", {}),
     # (not rank 0's, but of the same kind: one tetrahedron leaves a rank without a cell)
+    "interrupt": lambda: results.on_root(comm, _interrupt),
+    "unsendable": lambda: results.on_root(comm, lambda: (lambda: 0)),  # a value unpickled
     "tiny_mesh": lambda: lr.create_body(np.eye(4, 3, -1), np.array([[0, 1, 2, 3]]), comm=comm),
 }
 said = []
@@ -67,7 +73,7 @@ for name, case in cases.items():
     try:
         case()
         said.append(f"rank {comm.rank}: {name} no error")
-    except Exception as e:  # noqa: BLE001 - the type is what is printed
+    except BaseException as e:  # noqa: BLE001 - the type is what is printed
         said.append(f"rank {comm.rank}: {name} {type(e).__name__}")
 said.append(f"rank {comm.rank}: value {results.on_root(comm, lambda: comm.rank + 41)}")
 for lines in comm.gather(said, root=0) or []:

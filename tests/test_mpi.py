@@ -13,6 +13,8 @@ from conftest import ROOT
 from mpi4py import MPI
 from scenes import BOX
 
+import liverreg as lr
+
 pytestmark = [
     pytest.mark.mpi,
     pytest.mark.skipif(MPI.COMM_WORLD.size > 1, reason="launches mpirun itself"),
@@ -75,8 +77,34 @@ def test_rank_zero_file_errors_reach_every_rank():
         for case, error in [("on_root", "NotADirectoryError"), ("checkpoint", "NotADirectoryError"),
                             ("forces_csv", "NotADirectoryError"),
                             ("write_xdmf", "FileExistsError"),
-                            ("save_json", "NotADirectoryError"), ("tiny_mesh", "MeshError")]:
+                            ("save_json", "NotADirectoryError"), ("tiny_mesh", "MeshError"),
+                            ("interrupt", "KeyboardInterrupt"), ("unsendable", "RuntimeError")]:
             assert f"rank {rank}: {case} {error}" in lines, (case, proc.stdout)
         assert f"rank {rank}: value 41" in lines  # rank 0's answer on every rank
     assert "rank 0: unpicklable Unpicklable" in lines
     assert "rank 1: unpicklable RuntimeError" in lines
+
+
+def test_register_with_pictures_on_two_ranks(box_mesh, tmp_path):
+    """The pictures are rank 0's, the fields they show every rank's (a nodal control's
+    traction is assembled, collectively): the run ends, the same as in serial."""
+    from liverreg.synthetic import sample_on_triangles
+
+    mesh = box_mesh(*BOX, 0.0125)
+    points, tets, groups, _ = lr.read_mesh_file(mesh)
+    cloud = sample_on_triangles(points, groups["top"], 300, np.random.default_rng(0))
+    cloud[:, 2] += 1e-3 * np.exp(-((cloud[:, 0] - 0.075) / 0.02) ** 2)  # a bump near the patch
+    np.savetxt(tmp_path / "cloud.txt", cloud)
+    args = ["-m", "liverreg.cli", "register", "--mesh", mesh, "--fixed", "left", "--loaded",
+            f"box:0.06,0.01,{BOX[2] - 1e-9},0.09,0.04,{BOX[2] + 1e-9}", "--matching", "top",
+            "--cloud", tmp_path / "cloud.txt", "--control", "nodal", "--young", 5000,
+            "--max-iter", 8, "--png", "--quiet"]
+    serial = _run([sys.executable, *map(str, args), "--out", str(tmp_path / "serial")])
+    assert serial.returncode == 0, serial.stderr[-3000:]
+    par = _run(["mpirun", "-n", "2", sys.executable, *map(str, args), "--out",
+                str(tmp_path / "par")], timeout=300)
+    assert par.returncode == 0, par.stdout[-3000:] + par.stderr[-3000:]
+    for png in ("registration.png", "convergence.png"):
+        assert (tmp_path / "par" / png).stat().st_size > 10_000
+    a, b = (lr.read_result(tmp_path / d)["report"] for d in ("serial", "par"))
+    assert np.allclose(a["force"], b["force"], rtol=1e-6, atol=1e-9)
