@@ -427,7 +427,11 @@ class ForwardModel:
             return
         self.closed = True
         kinds = (PETSc.SNES, PETSc.KSP, PETSc.Mat, PETSc.Vec)  # users before the used
-        held = [o for o in vars(self).values() if isinstance(o, PETSc.Object)]
+        # (not the vectors that wrap a Function's array: dolfinx owns them, and the
+        # Function, which solve() returned, still hands them out)
+        wrappers = {id(getattr(self, name, None)) for name in ("_x", "_du_vec")}
+        held = [o for o in vars(self).values()
+                if isinstance(o, PETSc.Object) and id(o) not in wrappers]
         for kind in kinds:
             for o in held:
                 if isinstance(o, kind):
@@ -1099,6 +1103,7 @@ class ForwardModel:
         factorisation; None when the factorisation does not tell (an LU, or not
         MUMPS). A linear model is always stable.
         """
+        self._check_open()
         if self.material.is_linear:
             return True
         pc = self.ksp.getPC()

@@ -294,60 +294,66 @@ def generate_sparse_case(body: Body, material: Material, seed: int,
     rng = np.random.default_rng(seed)
     tets = input_tetrahedra(body)
     P = body.input_points
-    model = model if model is not None else ForwardModel(body, material)
-    control = Control(body, "l2")
-    n_patches = int(rng.integers(1, 4)) if n_patches is None else int(n_patches)
-    c, patches = contact_traction(body, control, tets, rng, n_patches)
-    target_peak = rng.uniform(*peak)
+    own = model is None
+    model = ForwardModel(body, material) if own else model
+    try:
+        control = Control(body, "l2")
+        n_patches = int(rng.integers(1, 4)) if n_patches is None else int(n_patches)
+        c, patches = contact_traction(body, control, tets, rng, n_patches)
+        target_peak = rng.uniform(*peak)
 
-    # scale the load to the peak (exact for a linear model and the plain peak; a few
-    # secant steps otherwise)
-    def measure(scale):
-        model.solve(control.load(scale * c))
-        return _peak(body, model, peak_of)
+        # scale the load to the peak (exact for a linear model and the plain peak; a few
+        # secant steps otherwise)
+        def measure(scale):
+            model.solve(control.load(scale * c))
+            return _peak(body, model, peak_of)
 
-    s = target_peak / measure(1.0)
-    s_prev, p_prev = 0.0, 0.0
-    for _ in range(20):
-        p = measure(s)
-        if abs(p - target_peak) <= 1e-3 * target_peak or p == p_prev:
-            break  # (at the peak sought, or no secant to take)
-        s_new = s + (target_peak - p) * (s - s_prev) / (p - p_prev)
-        s_prev, p_prev, s = s, p, max(s_new, 0.5 * s)
-    else:
-        measure(s)  # the state of the last scale, which the case is made of
-    c = s * c
-    u = body.to_input_order(model.u.x.array.reshape(-1, 3))
-    X = P + u
+        s = target_peak / measure(1.0)
+        s_prev, p_prev = 0.0, 0.0
+        for _ in range(20):
+            p = measure(s)
+            if abs(p - target_peak) <= 1e-3 * target_peak or p == p_prev:
+                break  # (at the peak sought, or no secant to take)
+            s_new = s + (target_peak - p) * (s - s_prev) / (p - p_prev)
+            s_prev, p_prev, s = s, p, max(s_new, 0.5 * s)
+        else:
+            measure(s)  # the state of the last scale, which the case is made of
+        c = s * c
+        u = body.to_input_order(model.u.x.array.reshape(-1, 3))
+        X = P + u
 
-    # the seen patch of the deformed matching surface, and the cloud on it
-    tris = body.zones["matching"].triangles
-    frac = rng.uniform(lo, hi)
-    patch = connected_patch(X, tris, frac, rng)
-    a = triangle_areas(X, tris)
-    seen = float(a[patch].sum() / a.sum())
-    m = max(10, int(round(density * a[patch].sum())))
-    cloud = sample_on_triangles(X, tris[patch], m, rng)
-    if noise > 0:
-        cloud = cloud + rng.normal(0.0, noise, cloud.shape)
+        # the seen patch of the deformed matching surface, and the cloud on it
+        tris = body.zones["matching"].triangles
+        frac = rng.uniform(lo, hi)
+        patch = connected_patch(X, tris, frac, rng)
+        a = triangle_areas(X, tris)
+        seen = float(a[patch].sum() / a.sum())
+        m = max(10, int(round(density * a[patch].sum())))
+        cloud = sample_on_triangles(X, tris[patch], m, rng)
+        if noise > 0:
+            cloud = cloud + rng.normal(0.0, noise, cloud.shape)
 
-    # interior targets and their true positions
-    targets = interior_points(P, tets, n_targets, rng, target_depth)
-    moved = TargetInterpolator(body, targets).positions(u)
-    T = random_rigid(rng, P.mean(axis=0), max_angle, max_shift) if misalign else np.eye(4)
-    meta = {
-        "seed": int(seed), "coverage_band": [float(lo), float(hi)], "coverage_drawn": float(frac),
-        "n_patches": n_patches, "patches": patches, "peak": float(target_peak), "peak_of": peak_of,
-        "peak_displacement": float(np.linalg.norm(u, axis=1).max()),
-        "material": type(material).__name__,
-        "material_parameters": _material_parameters(material),
-        "source": source, "n_nodes": int(body.n_input), "n_points": int(m),
-        "resultant_force": control.resultant(c).tolist(), "misaligned": bool(misalign),
-        "target_depth": float(target_depth), "time": time.perf_counter() - t0,
-    }
-    return SparseCase(cloud=apply_transform(T, cloud), targets=targets,
-                      targets_true=apply_transform(T, moved), misalignment=T,
-                      noise=float(noise), coverage=seen, metadata=meta)
+        # interior targets and their true positions
+        targets = interior_points(P, tets, n_targets, rng, target_depth)
+        moved = TargetInterpolator(body, targets).positions(u)
+        T = random_rigid(rng, P.mean(axis=0), max_angle, max_shift) if misalign else np.eye(4)
+        meta = {
+            "seed": int(seed), "coverage_band": [float(lo), float(hi)],
+            "coverage_drawn": float(frac), "n_patches": n_patches, "patches": patches,
+            "peak": float(target_peak), "peak_of": peak_of,
+            "peak_displacement": float(np.linalg.norm(u, axis=1).max()),
+            "material": type(material).__name__,
+            "material_parameters": _material_parameters(material),
+            "source": source, "n_nodes": int(body.n_input), "n_points": int(m),
+            "resultant_force": control.resultant(c).tolist(), "misaligned": bool(misalign),
+            "target_depth": float(target_depth), "time": time.perf_counter() - t0,
+        }
+        return SparseCase(cloud=apply_transform(T, cloud), targets=targets,
+                          targets_true=apply_transform(T, moved), misalignment=T,
+                          noise=float(noise), coverage=seen, metadata=meta)
+    finally:  # a model of its own goes with the call (ForwardModel.close)
+        if own:
+            model.close()
 
 
 # -- synthetic force sequences (issue 6's held-out cases) ----------------------------
@@ -534,53 +540,56 @@ def generate_force_sequence(points: np.ndarray, tets: np.ndarray, fixed: np.ndar
     normal = _vertex_normals(points, tets, control.nodes).sum(axis=0)
     forces, traj = force_trajectory(rng, steps, normal, R)
     model = ForwardModel(body, material)
-    share = np.tile(1.0 / len(control.nodes), len(control.nodes))[:, None]
+    try:
+        share = np.tile(1.0 / len(control.nodes), len(control.nodes))[:, None]
 
-    def tool_move(scale):
-        model.solve(control.load((scale * share * forces[0]).ravel()))
-        u = body.to_input_order(model.u.x.array.reshape(-1, 3))
-        return float(np.linalg.norm(u[tool].mean(axis=0)))
+        def tool_move(scale):
+            model.solve(control.load((scale * share * forces[0]).ravel()))
+            u = body.to_input_order(model.u.x.array.reshape(-1, 3))
+            return float(np.linalg.norm(u[tool].mean(axis=0)))
 
-    # the first force's size, by secant steps from a linear guess
-    target = float(rng.uniform(*R["tool_displacement"]))
-    scale = 0.1 * target / tool_move(0.1)
-    prev = (0.0, 0.0)
-    for _ in range(30):
-        if scale > R["max_force"]:
-            raise ValueError(f"moving the tool by {target:.3g} m needs more than "
-                             f"{R['max_force']} N")
-        move = tool_move(scale)
-        if abs(move - target) <= 1e-3 * target:
-            break
-        new = scale + (target - move) * (scale - prev[0]) / (move - prev[1])
-        prev, scale = (scale, move), float(np.clip(new, 0.5 * scale, 2.0 * scale))
-    forces = scale * forces
-    traj["first_force_N"], traj["tool_displacement"] = float(scale), target
-    tris = body.zones["matching"].triangles
-    start = int(np.argmin(np.linalg.norm(points[tris].mean(axis=1) - centre, axis=1)))
-    view = float(rng.uniform(*R["view"]))
-    patch = connected_patch(points, tris, view, rng, seed_triangle=start)
-    clouds, positions = [], []
-    for f in forces:
-        model.solve(control.load((share * f).ravel()))
-        X = points + body.to_input_order(model.u.x.array.reshape(-1, 3))
-        cloud = sample_on_triangles(X, tris[patch], int(R["points"]), rng)
-        if noise > 0:
-            cloud = cloud + rng.normal(0.0, noise, cloud.shape)
-        clouds.append(cloud)
-        positions.append(X)
-    meta = {"seed": int(seed), "steps": int(steps), "noise": float(noise), "recipe": R,
-            "trajectory": traj, "tool_nodes": int(len(tool)), "tool_radius": radius,
-            "tool_centre": centre.tolist(), "view_fraction": view,
-            "material": type(material).__name__,
-            "material_parameters": _material_parameters(material),
-            "source": source, "n_nodes": int(len(points)),
-            "peak_displacement": float(max(np.linalg.norm(X - points, axis=1).max()
-                                            for X in positions)),
-            "time": time.perf_counter() - t0}
-    return ForceSequence(clouds=np.array(clouds), forces=forces, positions=np.array(positions),
-                         tool_nodes=tool, tool_centre=centre, tool_radius=radius,
-                         metadata=meta)
+        # the first force's size, by secant steps from a linear guess
+        target = float(rng.uniform(*R["tool_displacement"]))
+        scale = 0.1 * target / tool_move(0.1)
+        prev = (0.0, 0.0)
+        for _ in range(30):
+            if scale > R["max_force"]:
+                raise ValueError(f"moving the tool by {target:.3g} m needs more than "
+                                 f"{R['max_force']} N")
+            move = tool_move(scale)
+            if abs(move - target) <= 1e-3 * target:
+                break
+            new = scale + (target - move) * (scale - prev[0]) / (move - prev[1])
+            prev, scale = (scale, move), float(np.clip(new, 0.5 * scale, 2.0 * scale))
+        forces = scale * forces
+        traj["first_force_N"], traj["tool_displacement"] = float(scale), target
+        tris = body.zones["matching"].triangles
+        start = int(np.argmin(np.linalg.norm(points[tris].mean(axis=1) - centre, axis=1)))
+        view = float(rng.uniform(*R["view"]))
+        patch = connected_patch(points, tris, view, rng, seed_triangle=start)
+        clouds, positions = [], []
+        for f in forces:
+            model.solve(control.load((share * f).ravel()))
+            X = points + body.to_input_order(model.u.x.array.reshape(-1, 3))
+            cloud = sample_on_triangles(X, tris[patch], int(R["points"]), rng)
+            if noise > 0:
+                cloud = cloud + rng.normal(0.0, noise, cloud.shape)
+            clouds.append(cloud)
+            positions.append(X)
+        meta = {"seed": int(seed), "steps": int(steps), "noise": float(noise), "recipe": R,
+                "trajectory": traj, "tool_nodes": int(len(tool)), "tool_radius": radius,
+                "tool_centre": centre.tolist(), "view_fraction": view,
+                "material": type(material).__name__,
+                "material_parameters": _material_parameters(material),
+                "source": source, "n_nodes": int(len(points)),
+                "peak_displacement": float(max(np.linalg.norm(X - points, axis=1).max()
+                                                for X in positions)),
+                "time": time.perf_counter() - t0}
+        return ForceSequence(clouds=np.array(clouds), forces=forces, positions=np.array(positions),
+                             tool_nodes=tool, tool_centre=centre, tool_radius=radius,
+                             metadata=meta)
+    finally:  # a model of its own goes with the call (ForwardModel.close)
+        model.close()
 
 
 __all__ = ["COVERAGE_BANDS", "ForceSequence", "SparseCase", "admissible_nodes",

@@ -245,8 +245,11 @@ def resolve_zone(
         if arr.size and (not np.all(np.isfinite(arr)) or np.any(arr != np.round(arr))):
             raise ZoneError(f"{name} zone: node indices must be integers")
         arr = arr.astype(np.int64)
-        if arr.ndim == 1 and arr.size == n and np.isin(arr, (0, 1)).all():
-            # one 0/1 value per node: a mask written as numbers, not the nodes 0 and 1
+        if arr.ndim == 1 and arr.size > 2 and np.isin(arr, (0, 1)).all():
+            # 0/1 values: a mask written as numbers (a node list would repeat itself)
+            if arr.size != n:
+                raise ZoneError(f"{name} zone: {arr.size} values of 0 or 1 make a mask of "
+                                f"another mesh: this one has {n} nodes")
             arr = np.flatnonzero(arr)
         if arr.size and (arr.min() < 0 or arr.max() >= n):
             hint = (" (1-based, as gmsh numbers nodes? Indices are 0-based positions in "

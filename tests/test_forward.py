@@ -498,9 +498,13 @@ def test_close_destroys_the_solvers_on_every_rank(beam, name):
     assert model.closed
     assert all(o.handle == 0 for o in held)
     assert not [k for k in PETSc.Options().getAll() if k.startswith(prefix)]
-    for call in (lambda: model.solve(load), lambda: model.adjoint(load), model.stiffness):
+    for call in (lambda: model.solve(load), lambda: model.adjoint(load), model.stiffness,
+                 model.tangent_stable):
         with pytest.raises(RuntimeError, match="closed"):
             call()
+    # the state solve() returned is the user's still (its vector dolfinx's)
+    assert _norm(beam.comm, model.u.x.array) > 0
+    assert lr._compat.petsc_vec(model.u).norm() > 0
     model.close()  # twice: nothing more
 
 

@@ -158,6 +158,9 @@ def test_zone_files_as_masks_or_one_based(box_mesh, tmp_path):
     np.savetxt(d / "mask.txt", mask, fmt="%d")
     z = lr.load_mesh(path, loaded=str(d / "mask.txt")).zones["loaded"]
     assert np.array_equal(z.nodes, ref.nodes)
+    np.savetxt(d / "mask+1.txt", np.append(mask, 0), fmt="%d")  # another mesh's mask
+    with pytest.raises(lr.ZoneError, match=f"make a mask of another mesh: this one has {n}"):
+        lr.load_mesh(path, loaded=str(d / "mask+1.txt"))
     np.savetxt(d / "tris1.txt", ref.triangles + 1, fmt="%d")
     with pytest.raises(lr.ZoneError, match="faces of the mesh only when read as 1-based"):
         lr.load_mesh(path, loaded=str(d / "tris1.txt"))
