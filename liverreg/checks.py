@@ -99,8 +99,8 @@ def check_cloud(cloud: np.ndarray, surface_points: np.ndarray, triangles: np.nda
     if not (1 / SCALE_MISMATCH**2 <= ratio <= SCALE_MISMATCH):
         guess = ""
         if 300 <= ratio <= 3000:
-            guess = (" (is it in millimetres while the mesh is in metres? say so: units='mm',"
-                     " or --units mm with --mesh-units m)")
+            guess = (" (is it in millimetres while the mesh is in metres? say so: "
+                     "read_cloud(path, scale=1e-3), or --units mm with --mesh-units m)")
         elif 1 / 3000 <= ratio <= 1 / 300:
             guess = " (is it in metres while the mesh is in millimetres?)"
         raise CloudError(f"{name} is {ratio:.3g} times the size of the matching surface"
@@ -177,11 +177,12 @@ def bound_warnings(z: np.ndarray, g: np.ndarray, lo: np.ndarray, hi: np.ndarray)
     """A warning when bounds hold the optimiser back (at a bound, gradient pushing out)."""
     at = ((z <= lo) & (g > 0)) | ((z >= hi) & (g < 0))  # descent (-g) points out
     at &= np.isfinite(lo) | np.isfinite(hi)
+    at &= lo < hi  # (a component fixed, e.g. by a zero zone weight, is no limit)
     k = int(np.count_nonzero(at))
     if not k:
         return []
-    w = (f"bounds are active on {k} of {len(z)} control components: the maximal "
-         "intensity limits the answer, which may underestimate the force")
+    w = (f"bounds are active on {k} of {len(z)} control components: the admissible set "
+         "limits the answer (with a maximal intensity, the force may be underestimated)")
     log.warning(w)
     return [w]
 

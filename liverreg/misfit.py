@@ -107,6 +107,8 @@ class LinearSurface:
         self.S = np.ascontiguousarray(S, dtype=float)
         if self.S.ndim != 2 or self.S.shape[0] != 3 * len(self.u0):
             raise ValueError(f"S must be (3 n, k) with n = {len(self.u0)}, got {self.S.shape}")
+        if not (np.all(np.isfinite(self.u0)) and np.all(np.isfinite(self.S))):
+            raise ValueError("the linear surface's displacement is not finite (u0 or S)")
         blocks = self.S.reshape(len(self.u0), 3, -1)
         G = np.einsum("nik,njk->nij", blocks, blocks)
         self.gain = np.sqrt(np.maximum(np.linalg.eigvalsh(G)[:, -1], 0.0))
@@ -138,10 +140,17 @@ def point_weights(weights, m: int) -> np.ndarray:
     """
     if weights is None:
         return np.ones(m)
-    w = np.asarray(weights, dtype=float).ravel()
+    w = np.array(weights, dtype=float).ravel()  # (a copy: see `read_cloud`)
     if w.shape != (m,) or np.any(w < 0) or not w.any() or not np.all(np.isfinite(w)):
         raise ValueError(f"weights must be {m} finite values >= 0, not all zero")
     return w
+
+
+def _finite(X: np.ndarray) -> np.ndarray:
+    """X, refused unless finite: a surface with no closest points."""
+    if not np.all(np.isfinite(X)):
+        raise ValueError("the matching surface's displacement is not finite")
+    return X
 
 
 def _balls(X: np.ndarray, triangles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -378,9 +387,7 @@ class Misfit:
         Raises:
             ValueError: on a displacement that is not finite (no closest point).
         """
-        X = np.ascontiguousarray(self.reference + u_match)
-        if not np.all(np.isfinite(X)):
-            raise ValueError("the matching surface's displacement is not finite")
+        X = _finite(np.ascontiguousarray(self.reference + u_match))
         near, hit = self._near, None
         if near is not None:
             delta = _moved(X, near.Xa)
@@ -407,21 +414,25 @@ class Misfit:
         """
         near, hit = self._near, None
         X = None  # the whole surface at c: computed once, and only off the fast path
+
+        def whole():
+            return _finite(self.reference + surface.displacement(c))
+
         if near is not None and near.surface is not None and near.surface is not surface:
             # another linear surface (e.g. a linearisation at a new state): the subset,
             # chosen for this cloud, may still serve; the proof below says whether
-            X = self.reference + surface.displacement(c)
+            X = whole()
             near = self._near = near.followed(surface, c, X)
         if near is not None and near.surface is surface:
-            hit = self._query(near, near.Xs0 + (near.rows @ c).reshape(-1, 3))
+            hit = self._query(near, _finite(near.Xs0 + (near.rows @ c).reshape(-1, 3)))
             if not _proven_linear(near, hit, c):
                 if X is None:
-                    X = self.reference + surface.displacement(c)
+                    X = whole()
                 near.base_c, near.base_moves = c.copy(), near._moved_left(X)
                 hit = hit if _proven_linear(near, hit, c) else None
         if hit is None:
             if X is None:
-                X = self.reference + surface.displacement(c)
+                X = whole()
             hit = self._choose(np.ascontiguousarray(X), surface, c)
         value, g, nodes = self._value_and_gradient(*hit[:5])
         if nodes is None:
@@ -434,8 +445,11 @@ class Misfit:
         w = np.array(weights, dtype=float)
         m = len(r)
         if self.loss == "trimmed":
-            keep = int(np.ceil((1 - self.trim) * m))
-            w[np.argsort(r, kind="stable")[keep:]] = 0.0
+            # the fraction trimmed is of the points weighed: a zero-weight point is out
+            # already, and trimming it would spare an outlier
+            pos = np.flatnonzero(w > 0)
+            keep = int(np.ceil((1 - self.trim) * len(pos)))
+            w[pos[np.argsort(r[pos], kind="stable")[keep:]]] = 0.0
             m = keep
         if self.loss == "huber":
             far = r > self.delta

@@ -4,8 +4,10 @@ Formats, chosen by the file's extension:
 
 * ``.txt``, ``.xyz``, ``.csv``, ``.pts``, ``.asc``: one point a row, the columns
   separated by whitespace, commas or semicolons; lines starting with ``#`` or ``//``
-  are comments, and one header line (e.g. ``x,y,z``) is tolerated. Three columns,
-  or more when the header names ``x``, ``y`` and ``z`` (those are taken).
+  are comments, and one header line (e.g. ``x,y,z``, ``x (mm);y (mm);z (mm)``, or
+  CloudCompare's ``//X,Y,Z,R,G,B``) is tolerated. Three columns, or more when the
+  header names ``x``, ``y`` and ``z`` (those are taken); a ``.pts`` file may start
+  with its point count and has x y z first (intensity and colours follow).
 * ``.npy``: an (m, 3) array.
 * ``.ply``: the ``x``, ``y``, ``z`` properties of the ``vertex`` element, ASCII or
   binary (either byte order); a small reader here.
@@ -81,7 +83,9 @@ def read_cloud(source, scale: float = 1.0) -> np.ndarray:
     else:
         points = source
     try:
-        points = np.asarray(points, dtype=float)
+        # a copy: the caller may refill its buffer with the next frame while a misfit
+        # keeps (and k-d trees index) these points
+        points = np.array(points, dtype=float)
     except (TypeError, ValueError) as e:
         raise CloudError(f"{name}: not an array of numbers ({e})") from None
     if points.ndim != 2 or points.shape[1] != 3 or len(points) == 0:
@@ -91,7 +95,8 @@ def read_cloud(source, scale: float = 1.0) -> np.ndarray:
     bad = ~np.all(np.isfinite(points), axis=1)
     if bad.any():
         raise CloudError(f"{name}: {np.count_nonzero(bad)} of {len(points)} points have "
-                         f"non-finite coordinates (first at row {int(np.argmax(bad))})")
+                         f"non-finite coordinates (the first is point "
+                         f"{int(np.argmax(bad)) + 1}, counting from 1)")
     if not (np.isfinite(scale) and scale > 0):
         raise CloudError(f"the length scale must be positive, got {scale}")
     return points * scale if scale != 1.0 else points
@@ -101,13 +106,31 @@ def read_cloud(source, scale: float = 1.0) -> np.ndarray:
 _SPLIT = re.compile(r"[\s,;]+")
 
 
+def _header_names(s: str) -> list[str]:
+    """Column names of a header line, units in brackets dropped ("x (mm)" is x): split
+    at its commas or semicolons when it has any (names may hold spaces), else at
+    whitespace."""
+    parts = re.split(r"[,;]", s) if re.search(r"[,;]", s) else s.split()
+    names = [re.sub(r"[\(\[].*?[\)\]]", "", t).strip().strip('"').strip() for t in parts]
+    return [t.lower() for t in names if t]
+
+
 def _read_text(path: str) -> np.ndarray:
     rows, header, first = [], None, None
+    pts = path.lower().endswith(".pts")
     # (utf-8-sig: a byte-order mark, as spreadsheets write, is no part of the first line)
     with open(path, encoding="utf-8-sig", errors="replace") as f:
         for lineno, line in enumerate(f, 1):
             s = line.strip()
-            if not s or s.startswith("#") or s.startswith("//"):
+            if not s or s.startswith("#"):
+                continue
+            if s.startswith("//"):
+                # a comment, or CloudCompare's header ("//X,Y,Z,R,G,B") before the data
+                named = s.lstrip("/").strip()
+                fields = [t for t in _SPLIT.split(named) if t]
+                if (not rows and header is None and fields
+                        and not any(_is_number(t) for t in fields)):
+                    header = _header_names(named)
                 continue
             fields = [t for t in _SPLIT.split(s) if t]
             try:
@@ -116,8 +139,10 @@ def _read_text(path: str) -> np.ndarray:
                 # a header names columns: a line with a number in it is a bad data line
                 if rows or header is not None or any(_is_number(t) for t in fields):
                     raise CloudError(f"line {lineno} is not numbers: {s[:60]!r}") from None
-                header = [t.strip().strip('"').lower() for t in fields]
+                header = _header_names(s)
                 continue
+            if pts and not rows and first is None and len(values) == 1:
+                continue  # a .pts file's first line: its point count
             if first is None:
                 first = len(values)
             elif len(values) != first:
@@ -130,11 +155,11 @@ def _read_text(path: str) -> np.ndarray:
     if header is not None and {"x", "y", "z"} <= set(header):
         # the header's order, whatever the column count (z y x is no x y z)
         if len(header) != data.shape[1]:
-            raise CloudError(f"the header names {len(header)} columns, the data lines have "
-                             f"{data.shape[1]}")
+            raise CloudError(f"the header names {len(header)} columns ({', '.join(header)}), "
+                             f"the data lines have {data.shape[1]}")
         return data[:, [header.index(c) for c in "xyz"]]
-    if data.shape[1] == 3:
-        return data
+    if data.shape[1] == 3 or (pts and data.shape[1] > 3):
+        return data[:, :3]  # (.pts: x y z, then intensity and colour)
     raise CloudError(f"{data.shape[1]} columns; expected 3 (x y z), or a header line naming "
                      "the x, y and z columns")
 

@@ -377,7 +377,9 @@ class Tracker:
         # kept only once evaluated: a failure here leaves the tracker as it was, so that
         # the next cloud sets the sequence up again rather than run without a threshold
         self.rf = rf
-        self.rms0 = float(np.sqrt(2.0 * phi0))  # J = rms^2 / 2 (l2, unit weights)
+        # the RMS distance at zero control (not sqrt(2 J): that is one only for the l2
+        # loss with unit weights), which step.rms is compared with
+        self.rms0 = float(misfit.rms())
         return phi0, g
 
     def _set_solve_accuracy(self, rms: float | None = None) -> None:
@@ -670,7 +672,8 @@ class Tracker:
             ctl.to_optimizer(c), ctl.optimizer_gradient(grad), zlo, zhi)
         if self.plausibility:
             warnings += deformation_warnings(body.input_points, body.input_cells,
-                                             np.nan_to_num(displacement), False)
+                                             np.nan_to_num(displacement),
+                                             self.model.material.is_linear)
         r, _ = ctl.regularisation(self.regularisation, c)
         return TrackingStep(
             step=k, force=ctl.resultant(c), moment=ctl.moment(c, self.moment_point),
@@ -785,14 +788,16 @@ class Tracker:
             clouds: the clouds in order.
             progress: show a tqdm bar; default: when stderr is a terminal.
         """
-        clouds = list(clouds)
+        # taken one at a time, as they come (a camera's generator may reuse its buffer,
+        # or never end): a list would wait for all of them
         if progress is None:
             progress = sys.stderr.isatty()
         bar = None
         if progress:
             from tqdm import tqdm
 
-            bar = tqdm(total=len(clouds), unit="cloud", desc="tracking")
+            total = len(clouds) if hasattr(clouds, "__len__") else None
+            bar = tqdm(total=total, unit="cloud", desc="tracking")
         out = []
         try:
             for cloud in clouds:

@@ -45,6 +45,17 @@ def test_active_bounds_are_said(scene):
     assert any("bounds are active" in w for w in capped.warnings), capped.warnings
 
 
+def test_components_held_at_zero_are_no_active_bound(scene):
+    """A node of zone weight 0 carries no load: its control, fixed at 0 whatever the
+    gradient, is not the maximal intensity limiting the answer."""
+    body, model, control, cloud = scene
+    rf = lr.ReducedFunctional(model, control, lr.Misfit(body, cloud))
+    w = np.ones(len(control.nodes))
+    w[:3] = 0.0
+    res = lr.minimize(rf, zone_weights=w, maxiter=30)
+    assert not any("bounds" in x for x in res.warnings), res.warnings
+
+
 def test_implausible_deformations_are_said(scene):
     body = scene[0]
     X, tets = body.input_points, body.input_cells

@@ -147,6 +147,57 @@ def test_a_displacement_that_is_not_finite_is_refused(cap, bad):
         mf.surface_value_and_gradient(u)
 
 
+@pytest.mark.parametrize("where", ["u0", "S", "c"])
+def test_a_linear_surface_that_is_not_finite_is_refused(cap, where):
+    """(An endless doubling of the subset's radius, as for the surface above.)"""
+    tris = cap.zones["matching"].triangles
+    mf = lr.Misfit(cap, cap.input_points[np.unique(tris)][:20])
+    n, k = len(mf.nodes), 4
+    u0, S, c = np.zeros((n, 3)), np.ones((3 * n, k)) * 1e-3, np.ones(k)
+    {"u0": u0, "S": S, "c": c}[where].flat[0] = np.nan
+    with pytest.raises(ValueError, match="not finite"):
+        mf.linear_value_and_gradient(lr.LinearSurface(u0, S), c)
+    if where == "c":  # after a good start too, on the subset's fast path
+        good = np.ones(k)
+        surface = lr.LinearSurface(u0, S)
+        mf.linear_value_and_gradient(surface, good)
+        with pytest.raises(ValueError, match="not finite"):
+            mf.linear_value_and_gradient(surface, c)
+
+
+def test_a_refilled_buffer_is_a_new_cloud(cap):
+    """A camera loop refills one array with each frame: the misfit keeps its own copy
+    (its k-d trees index it), so the refill changes nothing until set_points."""
+    rng = np.random.default_rng(4)
+    buf = _cloud(cap, rng, offset=1e-4)
+    mf = lr.Misfit(cap, buf, weights=np.ones(len(buf)))
+    zero = np.zeros((len(mf.nodes), 3))
+    v0 = mf.surface_value_and_gradient(zero)[0]
+    first = buf.copy()
+    buf += 2e-3  # the next frame, in the same memory
+    assert np.array_equal(mf.points, first)
+    assert mf.surface_value_and_gradient(zero)[0] == v0
+    mf.set_points(buf)
+    check = lr.Misfit(cap, buf.copy())
+    assert mf.surface_value_and_gradient(zero)[0] == check.surface_value_and_gradient(zero)[0]
+
+
+def test_trimming_is_among_the_points_weighed(cap):
+    """Points of weight zero are out already: the trimmed fraction is of the others, so
+    that a weighted outlier is still trimmed."""
+    rng = np.random.default_rng(6)
+    y = _cloud(cap, rng, m=100, offset=1e-4)
+    y[:10] += 0.03  # far, and given no weight
+    y[10:15] += 0.01  # outliers among the weighed
+    w = np.ones(100)
+    w[:10] = 0.0
+    mf = lr.Misfit(cap, y, weights=w, loss="trimmed", trim=0.1)
+    mf.surface_value_and_gradient(np.zeros((len(mf.nodes), 3)))
+    kept = mf.last["weights"]
+    assert not kept[:15].any()  # the five outliers trimmed with the unweighed
+    assert np.count_nonzero(kept) == 81  # ceil(0.9 x 90)
+
+
 def test_missing_cloud_file(cap, tmp_path):
     with pytest.raises(FileNotFoundError):
         lr.Misfit(cap, tmp_path / "none.txt")

@@ -150,6 +150,33 @@ def test_bad_text_clouds(tmp_path, content, message):
     assert str(path) in str(err.value)  # the message names the file
 
 
+def test_text_clouds_as_scanners_write_them(tmp_path):
+    """A .pts file's count line and extra columns, a header with units in it, and
+    CloudCompare's '//' header are read as the points they hold."""
+    P = np.array([[1.0, 2.0, 3.0], [4.0, 5.0, 6.5], [-1.0, 0.0, 2.0]])
+    rows = "\n".join(" ".join(map(str, p)) for p in P)
+    (tmp_path / "a.pts").write_text("3\n" + "\n".join(
+        " ".join(map(str, p)) + " 120 10 20 30" for p in P) + "\n")
+    (tmp_path / "b.csv").write_text("z (mm),y (mm),x (mm)\n" + "\n".join(
+        ",".join(map(str, p[::-1])) for p in P) + "\n")
+    (tmp_path / "c.txt").write_text("//X,Y,Z,R,G,B\n" + "\n".join(
+        ",".join(map(str, p)) + ",1,2,3" for p in P) + "\n")
+    (tmp_path / "d.txt").write_text("// a comment\n" + rows + "\n")
+    for name in ("a.pts", "b.csv", "c.txt", "d.txt"):
+        assert np.array_equal(read_cloud(tmp_path / name), P), name
+    (tmp_path / "e.txt").write_text("1 2 3\n4 5 6\nnan 1 2\n")
+    with pytest.raises(CloudError, match="the first is point 3"):
+        read_cloud(tmp_path / "e.txt")
+
+
+def test_a_cloud_is_copied():
+    """The caller may refill its array with the next frame."""
+    a = np.ones((4, 3))
+    b = read_cloud(a)
+    a[:] = 2.0
+    assert np.all(b == 1.0)
+
+
 def test_other_errors(tmp_path):
     with pytest.raises(CloudNotFoundError, match="not found"):
         read_cloud(tmp_path / "none.ply")

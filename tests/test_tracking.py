@@ -54,6 +54,34 @@ def test_tracking_recovers_every_step(box_mesh, material):
         assert sum(s.newton_iterations for s in steps) > 0
 
 
+def test_clouds_are_taken_as_they_come(box_mesh):
+    """run() takes a generator one cloud at a time, as from a camera that refills one
+    buffer: each step registers its own frame (not the last one, eight times), and
+    rms0 is the first cloud's RMS distance at zero control, whatever the weights."""
+    model, control, truths, clouds = _sequence(box_mesh)
+    buf = np.empty_like(clouds[0])
+    seen = []
+
+    def camera():
+        for k, cloud in enumerate(clouds[:3]):
+            buf[:] = cloud
+            seen.append(k)
+            yield buf
+
+    tracker = lr.Tracker(model, control, gtol=1e-6)
+    frames = camera()
+    first = tracker.run([next(frames)], progress=False)
+    assert seen == [0]  # the generator waits for the next update
+    steps = first + tracker.run(frames, progress=False)
+    for s, f in zip(steps, truths, strict=False):
+        assert np.linalg.norm(s.force - f) < 0.03 * np.linalg.norm(f), s.step
+    weighted = lr.Tracker(model, control)
+    weighted.update(clouds[0], weights=np.full(len(clouds[0]), 0.01))
+    assert weighted.rms0 == pytest.approx(tracker.rms0, rel=1e-12)
+    assert tracker.rms0 == pytest.approx(lr.results.rms_distance(
+        model.body.input_points, clouds[0], model.body.zones["matching"].triangles), rel=1e-9)
+
+
 def test_an_h1_control_tracks_a_hyperelastic_body(box_mesh):
     """With the h1 control (its inner product measures the linearised steps' trust
     region, a box in its optimiser's variable, no box in c) a neo-Hookean tracker
