@@ -258,9 +258,14 @@ def minimize(rf: ReducedFunctional, c0: np.ndarray | None = None, bounds=None,
             boxed = bool(np.all(np.isfinite(lo)) and np.all(np.isfinite(hi)))
             sigma = np.sqrt(first_step / gz) if boxed else first_step
         zeta0 = z0 / sigma
+        zeta_lo, zeta_hi = lo / sigma, hi / sigma  # L-BFGS-B's bounds
 
         def to_z(zeta):  # exactly z0 at the start, so that the cache answers there
-            return z0 if np.array_equal(zeta, zeta0) else sigma * zeta
+            if np.array_equal(zeta, zeta0):
+                return z0
+            # on L-BFGS-B's bound is on the bound: sigma * (lo / sigma) can miss lo by a
+            # rounding, inside, where the projected gradient keeps the component
+            return np.where(zeta <= zeta_lo, lo, np.where(zeta >= zeta_hi, hi, sigma * zeta))
 
         def cb(zk):
             gn, stop = record(to_z(zk))
@@ -298,7 +303,7 @@ def minimize(rf: ReducedFunctional, c0: np.ndarray | None = None, bounds=None,
             options["maxfun"] = int(maxfun)
         try:
             res = scipy.optimize.minimize(fun, zeta0, jac=True, method="L-BFGS-B",
-                                          bounds=scipy.optimize.Bounds(lo / sigma, hi / sigma),
+                                          bounds=scipy.optimize.Bounds(zeta_lo, zeta_hi),
                                           callback=cb, options=options)
             reason = res.message if isinstance(res.message, str) else res.message.decode()
             # L-BFGS-B's own tests (no relative decrease left, factr) are a convergence

@@ -109,3 +109,27 @@ def test_zone_weights_scale_and_exclude(box_mesh):
         lr.control_bounds(rf.control, (1.0, -1.0))
     with pytest.raises(ValueError, match="maximal intensity"):
         lr.control_bounds(rf.control, -1.0)
+
+
+def test_an_iterate_on_a_bound_is_on_it_whatever_the_first_step(box_mesh):
+    """With a first step, L-BFGS-B runs in z / sigma: an iterate on its bound hi / sigma
+    maps back onto hi, not a rounding inside it, where the projected gradient would keep
+    a component the bound holds and the stopping rule would never be met."""
+    rf, _ = registration(box_mesh, "linear", "l2")
+    ctl = rf.control
+    n = ctl.size // 3
+    inf = np.inf
+    bounds = ([-inf, -inf, -100.0], [inf, inf, 100.0])  # the truth is 300 Pa normal
+    hi = ctl.to_optimizer(np.tile([inf, inf, 100.0], n))[2::3]
+    # first steps whose sigma rounds some hi / sigma * sigma to inside hi
+    steps = [s for s in np.linspace(0.1, 5, 500) if np.sum(s * (hi / s) < hi) >= 2]
+    assert steps
+    g0 = rf(np.zeros(ctl.size))[1]
+    tol = 1e-4 * np.abs(g0).max()
+    plain = lr.minimize(rf, bounds=bounds, gtol_abs=tol, norm="inf", maxiter=200)
+    for s in steps[:2]:
+        res = lr.minimize(rf, bounds=bounds, gtol_abs=tol, norm="inf", maxiter=200,
+                          first_step=s)
+        assert res.success and res.reason.startswith("projected gradient below"), res.reason
+        assert res.iterations < 2 * plain.iterations + 10
+        assert np.all(res.control[2::3] == 100.0)  # every normal component held at 100
