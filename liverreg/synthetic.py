@@ -299,6 +299,8 @@ def generate_sparse_case(body: Body, material: Material, seed: int,
     try:
         control = Control(body, "l2")
         n_patches = int(rng.integers(1, 4)) if n_patches is None else int(n_patches)
+        if n_patches < 1:
+            raise ValueError(f"n_patches must be >= 1, got {n_patches}")
         c, patches = contact_traction(body, control, tets, rng, n_patches)
         target_peak = rng.uniform(*peak)
 
@@ -328,6 +330,10 @@ def generate_sparse_case(body: Body, material: Material, seed: int,
         patch = connected_patch(X, tris, frac, rng)
         a = triangle_areas(X, tris)
         seen = float(a[patch].sum() / a.sum())
+        if seen > hi and len(patch) > 1 and (seen - a[patch[-1]] / a.sum()) >= lo:
+            # the triangle that reached the drawn fraction took the patch past the band
+            patch = patch[:-1]
+            seen = float(a[patch].sum() / a.sum())
         m = max(10, int(round(density * a[patch].sum())))
         cloud = sample_on_triangles(X, tris[patch], m, rng)
         if noise > 0:
@@ -479,7 +485,9 @@ def force_trajectory(rng, steps: int, normal: np.ndarray, recipe: dict | None = 
     axis /= np.linalg.norm(axis)
     turn = np.radians(rng.uniform(*R["turn"]))
     s = np.linspace(0.0, 1.0, steps)
-    release = bool(rng.random() < R["release"])
+    # (drawn whatever the count, so that a seed draws the same rest; a single frame is
+    # no release)
+    release = bool(rng.random() < R["release"]) and steps >= 2
     growth = 0.0 if release else float(rng.uniform(*R["growth"]))
     mag = np.cos(0.5 * np.pi * s) if release else 1.0 + (growth - 1.0) * s
     if release:
@@ -527,8 +535,8 @@ def generate_force_sequence(points: np.ndarray, tets: np.ndarray, fixed: np.ndar
 
     t0 = time.perf_counter()
     R = dict(SEQUENCE_RECIPE, **(recipe or {}))
-    if steps < 1 or noise < 0:
-        raise ValueError(f"steps must be >= 1 and noise >= 0, got {steps}, {noise}")
+    if steps < 1 or not (np.isfinite(noise) and noise >= 0):
+        raise ValueError(f"steps must be >= 1 and noise finite and >= 0, got {steps}, {noise}")
     rng = np.random.default_rng(seed)
     points, tets = np.asarray(points, float), np.asarray(tets, np.int64)
     matching = np.asarray(matching, np.int64)
@@ -557,10 +565,13 @@ def generate_force_sequence(points: np.ndarray, tets: np.ndarray, fixed: np.ndar
                 raise ValueError(f"moving the tool by {target:.3g} m needs more than "
                                  f"{R['max_force']} N")
             move = tool_move(scale)
-            if abs(move - target) <= 1e-3 * target:
-                break
+            if abs(move - target) <= 1e-3 * target or move == prev[1]:
+                break  # (at the move sought, or no secant to take)
             new = scale + (target - move) * (scale - prev[0]) / (move - prev[1])
             prev, scale = (scale, move), float(np.clip(new, 0.5 * scale, 2.0 * scale))
+        if scale > R["max_force"]:
+            raise ValueError(f"moving the tool by {target:.3g} m needs more than "
+                             f"{R['max_force']} N")
         forces = scale * forces
         traj["first_force_N"], traj["tool_displacement"] = float(scale), target
         tris = body.zones["matching"].triangles

@@ -124,3 +124,21 @@ def test_bad_input_is_refused(beam_mesh):
     with pytest.raises(ValueError, match="fixed zone"):
         generate_force_sequence(*beam_mesh, MATERIALS["linear"], seed=1, steps=2,
                                 recipe=dict(RECIPE, fixed_clearance=1.0))
+    with pytest.raises(ValueError, match="noise"):
+        generate_force_sequence(*beam_mesh, MATERIALS["linear"], seed=1, steps=2,
+                                noise=np.nan, recipe=RECIPE)
+
+
+def test_a_single_frame_is_no_release():
+    """A let-go tool ends at zero force: with one frame that is the first, which has
+    the unit force the sequence is scaled by (a zero there divided by zero)."""
+    from liverreg.synthetic import force_trajectory
+
+    released = 0
+    for seed in range(40):
+        one, meta = force_trajectory(np.random.default_rng(seed), 1, np.array([0, 0, 1.0]))
+        many, meta_many = force_trajectory(np.random.default_rng(seed), 5, np.array([0, 0, 1.0]))
+        assert np.linalg.norm(one[0]) == pytest.approx(1.0) and not meta["release"]
+        released += meta_many["release"]
+        assert np.allclose(one[0], many[0])  # the same draw otherwise
+    assert released > 0

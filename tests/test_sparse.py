@@ -366,6 +366,8 @@ def test_bad_input_is_refused(setting):
         sr.spring_baseline(sr.body.input_points[:50], stiffness=0.0)
     with pytest.raises(ValueError, match="coverage"):
         generate_sparse_case(sr.body, MATERIAL, 0, coverage=(0.5, 0.2))
+    with pytest.raises(ValueError, match="n_patches"):
+        generate_sparse_case(sr.body, MATERIAL, 0, n_patches=0, model=sr.model)
     with pytest.raises(ValueError, match="10 points"):
         estimate_noise(np.random.default_rng(0).normal(size=(5, 3)))
 
