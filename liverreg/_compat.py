@@ -6,6 +6,8 @@ dolfinx between or after the two Debian releases works where its API allows.
 
 from __future__ import annotations
 
+import inspect
+
 import numpy as np
 import ufl
 from dolfinx import fem, mesh
@@ -92,7 +94,13 @@ def entities_to_geometry(msh: mesh.Mesh, dim: int, entities: np.ndarray) -> np.n
 def create_mesh(comm, cells: np.ndarray, points: np.ndarray) -> mesh.Mesh:
     """A distributed P1 tetrahedral mesh from cells and points given on rank 0."""
     domain = coordinate_element("tetrahedron", points.shape[1])
-    return mesh.create_mesh(comm, cells.astype(np.int64), points.astype(np.float64), domain)
+    cells, points = cells.astype(np.int64), points.astype(np.float64)
+    # by name: the element is "domain" (0.5) or "e" (0.9, where 0.10 moves it before x)
+    params = inspect.signature(mesh.create_mesh).parameters
+    name = next((n for n in ("domain", "e") if n in params), None)
+    if name is None or "cells" not in params or "x" not in params:
+        return mesh.create_mesh(comm, cells, points, domain)
+    return mesh.create_mesh(comm, cells=cells, x=points, **{name: domain})
 
 
 def interpolation_points(V: fem.FunctionSpace) -> np.ndarray:
@@ -125,7 +133,7 @@ def bounding_box_tree(msh: mesh.Mesh, dim: int, entities: np.ndarray):
 
     entities = np.asarray(entities, dtype=np.int32)
     if hasattr(geometry, "bb_tree"):  # dolfinx >= 0.8
-        return geometry.bb_tree(msh, dim, entities)
+        return geometry.bb_tree(msh, dim, entities=entities)  # (keyword-only in 0.10)
     return geometry.BoundingBoxTree(msh, dim, entities)
 
 

@@ -93,7 +93,35 @@ class LinearSolveError(RuntimeError):
 def _set_options(prefix: str, options: dict) -> None:
     opts = PETSc.Options()
     for k, v in options.items():
-        opts[prefix + k] = "" if v is None else v
+        # ("-ksp_type", as on a command line, is the option ksp_type)
+        opts[prefix + k.lstrip("-")] = "" if v is None else v
+
+
+#: options of ``nonlinear_solver="newton"`` that the model sets itself (refused)
+MODEL_OWN_OPTIONS = ("ksp_rtol", "ksp_atol", "ksp_max_it", "ksp_pc_side", "ksp_norm_type",
+                     "snes_stol")
+
+
+def _right_preconditioned(ksp_type: str) -> bool:
+    """Whether PETSc's Krylov method ``ksp_type`` takes right preconditioning on the
+    unpreconditioned norm (set up on a 1 x 1 system to see)."""
+    A = PETSc.Mat().createAIJ((1, 1), nnz=1, comm=PETSc.COMM_SELF)
+    A.setValue(0, 0, 1.0)
+    A.assemble()
+    ksp = PETSc.KSP().create(PETSc.COMM_SELF)
+    try:
+        ksp.setOperators(A)
+        ksp.setType(ksp_type)
+        ksp.getPC().setType("none")
+        ksp.setPCSide(PETSc.PC.Side.RIGHT)
+        ksp.setNormType(PETSc.KSP.NormType.UNPRECONDITIONED)
+        ksp.setUp()
+        return True
+    except PETSc.Error:
+        return False
+    finally:
+        ksp.destroy()
+        A.destroy()
 
 
 def _weakly(method: Callable) -> Callable:
@@ -212,12 +240,16 @@ class ForwardModel:
         body_force: optional dead body force (UFL vector expression, N/m^3).
         traction: optional dead traction on the ``loaded`` zone (UFL, Pa).
         dirichlet: displacement imposed on the fixed zone: None (clamped), or a
-            callable ``x -> (3, n)`` array / `dolfinx.fem.Function` to interpolate.
+            callable ``x -> (3, n)`` array / `dolfinx.fem.Function` to interpolate
+            (load stepping scales the loads, not this displacement).
         petsc_options: options for PETSc, without a prefix, passed through to
             the KSP of a linear material (`LINEAR_SOLVER`), or to SNES, its line
-            search, KSP and PC (`NEWTON`, `DIRECT_NEWTON`); ``ksp_type preonly``
-            is refused by ``"newton"``: it would apply the lagged factorisation
-            as if it were the tangent, and the adjoint must be exact.
+            search, KSP and PC (`NEWTON`, `DIRECT_NEWTON`; a leading ``-`` is
+            dropped). ``"newton"`` refuses ``ksp_type preonly`` (it would apply the
+            lagged factorisation as if it were the tangent, and the adjoint must be
+            exact), Krylov methods without right preconditioning (cg, minres), and
+            the options it sets itself (`MODEL_OWN_OPTIONS`: the GMRES limit and
+            tolerances of its forcing term, the preconditioning side, the step test).
         quadrature_degree: of the internal energy; P1 strains are cell-wise
             constant, so 1 is exact for every material here.
         load_quadrature_degree: of the dead loads (UFL would otherwise estimate
@@ -321,7 +353,10 @@ class ForwardModel:
         if not 0 < adjoint_rtol < 1:
             raise ValueError(f"adjoint_rtol must be in (0, 1), got {adjoint_rtol}")
         self.body, self.material = body, material
-        self.max_load_steps = max_load_steps
+        if isinstance(max_load_steps, bool) or int(max_load_steps) != max_load_steps or \
+                max_load_steps < 1:
+            raise ValueError(f"max_load_steps must be an integer >= 1, got {max_load_steps!r}")
+        self.max_load_steps = int(max_load_steps)
         if warm_load_steps is not None and int(warm_load_steps) < 1:
             raise ValueError(f"warm_load_steps must be >= 1 or None, got {warm_load_steps}")
         self.warm_load_steps = None if warm_load_steps is None else int(warm_load_steps)
@@ -350,6 +385,9 @@ class ForwardModel:
 
         # Dirichlet condition on every local dof of the fixed nodes
         _, fixed = body.local_dofs(body.zones["fixed"].nodes)
+        # sorted, as dolfinx requires (it counts the owned ones by a binary search: the
+        # input order can undercount them, leaving owned fixed rows without their 1)
+        fixed = np.unique(fixed)
         if dirichlet is None:
             zero = np.zeros(3, dtype=_compat.scalar_type)
             self.bc = fem.dirichletbc(zero, fixed.astype(np.int32), V)
@@ -482,10 +520,21 @@ class ForwardModel:
         if self._lagged:
             opts = {**NEWTON, "snes_linesearch_type": LINE_SEARCHES[self.line_search],
                     **options}
+            opts = {k.lstrip("-"): v for k, v in opts.items()}
             if opts.get("ksp_type") == "preonly":
                 raise ValueError("ksp_type preonly would apply the lagged factorisation as if "
                                  "it were the tangent: use a Krylov method, or "
                                  "nonlinear_solver='snes-direct'")
+            own = sorted(k for k in options if k.lstrip("-") in MODEL_OWN_OPTIONS)
+            if own:
+                raise ValueError(f"{', '.join(own)}: set by the model itself with "
+                                 "nonlinear_solver='newton' (GMRES_MAX_IT and the Newton "
+                                 "forcing term; right preconditioning; its own residual "
+                                 "test); use nonlinear_solver='snes-direct' to set them")
+            if not _right_preconditioned(opts["ksp_type"]):
+                raise ValueError(f"ksp_type {opts['ksp_type']} takes no right "
+                                 "preconditioning, which nonlinear_solver='newton' uses (on "
+                                 "the true residual): use gmres (the default), fgmres or bcgs")
         else:
             opts = {**DIRECT_NEWTON, **options}
         _set_options(self.prefix, opts)
@@ -520,8 +569,9 @@ class ForwardModel:
         self.snes.setConvergenceTest(_weakly(self._converged))
         # SNES and KSP have read their options: free their slots (PETSc 3.18's
         # options table is bounded); PC and MUMPS read theirs at factorisation
+        # (not what they read at each solve: views, converged reasons)
         for k in opts:
-            if k.startswith(("snes_", "ksp_")):
+            if k.startswith(("snes_", "ksp_")) and not ("view" in k or "reason" in k):
                 PETSc.Options().delValue(self.prefix + k)
         self._x_ref, self._F_ref, self._Fw = (self._x.duplicate() for _ in range(3))
         self._e_ref = 0.0
@@ -615,12 +665,22 @@ class ForwardModel:
         self._check_open()
         total = self.dead_load if load is None else self.dead_load + self._check_owned(load)
         self.solves += 1
-        if self.material.is_linear:
-            self._rhs.array[:] = self._lift.array + np.where(self.free, total, 0.0)
-            self._linear_solve(self._rhs, self._x)
-            _compat.ghost_update_forward(self._x)
-        else:
-            self._solve_nonlinear(total)
+        # a failure other than Newton's own (which restores the last converged state
+        # itself): a factorisation that fails twice, an interrupt, leaves u anywhere;
+        # put back the equilibrium it had, so that the adjoint and warm starts stay true
+        saved = self.u.x.array.copy()
+        try:
+            if self.material.is_linear:
+                self._rhs.array[:] = self._lift.array + np.where(self.free, total, 0.0)
+                self._linear_solve(self._rhs, self._x)
+                _compat.ghost_update_forward(self._x)
+            else:
+                self._solve_nonlinear(total)
+        except ConvergenceError:
+            raise  # (the state is the last converged one, with its load)
+        except BaseException:
+            self.u.x.array[:] = saved
+            raise
         self._state_load = total.copy()
         self._solved = True
         return self.u
@@ -648,11 +708,13 @@ class ForwardModel:
     def _factor_failure(self) -> tuple[str, int | None]:
         """MUMPS's error code as text, and the workspace relaxation ICNTL(14) to retry
         with when the error is a workspace one (None otherwise, or not MUMPS)."""
+        self._factor_code = 0
         try:
             F = self.ksp.getPC().getFactorMatrix()
             code = F.getMumpsInfog(1)
         except Exception:  # noqa: BLE001 - not MUMPS, or no factor yet
             return "", None
+        self._factor_code = int(code)
         relax = 4 * max(int(F.getMumpsIcntl(14)), 20) if code in MUMPS_WORKSPACE_ERRORS else None
         return f", MUMPS INFOG(1) = {code}", relax
 
@@ -773,7 +835,9 @@ class ForwardModel:
             self.ksp.setOperators(*operators)
             pc.setUp()
             info, relax = self._factor_failure()
-            self._pc_ready = relax is None
+            # (a factor MUMPS reports failed, e.g. singular, is no factorisation to
+            # read stability from)
+            self._pc_ready = relax is None and self._factor_code >= 0
             if relax is None:
                 return
             if attempt == 0:
@@ -880,8 +944,9 @@ class ForwardModel:
             load: the load it balances, as given to `solve` (None: the dead loads).
         """
         u = np.asarray(u, dtype=float)
-        if u.shape != self.u.x.array.shape or not np.all(np.isfinite(u)):
-            raise ValueError(f"u must be {self.u.x.array.shape} finite values")
+        ok = u.shape == self.u.x.array.shape and bool(np.all(np.isfinite(u)))
+        if not self.body.comm.allreduce(ok, op=MPI.LAND):  # (every rank, or none)
+            raise ValueError(f"u must be {self.u.x.array.shape} finite values (on every rank)")
         total = self.dead_load if load is None else self.dead_load + self._check_owned(load)
         self.u.x.array[:] = u
         self._state_load = total.copy()
@@ -920,7 +985,9 @@ class ForwardModel:
         if v.shape != (n,):
             hint = " (input-order forces go to solve_forces)" if v.ndim == 2 else ""
             raise ValueError(f"expected {n} owned dof values, got shape {v.shape}{hint}")
-        if not np.all(np.isfinite(v)):
+        # every rank refuses it, or none: one rank's refusal would leave the others in
+        # the next collective solve
+        if not self.body.comm.allreduce(bool(np.all(np.isfinite(v))), op=MPI.LAND):
             raise ValueError("non-finite values in a load or adjoint right-hand side")
         return v
 
@@ -1084,7 +1151,11 @@ class ForwardModel:
         self._check_open()
         if not self.material.is_linear:
             raise ValueError("the sensitivity matrix is exact only for a linear material")
-        loads = np.where(self.free[:, None], np.asarray(loads, dtype=float), 0.0)
+        loads = np.asarray(loads, dtype=float)
+        if loads.ndim != 2 or loads.shape[0] != 3 * self.body.n_owned:
+            raise ValueError(f"loads must have {3 * self.body.n_owned} rows (owned dofs) and "
+                             f"one column a load, got shape {loads.shape}")
+        loads = np.where(self.free[:, None], loads, 0.0)
         out = np.empty_like(loads)
         b, x = self._rhs.duplicate(), self._rhs.duplicate()
         for k in range(loads.shape[1]):  # one back-substitution per column

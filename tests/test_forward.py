@@ -541,3 +541,76 @@ def test_a_warm_newton_attempt_is_abandoned_when_its_residual_grows(beam):
     assert r[0] <= WARM_START_RESIDUAL * np.sqrt(beam.comm.allreduce(
         float(load @ load), MPI.SUM)) * 1.02 and np.all(np.diff(r) < 0), r
     assert "converged" in model.newton_reason
+
+
+def test_the_fixed_dofs_are_counted_as_dolfinx_needs(box_mesh):
+    """dolfinx requires a condition's dofs sorted (it counts the owned ones by a binary
+    search): with four faces fixed, given in reverse order (on two ranks partitioned
+    across them), none of the owned fixed dofs goes uncounted, and none moves."""
+    path = box_mesh(*BOX, 0.0125)
+    faces = np.unique(np.concatenate([lr.read_mesh_file(path)[2][f].ravel()
+                                      for f in ("bottom", "front", "back", "top")]))
+    body = lr.load_mesh(path, fixed=faces[::-1].copy())
+    model = lr.ForwardModel(body, MATERIALS["linear"])
+    dofs, owned = model.bc.dof_indices()
+    assert np.all(np.diff(dofs) > 0)
+    _, local = body.owned_dofs(body.zones["fixed"].nodes)
+    assert owned >= 3 * len(local)  # (dolfinx 0.5 counts its ghosts too)
+    u = model.solve_forces(np.full((body.n_input, 3), 1e-3)).x.array.reshape(-1, 3)
+    _, fixed = body.local_dofs(body.zones["fixed"].nodes)
+    assert np.all(u[fixed] == 0) and np.abs(u).max() > 0
+
+
+def test_a_failed_solve_of_any_kind_leaves_the_last_equilibrium(beam, monkeypatch):
+    """Not only Newton's failure: a factorisation that fails twice (LinearSolveError) or
+    an interrupt leaves the state that was solved, so that the adjoint is still its."""
+    from liverreg.forward import LinearSolveError
+
+    model = lr.ForwardModel(beam, MATERIALS["neohookean"], refactor_iterations=1)
+    load = _patch_load(beam, (0, 0, 300.0))
+    model.solve(load)
+    u = model.u.x.array.copy()
+    rhs = np.ones(3 * beam.n_owned)
+    p = model.adjoint(rhs)
+    calls = {"n": 0}
+    factorise = model._factorise
+
+    def failing(*ops):
+        calls["n"] += 1
+        if calls["n"] >= 2:
+            raise LinearSolveError("the factorisation failed twice (simulated)")
+        factorise(*ops)
+
+    monkeypatch.setattr(model, "_factorise", failing)
+    with pytest.raises(LinearSolveError):
+        model.solve(3 * load)
+    assert calls["n"] >= 2
+    assert np.array_equal(model.u.x.array, u)
+    monkeypatch.undo()
+    assert np.allclose(model.adjoint(rhs), p, rtol=1e-6, atol=1e-12 * np.abs(p).max())
+
+
+def test_bad_options_and_arguments_are_refused(beam):
+    with pytest.raises(ValueError, match="max_load_steps"):
+        lr.ForwardModel(beam, MATERIALS["neohookean"], max_load_steps=0)
+    with pytest.raises(ValueError, match="ksp_max_it: set by the model"):
+        lr.ForwardModel(beam, MATERIALS["neohookean"], petsc_options={"ksp_max_it": 3})
+    with pytest.raises(ValueError, match="ksp_type cg takes no right"):
+        lr.ForwardModel(beam, MATERIALS["neohookean"], petsc_options={"-ksp_type": "cg"})
+    # a command line's leading dash is the same option
+    dashed = lr.ForwardModel(beam, MATERIALS["neohookean"], petsc_options={"-snes_max_it": 7})
+    assert dashed.snes.getTolerances()[3] == 7
+    linear = lr.ForwardModel(beam, MATERIALS["linear"])
+    with pytest.raises(ValueError, match="rows"):
+        linear.sensitivity(np.zeros(3 * beam.n_owned))
+
+
+def test_a_load_refused_on_one_rank_is_refused_on_every_rank(beam):
+    """(One rank's refusal left the others in the collective solve.)"""
+    model = lr.ForwardModel(beam, MATERIALS["linear"])
+    load = _patch_load(beam, (0, 0, 100.0))
+    if beam.comm.rank == beam.comm.size - 1:
+        load[0] = np.nan
+    with pytest.raises(ValueError, match="non-finite"):
+        model.solve(load)
+    model.solve(_patch_load(beam, (0, 0, 100.0)))  # and the model goes on
