@@ -131,9 +131,29 @@ def _weakly(method: Callable) -> Callable:
     ref = weakref.WeakMethod(method)
 
     def call(*args, **kwargs):
-        return ref()(*args, **kwargs)
+        bound = ref()
+        try:
+            return bound(*args, **kwargs)
+        except BaseException as e:
+            bound.__self__._callback_error = e  # (see `_raising`)
+            raise
 
     return call
+
+
+@contextlib.contextmanager
+def _raising(model):
+    """Raise what a Python callback raised inside a PETSc solve: newer petsc4py (Debian
+    13's) turns it into a PETSc.Error (code -1), which no caller expects (a
+    LinearSolveError from a factorisation in a Jacobian callback, say)."""
+    model._callback_error = None
+    try:
+        yield
+    except PETSc.Error:
+        e, model._callback_error = model._callback_error, None
+        if e is not None:
+            raise e from None
+        raise
 
 
 def _release(prefix: str, objects: list) -> None:
@@ -160,6 +180,13 @@ class _TangentAction:
         self.model = weakref.proxy(model)  # (see `_weakly`)
 
     def mult(self, mat, x, y) -> None:
+        try:
+            self._mult(x, y)
+        except BaseException as e:
+            self.model._callback_error = e  # (see `_raising`)
+            raise
+
+    def _mult(self, x, y) -> None:
         m = self.model
         m._du.x.array[: len(m.free)] = np.where(m.free, x.array_r, 0.0)
         _compat.ghost_update_forward(m._du_vec)
@@ -452,6 +479,7 @@ class ForwardModel:
         self._finalizer = weakref.finalize(self, _release, self.prefix, held)
         self._finalizer.atexit = False  # (PETSc may be finalised by then)
         self.closed = False
+        self._callback_error: BaseException | None = None
 
     def close(self) -> None:
         """Destroy the model's PETSc solvers, matrices and vectors now (collective).
@@ -904,7 +932,8 @@ class ForwardModel:
         fem_petsc.set_bc(x, self.bcs)
         self.snes.setConvergenceHistory(reset=True)
         self.newton_attempts += 1
-        self.snes.solve(None, x)
+        with _raising(self):
+            self.snes.solve(None, x)
         reason = self.snes.getConvergedReason()
         self.newton_iterations += self.snes.getIterationNumber()
         self.krylov_iterations += self.snes.getLinearSolveIterations()
@@ -927,7 +956,8 @@ class ForwardModel:
             self.ksp.setOperators(self._J, self._A)
             self.ksp.setTolerances(rtol=self.adjoint_rtol, atol=0.0)
             p.set(0.0)
-            self.ksp.solve(b, p)
+            with _raising(self):
+                self.ksp.solve(b, p)
             self.krylov_iterations += self.ksp.getIterationNumber()
             if self.ksp.getConvergedReason() > 0:
                 return
