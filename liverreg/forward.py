@@ -696,7 +696,7 @@ class ForwardModel:
         # a failure other than Newton's own (which restores the last converged state
         # itself): a factorisation that fails twice, an interrupt, leaves u anywhere;
         # put back the equilibrium it had, so that the adjoint and warm starts stay true
-        saved = self.u.x.array.copy()
+        saved, saved_load = self.u.x.array.copy(), self._state_load.copy()
         try:
             if self.material.is_linear:
                 self._rhs.array[:] = self._lift.array + np.where(self.free, total, 0.0)
@@ -707,7 +707,9 @@ class ForwardModel:
         except ConvergenceError:
             raise  # (the state is the last converged one, with its load)
         except BaseException:
+            # (the nearest remembered equilibrium may have moved both before Newton)
             self.u.x.array[:] = saved
+            self._state_load = saved_load
             raise
         self._state_load = total.copy()
         self._solved = True
@@ -1012,12 +1014,17 @@ class ForwardModel:
     def _check_owned(self, v) -> np.ndarray:
         v = np.asarray(v, dtype=float)
         n = 3 * self.body.n_owned
-        if v.shape != (n,):
-            hint = " (input-order forces go to solve_forces)" if v.ndim == 2 else ""
-            raise ValueError(f"expected {n} owned dof values, got shape {v.shape}{hint}")
+        shaped = v.shape == (n,)
+        finite = shaped and bool(np.all(np.isfinite(v)))
         # every rank refuses it, or none: one rank's refusal would leave the others in
         # the next collective solve
-        if not self.body.comm.allreduce(bool(np.all(np.isfinite(v))), op=MPI.LAND):
+        comm = self.body.comm
+        shaped, finite = (comm.allreduce(x, op=MPI.LAND) for x in (shaped, finite))
+        if not shaped:
+            hint = " (input-order forces go to solve_forces)" if v.ndim == 2 else ""
+            raise ValueError(f"expected {n} owned dof values on this rank, got shape "
+                             f"{v.shape}{hint} (on this rank or another)")
+        if not finite:
             raise ValueError("non-finite values in a load or adjoint right-hand side")
         return v
 

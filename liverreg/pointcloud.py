@@ -117,6 +117,7 @@ def _header_names(s: str) -> list[str]:
 
 def _read_text(path: str) -> np.ndarray:
     rows, header, first = [], None, None
+    slashed = None  # a '//' line's names: CloudCompare's header, if no other comes
     pts = path.lower().endswith(".pts")
     # (utf-8-sig: a byte-order mark, as spreadsheets write, is no part of the first line)
     with open(path, encoding="utf-8-sig", errors="replace") as f:
@@ -125,12 +126,14 @@ def _read_text(path: str) -> np.ndarray:
             if not s or s.startswith("#"):
                 continue
             if s.startswith("//"):
-                # a comment, or CloudCompare's header ("//X,Y,Z,R,G,B") before the data
+                # a comment, or CloudCompare's header ("//X,Y,Z,R,G,B") before the data:
+                # a line of names starting x, y, z, used only if no plain header comes
+                # and it names every column (a comment may say "x y z", or "z y x")
                 named = s.lstrip("/").strip()
-                fields = [t for t in _SPLIT.split(named) if t]
-                if (not rows and header is None and fields
-                        and not any(_is_number(t) for t in fields)):
-                    header = _header_names(named)
+                names = _header_names(named)
+                if not rows and names[:3] == ["x", "y", "z"] and not any(
+                        _is_number(t) for t in _SPLIT.split(named) if t):
+                    slashed = names
                 continue
             fields = [t for t in _SPLIT.split(s) if t]
             try:
@@ -152,6 +155,8 @@ def _read_text(path: str) -> np.ndarray:
     if not rows:
         raise CloudError("the point cloud is empty (no data line)")
     data = np.array(rows, dtype=float)
+    if header is None and slashed is not None and len(slashed) == data.shape[1]:
+        header = slashed
     if header is not None and {"x", "y", "z"} <= set(header):
         # the header's order, whatever the column count (z y x is no x y z)
         if len(header) != data.shape[1]:

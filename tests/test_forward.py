@@ -568,8 +568,9 @@ def test_a_failed_solve_of_any_kind_leaves_the_last_equilibrium(beam, monkeypatc
 
     model = lr.ForwardModel(beam, MATERIALS["neohookean"], refactor_iterations=1)
     load = _patch_load(beam, (0, 0, 300.0))
+    model.solve(2 * load)  # remembered: the next solve may start from it
     model.solve(load)
-    u = model.u.x.array.copy()
+    u, state_load = model.u.x.array.copy(), model._state_load.copy()
     rhs = np.ones(3 * beam.n_owned)
     p = model.adjoint(rhs)
     calls = {"n": 0}
@@ -583,9 +584,10 @@ def test_a_failed_solve_of_any_kind_leaves_the_last_equilibrium(beam, monkeypatc
 
     monkeypatch.setattr(model, "_factorise", failing)
     with pytest.raises(LinearSolveError):
-        model.solve(3 * load)
+        model.solve(2.2 * load)  # (nearest to the remembered 2 x load)
     assert calls["n"] >= 2
     assert np.array_equal(model.u.x.array, u)
+    assert np.array_equal(model._state_load, state_load)  # the load u balances
     monkeypatch.undo()
     assert np.allclose(model.adjoint(rhs), p, rtol=1e-6, atol=1e-12 * np.abs(p).max())
 

@@ -162,11 +162,18 @@ def test_text_clouds_as_scanners_write_them(tmp_path):
     (tmp_path / "c.txt").write_text("//X,Y,Z,R,G,B\n" + "\n".join(
         ",".join(map(str, p)) + ",1,2,3" for p in P) + "\n")
     (tmp_path / "d.txt").write_text("// a comment\n" + rows + "\n")
-    for name in ("a.pts", "b.csv", "c.txt", "d.txt"):
+    # comments that say x y z are no header; a plain header after a comment is one
+    (tmp_path / "e.txt").write_text("// x y z in metres\n" + rows + "\n")
+    (tmp_path / "f.txt").write_text("// exported by a tool\nx,y,z\n" + rows + "\n")
+    (tmp_path / "g.txt").write_text("// CloudCompare export\n//X,Y,Z,R,G,B\n" + "\n".join(
+        ",".join(map(str, p)) + ",1,2,3" for p in P) + "\n")
+    for name in ("a.pts", "b.csv", "c.txt", "d.txt", "e.txt", "f.txt", "g.txt"):
         assert np.array_equal(read_cloud(tmp_path / name), P), name
-    (tmp_path / "e.txt").write_text("1 2 3\n4 5 6\nnan 1 2\n")
+    (tmp_path / "h.txt").write_text("// z y x\n" + rows + "\n")  # a comment: as written
+    assert np.array_equal(read_cloud(tmp_path / "h.txt"), P)
+    (tmp_path / "nan.txt").write_text("1 2 3\n4 5 6\nnan 1 2\n")
     with pytest.raises(CloudError, match="the first is point 3"):
-        read_cloud(tmp_path / "e.txt")
+        read_cloud(tmp_path / "nan.txt")
 
 
 def test_a_cloud_is_copied():
