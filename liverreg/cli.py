@@ -274,7 +274,10 @@ def parse_petsc_options(text: str | None) -> dict:
     """"-key value -flag ..." -> {"key": "value", "flag": None}."""
     if not text:
         return {}
-    words = shlex.split(text)
+    try:
+        words = shlex.split(text)
+    except ValueError as e:  # an unbalanced quote
+        raise CLIError(f"--petsc-options {text!r}: {e}") from None
     out, key = {}, None
     for w in words:
         if w.startswith("-") and not _is_number(w):
@@ -324,7 +327,11 @@ def read_truth(path: str) -> np.ndarray:
 
     if not Path(path).is_file():
         raise CLIError(f"--truth {path}: file not found")
-    return read_cloud(path)  # a (k, 3) array of numbers, in N
+    try:
+        return read_cloud(path)  # a (k, 3) array of numbers, in N
+    except ValueError as e:
+        msg = str(e).replace("a point cloud must be", "true forces must be")
+        raise CLIError(f"--truth {path}: {msg} (one row of fx fy fz, N, a cloud)") from None
 
 
 # -- the set-up shared by register and track -------------------------------------------
@@ -344,6 +351,8 @@ class Settings:
             if values.get(k) is None:
                 values[k] = v
         self.__dict__.update(values)
+        if self.verbose and not args.verbose:  # verbose = true in the scene file
+            _setup_logging(True)
         for key in ("units", "mesh_units"):
             if values.get(key) is not None and values[key] not in UNITS:
                 raise CLIError(f"{key.replace('_', '-')} must be one of "
@@ -718,7 +727,8 @@ def _print_register(st, body, control, m, rep) -> None:
     print(f"mesh {st.mesh}: {body.n_input} nodes; {len(control.nodes)} control nodes "
           f"({st.control}); cloud {st.cloud}: {m} points")
     print(f"force [{f[0]:.4g} {f[1]:.4g} {f[2]:.4g}] N, |F| = {rep['force_norm']:.4g} N; "
-          f"max displacement {rep['max_displacement']:.4g} {u}")
+          f"max {'elastic ' if 'rigid_transform' in rep else ''}displacement "
+          f"{rep['max_displacement']:.4g} {u}")
     if "rms_start" in rep:
         print(f"RMS distance {rep['rms_start']:.4g} -> {rep['rms_end']:.4g} {u}; "
               f"{rep['iterations']} iterations, {rep['evaluations']} evaluations, "
@@ -763,14 +773,23 @@ def cmd_track(args) -> int:
     if st.resume and partial is None and out.exists() and not st.force:
         # complete: of this command only if its inputs are these
         report = out / "report.json"
-        done = results.on_root(comm, lambda: json.loads(report.read_text()).get("inputs")
-                               if report.is_file() else None)
+
+        def read_inputs():
+            if not report.is_file():
+                return None
+            rep = json.loads(report.read_text())
+            return rep.get("inputs") if "steps" in rep else None  # (a register result has none)
+
+        done = results.on_root(comm, read_inputs)
         if done is None:
-            raise CLIError(f"--resume: {st.out} is no result of liverreg track (no report.json)"
-                           "; drop --resume, or give another --out")
+            raise CLIError(f"--resume: {st.out} is no result of liverreg track (no report.json "
+                           "with steps); drop --resume, or give another --out")
         _same_inputs(st, done, _jsonified(results.describe_inputs(st.inputs())), out)
         if comm.rank == 0 and not st.quiet:
             print(f"--resume: {st.out} is complete (no interrupted run of it); nothing to do")
+        if comm.rank == 0 and st.png and not (out / "forces.png").is_file():
+            print(f"liverreg track: warning: --png: {st.out} is complete and has no pictures; "
+                  "they are drawn by a run (--force runs it again)", file=sys.stderr)
         return 0
     if partial is not None and not st.resume and comm.rank == 0 and not st.quiet:
         print(f"note: an interrupted run of {st.out} is in {partial}; --resume continues it",
@@ -1011,8 +1030,17 @@ def cmd_mesh(args) -> int:
         raise CLIError(f"{out} exists; use --force to replace it")
     if out.suffix != ".msh":
         raise CLIError(f"--out {args.out}: gmsh writes .msh files")
-    if args.size is not None and not args.size > 0:
-        raise CLIError(f"--size must be > 0, got {args.size}")
+    if args.size is not None and not (np.isfinite(args.size) and args.size > 0):
+        raise CLIError(f"--size must be finite and > 0, got {args.size}")
+    sizes = {"box": ("lx", "ly", "lz"), "cap": ("radius",)}.get(args.kind, ())
+    for name in sizes:
+        v = getattr(args, name)
+        if not (np.isfinite(v) and v > 0):
+            raise CLIError(f"--{name} must be finite and > 0, got {v}")
+    if args.kind == "cap" and not (np.isfinite(args.cut_height)
+                                   and abs(args.cut_height) < args.radius):
+        raise CLIError(f"--cut-height must be inside the ball (|h| < --radius "
+                       f"{args.radius}), got {args.cut_height}")
     if MPI.COMM_WORLD.rank != 0:
         return 0
     out.parent.mkdir(parents=True, exist_ok=True)

@@ -416,6 +416,7 @@ def registration_report(result, control, cloud: np.ndarray | None = None,
         "misfit_end": result.misfit, "objective_end": result.objective,
         "iterations": result.iterations, "evaluations": result.evaluations,
         "time_s": result.time, "reason": result.reason, "success": bool(result.success),
+        # (the elastic part: with a rigid transform, displacement.npy has it composed in)
         "max_displacement": float(np.nanmax(np.linalg.norm(result.displacement, axis=1))) * s,
         "control": {"kind": control.inner_product, "nodes": int(len(control.nodes))},
     }
@@ -430,7 +431,8 @@ def registration_report(result, control, cloud: np.ndarray | None = None,
         T[:3, 3] *= s
         report["rigid_transform"] = T
     report["units"] = {"length": length_unit, "force": "N", "moment": "N m",
-                       "traction": "Pa", "misfit": f"{length_unit}^2 (objective in m^2)"}
+                       "traction": "Pa", "misfit": "m^2 (misfit and objective, in SI)",
+                       "max_displacement": f"{length_unit} (elastic)"}
     report["history"] = [{"iteration": h.iteration, "objective": h.objective,
                           "gradient_norm": h.gradient_norm, "evaluations": h.evaluations,
                           "time_s": h.time} for h in result.history]

@@ -160,8 +160,10 @@ def test_millimetres_from_a_scene_file(case, run_m):
     assert len(bad.stderr.strip().splitlines()) == 1 and not (d / "mm").exists()
     text = (d / "scene.toml").read_text().replace("young_typo_check = 1\n", "")
     (d / "scene.toml").write_text(text)
+    (d / "scene.toml").write_text(text + "verbose = true\n")  # as --verbose: the log too
     proc = liverreg("register", "--scene", "scene.toml", "--out", "mm", cwd=d)
     assert proc.returncode == 0, proc.stderr
+    assert "Phi" in proc.stderr, proc.stderr[-2000:]  # L-BFGS-B's iterations, logged
     ref, got = run_m[1], lr.read_result(d / "mm")
     for name in ("displacement", "positions"):
         assert np.allclose(got[name], 1e3 * ref[name], atol=1e-6), name
@@ -275,6 +277,15 @@ def test_error_messages(case, run_m, capsys, tmp_path):  # (d / "m" exists: run_
         (base + ["--out", tmp_path / "a", "--rigid", "nothing"], ["--rigid", "nothing"]),
         (base + ["--out", tmp_path / "a", "--material", "rubber"], ["invalid choice"]),
         (base + ["--out", tmp_path / "a", "--petsc-options", "lu"], ["--petsc-options"]),
+        (base + ["--out", tmp_path / "a", "--petsc-options", '"-ksp_type'],
+         ["--petsc-options", "No closing quotation"]),
+        # a register result is no track result to resume
+        (["track", *base[1:-4], "--young", 5000, "--clouds", d / "cloud.txt",
+          d / "cloud.txt", "--out", d / "m", "--resume"], ["no result of liverreg track"]),
+        (["mesh", "box", "--lx", "-1", "--out", tmp_path / "b.msh"], ["--lx must be"]),
+        (["mesh", "box", "--ly", "nan", "--out", tmp_path / "b.msh"], ["--ly must be"]),
+        (["mesh", "cap", "--cut-height", "0.2", "--out", tmp_path / "b.msh"],
+         ["--cut-height"]),
         (base + ["--out", tmp_path / "a", "--loaded", "left"], ["fixed zone"]),
         (base + ["--out", tmp_path / "a", "--control", "h1", "--max-traction", "100"],
          ["--max-traction", "h1"]),
