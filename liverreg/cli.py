@@ -272,6 +272,8 @@ def parse_zone(spec, option: str, length_scale: float = 1.0):
 
 def parse_petsc_options(text: str | None) -> dict:
     """"-key value -flag ..." -> {"key": "value", "flag": None}."""
+    from .pointcloud import _is_number
+
     if not text:
         return {}
     try:
@@ -292,14 +294,6 @@ def parse_petsc_options(text: str | None) -> dict:
         else:
             out[key] = w
     return out
-
-
-def _is_number(w: str) -> bool:
-    try:
-        float(w)
-        return True
-    except ValueError:
-        return False
 
 
 def read_matrix(path: str, length_scale: float) -> np.ndarray:
@@ -784,7 +778,7 @@ def cmd_track(args) -> int:
         if done is None:
             raise CLIError(f"--resume: {st.out} is no result of liverreg track (no report.json "
                            "with steps); drop --resume, or give another --out")
-        _same_inputs(st, done, _jsonified(results.describe_inputs(st.inputs())), out)
+        _same_inputs(done, _jsonified(results.describe_inputs(st.inputs())), out)
         if comm.rank == 0 and not st.quiet:
             print(f"--resume: {st.out} is complete (no interrupted run of it); nothing to do")
         if comm.rank == 0 and st.png and not (out / "forces.png").is_file():
@@ -920,7 +914,7 @@ def cmd_track(args) -> int:
     return 0
 
 
-def _same_inputs(st: Settings, old: dict, new: dict, where, what: str = "") -> None:
+def _same_inputs(old: dict, new: dict, where, what: str = "") -> None:
     """Refuse to resume a run of other inputs (the scene file's name aside)."""
     old = {k: v for k, v in old.items() if k != "scene"}
     new = {k: v for k, v in new.items() if k != "scene"}
@@ -937,7 +931,7 @@ def _resume(st: Settings, checkpoint, inputs: dict, tracker, first_cloud) -> lis
     state = checkpoint.load_state()
     if state is None:
         return []
-    _same_inputs(st, state["inputs"], inputs, checkpoint.dir.parent, "interrupted ")
+    _same_inputs(state["inputs"], inputs, checkpoint.dir.parent, "interrupted ")
     done = checkpoint.load_steps()[:len(st.clouds)]
     if not done:
         return []
