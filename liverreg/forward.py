@@ -132,13 +132,19 @@ def _weakly(method: Callable) -> Callable:
 
     def call(*args, **kwargs):
         bound = ref()
-        try:
-            return bound(*args, **kwargs)
-        except BaseException as e:
-            bound.__self__._callback_error = e  # (see `_raising`)
-            raise
+        return _recording(bound.__self__, bound, *args, **kwargs)
 
     return call
+
+
+def _recording(model, fn, *args, **kwargs):
+    """``fn(*args, **kwargs)`` inside a PETSc callback, its error kept on the model for
+    `_raising`."""
+    try:
+        return fn(*args, **kwargs)
+    except BaseException as e:
+        model._callback_error = e
+        raise
 
 
 @contextlib.contextmanager
@@ -180,11 +186,7 @@ class _TangentAction:
         self.model = weakref.proxy(model)  # (see `_weakly`)
 
     def mult(self, mat, x, y) -> None:
-        try:
-            self._mult(x, y)
-        except BaseException as e:
-            self.model._callback_error = e  # (see `_raising`)
-            raise
+        _recording(self.model, self._mult, x, y)
 
     def _mult(self, x, y) -> None:
         m = self.model
@@ -726,7 +728,7 @@ class ForwardModel:
             if reason >= 0:
                 self._pc_ready = True
                 return
-            info, relax = self._factor_failure()
+            info, relax, _ = self._factor_failure()
             if attempt == 0:
                 self.ksp.reset()  # drop the factorisation; set it up anew
                 self.ksp.setOperators(self._A)
@@ -735,18 +737,17 @@ class ForwardModel:
         raise LinearSolveError(f"the direct solve failed twice (KSP reason {reason}{info}); "
                                "try other PETSc options, e.g. mat_mumps_icntl_14: 200")
 
-    def _factor_failure(self) -> tuple[str, int | None]:
-        """MUMPS's error code as text, and the workspace relaxation ICNTL(14) to retry
-        with when the error is a workspace one (None otherwise, or not MUMPS)."""
-        self._factor_code = 0
+    def _factor_failure(self) -> tuple[str, int | None, int]:
+        """MUMPS's error code as text, the workspace relaxation ICNTL(14) to retry with
+        when the error is a workspace one (None otherwise, or not MUMPS), and the code
+        (0 when not MUMPS)."""
         try:
             F = self.ksp.getPC().getFactorMatrix()
-            code = F.getMumpsInfog(1)
+            code = int(F.getMumpsInfog(1))
         except Exception:  # noqa: BLE001 - not MUMPS, or no factor yet
-            return "", None
-        self._factor_code = int(code)
+            return "", None, 0
         relax = 4 * max(int(F.getMumpsIcntl(14)), 20) if code in MUMPS_WORKSPACE_ERRORS else None
-        return f", MUMPS INFOG(1) = {code}", relax
+        return f", MUMPS INFOG(1) = {code}", relax, code
 
     def _relax_workspace(self, relax: int | None, info: str) -> None:
         if relax is not None:
@@ -864,10 +865,10 @@ class ForwardModel:
         for attempt in range(2):
             self.ksp.setOperators(*operators)
             pc.setUp()
-            info, relax = self._factor_failure()
+            info, relax, code = self._factor_failure()
             # (a factor MUMPS reports failed, e.g. singular, is no factorisation to
             # read stability from)
-            self._pc_ready = relax is None and self._factor_code >= 0
+            self._pc_ready = relax is None and code >= 0
             if relax is None:
                 return
             if attempt == 0:
@@ -1014,17 +1015,15 @@ class ForwardModel:
     def _check_owned(self, v) -> np.ndarray:
         v = np.asarray(v, dtype=float)
         n = 3 * self.body.n_owned
-        shaped = v.shape == (n,)
-        finite = shaped and bool(np.all(np.isfinite(v)))
         # every rank refuses it, or none: one rank's refusal would leave the others in
-        # the next collective solve
-        comm = self.body.comm
-        shaped, finite = (comm.allreduce(x, op=MPI.LAND) for x in (shaped, finite))
-        if not shaped:
+        # the next collective solve (0: a wrong shape somewhere, 1: non-finite, 2: good)
+        here = 0 if v.shape != (n,) else 2 if np.all(np.isfinite(v)) else 1
+        status = self.body.comm.allreduce(here, op=MPI.MIN)
+        if status == 0:
             hint = " (input-order forces go to solve_forces)" if v.ndim == 2 else ""
             raise ValueError(f"expected {n} owned dof values on this rank, got shape "
                              f"{v.shape}{hint} (on this rank or another)")
-        if not finite:
+        if status == 1:
             raise ValueError("non-finite values in a load or adjoint right-hand side")
         return v
 
