@@ -5,12 +5,13 @@ Phi and its gradient split into forward / misfit / adjoint, and one registration
 of cloud pc10 from zero, for the linear model (with and without the precomputed
 reduced operator) and the neo-Hookean one.
 
-Usage: python benchmarks/evaluation_cost.py [--data DIR] [--repeat N] [--skip-neohookean]
+Usage: .venv/bin/python benchmarks/evaluation_cost.py [--data DIR] [--repeat N] [--skip-neohookean]
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 from pathlib import Path
@@ -64,7 +65,9 @@ def evaluation_split(rf, c, repeat):
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--data", default=str(ROOT.parent / "shared" / "data" / "mestdagh2022"))
+    p.add_argument("--data", default=os.environ.get(
+        "LIVERREG_DATA", str(ROOT.parent / "shared" / "data" / "mestdagh2022")),
+        help="the published data (default $LIVERREG_DATA, else ../shared/data/mestdagh2022)")
     p.add_argument("--repeat", type=int, default=20)
     p.add_argument("--skip-neohookean", action="store_true")
     args = p.parse_args(argv)

@@ -12,7 +12,7 @@ every step; a step whose true force is zero, the last of the neo-Hookean s5, is 
 out of it and its force given in the JSON), converged steps and the set-up time.
 
 Usage:
-    python benchmarks/force_sequences.py [--data DIR] [--model linear neohookean]
+    .venv/bin/python benchmarks/force_sequences.py [--data DIR] [--model linear neohookean]
         [--sequences s1 s2 ...] [--steps N] [--first-step gauss-newton|unit]
         [--linearised auto|on|off] [--control auto|nodal|l2|h1]
         [--held-out N [--seed S] [--held-out-dir DIR]]
@@ -30,7 +30,7 @@ or a failed solve) is reported and the next one drawn. They are written to DIR
 ``--linearised``: the `Tracker`'s linearised steps (default "auto": on for the
 neo-Hookean model); "off" runs L-BFGS-B on Phi itself, for a side-by-side comparison.
 
-On several cores: ``mpirun -n 2 python benchmarks/force_sequences.py ...`` (the mesh
+On several cores: ``mpirun -n 2 .venv/bin/python benchmarks/force_sequences.py ...`` (the mesh
 distributed, PETSc's solves and the closest-point queries divided among the ranks);
 rank 0 prints and writes, the CPU time is summed over the ranks.
 """
@@ -182,7 +182,9 @@ def held_out_sequences(data: Path, model_name: str, count: int, seed: int, steps
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--data", default=str(ROOT.parent / "shared" / "data" / "mestdagh2022"))
+    p.add_argument("--data", default=os.environ.get(
+        "LIVERREG_DATA", str(ROOT.parent / "shared" / "data" / "mestdagh2022")),
+        help="the published data (default $LIVERREG_DATA, else ../shared/data/mestdagh2022)")
     p.add_argument("--model", nargs="+", default=["linear", "neohookean"],
                    choices=sorted(MATERIALS))
     p.add_argument("--sequences", nargs="+", default=[f"s{i}" for i in range(1, 6)])
@@ -209,8 +211,8 @@ def main(argv=None):
     say = print if COMM.rank == 0 else (lambda *a, **k: None)
     data = Path(args.data)
     if not (data / "liver" / "mesh-remeshed").is_dir():
-        say(f"published data not found at {data} (give --data DIR): nothing measured")
-        return 0
+        sys.exit(f"published data not found at {data} (give --data DIR or set "
+                 "LIVERREG_DATA): nothing measured")
     say(f"# liverreg force tracking, mesh-remeshed, control {args.control} "
         f"({', '.join(f'{m} {AUTO_CONTROL[m]}' for m in args.model)} when auto), first step "
         f"{args.first_step}, linearised steps {args.linearised}; "

@@ -45,7 +45,7 @@ that take the most time of their own: where an evaluation's time goes
 (factorisations are PC.setUp, back-substitutions are inside SNES.solve and
 KSP.solve, tangent actions and residuals are assemble_vector).
 
-Usage: python benchmarks/newton_cost.py [--data DIR] [--steps N] [--baseline]
+Usage: .venv/bin/python benchmarks/newton_cost.py [--data DIR] [--steps N] [--baseline]
        [--trial-scale S] [--refactor-iterations N] [--profile] [--json FILE]
        [--skip-sequence] [--skip-phantom]
 """
@@ -55,6 +55,7 @@ from __future__ import annotations
 import argparse
 import cProfile
 import json
+import os
 import pstats
 import sys
 import time
@@ -171,7 +172,9 @@ def phantom_cold(kwargs: dict, repeat: int = 3) -> dict:
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--data", default=str(ROOT.parent / "shared" / "data" / "mestdagh2022"))
+    p.add_argument("--data", default=os.environ.get(
+        "LIVERREG_DATA", str(ROOT.parent / "shared" / "data" / "mestdagh2022")),
+        help="the published data (default $LIVERREG_DATA, else ../shared/data/mestdagh2022)")
     p.add_argument("--steps", type=int, default=6)
     p.add_argument("--baseline", action="store_true",
                    help="also run liverreg 0.1's SNES settings (slow: about 45 s per update)")

@@ -16,7 +16,7 @@ Four parts, each a table (and JSON with --json FILE):
    moments and resumed with ``--resume`` until done: steps lost, and the largest
    difference from an uninterrupted run.
 
-Usage: python benchmarks/robustness.py [--json FILE] [--skip-bad] [--skip-stress]
+Usage: .venv/bin/python benchmarks/robustness.py [--json FILE] [--skip-bad] [--skip-stress]
        [--skip-faults] [--skip-track]
        [--kills N] [--steps N]
 """

@@ -12,11 +12,13 @@
 # (linear elasticity here, neo-Hookean in `hyperelastic.py`), then sampled and
 # perturbed with 0.5 mm of Gaussian noise.
 #
-# Run: `python demos/force_estimation.py [OUTDIR] [--quick]` (or `liverreg demo`).
+# Run: `.venv/bin/python demos/force_estimation.py [OUTDIR] [--quick]` (or
+# `liverreg demo force`).
 
 # %%
 from __future__ import annotations
 
+import argparse
 import sys
 import time
 from pathlib import Path
@@ -114,7 +116,7 @@ def run(out: Path, material: lr.Material, steps: int = 10, label: str = "linear"
                    "tracking_s": sum(s.time for s in tracker.steps),
                    "evaluations": [s.evaluations for s in tracker.steps],
                    "converged": [bool(s.converged) for s in tracker.steps]}
-        results.save_json(tmp / "summary.json", summary)
+        results.save_json(tmp / "report.json", summary)
     print(f"{label}: phantom {body.n_input} nodes, patch {len(control.nodes)} nodes, "
           f"{steps} frames tracked in {summary['tracking_s']:.1f} s "
           f"(set-up and synthetic clouds {t_setup:.1f} s)")
@@ -127,8 +129,16 @@ def run(out: Path, material: lr.Material, steps: int = 10, label: str = "linear"
 
 
 # %%
+def arguments(description: str, default_out: Path):
+    """The demos' command line: an optional output folder and ``--quick``."""
+    p = argparse.ArgumentParser(description=description)
+    p.add_argument("out", nargs="?", type=Path, default=default_out,
+                   help=f"output folder, replaced if it holds an earlier run "
+                        f"(default {default_out})")
+    p.add_argument("--quick", action="store_true", help="fewer frames (what the tests run)")
+    return p.parse_args()
+
+
 if __name__ == "__main__":
-    args = [a for a in sys.argv[1:] if not a.startswith("--")]
-    quick = "--quick" in sys.argv
-    out = Path(args[0]) if args else ROOT / "output" / "force"
-    run(out, lr.LinearElastic(4500.0, 0.45), steps=3 if quick else 10)
+    args = arguments("Force estimation on the phantom, linear model.", ROOT / "output" / "force")
+    run(args.out, lr.LinearElastic(4500.0, 0.45), steps=3 if args.quick else 10)

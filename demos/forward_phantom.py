@@ -5,9 +5,11 @@
 # "fixed" zone. A traction pushes on a small patch of the anterior surface, the
 # way a laparoscopic tool would, and we solve the static equilibrium with a
 # compressible neo-Hookean law and with linear elasticity, then write the results
-# for ParaView. Run: `make demo` (or `python demos/forward_phantom.py [outdir]`).
+# for ParaView. Run: `liverreg demo forward` (or
+# `.venv/bin/python demos/forward_phantom.py [OUTDIR]`).
 
 # %%
+import argparse
 import sys
 import time
 from pathlib import Path
@@ -21,7 +23,11 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "meshes"))
 from phantom import tool_patch  # noqa: E402
 
-out = Path(sys.argv[1]) if len(sys.argv) > 1 else ROOT / "output"
+cli = argparse.ArgumentParser(description="Forward solves on the phantom, for ParaView.")
+cli.add_argument("out", nargs="?", type=Path, default=ROOT / "output",
+                 help=f"output folder (default {ROOT / 'output'})")
+cli.add_argument("--quick", action="store_true", help="accepted; this demo is quick anyway")
+out = cli.parse_args().out
 
 # %% [markdown]
 # The patch: anterior boundary triangles (outward normal within 60 degrees of

@@ -8,7 +8,8 @@
 # A coarser phantom (gmsh, edge length 13 mm, about 860 nodes) keeps the twenty-odd
 # Newton solves per frame within the demo's minute.
 #
-# Run: `python demos/hyperelastic.py [OUTDIR] [--quick]`.
+# Run: `.venv/bin/python demos/hyperelastic.py [OUTDIR] [--quick]` (or
+# `liverreg demo hyperelastic`).
 
 # %%
 import sys
@@ -23,12 +24,11 @@ import liverreg as lr  # noqa: E402
 
 # %%
 if __name__ == "__main__":
-    args = [a for a in sys.argv[1:] if not a.startswith("--")]
-    quick = "--quick" in sys.argv
-    out = Path(args[0]) if args else force_estimation.ROOT / "output" / "hyperelastic"
+    args = force_estimation.arguments("Force estimation on the phantom, neo-Hookean model.",
+                                      force_estimation.ROOT / "output" / "hyperelastic")
     mesh = build_phantom(0.013)  # a temporary .msh
     try:
-        force_estimation.run(out, lr.NeoHookean(4500.0, 0.45), steps=2 if quick else 10,
+        force_estimation.run(args.out, lr.NeoHookean(4500.0, 0.45), steps=2 if args.quick else 10,
                              label="neo-Hookean", mesh=mesh)
     finally:
         Path(mesh).unlink(missing_ok=True)

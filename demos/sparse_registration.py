@@ -9,10 +9,12 @@
 # discrepancy principle at the noise level estimated from the cloud), and compare
 # the target registration error (TRE) on 150 interior targets with rigid-only.
 # The case is generated on a finer phantom mesh than the one registered (no
-# inverse crime). Run: `python demos/sparse_registration.py [outdir]` (under a
-# minute).
+# inverse crime). Run: `.venv/bin/python demos/sparse_registration.py [OUTDIR]
+# [--quick]` (under a minute; `--quick` leaves out the cross-validated stop).
 
 # %%
+import argparse
+import json
 import sys
 import time
 from pathlib import Path
@@ -26,7 +28,13 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "meshes"))
 from phantom import load_phantom  # noqa: E402
 
-out = Path(sys.argv[1]) if len(sys.argv) > 1 else ROOT / "output"
+cli = argparse.ArgumentParser(description="Sparse-data registration on the phantom.")
+cli.add_argument("out", nargs="?", type=Path, default=ROOT / "output",
+                 help=f"output folder (default {ROOT / 'output'})")
+cli.add_argument("--quick", action="store_true",
+                 help="leave out the cross-validated stop (what the tests run)")
+args = cli.parse_args()
+out = args.out
 material = lr.LinearElastic(E=20e3, nu=0.45)
 
 # %% [markdown]
@@ -38,7 +46,7 @@ material = lr.LinearElastic(E=20e3, nu=0.45)
 t0 = time.perf_counter()
 gen = load_phantom(0.0065)
 body = lr.load_mesh(ROOT / "meshes" / "phantom.msh")
-case = generate_sparse_case(gen, material, seed=11, coverage=(0.28, 0.36), noise=0.001,
+case = generate_sparse_case(gen, material, seed=4, coverage=(0.28, 0.36), noise=0.001,
                             misalign=True, source="phantom 6.5 mm")
 print(f"cloud: {len(case.cloud)} points on {case.coverage:.0%} of the anterior face, "
       f"noise 1 mm, peak deformation {case.metadata['peak'] * 1e3:.1f} mm, "
@@ -70,14 +78,17 @@ for name, e in [("no registration", e_none), ("rigid ICP only", e_rigid),
 # fixed patch). `register` therefore does not freeze that pose: the elastic stage
 # re-aligns the *deformed* surface at every evaluation (the pose projected out),
 # so that pose and load are estimated together; what a rigid motion explains
-# stays pose, and a noisy cloud a rigid motion fits to the noise level is left at
-# that. When the frames are known to agree (a calibrated, tracked camera) the
-# rigid stage can be skipped (`rigid=False`) and the elastic stage explains the
-# whole motion, with the fixed zone where the model has it: usually better (see
-# `benchmarks/sparse_registration.py` for a set).
+# stays pose. A noisy cloud that a rigid motion already fits to the noise level is
+# left at that (the stop reason says so): with 1 mm of noise on this phantom that
+# is most misaligned cases (7 of the 9 seeds 1-8 and 11; this one, seed 4, is one
+# where the elastic stage goes on). When the frames are known to agree (a
+# calibrated, tracked camera) the rigid stage can be skipped (`rigid=False`) and
+# the elastic stage explains the whole motion, with the fixed zone where the model
+# has it: better than rigid-only on 7 of those 9 seeds (the benchmark,
+# `benchmarks/sparse_registration.py`, measures seeded sets of both kinds).
 
 # %%
-aligned = generate_sparse_case(gen, material, seed=11, coverage=(0.28, 0.36), noise=0.001)
+aligned = generate_sparse_case(gen, material, seed=4, coverage=(0.28, 0.36), noise=0.001)
 interp_a = TargetInterpolator(body, aligned.targets)
 e_rigid_a = tre(sr.rigid_only(aligned.cloud).map(interp_a), aligned.targets_true)
 e_el_a = tre(sr.register(aligned.cloud, rigid=False).map(interp_a), aligned.targets_true)
@@ -91,10 +102,19 @@ print(f"aligned frames: rigid ICP only {e_rigid_a.mean * 1e3:.2f} mm, "
 # accurate on the benchmark's sets, about 6 times slower.
 
 # %%
-cv = sr.register(aligned.cloud, rigid=False, stop="cv")
-e_cv = tre(cv.map(interp_a), aligned.targets_true)
-print(f"aligned frames, cross-validated stop: {e_cv.mean * 1e3:.2f} mm (mean TRE); {cv.reason}")
+if not args.quick:
+    cv = sr.register(aligned.cloud, rigid=False, stop="cv")
+    e_cv = tre(cv.map(interp_a), aligned.targets_true)
+    print(f"aligned frames, cross-validated stop: {e_cv.mean * 1e3:.2f} mm (mean TRE); "
+          f"{cv.reason}")
 print(f"total {time.perf_counter() - t0:.1f} s")
+out.mkdir(parents=True, exist_ok=True)
+summary = {"seed": 4, "noise_estimated_m": elastic.noise, "stop": elastic.reason,
+           "tre_mean_m": {"none": e_none.mean, "rigid": e_rigid.mean, "rigid+elastic": e_el.mean,
+                          "aligned rigid": e_rigid_a.mean, "aligned elastic": e_el_a.mean}}
+if not args.quick:
+    summary["tre_mean_m"]["aligned cv"] = e_cv.mean
+(out / "tre.json").write_text(json.dumps(summary, indent=1))
 
 # %% [markdown]
 # Optional picture (only when matplotlib is importable): the TRE of every target,
@@ -109,7 +129,6 @@ try:
 except ImportError:
     plt = None
 if plt is not None:
-    out.mkdir(parents=True, exist_ok=True)
     fig, ax = plt.subplots(figsize=(4, 4))
     ax.scatter(e_rigid.errors * 1e3, e_el.errors * 1e3, s=8)
     m = 1e3 * max(e_rigid.max, e_el.max)

@@ -1076,6 +1076,9 @@ def cmd_demo(args) -> int:
         for n in [n for n in names if not (ROOT / "demos" / DEMOS[n]).is_file()]:
             print(f"== demo {n}: demos/{DEMOS[n]} is not in this source tree, skipped")
             names.remove(n)
+        if not names:
+            raise CLIError(f"no demo to run: {ROOT / 'demos'} is missing (the demos live in "
+                           "the source tree; run them from a clone of the repository)")
     out = Path(args.out).absolute()
     failed = []
     for name in names:

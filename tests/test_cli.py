@@ -254,6 +254,15 @@ def _main(capsys, *args) -> tuple[int, str]:
     return code, err
 
 
+def test_demo_without_demos(capsys, tmp_path, monkeypatch):
+    # an install without the source tree's demos/ (pip install .): an error, not a
+    # "done" after running nothing
+    monkeypatch.setattr(cli, "ROOT", tmp_path)
+    code, err = _main(capsys, "demo", "--out", tmp_path / "out")
+    assert code != 0 and "no demo to run" in err and len(err.strip().splitlines()) == 1, err
+    assert not (tmp_path / "out").exists()
+
+
 def test_error_messages(case, run_m, capsys, tmp_path):  # (d / "m" exists: run_m)
     d, mesh = case["dir"], case["mesh"]
     base = ["register", "--mesh", mesh, "--loaded", LOADED, "--fixed", "left", "--matching",

@@ -29,7 +29,7 @@ def test_force_demos(tmp_path):
     proc = _demo(tmp_path, "force", "hyperelastic")
     for name, steps in (("force", 3), ("hyperelastic", 2)):
         d = tmp_path / name
-        s = json.loads((d / "summary.json").read_text())
+        s = json.loads((d / "report.json").read_text())
         assert s["steps"] == steps and all(s["converged"])
         truth, forces = np.array(s["truth"]), np.array(s["forces"])
         # 0.5 mm of noise: the last (largest) force within 25 %
@@ -38,11 +38,18 @@ def test_force_demos(tmp_path):
             assert (d / f).stat().st_size > 0, (name, f)
     assert "median force error" in proc.stdout and "neo-Hookean" in proc.stdout
     assert "pictures and ParaView files" in proc.stdout
+    # a second run replaces the first (make demo, run twice)
+    first = (tmp_path / "force" / "report.json").stat().st_mtime_ns
+    _demo(tmp_path, "force")
+    assert (tmp_path / "force" / "report.json").stat().st_mtime_ns != first
 
 
 def test_sparse_and_forward_demos(tmp_path):
     proc = _demo(tmp_path, "sparse", "forward")
     assert "rigid ICP only: TRE" in proc.stdout and "rigid + elastic: TRE" in proc.stdout
     assert (tmp_path / "sparse" / "sparse_registration.png").stat().st_size > 0
+    e = json.loads((tmp_path / "sparse" / "tre.json").read_text())["tre_mean_m"]
+    # the elastic stage beats rigid-only on this case, aligned and not
+    assert e["aligned elastic"] < 0.7 * e["aligned rigid"] and e["rigid+elastic"] < e["rigid"], e
     u = np.load(tmp_path / "forward" / "phantom_displacement.npy")
     assert u.ndim == 2 and u.shape[1] == 3 and 1e-3 < np.abs(u).max() < 0.05  # about 1 cm

@@ -35,7 +35,7 @@ def test_readme_example(data_dir, monkeypatch):
 
 @pytest.mark.skipif(MPI.COMM_WORLD.size > 1, reason="runs the demo in its own process")
 def test_forward_demo_runs(tmp_path):
-    # a fresh process: the demo is what `make demo` runs
+    # a fresh process, as `liverreg demo forward` runs it
     env = dict(os.environ)  # the environment before MPI_Init touched it
     proc = subprocess.run([sys.executable, str(ROOT / "demos" / "forward_phantom.py"),
                            str(tmp_path)], capture_output=True, text=True, env=env, timeout=600)
