@@ -509,12 +509,6 @@ def _check_zone_facets(st: Settings, body) -> None:
             raise CLIError(f"--{z} {getattr(st, z) or z}: selects no boundary facet "
                            f"(triangle) of the mesh {st.mesh}, only "
                            f"{len(body.zones[z].nodes)} node(s)")
-    nodes = body.input_points[body.zones["fixed"].nodes]
-    # fewer than 3 non-collinear clamped nodes leave a rigid rotation free
-    if len(nodes) < 3 or np.linalg.matrix_rank(nodes[1:] - nodes[0], tol=1e-9 * max(
-            np.ptp(body.input_points), 1e-300)) < 2:
-        raise CLIError(f"--fixed {st.fixed or 'fixed'}: {len(nodes)} clamped node(s) on a line "
-                       "do not hold the body (a rotation stays free); clamp a surface")
 
 
 def _petsc_message(e: Exception) -> str:

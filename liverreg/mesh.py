@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import contextlib
 import io
+import logging
 import os
 from dataclasses import dataclass, field
 
@@ -22,10 +23,15 @@ from mpi4py import MPI
 
 from . import _compat
 from ._mpi import on_root
+from .checks import body_size
 from .zones import ZONE_NAMES, Zone, ZoneError, resolve_zone, triangle_keys
 
 #: Bit of each zone in the facet tag values (a facet may be in several zones).
 ZONE_BITS = {"fixed": 1, "loaded": 2, "matching": 4}
+#: a mesh larger than this (m, its bounding box's diagonal) is warned about: no organ is
+SIZE_WARNING = 5.0
+
+log = logging.getLogger(__name__)
 
 
 class MeshError(ValueError):
@@ -317,7 +323,7 @@ def _prepare(points, tets, specs, groups, group_tags):
     """Check the input arrays and resolve the zones (rank 0)."""
     groups = dict(groups or {})
     group_tags = dict(group_tags or {})
-    points = np.asarray(points, dtype=np.float64)
+    points = np.array(points, dtype=np.float64)  # a copy: the caller's may change later
     tets = np.asarray(tets)
     if points.ndim != 2 or points.shape[1] != 3 or not np.all(np.isfinite(points)):
         raise MeshError(f"points must be a finite (n, 3) array, got shape {points.shape}")
@@ -340,6 +346,19 @@ def _prepare(points, tets, specs, groups, group_tags):
             if nodes.size == 0:
                 raise ZoneError(f"{name} zone: none of its nodes belongs to a tetrahedron")
             zones[name] = Zone(nodes=nodes, triangles=z.triangles)
+    if "fixed" in zones:
+        clamped = points[zones["fixed"].nodes]
+        # fewer than 3 non-collinear clamped nodes leave a rotation free: a singular
+        # stiffness, which a factorisation may still "solve" into 1e11 m
+        if len(clamped) < 3 or np.linalg.matrix_rank(
+                clamped[1:] - clamped[0], tol=1e-9 * max(np.ptp(points), 1e-300)) < 2:
+            raise ZoneError(f"fixed zone: {len(clamped)} clamped node(s) on a line do not "
+                            "hold the body (a rotation stays free); clamp a surface")
+    size = body_size(points)
+    if size > SIZE_WARNING:
+        log.warning("the mesh is %.3g m across: no organ is; lengths in millimetres read "
+                    "as metres? (scale the points by 1e-3; --mesh-units mm on the command "
+                    "line)", size)
     return points, tets, zones
 
 

@@ -228,6 +228,30 @@ def test_forward_model_needs_fixed_zone(box_mesh):
         lr.ForwardModel(body, lr.LinearElastic(1.0, 0.3))
 
 
+def test_a_fixed_zone_that_cannot_hold_the_body_is_refused(box_mesh):
+    # one node, or nodes on a line, leave a rotation free: the factorisation of the
+    # singular stiffness "solved" that into 1e11 m
+    path = box_mesh(1.0, 0.5, 0.5, 0.25)
+    points = lr.read_mesh_file(path)[0]
+    edge = np.flatnonzero((np.abs(points[:, 0]) < 1e-9) & (np.abs(points[:, 1]) < 1e-9))
+    assert len(edge) >= 3  # the edge x = y = 0: collinear
+    for nodes in (edge[:1], edge):
+        with pytest.raises(lr.ZoneError, match="fixed zone: .* do not hold the body"):
+            lr.load_mesh(path, fixed=nodes, loaded="top", matching="top")
+
+
+def test_the_callers_arrays_are_copied_and_a_huge_mesh_is_warned_about(box_mesh, caplog):
+    points, tets, groups, tags = lr.read_mesh_file(box_mesh(1.0, 0.5, 0.5, 0.25))
+    body = lr.create_body(points, tets, fixed="left", groups=groups, group_tags=tags)
+    kept = body.input_points.copy()
+    points += 0.002  # the caller's array, changed afterwards, is not the body's
+    assert np.array_equal(body.input_points, kept)
+    assert "across" not in caplog.text
+    lr.create_body(points * 1e3, tets, fixed="left", groups=groups, group_tags=tags)
+    if MPI.COMM_WORLD.rank == 0:
+        assert "1.22e+03 m across" in caplog.text and "millimetres" in caplog.text
+
+
 def test_boolean_mask_and_orphan_nodes(box_mesh):
     points, tets, groups, tags = lr.read_mesh_file(box_mesh(1.0, 0.5, 0.5, 0.25))
     # an extra node that no tetrahedron uses, as gmsh files often have
