@@ -12,7 +12,13 @@ projected gradient below ``gtol`` times its value at zero control for the FIRST 
 a threshold held fixed for the whole sequence. A rule relative to each run's start
 (``"relative"``) would ask a warm start, whose gradient is already small, for ever
 smaller gradients and run it to the iteration limit. Stopping early is also what keeps
-this ill-posed problem from fitting each frame's noise.
+this ill-posed problem from fitting each frame's noise. The first cloud's gradient at
+zero stands for the problem's scale only if that cloud shows the deformation: one of
+the organ at rest (the camera on before the tool touches) has a gradient of noise and
+round-off, and a threshold a thousand or a billion times too small. So a later cloud
+whose start (the last control) has a larger projected gradient than that reference
+becomes the reference (`Tracker.reference`, only ever raised; a warm start near its
+cloud does not reach it in a sequence that starts loaded), with a warning in its step.
 
 First step (``first_step="gauss-newton"``, the default): L-BFGS-B's first step has
 unit length in its variable whatever the problem's scale (a 1 N trial for a 0.5 N
@@ -94,6 +100,7 @@ sections of force_sequences.py, and "Why the tracker is built as it is").
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import sys
@@ -286,12 +293,15 @@ class Tracker:
         self.factr, self.first_step = factr, first_step
         self.regularisation, self.reduced_operator = regularisation, reduced_operator
         self.misfit_options = {"loss": loss, "delta": delta, "trim": trim}
-        self.moment_point = np.asarray(moment_point, dtype=float)
+        self.moment_point = np.array(moment_point, dtype=float)  # (a copy)
         self.plausibility = bool(plausibility)
         self.bounds = control_bounds(control, bounds, zone_weights)
         self.rf: ReducedFunctional | None = None
         #: the absolute threshold of the sequence rule (set by the first cloud)
         self.tolerance: float | None = None
+        #: the projected gradient (inf-norm, L-BFGS-B's variable) the threshold is gtol
+        #: times: the first cloud's at zero control, raised by a later cloud's start
+        self.reference: float | None = None
         self.current = np.zeros(control.size)  # the last good control
         self.steps: list[TrackingStep] = []
         self.frames = 0  # frames registered in this sequence (restored ones included)
@@ -299,6 +309,9 @@ class Tracker:
         self.setup_time = 0.0
         self.objective_scale = 1.0
         self.rms0 = 0.0  # RMS distance of the first cloud at zero control
+        #: the model's tolerances the tracker solves with (`_set_solve_accuracy`), set
+        #: on the model during its updates only
+        self.model_settings: dict = {}
 
     # -- one frame ------------------------------------------------------------------
     def update(self, cloud, weights=None) -> TrackingStep:
@@ -314,13 +327,25 @@ class Tracker:
         Raises:
             ValueError: on an unusable cloud (nothing is changed then).
         """
-        model_steps = self.model.warm_load_steps
-        if self.trial_load_steps is not None:
-            self.model.warm_load_steps = self.trial_load_steps
-        try:
+        with self._settings():
             return self._update(cloud, weights)
+
+    @contextlib.contextmanager
+    def _settings(self):
+        """The model's solver settings the tracker asks for (its trial load steps, the
+        tolerances of `_set_solve_accuracy`), during the tracker's own solves only: the
+        model is the caller's, and a `minimize` or another tracker on it has its own."""
+        m, wanted = self.model, dict(self.model_settings)
+        if self.trial_load_steps is not None:
+            wanted["warm_load_steps"] = self.trial_load_steps
+        kept = {k: getattr(m, k) for k in ("warm_load_steps", "adjoint_rtol", "load_rtol")}
+        for k, v in wanted.items():
+            setattr(m, k, v)
+        try:
+            yield
         finally:
-            self.model.warm_load_steps = model_steps
+            for k, v in kept.items():
+                setattr(m, k, v)
 
     def _update(self, cloud, weights=None) -> TrackingStep:
         t0 = time.perf_counter()
@@ -335,7 +360,8 @@ class Tracker:
             self.objective_scale = 1.0 / phi0 if phi0 > 0 else 1.0
             if self.rule == "sequence":
                 lo, hi = (ctl.to_optimizer(b) for b in self.bounds)
-                self.tolerance = self.gtol * float(np.max(np.abs(_projected(z, g, lo, hi))))
+                self.reference = float(np.max(np.abs(_projected(z, g, lo, hi))))
+                self.tolerance = self.gtol * self.reference
                 self._set_solve_accuracy()
         else:
             self.rf.set_points(points, weights)
@@ -382,6 +408,21 @@ class Tracker:
         self.rms0 = float(misfit.rms())
         return phi0, g
 
+    def _rebase(self, gn: float, k: int) -> list[str]:
+        """Raise the sequence rule's reference to ``gn``, the projected gradient at
+        frame k's start, if it is larger (see the module); the step's warning."""
+        if self.rule != "sequence" or k == 0 or self.reference is None or not (
+                gn > self.reference):
+            return []
+        w = (f"step {k}: this cloud starts farther from the last control (projected "
+             f"gradient {gn:.3g}) than the sequence's first cloud from zero control "
+             f"({self.reference:.3g}), which was then no measure of the problem (a cloud "
+             f"of the organ at rest?): the stopping threshold is now {self.gtol:g} x "
+             f"{gn:.3g} = {self.gtol * gn:.3g} instead of {self.tolerance:.3g}")
+        log.warning(w)
+        self.reference, self.tolerance = gn, self.gtol * gn
+        return [w]
+
     def _set_solve_accuracy(self, rms: float | None = None) -> None:
         """Loosen the nonlinear model's adjoint tolerance (and, given the fit's RMS
         distance, Newton's) to what the sequence rule needs (see the module)."""
@@ -389,9 +430,12 @@ class Tracker:
         if self.solve_accuracy is None or m.material.is_linear or self.rule != "sequence":
             return
         rel = min(self.solve_accuracy * self.gtol, 1e-3)
-        m.adjoint_rtol = max(m.adjoint_rtol, rel)
+        wanted = {"adjoint_rtol": max(m.adjoint_rtol, rel)}
         if rms is not None and np.isfinite(rms) and self.rms0 > 0:
-            m.load_rtol = max(m.load_rtol, rel * min(1.0, rms / (2.0 * self.rms0)))
+            wanted["load_rtol"] = max(m.load_rtol, rel * min(1.0, rms / (2.0 * self.rms0)))
+        self.model_settings.update(wanted)  # (called within _settings: applied now too)
+        for k, v in wanted.items():
+            setattr(m, k, v)
 
     # -- checkpoints ------------------------------------------------------------------
     def state(self) -> dict:
@@ -400,7 +444,8 @@ class Tracker:
         steps."""
         if self.rf is None:
             raise RuntimeError("no cloud registered yet: nothing to save")
-        return {"tolerance": self.tolerance, "objective_scale": self.objective_scale,
+        return {"tolerance": self.tolerance, "reference": self.reference,
+                "objective_scale": self.objective_scale,
                 "current": self.current.tolist(),
                 "first_rms": self._first_rms, "steps": self.frames,
                 "radius": None if not np.isfinite(self._radius) else self._radius}
@@ -423,7 +468,7 @@ class Tracker:
         missing = {"tolerance", "objective_scale", "current"} - set(state)
         if missing:
             raise ValueError(f"state lacks {sorted(missing)}")
-        current = np.asarray(state["current"], dtype=float)
+        current = np.array(state["current"], dtype=float)  # (a copy)
         if current.shape != (self.control.size,) or not np.all(np.isfinite(current)):
             raise ValueError(f"state's control must be {self.control.size} finite values")
         first_rms, frames = state.get("first_rms"), int(state.get("steps", 0))
@@ -431,11 +476,19 @@ class Tracker:
             raise ValueError(f"state's first_rms must be a distance >= 0, got {first_rms}")
         if frames < 0:
             raise ValueError(f"state's steps must be >= 0, got {frames}")
+        reference = state.get("reference")
+        if reference is not None and not (np.isfinite(reference) and reference >= 0):
+            raise ValueError(f"state's reference must be a gradient norm >= 0, got {reference}")
         self._setup(load_points(first_cloud), weights)
         self.tolerance = None if state["tolerance"] is None else float(state["tolerance"])
+        # (not in the states of earlier releases: the first cloud's, as the threshold says)
+        self.reference = (float(reference) if reference is not None else
+                          None if self.tolerance is None else self.tolerance / self.gtol)
         # the first frame's fit sets Newton's tolerance, as in the uninterrupted run
         self._first_rms = None if first_rms is None else float(first_rms)
-        self._set_solve_accuracy(self._first_rms)
+        self.model_settings = {}
+        with self._settings():  # recorded for the next frames, not left on the model
+            self._set_solve_accuracy(self._first_rms)
         self.frames = frames
         self.objective_scale = float(state["objective_scale"])
         self.current = current
@@ -449,6 +502,15 @@ class Tracker:
         lo, hi = self.bounds
         c0 = np.clip(self.current, lo, hi)
         first = self._first_step(c0) if self.first_step == "gauss-newton" else None
+        rebased = []
+        if self.rule == "sequence":  # (the first step evaluated c0: from the cache)
+            z0 = ctl.to_optimizer(c0)
+            zlo, zhi = (ctl.to_optimizer(b) for b in (lo, hi))
+            rebased = self._rebase(float(np.max(np.abs(_projected(z0, rf(z0)[1], zlo, zhi)))),
+                                   k)
+            if rebased:  # this cloud is the sequence's first measure: from zero, as one
+                c0 = np.clip(np.zeros_like(c0), lo, hi)
+                first = self._first_step(c0) if self.first_step == "gauss-newton" else None
         options = {"gtol": self.gtol} if self.rule == "relative" else {
             "gtol_abs": self.tolerance, "norm": "inf"}
         res = minimize(rf, c0=c0, bounds=(lo, hi), maxiter=self.maxiter, memory=self.memory,
@@ -465,11 +527,12 @@ class Tracker:
         return TrackingStep(
             step=k, force=res.force, moment=ctl.moment(res.control, self.moment_point),
             nodal_forces=res.nodal_forces, displacement=res.displacement,
-            control=res.control, evaluations=res.evaluations, iterations=res.iterations,
+            control=res.control.copy(), evaluations=res.evaluations,
+            iterations=res.iterations,
             newton_iterations=0, time=time.perf_counter() - t0, misfit=res.misfit,
             rms=rms, reason=res.reason,
             converged=res.success and not failed_trial, history=res.history,
-            warnings=list(rf.misfit.warnings) + res.warnings)
+            warnings=rebased + list(rf.misfit.warnings) + res.warnings)
 
     def _register_linearised(self, k: int, t0: float) -> TrackingStep:
         """A frame by trust-region steps on linearisations of Phi (see the module)."""
@@ -502,6 +565,15 @@ class Tracker:
         verified = lin if lin.exact else self._verified
         phi, g = lin.evaluate(c)  # Phi and its gradient at c (exact to first order)
         gn = gradient_norm(c, g)
+        rebased = self._rebase(gn, k)
+        if rebased:  # this cloud is the sequence's first measure: from zero, as one
+            c = np.clip(np.zeros_like(c), lo, hi)
+            with self.model.from_rest():
+                lin = self._lin = verified = LinearisedFunctional(rf, c)
+            used.append(lin)
+            radius = self._radius = np.inf
+            phi, g = lin.evaluate(c)
+            gn = gradient_norm(c, g)
         tol = self.tolerance if self.rule == "sequence" else self.gtol * gn
         rule = f"projected gradient below {tol:.3g}"
         history = [Iteration(0, phi, gn, 0, time.perf_counter() - t0)]
@@ -659,7 +731,7 @@ class Tracker:
             reused.evaluations - e_start if reused is not None else 0)
         body = self.model.body
         displacement = body.to_input_order(lin.state.reshape(-1, 3))
-        warnings = list(mf.warnings)
+        warnings = rebased + list(mf.warnings)
         if trial_failures and not converged:
             # why the trials fell short (logged at INFO; routine in a converged frame,
             # whose trust region stepped back from them)

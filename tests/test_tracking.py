@@ -54,6 +54,31 @@ def test_tracking_recovers_every_step(box_mesh, material):
         assert sum(s.newton_iterations for s in steps) > 0
 
 
+@pytest.mark.parametrize("material", ["linear", "neohookean"])
+def test_a_first_cloud_at_rest_does_not_set_the_threshold(box_mesh, material):
+    """The camera on before the tool touches: a first cloud of the organ at rest, whose
+    gradient at zero is noise, would set a threshold far too small for the pulls; the
+    first pull's start raises it, and the pulls are tracked as without that cloud."""
+    model, control, truths, clouds = _sequence(box_mesh, material)
+    rest = observed_cloud(model.body, model, control, np.zeros(control.size),
+                          n_per_triangle=2, seed=99)
+    rest += 1e-5 * BOX[0] * np.random.default_rng(5).standard_normal(rest.shape)
+    model.solve(None)
+    plain = lr.Tracker(lr.ForwardModel(model.body, MATERIALS[material]), control)
+    plain.run(clouds, progress=False)
+    tracker = lr.Tracker(model, control)
+    steps = tracker.run([rest] + clouds, progress=False)[1:]
+    assert tracker.tolerance == pytest.approx(plain.tolerance, rel=0.05)
+    assert any("stopping threshold" in w for w in steps[0].warnings), steps[0].warnings
+    for s, p, f in zip(steps, plain.steps, truths, strict=True):
+        assert s.converged, s.reason
+        assert not any("stopping threshold" in w for w in s.warnings[1:] + p.warnings)
+        assert np.linalg.norm(s.force - p.force) < 0.01 * np.linalg.norm(f), s.step
+    state = tracker.state()
+    assert state["reference"] == tracker.reference == pytest.approx(
+        tracker.tolerance / tracker.gtol)
+
+
 def test_clouds_are_taken_as_they_come(box_mesh):
     """run() takes a generator one cloud at a time, as from a camera that refills one
     buffer: each step registers its own frame (not the last one, eight times), and
@@ -155,17 +180,23 @@ def test_solves_are_as_accurate_as_the_stopping_rule_needs(box_mesh):
     model, control, _, clouds = _sequence(box_mesh, "neohookean")
     accuracy = 1e-2
     tracker = lr.Tracker(model, control, solve_accuracy=accuracy)
+    own = (model.load_rtol, model.adjoint_rtol)
     steps = tracker.run(clouds[:3], progress=False)
-    assert model.adjoint_rtol == pytest.approx(accuracy * tracker.gtol)
+    wanted = tracker.model_settings
+    assert wanted["adjoint_rtol"] == pytest.approx(accuracy * tracker.gtol)
     ratio = steps[0].rms / (2 * tracker.rms0)
-    assert 0 < ratio < 1 and model.load_rtol == pytest.approx(accuracy * tracker.gtol * ratio)
+    assert 0 < ratio < 1
+    assert wanted["load_rtol"] == pytest.approx(accuracy * tracker.gtol * ratio)
+    # set during the tracker's solves only: the model is the caller's
+    assert (model.load_rtol, model.adjoint_rtol) == own
     assert tracker.state()["first_rms"] == steps[0].rms
     tight = lr.ForwardModel(model.body, model.material)
     exact = lr.ReducedFunctional(tight, control, lr.Misfit(model.body, clouds[2]))
     for s in steps[1:]:
         tracker.rf.set_points(clouds[s.step])
         exact.set_points(clouds[s.step])
-        _, g = tracker.rf.evaluate(s.control)
+        with tracker._settings():
+            _, g = tracker.rf.evaluate(s.control)
         _, g_exact = exact.evaluate(s.control)
         assert np.max(np.abs(g - g_exact)) < 0.1 * tracker.tolerance, s.step
     # a model used alone, or a tracker told so, keeps its own tolerances
@@ -174,6 +205,31 @@ def test_solves_are_as_accurate_as_the_stopping_rule_needs(box_mesh):
     assert (alone.load_rtol, alone.adjoint_rtol) == (1e-11, 1e-10)
     with pytest.raises(ValueError, match="solve_accuracy"):
         lr.Tracker(alone, control, solve_accuracy=2.0)
+
+
+def test_a_tracker_leaves_its_model_as_it_was(box_mesh):
+    """A second sequence tracked on a model a first tracker used gives what it gives on a
+    fresh model: the first tracker's tolerances were set during its own solves only."""
+    model, control, _, clouds = _sequence(box_mesh, "neohookean")
+    lr.Tracker(model, control, trial_load_steps=2).run(clouds[:3], progress=False)
+    assert (model.load_rtol, model.adjoint_rtol, model.warm_load_steps) == (1e-11, 1e-10, None)
+    used = lr.Tracker(model, control).run(clouds[3:6], progress=False)
+    fresh = lr.Tracker(lr.ForwardModel(model.body, model.material), control)
+    for a, b in zip(used, fresh.run(clouds[3:6], progress=False), strict=True):
+        assert np.linalg.norm(a.force - b.force) < 1e-6 * np.linalg.norm(b.force), a.step
+
+
+def test_a_steps_arrays_are_the_callers(box_mesh):
+    # a step's control, changed in place, is not the next frame's warm start
+    model, control, _, clouds = _sequence(box_mesh)
+    plain = lr.Tracker(model, control, moment_point=np.zeros(3)).run(clouds[:2], progress=False)
+    point = np.zeros(3)
+    tracker = lr.Tracker(model, control, moment_point=point)
+    tracker.update(clouds[0]).control[:] *= 100.0
+    point += 1.0
+    step = tracker.update(clouds[1])
+    assert np.allclose(step.force, plain[1].force, rtol=1e-9, atol=0)
+    assert np.allclose(step.moment, plain[1].moment, rtol=1e-9, atol=0)
 
 
 def test_warm_starts_need_far_fewer_evaluations(box_mesh):
@@ -638,10 +694,11 @@ def test_a_restored_nonlinear_tracker_solves_as_accurately_and_numbers_on(box_me
     default = fresh.load_rtol
     again = lr.Tracker(fresh, control)
     again.restore(saved, clouds[0])
-    assert fresh.load_rtol == pytest.approx(model.load_rtol, rel=1e-9)
-    assert not fresh.load_rtol == pytest.approx(default, rel=1e-3)
+    wanted = first.model_settings["load_rtol"]
+    assert again.model_settings["load_rtol"] == pytest.approx(wanted, rel=1e-9)
+    assert not wanted == pytest.approx(default, rel=1e-3) and fresh.load_rtol == default
     step = again.update(clouds[3])
     assert step.step == 3 and step.converged, step.reason
     # the resumed frame's own fit changes nothing
-    assert fresh.load_rtol == pytest.approx(model.load_rtol, rel=1e-9)
+    assert again.model_settings["load_rtol"] == pytest.approx(wanted, rel=1e-9)
     assert again.state()["steps"] == 4 and again.state()["first_rms"] == saved["first_rms"]
