@@ -49,6 +49,7 @@ import numpy as np
 from mpi4py import MPI
 from scipy.spatial import cKDTree
 
+from ._mpi import on_root
 from .checks import body_size, check_cloud, triangle_reach
 from .mesh import Body
 from .pointcloud import read_cloud
@@ -278,7 +279,7 @@ class Misfit:
 
     Args:
         body: the body; needs a ``matching`` zone with triangles.
-        points: (m, 3) observed points (metres), or a file of them.
+        points: (m, 3) observed points (metres), or a file of them; rank 0's are used.
         weights: optional per-point weights (m,), >= 0, not all zero.
         loss: ``"l2"`` (default), ``"huber"`` (quadratic up to ``delta``, then
             linear: outliers pull with a bounded force) or ``"trimmed"`` (the
@@ -328,16 +329,27 @@ class Misfit:
         """Observe another cloud (e.g. the next camera frame), keeping the surface set-up.
 
         Args:
-            points: (m, 3) observed points (metres), or a file of them.
+            points: (m, 3) observed points (metres), or a file of them; rank 0's are used.
             weights: optional per-point weights (m,), >= 0, not all zero.
             check: check the cloud against the reference surface (`check_cloud`:
                 refuses a cloud far from it). False for the same cloud moved by an
                 optimiser (a pose fitted to a deformed surface may lie far from the
                 undeformed one); the warnings of the last check are kept.
         """
-        pts = load_points(points)
+        comm = self.body.comm
+        if comm.size == 1:
+            pts = load_points(points)
+            w = point_weights(weights, len(pts))
+        else:
+            # rank 0's cloud, as create_body takes rank 0's mesh: ranks with clouds of
+            # their own (an unseeded noise, another file) would mix their shares of
+            # them into one answer, or hang with clouds of other sizes
+            def read():
+                p = load_points(points)
+                return p, point_weights(weights, len(p))
+
+            pts, w = on_root(comm, read)
         m = len(pts)
-        w = point_weights(weights, m)
         #: warnings on the cloud (duplicated points); bad clouds raise `CloudError`
         if check or not hasattr(self, "warnings"):
             self.warnings = check_cloud(pts, self.reference, self.triangles,

@@ -77,7 +77,7 @@ import numpy as np
 import scipy.sparse as sp
 from petsc4py import PETSc
 from scipy.spatial import cKDTree
-from scipy.stats import chi2
+from scipy.stats import chi2, norm
 
 from .control import Control, SobolevControl
 from .forward import LINEAR_SOLVER, ForwardModel, _set_options
@@ -157,6 +157,30 @@ class ResidualWhiteness:
     def z(self, residuals: np.ndarray) -> float:
         """Standardised Moran's I: (I - E I) / sd I under white residuals."""
         return (self.moran(residuals) - self.expected) / self.std
+
+
+def fitted_noise_ratio(loss: str = "l2", trim: float = 0.1, delta: float | None = None,
+                       sigma: float = 1.0) -> float:
+    """The RMS distance of noise alone over the points a loss fits, over sigma.
+
+    A point's distance to the surface is then |z|, z ~ N(0, sigma^2) along the normal.
+    The l2 loss fits every point: 1. The trimmed loss fits the 1 - trim nearest, |z| <=
+    c sigma with c = Phi^-1(1 - trim / 2); Huber's quadratic part |z| <= delta, c =
+    delta / sigma. Over those, E[z^2] = sigma^2 (1 - 2 c phi(c) / P(|z| <= c)): the level
+    the RMS of the fitted points (`Misfit.fit_rms`) reaches, 0.79 sigma at trim 0.1.
+    """
+    if loss == "trimmed":
+        if trim <= 0:
+            return 1.0
+        c = float(norm.ppf(1.0 - trim / 2.0))
+    elif loss == "huber":
+        if not (delta is not None and delta > 0 and sigma > 0):
+            raise ValueError("the huber loss needs delta > 0 and sigma > 0")
+        c = delta / sigma
+    else:
+        return 1.0
+    inside = 2.0 * norm.cdf(c) - 1.0
+    return float(np.sqrt(max(1.0 - 2.0 * c * norm.pdf(c) / inside, 0.0)))
 
 
 def estimate_noise(cloud: np.ndarray, k: int = NOISE_NEIGHBOURS) -> float:
@@ -708,7 +732,12 @@ class SparseRegistration:
             raise ValueError(f"noise must be finite and >= 0, got {noise}")
         delta_h = self.discretisation_error(cloud) if sigma > 0 else 0.0
         sigma_eff = float(np.hypot(sigma, delta_h))
-        target = tau * sigma_eff
+        # a robust loss's stop counts only the points it fits (`Misfit.fit_rms`): noise
+        # alone leaves those nearer than sigma on average (0.79 sigma at a 10 % trim)
+        fitted = fitted_noise_ratio(misfit_options.get("loss", "l2"),
+                                    misfit_options.get("trim", 0.1),
+                                    misfit_options.get("delta"), sigma_eff) if sigma > 0 else 1.0
+        target = tau * fitted * sigma_eff
         rigid_rms = None
         if sigma > 0 and rigid_bound:
             # the rigid fit's residual bounds the noise floor from above: 6 parameters
@@ -734,7 +763,7 @@ class SparseRegistration:
         rf = self._functional(cloud, T, refine_pose, **misfit_options)
         misfit = rf.misfit
         rms_hist: list[float] = []
-        lower = sigma_eff / tau  # below the noise band: closer can only fit noise
+        lower = fitted * sigma_eff / tau  # below the noise band: closer can only fit noise
         white = ResidualWhiteness(cloud) if sigma > 0 and whiteness else None
         zs: list[float] = []
 
@@ -756,17 +785,18 @@ class SparseRegistration:
                         f"{cv_rms[k_cv] * 1e3:.3g} mm, {cv_rms[0] * 1e3:.3g} mm at the start)")
             if sigma <= 0 or rms > target:
                 return None
-            level = (f"{tau:g} x {sigma_eff * 1e3:.3g} mm (noise {sigma * 1e3:.3g} mm"
-                     + (" estimated" if estimated else "")
+            level = (f"{tau:g} x {sigma_eff * 1e3:.3g} mm"
+                     + (f" x {fitted:.3g} (the points the loss fits)" if fitted != 1.0 else "")
+                     + f" (noise {sigma * 1e3:.3g} mm" + (" estimated" if estimated else "")
                      + f", surface discretisation {delta_h * 1e3:.2g} mm)")
             if white is None:
                 bound = (f"the rigid fit's {rigid_rms * 1e3:.3g} mm <= " if rigid_rms is not None
-                         and rigid_rms <= tau * sigma_eff else "")
+                         and rigid_rms <= tau * fitted * sigma_eff else "")
                 return (f"discrepancy principle: RMS distance {rms * 1e3:.3g} mm <= {bound}"
                         + level)
             if rms <= lower:
                 return (f"discrepancy principle: RMS distance {rms * 1e3:.3g} mm <= the noise "
-                        f"band's lower edge {sigma_eff * 1e3:.3g} mm / {tau:g}")
+                        f"band's lower edge {lower * 1e3:.3g} mm")
             z = white.z(rf.residuals(rf.last_control))
             zs.append(z)
             if z <= whiteness_z:
@@ -1072,5 +1102,6 @@ def _barycentric(p, a, b, c) -> np.ndarray:
 
 __all__ = ["MAX_ITERATIONS", "TAU", "WHITENESS_Z", "PoseProjectedFunctional",
            "ResidualWhiteness", "SparseFunctional", "SparseRegistration",
-           "SparseResult", "available_cores", "estimate_noise", "seen_thickness",
+           "SparseResult", "available_cores", "estimate_noise", "fitted_noise_ratio",
+           "seen_thickness",
            "spatial_folds", "view_zones"]

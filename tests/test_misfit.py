@@ -72,6 +72,22 @@ def test_each_rank_queries_its_share_of_the_points(cap):
     assert share <= calls[0] * -(-len(y) // comm.size), (share, calls)
 
 
+def test_every_rank_takes_rank_zeros_cloud(cap):
+    # (on several ranks, in the suite's mpirun run) clouds of other sizes and noise on
+    # every rank, as from an unseeded generator: rank 0's, on every rank, not a mix of
+    # the ranks' shares, nor a hang
+    comm = cap.comm
+    y = _cloud(cap, np.random.default_rng(comm.rank), m=40 + comm.rank)
+    w = np.linspace(1.0, 2.0, len(y))
+    mf = lr.Misfit(cap, y, weights=w)
+    y0, w0 = comm.bcast((y, w), root=0)
+    assert np.array_equal(mf.points, y0) and np.array_equal(mf.weights, w0)
+    value, _ = mf.surface_value_and_gradient(np.zeros((len(mf.nodes), 3)))
+    alone = lr.Misfit(cap, y0, weights=w0)
+    assert value == alone.surface_value_and_gradient(np.zeros((len(mf.nodes), 3)))[0]
+    assert len(set(comm.allgather(value))) == 1
+
+
 @pytest.mark.parametrize("loss,kw", [("l2", {}), ("huber", {"delta": 2e-3}),
                                      ("trimmed", {"trim": 0.2})])
 def test_gradient_matches_finite_differences_with_moving_surface(cap, loss, kw):

@@ -351,6 +351,21 @@ def test_the_noise_stop_counts_the_points_the_loss_fits(setting, loss):
         res.iterations, res.reason)
 
 
+@pytest.mark.parametrize("loss,kw", [("trimmed", {"trim": 0.1}), ("trimmed", {"trim": 0.3}),
+                                     ("huber", {"delta": 1.5}), ("l2", {})])
+def test_the_level_of_noise_over_the_fitted_points(loss, kw):
+    # the RMS of |z|, z ~ N(0, 1), over the points the loss fits: the nearest 1 - trim,
+    # or those within Huber's delta (sigma = 1)
+    z = np.abs(np.random.default_rng(0).standard_normal(400_000))
+    if loss == "trimmed":
+        z = np.sort(z)[: int(round((1 - kw["trim"]) * len(z)))]
+    elif loss == "huber":
+        z = z[z <= kw["delta"]]
+    expected = np.sqrt(np.mean(z**2))
+    assert lr.sparse.fitted_noise_ratio(loss, sigma=1.0, **kw) == pytest.approx(expected,
+                                                                                 rel=3e-3)
+
+
 def test_bad_input_is_refused(setting):
     _, _, sr = setting
     pts = sr.body.input_points[sr.surface_nodes][:50]
