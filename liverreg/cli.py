@@ -183,6 +183,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "by a random rigid transform (up to 10 degrees and 2 cm)")
     s.add_argument("--units", choices=sorted(UNITS), default="m",
                    help="length unit of the files written (default m)")
+    s.add_argument("--mesh-units", choices=sorted(UNITS), default="m",
+                   help="length unit of the mesh file (default m)")
     s.add_argument("--out", metavar="DIR", help="the case folder (required)")
     s.add_argument("--force", action="store_true", help="replace an existing --out")
     s.add_argument("--quiet", action="store_true", help="print nothing on success")
@@ -449,14 +451,8 @@ def build_model(st: Settings):
     except lr.MeshError as e:
         raise CLIError(str(e)) from None
     points = points * st.mesh_scale
-    size = float(np.linalg.norm(points.max(axis=0) - points.min(axis=0))) if len(points) else 0.0
-    if not BODY_SIZES[0] <= size <= BODY_SIZES[1]:
-        # a consistent mislabel (mesh and clouds in metres, said to be in mm) passes every
-        # other check, and the forces come out scaled by the unit's square
-        unit = st.__dict__.get("mesh_units") or st.units
-        raise CLIError(f"--mesh {st.mesh}: read in {unit}, the body is {size:.3g} m across (an "
-                       f"organ or phantom is {BODY_SIZES[0] * 1e3:g} mm to {BODY_SIZES[1]:g} m): "
-                       "are --units/--mesh-units right?")
+    _check_body_size(points, tets, st.mesh, st.__dict__.get("mesh_units") or st.units,
+                     "are --units/--mesh-units right?")
     zones = {z: parse_zone(getattr(st, z), f"--{z}", st.length_scale)
              for z in ("fixed", "loaded", "matching")}
     try:
@@ -683,7 +679,7 @@ def _register_sparse(st, body, tets, model, control, tmp) -> int:
         results.on_root(comm, _pictures_register, tmp, body, tets, result, fields, cloud,
                         sp.transform, st)
     if comm.rank == 0 and not st.quiet:
-        f = np.asarray(result.force)
+        f = results.to_cloud_frame(sp.transform, result.force)  # as report.json has it
         print(f"mesh {st.mesh}: {body.n_input} nodes; cloud {st.cloud}: {len(raw)} points")
         print((f"  noise {sp.noise / s:.3g} {st.units}"
                + (" (estimated)" if sp.noise_estimated else "") + "; " if sp.noise is not None
@@ -829,7 +825,11 @@ def cmd_track(args) -> int:
                 "time_s": step.time, "reason": step.reason, "converged": bool(step.converged),
                 "failed": bool(step.failed), "error": step.error,
                 "warnings": list(dict.fromkeys(step.warnings)),
-                "history": [asdict(h) for h in step.history]})
+                "history": [asdict(h) for h in step.history],
+                # what the next frame starts from besides the control (the trust radius,
+                # a re-based threshold): a resumed run goes on as this one would
+                "tracker": {k: v for k, v in tracker.state().items()
+                            if k not in ("current", "steps")}})
             arrays = {"control": step.control, "displacement": step.displacement,
                       "nodal_forces": step.nodal_forces, "current": tracker.current}
             checkpoint.save_step(k, arrays, entry)  # the step is on disk, whole
@@ -856,19 +856,30 @@ def cmd_track(args) -> int:
             warnings = collected_warnings()
             for x in steps:
                 warnings += [w for w in x["warnings"] if w not in warnings]
-            report = {"steps": [{k: v for k, v in x.items() if k != "history"} for x in steps],
+            report = {"steps": [{k: v for k, v in x.items() if k not in ("history", "tracker")}
+                                for x in steps],
                       "forces": forces,
                       "failed_steps": [x["step"] for x in steps if x["failed"]],
                       "warnings": warnings,
                       "units": {"length": st.units, "force": "N", "moment": "N m",
-                                "traction": "Pa"},
+                                "traction": "Pa", "misfit": "m^2 (in SI)",
+                                "force_error": "N (|f - f_true|)",
+                                "relative_force_error": "|f - f_true| / |f_true| (none where "
+                                                        "f_true = 0)"},
                       "frame": "model" if rigid is None else "cloud",
                       "inputs": inputs, "versions": results.versions()}
+            if rigid is not None:  # the pose every output has composed in
+                T = np.array(rigid, dtype=float)
+                T[:3, 3] /= s
+                report["rigid_transform"] = T
+                if st.rigid_report:
+                    report["rigid"] = st.rigid_report
             if done:
                 report["resumed_at_step"] = len(done)
             if truth is not None:
                 err = np.linalg.norm(forces - truth, axis=1)
                 report["force_error"] = err
+                report["relative_force_error"] = _relative_errors(err, truth)
             results.save_json(tmp / "report.json", report)
             if st.png:
                 from liverreg import plots
@@ -894,10 +905,16 @@ def cmd_track(args) -> int:
             print(f"  step {x['step']}: force [{f[0]:.4g} {f[1]:.4g} {f[2]:.4g}] N, "
                   f"{x['iterations']} iterations, {_float(x['time_s']):.2f} s")
         if truth is not None:
-            rel = np.linalg.norm(forces - truth, axis=1) / np.maximum(
-                np.linalg.norm(truth, axis=1), 1e-300)
-            print(f"  force error vs truth: median {np.nanmedian(rel):.1%}, "
-                  f"max {np.nanmax(rel):.1%}")
+            err = np.linalg.norm(forces - truth, axis=1)
+            rel = np.array([np.nan if r is None else r for r in _relative_errors(err, truth)])
+            at_rest = np.linalg.norm(truth, axis=1) == 0
+            if np.isfinite(rel).any():
+                print(f"  force error vs truth: median {np.nanmedian(rel):.1%}, "
+                      f"max {np.nanmax(rel):.1%}"
+                      + (f"; {at_rest.sum()} step(s) of zero true force: |f| up to "
+                         f"{np.nanmax(err[at_rest]):.3g} N" if at_rest.any() else ""))
+            elif at_rest.any():
+                print(f"  true force zero at every step: |f| up to {np.nanmax(err):.3g} N")
         print(f"wrote {st.out}/: forces.csv displacement.npy positions.npy nodal_forces.npy "
               "(step, node, xyz) report.json result.xdmf (a time series)"
               + (" forces.png convergence.png" if st.png else ""))
@@ -906,6 +923,13 @@ def cmd_track(args) -> int:
         print(f"liverreg track: warning: steps {failed} failed (see report.json)",
               file=sys.stderr)
     return 0
+
+
+def _relative_errors(err: np.ndarray, truth: np.ndarray) -> list[float | None]:
+    """|f - f_true| / |f_true| per step; None where the true force is zero (a frame at
+    rest: no relative error; its absolute one is in force_error)."""
+    norm = np.linalg.norm(truth, axis=1)
+    return [None if n == 0 else float(e / n) for e, n in zip(err, norm, strict=True)]
 
 
 def _same_inputs(old: dict, new: dict, where, what: str = "") -> None:
@@ -929,14 +953,31 @@ def _resume(st: Settings, checkpoint, inputs: dict, tracker, first_cloud) -> lis
     done = checkpoint.load_steps()[:len(st.clouds)]
     if not done:
         return []
-    # the tracker as after those steps (its functional built on the first cloud)
-    tracker.restore({"tolerance": state["tolerance"], "objective_scale": state["objective_scale"],
-                     "first_rms": state.get("first_rms"), "steps": len(done),
-                     "current": done[-1][0]["current"]}, first_cloud)
+    # the tracker as after those steps (its functional built on the first cloud): the
+    # first step's state, updated by the last step's (steps of earlier releases lack it)
+    keys = ("tolerance", "reference", "objective_scale", "first_rms", "radius")
+    restored = {k: v for k, v in {**state, **done[-1][1].get("tracker", {})}.items() if k in keys}
+    tracker.restore({**restored, "steps": len(done), "current": done[-1][0]["current"]},
+                    first_cloud)
     return done
 
 
 # -- synth -----------------------------------------------------------------------------
+def _check_body_size(points, tets, mesh: str, unit: str, hint: str) -> None:
+    """Refuse a body no organ or phantom is, in size: a consistent mislabel (mesh and
+    clouds in metres, said to be in mm) passes every other check, and the forces come
+    out scaled by the unit's square (synth sampled 1e8 points and ran out of memory)."""
+    used = points[np.unique(tets)] if len(tets) and tets.min() >= 0 and tets.max() < len(
+        points) else points  # (nodes no tetrahedron uses play no part; bad cells: later)
+    if not len(used) or not np.all(np.isfinite(used)):
+        return  # (create_body says what is wrong)
+    size = float(np.linalg.norm(used.max(axis=0) - used.min(axis=0)))
+    if not BODY_SIZES[0] <= size <= BODY_SIZES[1]:
+        raise CLIError(f"--mesh {mesh}: read in {unit}, the body is {size:.3g} m across (an "
+                       f"organ or phantom is {BODY_SIZES[0] * 1e3:g} mm to {BODY_SIZES[1]:g} m): "
+                       + hint)
+
+
 def cmd_synth(args) -> int:
     """A synthetic sparse case: cloud, interior targets and their truth, misalignment."""
     from mpi4py import MPI
@@ -955,11 +996,19 @@ def cmd_synth(args) -> int:
     lo, hi = parse_floats(args.coverage, 2, "--coverage")
     if not (np.isfinite(args.noise) and args.noise >= 0):
         raise CLIError(f"--noise must be finite and >= 0, got {args.noise}")
+    if args.seed < 0:
+        raise CLIError(f"--seed must be >= 0, got {args.seed}")
     comm = MPI.COMM_WORLD
+    try:
+        points, tets, groups, tags = results.on_root(comm, lr.read_mesh_file, mesh)
+    except lr.MeshError as e:
+        raise CLIError(str(e)) from None
+    points = points * UNITS[args.mesh_units]
+    _check_body_size(points, tets, mesh, args.mesh_units, "is --mesh-units right?")
     with results.output_dir(args.out, force=args.force,
                             inputs=_input_files(vars(args).values())) as tmp:
         with _context(f"--mesh {mesh}"):
-            body = lr.load_mesh(mesh)
+            body = lr.create_body(points, tets, groups=groups, group_tags=tags, comm=comm)
             missing = [z for z in ("fixed", "loaded", "matching") if z not in body.zones]
             if missing:  # the generator needs them, named by the mesh's physical groups
                 raise CLIError(f"--mesh {mesh}: no {', '.join(missing)} zone (no physical "
@@ -1155,8 +1204,30 @@ def _setup_logging(verbose: bool) -> None:
     lr.show_jit_log(verbose)
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM (a scheduler's or timeout's stop), taken as Ctrl-C is: what was written
+    is cleaned up, or kept for --resume."""
+
+
+def _terminate(signum, frame) -> None:
+    raise Terminated
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the command line; returns the exit code (0 on success)."""
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        return _main(argv)
+    before = signal.signal(signal.SIGTERM, _terminate)
+    try:
+        return _main(argv)
+    finally:
+        signal.signal(signal.SIGTERM, before)
+
+
+def _main(argv: list[str] | None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     debug = "--debug" in argv
     command = "liverreg"
@@ -1181,9 +1252,10 @@ def main(argv: list[str] | None = None) -> int:
         finally:
             logging.getLogger("liverreg").removeHandler(_collector)
             _collector = None
-    except KeyboardInterrupt:
-        print(f"{command}: interrupted", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as e:
+        terminated = isinstance(e, Terminated)
+        print(f"{command}: {'terminated' if terminated else 'interrupted'}", file=sys.stderr)
+        return 143 if terminated else 130
     except SystemExit as e:  # --help
         return int(e.code or 0) if not isinstance(e.code, str) else 2
     except Exception as e:  # noqa: BLE001 - the one line a user reads

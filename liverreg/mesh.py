@@ -354,7 +354,7 @@ def _prepare(points, tets, specs, groups, group_tags):
                 clamped[1:] - clamped[0], tol=1e-9 * max(np.ptp(points), 1e-300)) < 2:
             raise ZoneError(f"fixed zone: {len(clamped)} clamped node(s) on a line do not "
                             "hold the body (a rotation stays free); clamp a surface")
-    size = body_size(points)
+    size = body_size(points[used])
     if size > SIZE_WARNING:
         log.warning("the mesh is %.3g m across: no organ is; lengths in millimetres read "
                     "as metres? (scale the points by 1e-3; --mesh-units mm on the command "

@@ -18,7 +18,11 @@ the organ at rest (the camera on before the tool touches) has a gradient of nois
 round-off, and a threshold a thousand or a billion times too small. So a later cloud
 whose start (the last control) has a larger projected gradient than that reference
 becomes the reference (`Tracker.reference`, only ever raised; a warm start near its
-cloud does not reach it in a sequence that starts loaded), with a warning in its step.
+cloud does not reach it in a sequence that starts loaded; a pull that starts weak and
+grows may, a little, at its first frames). When it is more than `RESTART_RATIO` (10)
+times larger, the controls so far were fitted an order of magnitude below what the
+rule now asks (noise, at rest): the frame starts from zero, as a first cloud does,
+with a warning in its step.
 
 First step (``first_step="gauss-newton"``, the default): L-BFGS-B's first step has
 unit length in its variable whatever the problem's scale (a 1 N trial for a 0.5 N
@@ -122,6 +126,10 @@ from .surrogate import LinearisedFunctional
 log = logging.getLogger("liverreg")
 
 RULES = ("sequence", "relative")
+#: a frame whose start's projected gradient is more than this times the sequence rule's
+#: reference starts from zero (see the module): the controls so far were fitted an order
+#: of magnitude or more below what the rule now asks, as a first cloud at rest makes them
+RESTART_RATIO = 10.0
 #: default ``solve_accuracy``: the gradient error of the solves, relative to the
 #: stopping threshold (see the module)
 SOLVE_ACCURACY = 1e-2
@@ -408,20 +416,25 @@ class Tracker:
         self.rms0 = float(misfit.rms())
         return phi0, g
 
-    def _rebase(self, gn: float, k: int) -> list[str]:
+    def _rebase(self, gn: float, k: int) -> tuple[list[str], bool]:
         """Raise the sequence rule's reference to ``gn``, the projected gradient at
-        frame k's start, if it is larger (see the module); the step's warning."""
+        frame k's start, if it is larger (see the module): the step's warning, and
+        whether the frame is to start from zero (the reference more than
+        `RESTART_RATIO` times larger: the controls so far fitted far below the rule)."""
         if self.rule != "sequence" or k == 0 or self.reference is None or not (
                 gn > self.reference):
-            return []
+            return [], False
+        restart = gn > RESTART_RATIO * self.reference
         w = (f"step {k}: this cloud starts farther from the last control (projected "
              f"gradient {gn:.3g}) than the sequence's first cloud from zero control "
-             f"({self.reference:.3g}), which was then no measure of the problem (a cloud "
-             f"of the organ at rest?): the stopping threshold is now {self.gtol:g} x "
-             f"{gn:.3g} = {self.gtol * gn:.3g} instead of {self.tolerance:.3g}")
-        log.warning(w)
+             f"({self.reference:.3g}), " + (
+                 "which was then no measure of the problem (a cloud of the organ at rest?); "
+                 "registered from zero, " if restart else "") +
+             f"the stopping threshold is now {self.gtol:g} x {gn:.3g} = {self.gtol * gn:.3g} "
+             f"instead of {self.tolerance:.3g}")
+        (log.warning if restart else log.info)(w)
         self.reference, self.tolerance = gn, self.gtol * gn
-        return [w]
+        return [w] if restart else [], restart
 
     def _set_solve_accuracy(self, rms: float | None = None) -> None:
         """Loosen the nonlinear model's adjoint tolerance (and, given the fit's RMS
@@ -506,9 +519,9 @@ class Tracker:
         if self.rule == "sequence":  # (the first step evaluated c0: from the cache)
             z0 = ctl.to_optimizer(c0)
             zlo, zhi = (ctl.to_optimizer(b) for b in (lo, hi))
-            rebased = self._rebase(float(np.max(np.abs(_projected(z0, rf(z0)[1], zlo, zhi)))),
-                                   k)
-            if rebased:  # this cloud is the sequence's first measure: from zero, as one
+            rebased, restart = self._rebase(
+                float(np.max(np.abs(_projected(z0, rf(z0)[1], zlo, zhi)))), k)
+            if restart:  # this cloud is the sequence's first measure: from zero, as one
                 c0 = np.clip(np.zeros_like(c0), lo, hi)
                 first = self._first_step(c0) if self.first_step == "gauss-newton" else None
         options = {"gtol": self.gtol} if self.rule == "relative" else {
@@ -565,8 +578,8 @@ class Tracker:
         verified = lin if lin.exact else self._verified
         phi, g = lin.evaluate(c)  # Phi and its gradient at c (exact to first order)
         gn = gradient_norm(c, g)
-        rebased = self._rebase(gn, k)
-        if rebased:  # this cloud is the sequence's first measure: from zero, as one
+        rebased, restart = self._rebase(gn, k)
+        if restart:  # this cloud is the sequence's first measure: from zero, as one
             c = np.clip(np.zeros_like(c), lo, hi)
             with self.model.from_rest():
                 lin = self._lin = verified = LinearisedFunctional(rf, c)

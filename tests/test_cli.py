@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -120,6 +121,31 @@ def test_register_outputs(case, run_m):
     assert "|F|" in proc.stdout and "result.xdmf" in proc.stdout
     assert "gcc" not in proc.stderr and "INFO" not in proc.stderr, proc.stderr[:2000]
     assert (d / "jit-cache").is_dir()  # the compiler did run
+
+
+def test_track_with_a_rigid_transform_and_a_frame_at_rest(case, tmp_path, capsys):
+    # the transform every output has composed in is in the report; a step whose true
+    # force is zero has no relative error (it printed 1e300 %)
+    d, T = case["dir"], case["T"]
+    clouds = []
+    for k in (0, 1):
+        clouds.append(tmp_path / f"moved{k}.npy")
+        np.save(clouds[-1], np.load(d / "seq0.npy") @ T[:3, :3].T + T[:3, 3])
+    truth = np.array([np.zeros(3), case["truth"][0]])
+    np.save(tmp_path / "truth.npy", truth)
+    code = cli.main([str(a) for a in [
+        "track", "--mesh", case["mesh"], "--fixed", "left", "--loaded", LOADED, "--matching",
+        "top", "--clouds", *clouds, "--young", 5000, "--rigid", d / "rigid.txt", "--truth",
+        tmp_path / "truth.npy", "--out", tmp_path / "t"]])
+    out = capsys.readouterr().out
+    assert code == 0
+    rep = json.loads((tmp_path / "t" / "report.json").read_text())
+    assert np.allclose(rep["rigid_transform"], T)
+    err = np.linalg.norm(np.array(rep["forces"]) - truth, axis=1)
+    assert np.allclose(rep["force_error"], err)
+    assert rep["relative_force_error"][0] is None
+    assert rep["relative_force_error"][1] == pytest.approx(err[1] / np.linalg.norm(truth[1]))
+    assert "1 step(s) of zero true force" in out and "e+" not in out.split("median")[1], out
 
 
 def test_permuted_mesh_and_rigid_transform(case, run_m):
@@ -301,6 +327,10 @@ def test_error_messages(case, run_m, capsys, tmp_path):  # (d / "m" exists: run_
         (["register", "--scene", tmp_path / "none.toml", "--out", tmp_path / "a"], ["none.toml"]),
         (["demo", "nosuch"], ["unknown demo"]),
         (["synth", "--mesh", mesh, "--out", tmp_path / "a"], ["no fixed, loaded, matching zone"]),
+        # millimetres read as metres: refused, not 1e8 points sampled (out of memory)
+        (["synth", "--mesh", d / "mm.vtu", "--out", tmp_path / "a"], ["m across",
+                                                                       "--mesh-units"]),
+        (["synth", "--seed", "-3", "--out", tmp_path / "a"], ["--seed must be >= 0"]),
     ]:
         code, err = _main(capsys, *args)
         assert code != 0, args
@@ -423,6 +453,16 @@ def test_synth_then_register_with_icp(tmp_path):
     assert np.allclose(res["positions"], (X + u) @ R[:3, :3].T + R[:3, 3])
     # it stops at the noise, not below it
     assert rep["rms_end"] > 0.5 * rep["sparse"]["noise"]
+    # with the true pose given, the elastic stage runs: the force printed is the report's
+    # (the cloud's frame)
+    proc = liverreg("register", "--mesh", ROOT / "meshes" / "phantom.msh", "--cloud",
+                    tmp_path / "case" / "cloud.xyz", "--units", "mm", "--mesh-units", "m",
+                    "--young", 4500, "--rigid", tmp_path / "case" / "misalignment.txt",
+                    "--noise", "auto", "--out", tmp_path / "given")
+    assert proc.returncode == 0, proc.stderr
+    force = np.array(lr.read_result(tmp_path / "given")["report"]["force"])
+    printed = np.array(re.search(r"force \[(.*?)\] N", proc.stdout).group(1).split(), float)
+    assert np.linalg.norm(force) > 0 and np.allclose(printed, force, rtol=1e-3, atol=1e-4)
     # no noise level: the iteration count cross-validated on patches of the cloud
     proc = liverreg("register", "--mesh", ROOT / "meshes" / "phantom.msh", "--cloud",
                     tmp_path / "case" / "cloud.xyz", "--units", "mm", "--mesh-units", "m",
@@ -438,3 +478,51 @@ def test_synth_then_register_with_icp(tmp_path):
                    tmp_path / "case" / "cloud.xyz", "--units", "mm", "--young", 4500,
                    "--noise", "loud", "--out", tmp_path / "t")
     assert bad.returncode == 1 and "--noise" in bad.stderr and not (tmp_path / "t").exists()
+
+
+def test_an_interrupted_track_resumes_with_the_trackers_state_of_its_last_step(
+        case, tmp_path, monkeypatch):
+    """What a frame starts from besides the control (the trust radius of a hyperelastic
+    tracker's linearised steps, a re-based threshold) is kept with every step, and a
+    resumed track restores the last completed step's."""
+    body = make_body(case["mesh"])
+    model = lr.ForwardModel(body, MATERIALS["neohookean"])
+    control = lr.Control(body, "l2")
+    clouds = []
+    for k in range(7):  # (a turning pull: trials cut back at step 4, a radius set)
+        t = 1.0 + 0.6 * k
+        c = true_traction(control, (150.0 * np.sin(t), 150.0 * np.cos(t), 300.0 * t))
+        clouds.append(tmp_path / f"pc{k}.npy")
+        np.save(clouds[-1], observed_cloud(body, model, control, c, seed=k))
+    args = [str(a) for a in ["track", "--mesh", case["mesh"], "--fixed", "left", "--loaded",
+                             LOADED, "--matching", "top", "--material", "neo-hookean",
+                             "--young", 5000, "--poisson", 0.45, "--quiet", "--clouds",
+                             *clouds, "--out", tmp_path / "cut"]]
+    update, restore, seen = lr.Tracker.update, lr.Tracker.restore, {}
+
+    def interrupted(self, cloud, weights=None):
+        if len(self.steps) == 5:
+            seen["at"] = self.state()
+            raise KeyboardInterrupt
+        return update(self, cloud, weights)
+
+    def restored(self, state, first_cloud, weights=None):
+        seen["given"] = dict(state)
+        return restore(self, state, first_cloud, weights)
+
+    monkeypatch.setattr(lr.Tracker, "update", interrupted)
+    assert cli.main(args) == 130
+    monkeypatch.setattr(lr.Tracker, "update", update)
+    monkeypatch.setattr(lr.Tracker, "restore", restored)
+    assert cli.main(args + ["--resume"]) == 0
+    assert seen["at"]["radius"] is not None  # (a radius the run had set)
+    given, at = seen["given"], json.loads(json.dumps(seen["at"]))
+    assert np.array_equal(given.pop("current"), at.pop("current")) and given == at
+
+
+def test_the_body_size_is_that_of_the_nodes_a_tetrahedron_uses(case):
+    points, tets, _, _ = lr.read_mesh_file(case["mesh"])
+    stray = np.vstack([points, [9.0, 9.0, 9.0]])  # a node no tetrahedron uses, 15 m away
+    cli._check_body_size(stray, tets, "m.vtu", "m", "")
+    with pytest.raises(cli.CLIError, match="m across"):
+        cli._check_body_size(1e3 * points, tets, "m.vtu", "m", "")

@@ -118,6 +118,39 @@ def _cmd(args):
     return robustness._liverreg_cmd() + [str(a) for a in args]
 
 
+def test_sigterm_is_taken_as_an_interrupt(tmp_path):
+    # a scheduler's or timeout's stop: track keeps its completed steps (exit 143, said
+    # on stderr); register leaves no half-written folder (it left an empty one)
+    case, clouds = robustness.make_sequence(tmp_path, 12)
+    env, out = _env(), tmp_path / "t"
+    p = subprocess.Popen(_cmd(robustness.track_args(case, clouds, out)),
+                         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env, text=True)
+    deadline = time.monotonic() + 120
+    while p.poll() is None and robustness._completed_steps(out)[1] < 2 \
+            and time.monotonic() < deadline:
+        time.sleep(0.002)
+    p.send_signal(signal.SIGTERM)
+    _, err = p.communicate(timeout=120)
+    if not (p.returncode == 0 and out.exists()):  # (else it ended before the signal)
+        assert p.returncode == 143 and "terminated" in err and "--resume" in err, err
+        assert robustness._completed_steps(out)[1] >= 2 and not out.exists()
+    r = tmp_path / "r"
+    args = ["register", "--mesh", case["mesh"], "--fixed", "left", "--loaded",
+            robustness.LOADED_COARSE, "--matching", "top", "--young", 5000, "--cloud",
+            clouds[5], "--gtol-rel", 1e-12, "--max-iter", 100000, "--out", r]
+    p = subprocess.Popen(_cmd(args), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                         env=env, text=True)
+    while p.poll() is None and not list(tmp_path.glob(".r.partial-*")) \
+            and time.monotonic() < deadline:
+        time.sleep(0.002)
+    time.sleep(0.5)  # (into the registration)
+    p.send_signal(signal.SIGTERM)
+    _, err = p.communicate(timeout=120)
+    if not (p.returncode == 0 and r.exists()):
+        assert p.returncode == 143 and "terminated" in err, err
+        assert not r.exists() and not list(tmp_path.glob(".r.partial-*"))
+
+
 def test_track_killed_then_resumed(tmp_path):
     case, clouds = robustness.make_sequence(tmp_path, 12)
     ref, out = tmp_path / "ref", tmp_path / "killed"
