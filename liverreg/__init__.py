@@ -37,7 +37,7 @@ from .sparse import SparseRegistration, SparseResult, estimate_noise, view_zones
 from .surrogate import LinearisedFunctional  # noqa: E402 - the tracker's linearisations
 from .synthetic import SparseCase, generate_sparse_case  # noqa: E402
 from .targets import TargetInterpolator, TREStats, tre  # noqa: E402
-from .tracking import Tracker, TrackingStep, track  # noqa: E402
+from .tracking import Tracker, TrackingError, TrackingStep, track  # noqa: E402
 from .zones import Ball, Box, NormalCone, ZoneError  # noqa: E402
 
 
@@ -80,7 +80,8 @@ __all__ = [
     "Material", "MeshError",
     "Misfit",
     "NeoHookean", "NormalCone", "ReducedFunctional", "RegistrationResult", "Regularisation",
-    "SaintVenantKirchhoff", "Tracker", "TrackingStep", "ZoneError", "control_bounds",
+    "SaintVenantKirchhoff", "Tracker", "TrackingError", "TrackingStep", "ZoneError",
+    "control_bounds",
     "create_body", "load_mesh", "load_points", "material", "minimize", "read_cloud",
     "read_mesh_file", "read_result", "save_result", "show_jit_log", "track",
     "RigidResult", "SparseCase", "SparseRegistration", "SparseResult", "TREStats",

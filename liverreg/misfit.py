@@ -147,6 +147,16 @@ def point_weights(weights, m: int) -> np.ndarray:
     return w
 
 
+def check_loss(loss: str, delta: float | None = None, trim: float = 0.1) -> None:
+    """Refuse a loss `Misfit` cannot use (ValueError), before any work is done."""
+    if loss not in LOSSES:
+        raise ValueError(f"loss must be one of {LOSSES}, got {loss!r}")
+    if loss == "huber" and not (delta is not None and np.isfinite(delta) and delta > 0):
+        raise ValueError("the huber loss needs a threshold delta > 0 (metres)")
+    if loss == "trimmed" and not 0 <= trim < 1:
+        raise ValueError(f"trim must be in [0, 1), got {trim}")
+
+
 def _finite(X: np.ndarray) -> np.ndarray:
     """X, refused unless finite: a surface with no closest points."""
     if not np.all(np.isfinite(X)):
@@ -293,12 +303,7 @@ class Misfit:
                  delta: float | None = None, trim: float = 0.1):
         if "matching" not in body.zones or len(body.zones["matching"].triangles) == 0:
             raise ValueError("the body has no matching zone with triangles")
-        if loss not in LOSSES:
-            raise ValueError(f"loss must be one of {LOSSES}, got {loss!r}")
-        if loss == "huber" and not (delta is not None and delta > 0):
-            raise ValueError("the huber loss needs a threshold delta > 0 (metres)")
-        if loss == "trimmed" and not 0 <= trim < 1:
-            raise ValueError(f"trim must be in [0, 1), got {trim}")
+        check_loss(loss, delta, trim)
         self.body, self.loss, self.delta, self.trim = body, loss, delta, trim
         zone = body.zones["matching"]
         self.nodes = np.unique(zone.triangles)  # the surface; isolated zone nodes play no part
@@ -610,4 +615,5 @@ class Misfit:
         return float(np.sqrt(w @ r**2 / w.sum()))
 
 
-__all__ = ["LOSSES", "TREE_MARGIN", "LinearSurface", "Misfit", "load_points", "point_weights"]
+__all__ = ["LOSSES", "TREE_MARGIN", "LinearSurface", "Misfit", "check_loss", "load_points",
+           "point_weights"]

@@ -174,6 +174,7 @@ class ReducedFunctional:
 
     def evaluate(self, c: np.ndarray) -> tuple[float, np.ndarray]:
         """Phi(c) and its derivative dPhi/dc (Euclidean, control vector)."""
+        self.model._check_open()  # (the precomputed response would still answer)
         c = self.control.check(c)
         if self.misfit.version != self._cloud:  # another cloud, set on the misfit itself
             self._cache.clear()

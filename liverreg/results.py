@@ -482,6 +482,12 @@ def save_result(out: str | os.PathLike, result, control, *, cloud=None, rigid=No
     Returns:
         The folder. Collective (every rank calls it; rank 0 writes).
     """
+    missing = [a for a in ("objective", "history", "control", "displacement") if not hasattr(
+        result, a)]
+    if missing:
+        raise TypeError(f"save_result writes a RegistrationResult (minimize's, a "
+                        f"SparseResult's registration); a {type(result).__name__} has no "
+                        f"{', '.join(missing)} (a tracked sequence is written by liverreg track)")
     body = control.body
     if tets is None:
         tets = body.input_cells

@@ -83,7 +83,7 @@ from .control import Control, SobolevControl
 from .forward import LINEAR_SOLVER, ForwardModel, _set_options
 from .materials import LinearElastic, Material
 from .mesh import Body
-from .misfit import Misfit, load_points, point_weights
+from .misfit import Misfit, check_loss, load_points, point_weights
 from .optimize import RegistrationResult, minimize
 from .pointcloud import CloudError
 from .reduced import ReducedFunctional
@@ -724,6 +724,17 @@ class SparseRegistration:
         if cv and (whiteness or noise is not None):
             raise ValueError("stop='cv' uses no noise level and no whiteness test: those are "
                              "the discrepancy stop's")
+        # what can be refused is, before the rigid stage's work
+        self.model._check_open()
+        if noise is not None and not (np.isfinite(noise) and noise >= 0):
+            raise ValueError(f"noise must be finite and >= 0, got {noise}")
+        check_loss(misfit_options.get("loss", "l2"), misfit_options.get("delta"),
+                   misfit_options.get("trim", 0.1))
+        if misfit_options.get("loss") == "huber" and (rigid is True if refine_pose is None
+                                                       else refine_pose):
+            raise ValueError("the pose projection refits the pose by a least-squares ICP: "
+                             "loss='huber' cannot go with it; use loss='trimmed', or give "
+                             "the pose (rigid=False or a transform)")
         T, r = self.align(cloud, rigid, **(icp_options or {}))
         t1 = time.perf_counter()
         estimated = noise is None and not cv

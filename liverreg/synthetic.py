@@ -260,7 +260,9 @@ def generate_sparse_case(body: Body, material: Material, seed: int,
         body: the generating body, with zones fixed, loaded (posterior, where the
             contacts act) and matching (anterior, what the camera sees).
         material: the generating material.
-        seed: seed of the random generator (the case is a function of it).
+        seed: seed of the random generator (the case is a function of it and of the
+            number of MPI ranks, whose partition orders the cells it draws from:
+            generate serially for a set others can draw again).
         coverage: band (low, high) of the fraction of the matching area seen.
         noise: Gaussian noise per coordinate (m).
         misalign: apply a random rigid misalignment to the cloud and targets.
@@ -295,6 +297,9 @@ def generate_sparse_case(body: Body, material: Material, seed: int,
     tets = input_tetrahedra(body)
     P = body.input_points
     own = model is None
+    if not own and (model.body is not body or model.material != material):
+        raise ValueError(f"model is of {model.material} on its body; the case is asked of "
+                         f"{material} on this one: give the model of this body and material")
     model = ForwardModel(body, material) if own else model
     try:
         control = Control(body, "l2")

@@ -16,13 +16,14 @@ this ill-posed problem from fitting each frame's noise. The first cloud's gradie
 zero stands for the problem's scale only if that cloud shows the deformation: one of
 the organ at rest (the camera on before the tool touches) has a gradient of noise and
 round-off, and a threshold a thousand or a billion times too small. So a later cloud
-whose start (the last control) has a larger projected gradient than that reference
-becomes the reference (`Tracker.reference`, only ever raised; a warm start near its
-cloud does not reach it in a sequence that starts loaded; a pull that starts weak and
-grows may, a little, at its first frames). When it is more than `RESTART_RATIO` (10)
-times larger, the controls so far were fitted an order of magnitude below what the
-rule now asks (noise, at rest): the frame starts from zero, as a first cloud does,
-with a warning in its step.
+whose start (the last control) has a projected gradient more than `RESTART_RATIO` (10)
+times that reference becomes the reference (`Tracker.reference`) and is registered
+from zero, as a first cloud is, with a warning in its step: the first cloud showed an
+order of magnitude less than the sequence does. A warm start near its cloud does not
+get there, nor does a pull that starts weak and grows frame by frame; below that
+ratio the paper's rule is kept as it is (a first frame that ended unconverged gives
+its next frame a start 3.7 times the reference on the held-out h16: raising the
+threshold there made the errors worse).
 
 First step (``first_step="gauss-newton"``, the default): L-BFGS-B's first step has
 unit length in its variable whatever the problem's scale (a 1 N trial for a 0.5 N
@@ -118,7 +119,7 @@ import scipy.sparse.linalg
 from .checks import bound_warnings, deformation_warnings
 from .control import Control, Regularisation, loaded_edge_length
 from .forward import ConvergenceError, ForwardModel, LinearSolveError
-from .misfit import Misfit, load_points
+from .misfit import Misfit, check_loss, load_points
 from .optimize import MAX_FAILED_TRIALS, Iteration, _projected, control_bounds, minimize
 from .reduced import DENSE_LIMIT, ReducedFunctional
 from .surrogate import LinearisedFunctional
@@ -127,8 +128,8 @@ log = logging.getLogger("liverreg")
 
 RULES = ("sequence", "relative")
 #: a frame whose start's projected gradient is more than this times the sequence rule's
-#: reference starts from zero (see the module): the controls so far were fitted an order
-#: of magnitude or more below what the rule now asks, as a first cloud at rest makes them
+#: reference becomes the reference and starts from zero (see the module): the first
+#: cloud showed an order of magnitude less than the sequence does (a cloud at rest)
 RESTART_RATIO = 10.0
 #: default ``solve_accuracy``: the gradient error of the solves, relative to the
 #: stopping threshold (see the module)
@@ -300,6 +301,7 @@ class Tracker:
         self.memory = control.size if memory is None else int(memory)
         self.factr, self.first_step = factr, first_step
         self.regularisation, self.reduced_operator = regularisation, reduced_operator
+        check_loss(loss, delta, trim)  # (now, not at the first cloud)
         self.misfit_options = {"loss": loss, "delta": delta, "trim": trim}
         self.moment_point = np.array(moment_point, dtype=float)  # (a copy)
         self.plausibility = bool(plausibility)
@@ -417,24 +419,20 @@ class Tracker:
         return phi0, g
 
     def _rebase(self, gn: float, k: int) -> tuple[list[str], bool]:
-        """Raise the sequence rule's reference to ``gn``, the projected gradient at
-        frame k's start, if it is larger (see the module): the step's warning, and
-        whether the frame is to start from zero (the reference more than
-        `RESTART_RATIO` times larger: the controls so far fitted far below the rule)."""
+        """Make ``gn``, the projected gradient at frame k's start, the sequence rule's
+        reference if it is more than `RESTART_RATIO` times the reference (see the
+        module): the step's warning, and whether the frame is to start from zero."""
         if self.rule != "sequence" or k == 0 or self.reference is None or not (
-                gn > self.reference):
+                gn > RESTART_RATIO * self.reference):
             return [], False
-        restart = gn > RESTART_RATIO * self.reference
-        w = (f"step {k}: this cloud starts farther from the last control (projected "
+        w = (f"step {k}: this cloud starts far farther from the last control (projected "
              f"gradient {gn:.3g}) than the sequence's first cloud from zero control "
-             f"({self.reference:.3g}), " + (
-                 "which was then no measure of the problem (a cloud of the organ at rest?); "
-                 "registered from zero, " if restart else "") +
-             f"the stopping threshold is now {self.gtol:g} x {gn:.3g} = {self.gtol * gn:.3g} "
-             f"instead of {self.tolerance:.3g}")
-        (log.warning if restart else log.info)(w)
+             f"({self.reference:.3g}), which was then no measure of the problem (a cloud of "
+             f"the organ at rest?): registered from zero, the stopping threshold now "
+             f"{self.gtol:g} x {gn:.3g} = {self.gtol * gn:.3g} instead of {self.tolerance:.3g}")
+        log.warning(w)
         self.reference, self.tolerance = gn, self.gtol * gn
-        return [w] if restart else [], restart
+        return [w], True
 
     def _set_solve_accuracy(self, rms: float | None = None) -> None:
         """Loosen the nonlinear model's adjoint tolerance (and, given the fit's RMS
@@ -899,10 +897,33 @@ class Tracker:
         return out
 
 
+class TrackingError(RuntimeError):
+    """A cloud `track` could not register (unreadable, refused): the steps before it are
+    in ``steps``, its index in ``index``, the error itself in ``__cause__``."""
+
+    def __init__(self, message: str, steps: list[TrackingStep], index: int):
+        super().__init__(message)
+        self.steps, self.index = steps, index
+
+
 def track(model: ForwardModel, control: Control, clouds: Iterable, progress: bool | None = None,
           **options) -> list[TrackingStep]:
-    """Track a force over clouds (arrays or files, in order): `Tracker` (options) then run."""
-    return Tracker(model, control, **options).run(clouds, progress=progress)
+    """Track a force over clouds (arrays or files, in order): `Tracker` (options) then run.
+
+    Raises:
+        TrackingError: on a cloud that cannot be registered, with the steps before it (a
+            failed solve is a step, reported in it, not an error).
+    """
+    tracker = Tracker(model, control, **options)
+    try:
+        return tracker.run(clouds, progress=progress)
+    except Exception as e:
+        k = len(tracker.steps)  # (every cloud registered is a step, a failed solve too)
+        cloud = clouds[k] if hasattr(clouds, "__getitem__") and k < len(clouds) else None
+        name = os.fspath(cloud) if isinstance(cloud, (str, os.PathLike)) else f"cloud {k}"
+        raise TrackingError(f"{name} (step {k}): {e}; the {k} steps before it are in this "
+                            "error's steps", list(tracker.steps), k) from e
 
 
-__all__ = ["FIRST_STEPS", "RULES", "SOLVE_ACCURACY", "Tracker", "TrackingStep", "track"]
+__all__ = ["FIRST_STEPS", "RULES", "SOLVE_ACCURACY", "Tracker", "TrackingError", "TrackingStep",
+           "track"]

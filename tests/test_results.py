@@ -89,6 +89,11 @@ def test_output_folder_is_atomic(registration, tmp_path):
     lr.save_result(out, result, control, force=True)
     assert not (out / "stale.txt").exists()  # replaced as a whole
     assert sorted(p.name for p in tmp_path.iterdir()) == ["r"]
+    # a tracking step is no RegistrationResult: said so (it was an AttributeError)
+    step = lr.Tracker(lr.ForwardModel(control.body, MATERIALS["linear"]), control).update(cloud)
+    with pytest.raises(TypeError, match="RegistrationResult.*TrackingStep"):
+        lr.save_result(tmp_path / "s", step, control)
+    assert not (tmp_path / "s").exists()
 
 
 def test_result_files_have_the_usual_permissions(registration, tmp_path):

@@ -375,6 +375,19 @@ def test_bad_input_is_refused(setting):
     for noise in (-1e-3, np.nan, np.inf):
         with pytest.raises(ValueError, match="noise must be"):
             sr.register(pts, noise=noise, rigid=False)
+    # refused before the rigid stage's work
+    align, sr.align = sr.align, None
+    try:
+        with pytest.raises(ValueError, match="noise must be"):
+            sr.register(pts, noise=-1.0)
+        with pytest.raises(ValueError, match="huber"):
+            sr.register(pts, loss="huber")
+        with pytest.raises(ValueError, match="huber"):
+            sr.register(pts, loss="huber", delta=1e-3)  # (the pose projection's ICP)
+        with pytest.raises(ValueError, match="trim"):
+            sr.register(pts, loss="trimmed", trim=1.5)
+    finally:
+        sr.align = align
     with pytest.raises(lr.CloudError, match="1 point"):
         sr.register(pts[:1], noise=1e-3, rigid=False)
     with pytest.raises(ValueError, match="stiffness"):
@@ -383,6 +396,9 @@ def test_bad_input_is_refused(setting):
         generate_sparse_case(sr.body, MATERIAL, 0, coverage=(0.5, 0.2))
     with pytest.raises(ValueError, match="n_patches"):
         generate_sparse_case(sr.body, MATERIAL, 0, n_patches=0, model=sr.model)
+    # a model of another material (it generated with that one, and recorded this one)
+    with pytest.raises(ValueError, match="give the model of this body and material"):
+        generate_sparse_case(sr.body, lr.LinearElastic(1e3, 0.3), 0, model=sr.model)
     with pytest.raises(ValueError, match="10 points"):
         estimate_noise(np.random.default_rng(0).normal(size=(5, 3)))
 
@@ -511,6 +527,8 @@ def test_a_registration_destroys_its_petsc_objects(box_mesh):
     assert all(o.handle == 0 for o in objects)
     with pytest.raises(RuntimeError, match="closed"):
         sr.spring_baseline(cloud, stiffness=3.0, rigid=False)
+    with pytest.raises(RuntimeError, match="closed"):  # (nor with a precomputed response)
+        sr.register(cloud, rigid=False)
     objects = held(SparseRegistration(body, MATERIAL, reduced_operator=False))
     gc.collect()
     assert all(o.handle == 0 for o in objects)

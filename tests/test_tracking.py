@@ -604,6 +604,16 @@ def test_bad_input_changes_nothing(box_mesh):
     assert len(tracker.steps) == 1
     with pytest.raises(ValueError, match="rule"):
         lr.Tracker(model, control, rule="paper")
+    # a loss is checked when the tracker is made, not at its first cloud
+    for kw, match in (({"loss": "huber"}, "delta"), ({"loss": "bogus"}, "loss"),
+                      ({"loss": "trimmed", "trim": 2.0}, "trim")):
+        with pytest.raises(ValueError, match=match):
+            lr.Tracker(model, control, **kw)
+    # track(): a cloud it cannot read ends it, with the steps before it
+    with pytest.raises(lr.TrackingError, match="missing.txt .step 2.") as e:
+        lr.track(model, control, clouds[:2] + ["missing.txt"] + clouds[2:], progress=False)
+    assert e.value.index == 2 and [s.step for s in e.value.steps] == [0, 1]
+    assert isinstance(e.value.__cause__, lr.CloudError)
 
 
 @pytest.mark.data
