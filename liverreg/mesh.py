@@ -28,6 +28,9 @@ from .zones import ZONE_NAMES, Zone, ZoneError, resolve_zone, triangle_keys
 
 #: Bit of each zone in the facet tag values (a facet may be in several zones).
 ZONE_BITS = {"fixed": 1, "loaded": 2, "matching": 4}
+#: cell data holding the triangles' integer tags (gmsh's, Medit's references, VTK's and
+#: Salome's entity ids, plain names): the first one a file has gives its groups "N"
+TAG_ARRAYS = ("gmsh:physical", "medit:ref", "CellEntityIds", "cell_tags", "tags", "ref")
 #: a mesh larger than this (m, its bounding box's diagonal) is warned about: no organ is
 SIZE_WARNING = 5.0
 
@@ -173,7 +176,12 @@ class Body:
 
 
 def read_mesh_file(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray, dict, dict]:
-    """Read a tetrahedral mesh with meshio.
+    """Read a tetrahedral mesh with meshio (or, for dolfinx's XDMF of a mesh and its
+    meshtags, which meshio does not read, from its grids).
+
+    The triangles' groups: gmsh's physical groups (by name and tag), the integer tags
+    of `TAG_ARRAYS` (Medit's references, VTK's entity ids; "N"), other formats' named
+    cell sets (Abaqus's element sets), dolfinx's meshtags values ("N").
 
     Returns:
         points (n, 3), tets (c, 4), surface groups (name -> triangles) and
@@ -197,6 +205,11 @@ def read_mesh_file(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray, dic
     except (Exception, SystemExit) as e:  # meshio raises many kinds; say which file failed
         why = str(e) if not isinstance(e, SystemExit) else " ".join(said.getvalue().split())
         why = why.removeprefix("Error: ")
+        if path.lower().endswith(".xdmf"):  # dolfinx's: a mesh grid and meshtags grids,
+            try:  # which meshio does not read
+                return _read_xdmf_grids(path)
+            except Exception as e2:  # noqa: BLE001 - neither reader: say both
+                why = f"{why}; as dolfinx's mesh and meshtags grids: {e2}"
         raise MeshError(f"cannot read mesh {path}: {why or type(e).__name__}") from None
     tets = [c.data for c in m.cells if c.type == "tetra"]
     if not tets:
@@ -213,21 +226,28 @@ def read_mesh_file(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray, dic
         raise MeshError(f"{path} is a 2-D mesh; liverreg needs 3-D tetrahedra")
     tag_names = {int(v[0]): k for k, v in m.field_data.items() if len(v) > 1 and int(v[1]) == 2}
     groups: dict[str, list] = {}
-    phys = m.cell_data.get("gmsh:physical")
+    gmsh = "gmsh:physical" in m.cell_data
+    # the triangles' integer tags, by the name each format gives them
+    name = next((n for n in TAG_ARRAYS if n in m.cell_data), None)
+    phys = m.cell_data.get(name) if name else None
     if phys is not None:
         for block, tags in zip(m.cells, phys, strict=True):
             if block.type != "triangle":
                 continue
+            tags = np.asarray(tags).astype(np.int64).ravel()
             for t in np.unique(tags):
+                if t == 0 and not gmsh:  # (Medit's and VTK's "no reference")
+                    continue
                 name = tag_names.get(int(t), str(int(t)))
                 tag_names.setdefault(int(t), name)
                 groups.setdefault(name, []).append(block.data[tags == t])
     # MSH 4.1: meshio's "gmsh:physical" keeps one tag per surface, so a surface in two
     # groups (the loaded zone inside the matching one) would be in one only; its cell
     # sets hold every group's cells
+    # (other formats' named sets, e.g. Abaqus's element sets, are groups by their names)
     surface_names = {n for t, n in tag_names.items()}
     for name, blocks in (m.cell_sets or {}).items():
-        if name not in surface_names:
+        if gmsh and name not in surface_names or name.startswith("gmsh:"):
             continue
         for block, idx in zip(m.cells, blocks, strict=False):
             if block.type == "triangle" and idx is not None and len(idx):
@@ -238,6 +258,56 @@ def read_mesh_file(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray, dic
         _, first = np.unique(np.sort(tris, axis=1), axis=0, return_index=True)
         out[k] = tris[np.sort(first)]  # each triangle once, in the order first met
     return points, tets, out, tag_names
+
+
+def _xdmf_data(item, folder: str) -> np.ndarray:
+    """The array of an XDMF DataItem: inline (XML) or a dataset of an HDF5 file."""
+    dims = [int(d) for d in item.get("Dimensions", "").split()]
+    text = (item.text or "").strip()
+    if item.get("Format", "XML").upper() == "HDF":
+        import h5py
+
+        file, _, dataset = text.partition(":")
+        with h5py.File(os.path.join(folder, file), "r") as f:
+            data = np.asarray(f[dataset])
+    else:
+        data = np.array(text.split(), dtype=float)
+    return data.reshape(dims) if dims else data
+
+
+def _read_xdmf_grids(path: str) -> tuple[np.ndarray, np.ndarray, dict, dict]:
+    """A mesh written by dolfinx (XDMFFile.write_mesh, then write_meshtags): the
+    tetrahedra's grid, and triangle grids whose cell attribute tags them (groups "N",
+    node numbers those of the file's geometry)."""
+    import xml.etree.ElementTree as ET
+
+    folder = os.path.dirname(os.path.abspath(path))
+    points = tets = None
+    tagged: dict[str, list] = {}
+    for grid in ET.parse(path).getroot().iter("Grid"):
+        topo, geo = grid.find("Topology"), grid.find("Geometry")
+        if geo is not None and points is None:
+            if geo.get("GeometryType", "XYZ").upper() != "XYZ":
+                raise MeshError(f"geometry type {geo.get('GeometryType')}, not XYZ")
+            points = _xdmf_data(geo.find("DataItem"), folder).reshape(-1, 3)
+        if topo is None:
+            continue
+        kind = topo.get("TopologyType", "").lower()
+        cells = _xdmf_data(topo.find("DataItem"), folder).astype(np.int64)
+        if kind == "tetrahedron" and tets is None:
+            tets = cells.reshape(-1, 4)
+        elif kind == "triangle":
+            for att in grid.findall("Attribute"):
+                if att.get("Center", "Node").lower() != "cell":
+                    continue
+                values = _xdmf_data(att.find("DataItem"), folder).ravel().astype(np.int64)
+                tris = cells.reshape(-1, 3)
+                for t in np.unique(values):
+                    tagged.setdefault(str(int(t)), []).append(tris[values == t])
+    if points is None or tets is None:
+        raise MeshError("no grid of tetrahedra with a geometry")
+    groups = {k: np.concatenate(v) for k, v in tagged.items()}
+    return points.astype(np.float64), tets, groups, {int(k): k for k in groups}
 
 
 def load_mesh(

@@ -49,6 +49,50 @@ def test_formats_keep_input_order(box_mesh, tmp_path, fmt, ext):
     assert np.array_equal(body.zones["fixed"].nodes, fixed)
 
 
+@serial
+@pytest.mark.parametrize("kind", ["medit", "abaqus", "dolfinx-xdmf"])
+def test_other_formats_zones(box_mesh, tmp_path, kind):
+    # the surface groups other writers keep: Medit's references, Abaqus's element
+    # sets, dolfinx's meshtags grid (an XDMF of two grids, which meshio cannot read)
+    src = box_mesh(1.0, 0.5, 0.5, 0.25)
+    points, tets, groups, _ = lr.read_mesh_file(src)
+    names = ("left", "top", "right")
+    tris = np.concatenate([groups[k] for k in names])
+    ref = np.concatenate([np.full(len(groups[k]), i + 2) for i, k in enumerate(names)])
+    if kind == "medit":
+        path = tmp_path / "box.mesh"
+        meshio.write(path, meshio.Mesh(points, [("tetra", tets), ("triangle", tris)],
+                                       cell_data={"medit:ref": [np.ones(len(tets), int), ref]}))
+        specs = {"fixed": 2, "loaded": 3, "matching": 4}
+    elif kind == "abaqus":
+        path = tmp_path / "box.inp"
+        sets = {k: [np.array([], int), np.flatnonzero(ref == i + 2)] for i, k in enumerate(names)}
+        meshio.write(path, meshio.Mesh(points, [("tetra", tets), ("triangle", tris)],
+                                       cell_sets=sets))
+        specs = {"fixed": "left", "loaded": "top", "matching": "right"}
+    else:
+        from dolfinx.io import XDMFFile
+
+        from liverreg import _compat
+
+        path = tmp_path / "box.xdmf"
+        body = lr.load_mesh(src, fixed="left", loaded="top", matching="right")
+        with XDMFFile(MPI.COMM_SELF, str(path), "w") as f:
+            f.write_mesh(body.mesh)
+            body.facet_tags.name = "facet_tags"
+            _compat.write_meshtags(f, body.facet_tags, body.mesh)
+        specs = {"fixed": 1, "loaded": 2, "matching": 4}  # (liverreg's zone bits)
+        points = lr.read_mesh_file(path)[0]  # dolfinx's node order
+    body = lr.load_mesh(path, **specs)
+    assert np.array_equal(body.input_points, points)
+    x = body.input_points
+    assert np.allclose(x[body.zones["fixed"].nodes, 0], 0.0)
+    assert np.allclose(x[body.zones["loaded"].nodes, 2], 0.5)
+    assert np.allclose(x[body.zones["matching"].nodes, 0], 1.0)
+    for z, k in zip(("fixed", "loaded", "matching"), names, strict=True):
+        assert len(body.zones[z].triangles) == len(groups[k]), z
+
+
 def test_physical_groups_and_identity_roundtrip(box_mesh):
     # the box is gmsh's own MSH 4.1 output
     body = lr.load_mesh(box_mesh(1.0, 0.5, 0.5, 0.25), fixed="left", loaded="top",
