@@ -424,8 +424,9 @@ def _input_files(values) -> list[str]:
     return out
 
 
-def _context(label: str):
-    """Prefix the message of a ValueError/OSError with the input it is about."""
+def _context(label: str, st: Settings | None = None):
+    """Prefix the message of a ValueError/OSError with the input it is about (and say a
+    cloud's units guess with the run's flags, ``st``)."""
     @contextlib.contextmanager
     def cm():
         try:
@@ -433,9 +434,20 @@ def _context(label: str):
         except CLIError:
             raise
         except (ValueError, OSError, RuntimeError) as e:
-            msg = str(e)
+            msg = str(e) if st is None else _units_hint(str(e), st)
             raise CLIError(msg if label.split()[-1] in msg else f"{label}: {msg}") from e
     return cm()
+
+
+def _units_hint(msg: str, st: Settings) -> str:
+    """`check_cloud`'s units guess (put for Python) said with the command line's flags."""
+    tail = ": the units do not agree"
+    if not msg.endswith(tail):
+        return msg
+    head = msg[: -len(tail)].split(" (is it in ", 1)[0]
+    mesh_unit = st.__dict__.get("mesh_units") or st.units
+    return (f"{head}{tail}: the clouds were read in {st.units} and the mesh in {mesh_unit} "
+            "(--units gives the clouds' unit, --mesh-units the mesh's when it differs)")
 
 
 def build_model(st: Settings):
@@ -597,7 +609,7 @@ def cmd_register(args) -> int:
             return _register_sparse(st, body, tets, model, control, tmp)
         rigid = resolve_rigid(st, body, st.cloud)
         cloud = read_cloud_model_frame(st.cloud, st, rigid)
-        with _context(f"--cloud {st.cloud}"):
+        with _context(f"--cloud {st.cloud}", st):
             rf = lr.ReducedFunctional(model, control, lr.Misfit(body, cloud))
         maxiter = st.max_iter or 200
         bar = _progress(maxiter, "register", st)
@@ -648,7 +660,7 @@ def _register_sparse(st, body, tets, model, control, tmp) -> int:
     spec = str(st.rigid).lower()
     rigid = True if spec == "icp" else False if spec == "none" else read_matrix(
         st.rigid, st.length_scale)
-    with _context(f"--cloud {st.cloud}"):
+    with _context(f"--cloud {st.cloud}", st):
         # one cloud: direct solves (a precomputed response pays off over many clouds)
         sr = SparseRegistration(body, model.material, inner_product=st.control,
                                 petsc_options=st.petsc, reduced_operator=False)
@@ -812,7 +824,7 @@ def cmd_track(args) -> int:
         bar = _progress(len(clouds) - len(done), "track", st)
         for k in range(len(done), len(clouds)):
             path, cloud = st.clouds[k], clouds[k]
-            with _context(f"--clouds {path}"):
+            with _context(f"--clouds {path}", st):
                 step = tracker.update(cloud)
             if k == 0:  # what a restart needs, before the first step is on disk
                 checkpoint.save_state({"inputs": inputs, **tracker.state()})

@@ -327,6 +327,11 @@ def test_error_messages(case, run_m, capsys, tmp_path):  # (d / "m" exists: run_
         (["register", "--scene", tmp_path / "none.toml", "--out", tmp_path / "a"], ["none.toml"]),
         (["demo", "nosuch"], ["unknown demo"]),
         (["synth", "--mesh", mesh, "--out", tmp_path / "a"], ["no fixed, loaded, matching zone"]),
+        # a cloud in metres read in mm: said with the flags given, not Python's
+        (["register", "--mesh", mesh, "--fixed", "left", "--loaded", "top", "--matching",
+          "top", "--cloud", d / "cloud.txt", "--young", 5000, "--units", "mm", "--mesh-units",
+          "m", "--out", tmp_path / "a"],
+         ["units do not agree", "read in mm and the mesh in m", "--units"]),
         # millimetres read as metres: refused, not 1e8 points sampled (out of memory)
         (["synth", "--mesh", d / "mm.vtu", "--out", tmp_path / "a"], ["m across",
                                                                        "--mesh-units"]),
