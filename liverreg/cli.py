@@ -435,7 +435,11 @@ def _context(label: str, st: Settings | None = None):
             raise
         except (ValueError, OSError, RuntimeError) as e:
             msg = str(e) if st is None else _units_hint(str(e), st)
-            raise CLIError(msg if label.split()[-1] in msg else f"{label}: {msg}") from e
+            # (a message naming the input already, a file, is not prefixed: but a zone's
+            # default value, "loaded", is a word of many messages)
+            said = label.split()[-1]
+            named = said in msg and said not in ("fixed", "loaded", "matching")
+            raise CLIError(msg if named else f"{label}: {msg}") from e
     return cm()
 
 

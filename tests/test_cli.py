@@ -327,6 +327,10 @@ def test_error_messages(case, run_m, capsys, tmp_path):  # (d / "m" exists: run_
         (["register", "--scene", tmp_path / "none.toml", "--out", tmp_path / "a"], ["none.toml"]),
         (["demo", "nosuch"], ["unknown demo"]),
         (["synth", "--mesh", mesh, "--out", tmp_path / "a"], ["no fixed, loaded, matching zone"]),
+        # the zone's default name is named as the option (it read as said already)
+        (["register", "--mesh", ROOT / "meshes" / "phantom.msh", "--fixed", "loaded",
+          "--cloud", d / "cloud.txt", "--young", 5000, "--out", tmp_path / "a"],
+         ["--loaded loaded: every node of the loaded zone is in the fixed zone"]),
         # a cloud in metres read in mm: said with the flags given, not Python's
         (["register", "--mesh", mesh, "--fixed", "left", "--loaded", "top", "--matching",
           "top", "--cloud", d / "cloud.txt", "--young", 5000, "--units", "mm", "--mesh-units",
