@@ -923,14 +923,17 @@ def cmd_track(args) -> int:
         if truth is not None:
             err = np.linalg.norm(forces - truth, axis=1)
             rel = np.array([np.nan if r is None else r for r in _relative_errors(err, truth)])
-            at_rest = np.linalg.norm(truth, axis=1) == 0
+            done_ = np.isfinite(err)  # (a failed step has no force)
+            at_rest = done_ & (np.linalg.norm(truth, axis=1) == 0)
+            said = []
             if np.isfinite(rel).any():
-                print(f"  force error vs truth: median {np.nanmedian(rel):.1%}, "
-                      f"max {np.nanmax(rel):.1%}"
-                      + (f"; {at_rest.sum()} step(s) of zero true force: |f| up to "
-                         f"{np.nanmax(err[at_rest]):.3g} N" if at_rest.any() else ""))
-            elif at_rest.any():
-                print(f"  true force zero at every step: |f| up to {np.nanmax(err):.3g} N")
+                said.append(f"median {np.nanmedian(rel):.1%}, max {np.nanmax(rel):.1%}")
+            if at_rest.any():
+                said.append(f"{at_rest.sum()} step(s) of zero true force: |f| up to "
+                            f"{err[at_rest].max():.3g} N")
+            if (~done_).any():
+                said.append(f"{(~done_).sum()} failed step(s) left out")
+            print("  force error vs truth: " + "; ".join(said))
         print(f"wrote {st.out}/: forces.csv displacement.npy positions.npy nodal_forces.npy "
               "(step, node, xyz) report.json result.xdmf (a time series)"
               + (" forces.png convergence.png" if st.png else ""))
@@ -971,8 +974,11 @@ def _resume(st: Settings, checkpoint, inputs: dict, tracker, first_cloud) -> lis
         return []
     # the tracker as after those steps (its functional built on the first cloud): the
     # first step's state, updated by the last step's (steps of earlier releases lack it)
-    keys = ("tolerance", "reference", "objective_scale", "first_rms", "radius")
-    restored = {k: v for k, v in {**state, **done[-1][1].get("tracker", {})}.items() if k in keys}
+    keys = ("tolerance", "reference", "objective_scale", "first_rms", "radius", "rms0")
+    last = done[-1][1].get("tracker")
+    restored = {k: v for k, v in {**state, **(last or {})}.items() if k in keys}
+    if last is None:  # (step 0's radius would be stale at step N: afresh, as it was)
+        restored.pop("radius", None)
     tracker.restore({**restored, "steps": len(done), "current": done[-1][0]["current"]},
                     first_cloud)
     return done

@@ -302,12 +302,18 @@ def _read_xdmf_grids(path: str) -> tuple[np.ndarray, np.ndarray, dict, dict]:
                     continue
                 values = _xdmf_data(att.find("DataItem"), folder).ravel().astype(np.int64)
                 tris = cells.reshape(-1, 3)
+                # the first tagged grid's groups are "N" (tag N); another's "NAME:N"
+                prefix = "" if not tagged else f"{grid.get('Name', 'grid')}:"
                 for t in np.unique(values):
-                    tagged.setdefault(str(int(t)), []).append(tris[values == t])
+                    tagged.setdefault(f"{prefix}{int(t)}", []).append(tris[values == t])
     if points is None or tets is None:
         raise MeshError("no grid of tetrahedra with a geometry")
-    groups = {k: np.concatenate(v) for k, v in tagged.items()}
-    return points.astype(np.float64), tets, groups, {int(k): k for k in groups}
+    groups = {}
+    for k, v in tagged.items():
+        tris = np.concatenate(v)
+        _, first = np.unique(np.sort(tris, axis=1), axis=0, return_index=True)
+        groups[k] = tris[np.sort(first)]  # each triangle once, in the order first met
+    return points.astype(np.float64), tets, groups, {int(k): k for k in groups if ":" not in k}
 
 
 def load_mesh(

@@ -79,6 +79,7 @@ from petsc4py import PETSc
 from scipy.spatial import cKDTree
 from scipy.stats import chi2, norm
 
+from ._mpi import on_root
 from .control import Control, SobolevControl
 from .forward import LINEAR_SOLVER, ForwardModel, _set_options
 from .materials import LinearElastic, Material
@@ -157,6 +158,11 @@ class ResidualWhiteness:
     def z(self, residuals: np.ndarray) -> float:
         """Standardised Moran's I: (I - E I) / sd I under white residuals."""
         return (self.moran(residuals) - self.expected) / self.std
+
+
+#: a trimmed loss's outliers, for its noise level: points beyond this many sigma of the
+#: surface (noise alone puts 0.27 % there)
+OUTLIER_Z = 3.0
 
 
 def fitted_noise_ratio(loss: str = "l2", trim: float = 0.1, delta: float | None = None,
@@ -648,7 +654,7 @@ class SparseRegistration:
     def rigid_only(self, cloud, rigid=True, **icp_options) -> SparseResult:
         """The rigid stage alone, as a registration result (zero displacement)."""
         t = time.perf_counter()
-        cloud = load_points(cloud)
+        cloud = on_root(self.body.comm, load_points, cloud)  # rank 0's
         T, r = self.align(cloud, rigid, **icp_options)
         u = np.zeros((self.body.n_input, 3))
         if r is not None:
@@ -711,7 +717,7 @@ class SparseRegistration:
             misfit_options: passed to `Misfit` (weights, loss, delta, trim).
         """
         t0 = time.perf_counter()
-        cloud = load_points(cloud)
+        cloud = on_root(self.body.comm, load_points, cloud)  # rank 0's, on every rank
         if len(cloud) < 3:
             raise CloudError(f"the cloud has {len(cloud)} point(s): at least 3 are needed to "
                              "register anything")
@@ -777,6 +783,21 @@ class SparseRegistration:
         lower = fitted * sigma_eff / tau  # below the noise band: closer can only fit noise
         white = ResidualWhiteness(cloud) if sigma > 0 and whiteness else None
         zs: list[float] = []
+        band = {"fitted": fitted, "target": target, "lower": lower}
+        trim = misfit_options.get("trim", 0.1)
+        trimmed = sigma > 0 and misfit_options.get("loss") == "trimmed"
+
+        def levels() -> None:
+            """The band over the points a trimmed loss fits now: its trim leaves out the
+            outliers first (beyond `OUTLIER_Z` sigma), noise's tails only with the rest
+            (with a tenth of outliers and trim 0.1 the fitted noise is sigma itself)."""
+            if not trimmed or misfit.last is None:
+                return
+            f = float(np.mean(misfit.last["distances"] > OUTLIER_Z * sigma_eff))
+            k = fitted_noise_ratio("trimmed", max(trim - f, 0.0) / max(1.0 - f, 1e-12))
+            top = tau * k * sigma_eff
+            band.update(fitted=k, target=top if rigid_rms is None else min(top, rigid_rms),
+                        lower=k * sigma_eff / tau)
 
         def stop(it) -> str | None:
             if refine_pose:  # the next line search's ICPs start from this iterate's pose
@@ -794,6 +815,8 @@ class SparseRegistration:
                 return (f"cross-validation: iteration {k_cv} of {maxiter} predicts held-out "
                         f"points best ({folds} spatial folds: held-out RMS distance "
                         f"{cv_rms[k_cv] * 1e3:.3g} mm, {cv_rms[0] * 1e3:.3g} mm at the start)")
+            levels()
+            fitted, target, lower = band["fitted"], band["target"], band["lower"]
             if sigma <= 0 or rms > target:
                 return None
             level = (f"{tau:g} x {sigma_eff * 1e3:.3g} mm"
@@ -824,7 +847,8 @@ class SparseRegistration:
         t3 = time.perf_counter()
         return self._result(
             "optimal-control", T, r, res.displacement, noise=None if cv else sigma,
-            noise_estimated=estimated, discrepancy=None if cv else target, whiteness=zs,
+            noise_estimated=estimated, discrepancy=None if cv else band["target"],
+            whiteness=zs,
             cross_validation=cv_rms,
             rms_history=rms_hist, reason=res.reason, control=res.control,
             nodal_forces=res.nodal_forces, force=res.force, iterations=res.iterations,
@@ -878,7 +902,7 @@ class SparseRegistration:
             iteration (m; for the Huber loss sqrt(2 rho)), ``maxiter + 1`` values (a
             run that stops early keeps its answer for the remaining counts).
         """
-        cloud = load_points(cloud)
+        cloud = on_root(self.body.comm, load_points, cloud)
         _check_folds(len(cloud), folds)
         folds = int(folds)
         if threads is None:
@@ -963,7 +987,7 @@ class SparseRegistration:
         if not stiffness > 0:
             raise ValueError(f"the spring stiffness must be > 0, got {stiffness}")
         t0 = time.perf_counter()
-        cloud = load_points(cloud)
+        cloud = on_root(self.body.comm, load_points, cloud)
         T, r = self.align(cloud, rigid, **(icp_options or {}))
         t1 = time.perf_counter()
         y = apply_transform(invert(T), cloud)

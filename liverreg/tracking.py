@@ -116,6 +116,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.sparse.linalg
 
+from ._mpi import on_root
 from .checks import bound_warnings, deformation_warnings
 from .control import Control, Regularisation, loaded_edge_length
 from .forward import ConvergenceError, ForwardModel, LinearSolveError
@@ -349,6 +350,7 @@ class Tracker:
         if self.trial_load_steps is not None:
             wanted["warm_load_steps"] = self.trial_load_steps
         kept = {k: getattr(m, k) for k in ("warm_load_steps", "adjoint_rtol", "load_rtol")}
+        self._own_settings = kept  # the model's own, which the tracker's loosen
         for k, v in wanted.items():
             setattr(m, k, v)
         try:
@@ -359,7 +361,8 @@ class Tracker:
 
     def _update(self, cloud, weights=None) -> TrackingStep:
         t0 = time.perf_counter()
-        points = load_points(cloud)
+        # rank 0's (a file only it can read, or a bad one, raises on every rank)
+        points = on_root(self.model.body.comm, load_points, cloud)
         ctl = self.control
         if self.rf is None:
             phi0, g = self._setup(points, weights)
@@ -432,7 +435,21 @@ class Tracker:
              f"{self.gtol:g} x {gn:.3g} = {self.gtol * gn:.3g} instead of {self.tolerance:.3g}")
         log.warning(w)
         self.reference, self.tolerance = gn, self.gtol * gn
+        # what else the first cloud set is this one's too: Newton's tolerance (from this
+        # frame's fit, as after a first frame) and, in `_first_cloud`, the objective's
+        # scale and the RMS distance at zero
+        self._first_rms = None
+        if self.model_settings.pop("load_rtol", None) is not None:
+            self.model.load_rtol = self._own_settings["load_rtol"]
         return [w], True
+
+    def _first_cloud(self, rf, c: np.ndarray) -> None:
+        """Phi's scale and the RMS distance at c = 0 of a frame registered from zero as
+        a first cloud is (rf: Phi or its linearisation at 0, exact there)."""
+        phi0, _ = rf.evaluate(c)
+        self.objective_scale = 1.0 / phi0 if phi0 > 0 else 1.0
+        rf.projections(c)  # (the misfit's distances at zero)
+        self.rms0 = float(self.rf.misfit.rms())
 
     def _set_solve_accuracy(self, rms: float | None = None) -> None:
         """Loosen the nonlinear model's adjoint tolerance (and, given the fit's RMS
@@ -441,9 +458,11 @@ class Tracker:
         if self.solve_accuracy is None or m.material.is_linear or self.rule != "sequence":
             return
         rel = min(self.solve_accuracy * self.gtol, 1e-3)
-        wanted = {"adjoint_rtol": max(m.adjoint_rtol, rel)}
+        own = getattr(self, "_own_settings", {})
+        wanted = {"adjoint_rtol": max(own.get("adjoint_rtol", m.adjoint_rtol), rel)}
         if rms is not None and np.isfinite(rms) and self.rms0 > 0:
-            wanted["load_rtol"] = max(m.load_rtol, rel * min(1.0, rms / (2.0 * self.rms0)))
+            wanted["load_rtol"] = max(own.get("load_rtol", m.load_rtol),
+                                      rel * min(1.0, rms / (2.0 * self.rms0)))
         self.model_settings.update(wanted)  # (called within _settings: applied now too)
         for k, v in wanted.items():
             setattr(m, k, v)
@@ -456,7 +475,7 @@ class Tracker:
         if self.rf is None:
             raise RuntimeError("no cloud registered yet: nothing to save")
         return {"tolerance": self.tolerance, "reference": self.reference,
-                "objective_scale": self.objective_scale,
+                "objective_scale": self.objective_scale, "rms0": self.rms0,
                 "current": self.current.tolist(),
                 "first_rms": self._first_rms, "steps": self.frames,
                 "radius": None if not np.isfinite(self._radius) else self._radius}
@@ -490,7 +509,12 @@ class Tracker:
         reference = state.get("reference")
         if reference is not None and not (np.isfinite(reference) and reference >= 0):
             raise ValueError(f"state's reference must be a gradient norm >= 0, got {reference}")
-        self._setup(load_points(first_cloud), weights)
+        rms0 = state.get("rms0")
+        if rms0 is not None and not (np.isfinite(rms0) and rms0 >= 0):
+            raise ValueError(f"state's rms0 must be a distance >= 0, got {rms0}")
+        self._setup(on_root(self.model.body.comm, load_points, first_cloud), weights)
+        if state.get("rms0") is not None:  # (a frame registered from zero set it since)
+            self.rms0 = float(state["rms0"])
         self.tolerance = None if state["tolerance"] is None else float(state["tolerance"])
         # (not in the states of earlier releases: the first cloud's, as the threshold says)
         self.reference = (float(reference) if reference is not None else
@@ -521,6 +545,7 @@ class Tracker:
                 float(np.max(np.abs(_projected(z0, rf(z0)[1], zlo, zhi)))), k)
             if restart:  # this cloud is the sequence's first measure: from zero, as one
                 c0 = np.clip(np.zeros_like(c0), lo, hi)
+                self._first_cloud(rf, c0)
                 first = self._first_step(c0) if self.first_step == "gauss-newton" else None
         options = {"gtol": self.gtol} if self.rule == "relative" else {
             "gtol_abs": self.tolerance, "norm": "inf"}
@@ -583,6 +608,7 @@ class Tracker:
                 lin = self._lin = verified = LinearisedFunctional(rf, c)
             used.append(lin)
             radius = self._radius = np.inf
+            self._first_cloud(lin, c)
             phi, g = lin.evaluate(c)
             gn = gradient_norm(c, g)
         tol = self.tolerance if self.rule == "sequence" else self.gtol * gn
@@ -919,7 +945,10 @@ def track(model: ForwardModel, control: Control, clouds: Iterable, progress: boo
         return tracker.run(clouds, progress=progress)
     except Exception as e:
         k = len(tracker.steps)  # (every cloud registered is a step, a failed solve too)
-        cloud = clouds[k] if hasattr(clouds, "__getitem__") and k < len(clouds) else None
+        try:
+            cloud = clouds[k]
+        except Exception:  # noqa: BLE001 - a generator, a mapping: no name to give
+            cloud = None
         name = os.fspath(cloud) if isinstance(cloud, (str, os.PathLike)) else f"cloud {k}"
         raise TrackingError(f"{name} (step {k}): {e}; the {k} steps before it are in this "
                             "error's steps", list(tracker.steps), k) from e

@@ -77,12 +77,19 @@ def test_other_formats_zones(box_mesh, tmp_path, kind):
 
         path = tmp_path / "box.xdmf"
         body = lr.load_mesh(src, fixed="left", loaded="top", matching="right")
+        from dolfinx import mesh as dmesh
+
+        ft = body.facet_tags
+        other = dmesh.meshtags(body.mesh, 2, ft.indices, np.ones(len(ft.indices), np.int32))
+        other.name = "other"
         with XDMFFile(MPI.COMM_SELF, str(path), "w") as f:
             f.write_mesh(body.mesh)
-            body.facet_tags.name = "facet_tags"
-            _compat.write_meshtags(f, body.facet_tags, body.mesh)
+            ft.name = "facet_tags"
+            _compat.write_meshtags(f, ft, body.mesh)
+            _compat.write_meshtags(f, other, body.mesh)  # a second grid: "other:1"
         specs = {"fixed": 1, "loaded": 2, "matching": 4}  # (liverreg's zone bits)
-        points = lr.read_mesh_file(path)[0]  # dolfinx's node order
+        points, _, read, _ = lr.read_mesh_file(path)  # dolfinx's node order
+        assert len(read["other:1"]) == len(ft.indices) and len(read["1"]) == len(groups["left"])
     body = lr.load_mesh(path, **specs)
     assert np.array_equal(body.input_points, points)
     x = body.input_points

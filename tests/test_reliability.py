@@ -120,7 +120,7 @@ def _cmd(args):
 
 def test_sigterm_is_taken_as_an_interrupt(tmp_path):
     # a scheduler's or timeout's stop: track keeps its completed steps (exit 143, said
-    # on stderr); register leaves no half-written folder (it left an empty one)
+    # on stderr)
     case, clouds = robustness.make_sequence(tmp_path, 12)
     env, out = _env(), tmp_path / "t"
     p = subprocess.Popen(_cmd(robustness.track_args(case, clouds, out)),
@@ -131,24 +131,33 @@ def test_sigterm_is_taken_as_an_interrupt(tmp_path):
         time.sleep(0.002)
     p.send_signal(signal.SIGTERM)
     _, err = p.communicate(timeout=120)
-    if not (p.returncode == 0 and out.exists()):  # (else it ended before the signal)
+    # (else it ended before the signal, or as it exited: after main() put the default
+    # handler back, the signal kills it, -15, with the result whole)
+    if not (p.returncode in (0, -signal.SIGTERM) and out.exists()):
         assert p.returncode == 143 and "terminated" in err and "--resume" in err, err
         assert robustness._completed_steps(out)[1] >= 2 and not out.exists()
+
+
+def test_sigterm_in_register_leaves_nothing(tmp_path, monkeypatch):
+    # (in-process: a registration of the test box ends before a signal from outside)
+    from liverreg import cli
+
+    case, clouds = robustness.make_sequence(tmp_path, 6)
+    evaluate = lr.ReducedFunctional.evaluate
+
+    def terminated(self, c):
+        os.kill(os.getpid(), signal.SIGTERM)  # delivered here, in the main thread
+        return evaluate(self, c)
+
+    monkeypatch.setattr(lr.ReducedFunctional, "evaluate", terminated)
     r = tmp_path / "r"
-    args = ["register", "--mesh", case["mesh"], "--fixed", "left", "--loaded",
-            robustness.LOADED_COARSE, "--matching", "top", "--young", 5000, "--cloud",
-            clouds[5], "--gtol-rel", 1e-12, "--max-iter", 100000, "--out", r]
-    p = subprocess.Popen(_cmd(args), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                         env=env, text=True)
-    while p.poll() is None and not list(tmp_path.glob(".r.partial-*")) \
-            and time.monotonic() < deadline:
-        time.sleep(0.002)
-    time.sleep(0.5)  # (into the registration)
-    p.send_signal(signal.SIGTERM)
-    _, err = p.communicate(timeout=120)
-    if not (p.returncode == 0 and r.exists()):
-        assert p.returncode == 143 and "terminated" in err, err
-        assert not r.exists() and not list(tmp_path.glob(".r.partial-*"))
+    before = signal.getsignal(signal.SIGTERM)
+    code = cli.main([str(a) for a in [
+        "register", "--mesh", case["mesh"], "--fixed", "left", "--loaded",
+        robustness.LOADED_COARSE, "--matching", "top", "--young", 5000, "--cloud", clouds[3],
+        "--out", r, "--quiet"]])
+    assert code == 143 and not r.exists() and not list(tmp_path.glob(".r.partial-*"))
+    assert signal.getsignal(signal.SIGTERM) == before  # put back for the caller
 
 
 def test_track_killed_then_resumed(tmp_path):

@@ -326,18 +326,21 @@ def test_view_zones_split_the_boundary():
     assert len(input_tetrahedra(body)) == len(tets)
 
 
-@pytest.mark.parametrize("loss", [{"loss": "trimmed", "trim": 0.1},
-                                  {"loss": "huber", "delta": 3e-3}, "weights"])
-def test_the_noise_stop_counts_the_points_the_loss_fits(setting, loss):
+@pytest.mark.parametrize("loss,share", [({"loss": "trimmed", "trim": 0.1}, 20),
+                                        ({"loss": "trimmed", "trim": 0.1}, 10),
+                                        ({"loss": "huber", "delta": 3e-3}, 20),
+                                        ("weights", 20)])
+def test_the_noise_stop_counts_the_points_the_loss_fits(setting, loss, share):
     """With outliers left out by the loss (trimmed, Huber's linear part, zero weights),
     the RMS distance the stop compares with the (robust) noise level is that of the
-    points fitted: the stop is reached, as on the clean cloud, not the budget."""
+    points fitted: the stop is reached, as on the clean cloud, not the budget (with as
+    many outliers as the trim, too: its level is then the noise's own, not its tails')."""
     gen, gm, sr = setting
     case = generate_sparse_case(gen, MATERIAL, seed=5, coverage=(0.28, 0.36), noise=0.001,
                                 model=gm, n_targets=10)
     cloud = case.cloud.copy()
     rng = np.random.default_rng(0)
-    far = rng.choice(len(cloud), len(cloud) // 20, replace=False)
+    far = rng.choice(len(cloud), len(cloud) // share, replace=False)
     n = cloud[far] - cloud.mean(axis=0)
     cloud[far] += 0.01 * n / np.linalg.norm(n, axis=1, keepdims=True)  # 1 cm off
     if loss == "weights":
@@ -346,7 +349,7 @@ def test_the_noise_stop_counts_the_points_the_loss_fits(setting, loss):
         options = {"weights": w}
     else:
         options = loss
-    res = sr.register(cloud, rigid=False, **options)
+    res = sr.register(cloud, rigid=False, noise=0.001, **options)
     assert res.iterations < lr.sparse.MAX_ITERATIONS and "discrepancy principle" in res.reason, (
         res.iterations, res.reason)
 

@@ -69,6 +69,11 @@ def test_a_first_cloud_at_rest_does_not_set_the_threshold(box_mesh, material):
     tracker = lr.Tracker(model, control)
     steps = tracker.run([rest] + clouds, progress=False)[1:]
     assert tracker.tolerance == pytest.approx(plain.tolerance, rel=0.05)
+    # and what else a first cloud sets: the objective's scale, the RMS at zero, Newton's
+    # tolerance from the first fit (the rest cloud's were 1e7 and 230 times off)
+    assert tracker.objective_scale == pytest.approx(plain.objective_scale, rel=1e-6)
+    assert tracker.rms0 == pytest.approx(plain.rms0, rel=1e-9)
+    assert tracker.model_settings == pytest.approx(plain.model_settings, rel=0.05)
     assert any("stopping threshold" in w for w in steps[0].warnings), steps[0].warnings
     for s, p, f in zip(steps, plain.steps, truths, strict=True):
         assert s.converged, s.reason
