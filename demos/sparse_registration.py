@@ -80,8 +80,9 @@ for name, e in [("no registration", e_none), ("rigid ICP only", e_rigid),
 # so that pose and load are estimated together; what a rigid motion explains
 # stays pose. A noisy cloud that a rigid motion already fits to the noise level is
 # left at that (the stop reason says so): with 1 mm of noise on this phantom that
-# is most misaligned cases (7 of the 9 seeds 1-8 and 11; this one, seed 4, is one
-# where the elastic stage goes on). When the frames are known to agree (a
+# is most misaligned cases (7 of the 9 seeds 1-8 and 11 with dolfinx 0.5, where
+# this one, seed 4, goes on; the draw follows dolfinx's cell order, so 0.9 draws
+# other cases from the same seeds). When the frames are known to agree (a
 # calibrated, tracked camera) the rigid stage can be skipped (`rigid=False`) and
 # the elastic stage explains the whole motion, with the fixed zone where the model
 # has it: better than rigid-only on 7 of those 9 seeds (the benchmark,
