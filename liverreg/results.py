@@ -117,6 +117,11 @@ def output_dir(path: str | os.PathLike, force: bool = False,
 
     def rename() -> None:
         old = None
+        if not force and path.exists() and not (path.is_dir() and not any(path.iterdir())):
+            # another run wrote it meanwhile: not replaced without force (nothing lost)
+            raise OutputExistsError(f"{path} was written by another run meanwhile; this "
+                                    f"run's result is in {tmp} (rename it, or run again "
+                                    "with --force)")
         if path.exists():
             old = Path(tempfile.mkdtemp(prefix=f".{path.name}.old-", dir=path.parent))
             os.replace(path, old / "x")  # move aside; then the new one in its place

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import meshio
 import numpy as np
@@ -89,6 +90,17 @@ def test_output_folder_is_atomic(registration, tmp_path):
     lr.save_result(out, result, control, force=True)
     assert not (out / "stale.txt").exists()  # replaced as a whole
     assert sorted(p.name for p in tmp_path.iterdir()) == ["r"]
+    # another run wrote the folder meanwhile: not replaced without force, nothing lost
+    race = tmp_path / "race"
+    with pytest.raises(FileExistsError, match="another run meanwhile"):
+        with results.output_dir(race) as tmp:
+            results.save_npy(tmp / "mine.npy", np.zeros(3))
+            if MPI.COMM_WORLD.rank == 0:
+                race.mkdir()
+                (race / "theirs.txt").write_text("the other run's")
+    assert sorted(p.name for p in race.iterdir()) == ["theirs.txt"]
+    kept = MPI.COMM_WORLD.bcast(str(tmp), root=0)
+    assert (Path(kept) / "mine.npy").exists()
     # a tracking step is no RegistrationResult: said so (it was an AttributeError)
     step = lr.Tracker(lr.ForwardModel(control.body, MATERIALS["linear"]), control).update(cloud)
     with pytest.raises(TypeError, match="RegistrationResult.*TrackingStep"):
