@@ -9,7 +9,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.optimize
 
-from .checks import bound_warnings, deformation_warnings
+from .checks import body_size, bound_warnings, deformation_warnings
 from .forward import ConvergenceError
 from .reduced import ReducedFunctional
 
@@ -66,6 +66,9 @@ class RegistrationResult:
 BACKTRACK_ON_FAILURE = True
 #: failed trial points in a row after which the run stops at the last iterate
 MAX_FAILED_TRIALS = 10
+#: an RMS distance below this times the body's size is round-off: a cloud fitted to it
+#: is converged, whatever L-BFGS-B's line search says (about 2e-14 m on a 10 cm body)
+ROUND_OFF = 1e3 * np.finfo(float).eps
 
 
 class _Converged(Exception):
@@ -344,6 +347,14 @@ def minimize(rf: ReducedFunctional, c0: np.ndarray | None = None, bounds=None,
     c = np.clip(c, clo, chi)  # undo rounding of z / scale at an active bound
     value, grad = rf.evaluate(c)
     body = rf.model.body
+    if not success and reason.startswith("L-BFGS-B stopped abnormally"):
+        # a cloud fitted to round-off (one on the undeformed surface, say): its gradient
+        # is round-off too, where no line search finds a decrease; nothing is left to do
+        rms = float(np.sqrt(np.mean(rf.projections(c)["distances"] ** 2)))
+        floor = ROUND_OFF * body_size(body.input_points)
+        if rms <= floor:
+            reason, success = (f"the cloud is fitted to round-off (RMS distance {rms:.3g} m "
+                               f"<= {floor:.3g} m)"), True
     if displacement:
         displacement = body.to_input_order(rf.displacement(c).x.array.reshape(-1, 3))
     else:

@@ -255,3 +255,18 @@ def test_cli_on_two_ranks_gives_the_serial_answer(tmp_path):
         fb = np.array(b["report"]["forces" if kind == "t" else "force"])
         assert np.abs(fa - fb).max() < 1e-8 * np.abs(fa).max(), kind
     assert not list(tmp_path.glob(".*partial-*"))
+
+
+@pytest.mark.parametrize("material", ["linear", "neohookean"])
+def test_a_cloud_fitted_to_round_off_is_converged(box_mesh, material):
+    # a noise-free cloud of the undeformed surface: the force is zero, and L-BFGS-B's
+    # line search finds no decrease at a round-off gradient: converged, not "abnormal"
+    from scenes import MATERIALS
+
+    body = make_body(box_mesh(0.1, 0.05, 0.05, 0.0125))
+    model = lr.ForwardModel(body, MATERIALS[material])
+    control = lr.Control(body, "l2")
+    cloud = observed_cloud(body, model, control, np.zeros(control.size), n_per_triangle=2)
+    res = lr.minimize(lr.ReducedFunctional(model, control, lr.Misfit(body, cloud)))
+    assert res.success and np.abs(res.force).max() < 1e-12, res.reason
+    assert res.reason.startswith(("the cloud is fitted to round-off", "CONVERGENCE")), res.reason
