@@ -1210,7 +1210,7 @@ def collected_warnings() -> list[str]:
     return list(_collector.messages) if _collector is not None else []
 
 
-def _setup_logging(verbose: bool) -> None:
+def _setup_logging(verbose: bool, quiet: bool = False) -> None:
     from mpi4py import MPI
 
     import liverreg as lr
@@ -1223,6 +1223,8 @@ def _setup_logging(verbose: bool) -> None:
     logging.getLogger("liverreg").setLevel(level)
     for h in logging.getLogger().handlers:
         h.addFilter(_Once())
+        if quiet and not verbose:  # nothing on stderr but errors; the warnings are
+            h.setLevel(logging.ERROR)  # still collected, into report.json
     lr.show_jit_log(verbose)
 
 
@@ -1265,7 +1267,7 @@ def _main(argv: list[str] | None) -> int:
             parser.print_help()
             return 2
         command = f"liverreg {args.command}"
-        _setup_logging(bool(getattr(args, "verbose", False)))
+        _setup_logging(bool(getattr(args, "verbose", False)), bool(getattr(args, "quiet", False)))
         global _collector
         _collector = _Warnings()
         logging.getLogger("liverreg").addHandler(_collector)

@@ -535,3 +535,18 @@ def test_the_body_size_is_that_of_the_nodes_a_tetrahedron_uses(case):
     cli._check_body_size(stray, tets, "m.vtu", "m", "")
     with pytest.raises(cli.CLIError, match="m across"):
         cli._check_body_size(1e3 * points, tets, "m.vtu", "m", "")
+
+
+def test_quiet_says_nothing_and_keeps_the_warnings(case, tmp_path, capsys):
+    d = case["dir"]
+    cloud = np.loadtxt(d / "cloud.txt", skiprows=1)
+    np.savetxt(tmp_path / "dup.txt", np.vstack([cloud, cloud[:10]]))  # 10 duplicated points
+    args = ["register", "--mesh", case["mesh"], "--fixed", "left", "--loaded", LOADED,
+            "--matching", "top", "--cloud", tmp_path / "dup.txt", "--young", 5000]
+    assert cli.main([str(a) for a in args + ["--out", tmp_path / "q", "--quiet"]]) == 0
+    out = capsys.readouterr()
+    assert out.out == "" and out.err == "", out
+    warnings = json.loads((tmp_path / "q" / "report.json").read_text())["warnings"]
+    assert any("duplicated" in w for w in warnings), warnings
+    assert cli.main([str(a) for a in args + ["--out", tmp_path / "v"]]) == 0
+    assert "duplicated" in capsys.readouterr().err  # (said without --quiet)
