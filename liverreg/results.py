@@ -122,6 +122,12 @@ def output_dir(path: str | os.PathLike, force: bool = False,
             raise OutputExistsError(f"{path} was written by another run meanwhile; this "
                                     f"run's result is in {tmp} (rename it, or run again "
                                     "with --force)")
+        if path.exists() and not (path.is_dir() and not any(path.iterdir())):
+            try:  # (again: it may have appeared meanwhile)
+                _check_replaceable(path, inputs)
+            except OutputExistsError as e:
+                raise OutputExistsError(f"{e} (it appeared meanwhile; this run's result is "
+                                        f"in {tmp})") from None
         if path.exists():
             old = Path(tempfile.mkdtemp(prefix=f".{path.name}.old-", dir=path.parent))
             os.replace(path, old / "x")  # move aside; then the new one in its place

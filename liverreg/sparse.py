@@ -793,7 +793,9 @@ class SparseRegistration:
             (with a tenth of outliers and trim 0.1 the fitted noise is sigma itself)."""
             if not trimmed or misfit.last is None:
                 return
-            f = float(np.mean(misfit.last["distances"] > OUTLIER_Z * sigma_eff))
+            # (over the points the trim acts on: those the user gave a weight > 0)
+            d = misfit.last["distances"][misfit.weights > 0]
+            f = float(np.mean(d > OUTLIER_Z * sigma_eff)) if len(d) else 0.0
             k = fitted_noise_ratio("trimmed", max(trim - f, 0.0) / max(1.0 - f, 1e-12))
             top = tau * k * sigma_eff
             band.update(fitted=k, target=top if rigid_rms is None else min(top, rigid_rms),

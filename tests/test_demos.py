@@ -49,8 +49,9 @@ def test_sparse_and_forward_demos(tmp_path):
     assert "rigid ICP only: TRE" in proc.stdout and "rigid + elastic: TRE" in proc.stdout
     assert (tmp_path / "sparse" / "sparse_registration.png").stat().st_size > 0
     e = json.loads((tmp_path / "sparse" / "tre.json").read_text())["tre_mean_m"]
-    # aligned, the elastic stage beats rigid-only; misaligned, it is never worse (it
-    # may stop at the rigid fit: the case drawn depends on dolfinx's cell order)
+    # aligned, the elastic stage beats rigid-only; misaligned, not worse on this case
+    # (with dolfinx 0.5 it goes on and gains; 0.9 draws another case from the seed, on
+    # which it stops at the rigid fit)
     assert e["aligned elastic"] < 0.7 * e["aligned rigid"], e
     assert e["rigid+elastic"] <= e["rigid"] * (1 + 1e-9), e
     u = np.load(tmp_path / "forward" / "phantom_displacement.npy")

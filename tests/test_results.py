@@ -101,6 +101,15 @@ def test_output_folder_is_atomic(registration, tmp_path):
     assert sorted(p.name for p in race.iterdir()) == ["theirs.txt"]
     kept = MPI.COMM_WORLD.bcast(str(tmp), root=0)
     assert (Path(kept) / "mine.npy").exists()
+    # with force too, a folder that is no result (someone's notes) is never replaced
+    notes = tmp_path / "notes"
+    with pytest.raises(FileExistsError, match="not a liverreg result folder.*meanwhile"):
+        with results.output_dir(notes, force=True) as tmp:
+            results.save_json(tmp / "report.json", {})
+            if MPI.COMM_WORLD.rank == 0:
+                notes.mkdir()
+                (notes / "mine.txt").write_text("a user's notes")
+    assert (notes / "mine.txt").read_text() == "a user's notes"
     # a tracking step is no RegistrationResult: said so (it was an AttributeError)
     step = lr.Tracker(lr.ForwardModel(control.body, MATERIALS["linear"]), control).update(cloud)
     with pytest.raises(TypeError, match="RegistrationResult.*TrackingStep"):
