@@ -24,6 +24,9 @@ SCALE_MISMATCH = 20.0
 #: a cloud whose median distance to the matching surface exceeds this fraction of
 #: the body's size is not of this organ, or not aligned with it
 FAR_CLOUD = 0.5
+#: a cloud with a point this many body sizes from the surface is none of it (beyond any
+#: units mismatch, which SCALE_MISMATCH tells; 1e300 read from a file, a binary file)
+FAR_COORDINATES = 1e6
 #: displacements beyond this fraction of the body's size are implausible
 LARGE_DISPLACEMENT = 0.25
 #: principal strains beyond this are outside small-strain (linear) elasticity
@@ -89,9 +92,16 @@ def check_cloud(cloud: np.ndarray, surface_points: np.ndarray, triangles: np.nda
     if len(distinct) < len(cloud):
         warnings.append(f"{name} has {len(cloud) - len(distinct)} duplicated points "
                         "(kept: they weigh twice)")
-    extent = np.sqrt(np.mean(np.sum((distinct - distinct.mean(axis=0)) ** 2, axis=1)))
     used = np.flatnonzero(np.bincount(np.ravel(triangles), minlength=len(surface_points)))
     surf = surface_points[used]
+    size = body_size(body_points) if size is None else size
+    # coordinates no organ's frame has (1e300, a binary file read as numbers): said as
+    # such, not as a units mismatch (nor with an overflow warning before it)
+    reach_out = float(np.max(np.abs(distinct - surf.mean(axis=0))))
+    if not reach_out <= FAR_COORDINATES * size:
+        raise CloudError(f"{name} has coordinates up to {reach_out:.3g} m from the surface's "
+                         f"centre, on a body of {size:.3g} m: no cloud of this body")
+    extent = np.sqrt(np.mean(np.sum((distinct - distinct.mean(axis=0)) ** 2, axis=1)))
     surf_extent = np.sqrt(np.mean(np.sum((surf - surf.mean(axis=0)) ** 2, axis=1)))
     ratio = extent / surf_extent if surf_extent > 0 else np.inf
     # a partial cloud is smaller than the surface (a tool's patch, a tenth of it or
@@ -105,7 +115,6 @@ def check_cloud(cloud: np.ndarray, surface_points: np.ndarray, triangles: np.nda
             guess = " (is it in metres while the mesh is in millimetres?)"
         raise CloudError(f"{name} is {ratio:.3g} times the size of the matching surface"
                          f"{guess}: the units do not agree")
-    size = body_size(body_points) if size is None else size
     # a lower bound of each point's distance to the surface, cheap enough for every
     # frame: to the nearest surface node, less the largest triangle's reach (the
     # k-d tree's approximate neighbour is within (1 + eps) of the nearest)

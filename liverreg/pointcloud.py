@@ -141,7 +141,10 @@ def _read_text(path: str) -> np.ndarray:
             except ValueError:
                 # a header names columns: a line with a number in it is a bad data line
                 if rows or header is not None or any(_is_number(t) for t in fields):
-                    raise CloudError(f"line {lineno} is not numbers: {s[:60]!r}") from None
+                    binary = any(not (c.isprintable() or c.isspace()) for c in s)
+                    raise CloudError(f"line {lineno} is not numbers: " + (
+                        "control bytes (a binary file? .ply and .vtk/.vtp/.vtu are read by "
+                        "their extension)" if binary else repr(s[:60]))) from None
                 header = _header_names(s)
                 continue
             if pts and not rows and first is None and len(values) == 1:

@@ -23,6 +23,11 @@ def test_bad_clouds_are_refused(scene):
     body, _, _, cloud = scene
     with pytest.raises(CloudError, match="millimetres"):
         lr.Misfit(body, cloud * 1000)
+    # no units mismatch: no cloud of this body (it said "inf times the size", after an
+    # overflow warning)
+    with np.errstate(over="raise"):
+        with pytest.raises(CloudError, match="coordinates up to 1e.300 m"):
+            lr.Misfit(body, np.vstack([cloud, [1e300, 0.0, 0.0]]))
     with pytest.raises(CloudError, match="far from the matching surface"):
         lr.Misfit(body, cloud + [1.0, 0.0, 0.0])
     with pytest.raises(CloudError, match="1 distinct point"):

@@ -141,6 +141,7 @@ def test_every_format_reads_back(tmp_path):
     ("1 2 3 4 5 6\n", "6 columns"),
     ("1 2 n/a\n4 5 6\n", "line 1 is not numbers"),  # a bad first line, no header
     ("x y z i\n1 2 3\n", "header names 4 columns"),
+    ("\x7fELF\x02\x01\n\x00@\x00 \x1f\x06\n", "control bytes .a binary file"),
 ])
 def test_bad_text_clouds(tmp_path, content, message):
     path = tmp_path / "bad.txt"
