@@ -993,7 +993,9 @@ def _check_body_size(points, tets, mesh: str, unit: str, hint: str) -> None:
         points) else points  # (nodes no tetrahedron uses play no part; bad cells: later)
     if not len(used) or not np.all(np.isfinite(used)):
         return  # (create_body says what is wrong)
-    size = float(np.linalg.norm(used.max(axis=0) - used.min(axis=0)))
+    from .checks import body_size
+
+    size = body_size(used)
     if not BODY_SIZES[0] <= size <= BODY_SIZES[1]:
         raise CLIError(f"--mesh {mesh}: read in {unit}, the body is {size:.3g} m across (an "
                        f"organ or phantom is {BODY_SIZES[0] * 1e3:g} mm to {BODY_SIZES[1]:g} m): "

@@ -217,10 +217,8 @@ def read_mesh_file(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray, dic
         raise MeshError(f"{path} has no linear tetrahedra (cell types: {kinds})")
     tets = np.concatenate(tets).astype(np.int64)
     # MSH 2.2 writes an element once per physical group: a volume in two groups gives
-    # every tetrahedron twice (kept once, in the order first met)
-    _, first = np.unique(np.sort(tets, axis=1), axis=0, return_index=True)
-    if len(first) < len(tets):
-        tets = tets[np.sort(first)]
+    # every tetrahedron twice
+    tets = _each_once(tets)
     points = np.asarray(m.points, dtype=np.float64)
     if points.shape[1] == 2:
         raise MeshError(f"{path} is a 2-D mesh; liverreg needs 3-D tetrahedra")
@@ -252,12 +250,15 @@ def read_mesh_file(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray, dic
         for block, idx in zip(m.cells, blocks, strict=False):
             if block.type == "triangle" and idx is not None and len(idx):
                 groups.setdefault(name, []).append(block.data[np.asarray(idx, dtype=np.int64)])
-    out = {}
-    for k, v in groups.items():
-        tris = np.concatenate(v).astype(np.int64)
-        _, first = np.unique(np.sort(tris, axis=1), axis=0, return_index=True)
-        out[k] = tris[np.sort(first)]  # each triangle once, in the order first met
+    out = {k: _each_once(np.concatenate(v).astype(np.int64)) for k, v in groups.items()}
     return points, tets, out, tag_names
+
+
+def _each_once(cells: np.ndarray) -> np.ndarray:
+    """The cells (rows of node indices), each once whatever its nodes' order, in the
+    order first met."""
+    _, first = np.unique(np.sort(cells, axis=1), axis=0, return_index=True)
+    return cells if len(first) == len(cells) else cells[np.sort(first)]
 
 
 def _xdmf_data(item, folder: str) -> np.ndarray:
@@ -308,11 +309,7 @@ def _read_xdmf_grids(path: str) -> tuple[np.ndarray, np.ndarray, dict, dict]:
                     tagged.setdefault(f"{prefix}{int(t)}", []).append(tris[values == t])
     if points is None or tets is None:
         raise MeshError("no grid of tetrahedra with a geometry")
-    groups = {}
-    for k, v in tagged.items():
-        tris = np.concatenate(v)
-        _, first = np.unique(np.sort(tris, axis=1), axis=0, return_index=True)
-        groups[k] = tris[np.sort(first)]  # each triangle once, in the order first met
+    groups = {k: _each_once(np.concatenate(v)) for k, v in tagged.items()}
     return points.astype(np.float64), tets, groups, {int(k): k for k in groups if ":" not in k}
 
 

@@ -341,19 +341,14 @@ class Misfit:
                 optimiser (a pose fitted to a deformed surface may lie far from the
                 undeformed one); the warnings of the last check are kept.
         """
-        comm = self.body.comm
-        if comm.size == 1:
-            pts = load_points(points)
-            w = point_weights(weights, len(pts))
-        else:
-            # rank 0's cloud, as create_body takes rank 0's mesh: ranks with clouds of
-            # their own (an unseeded noise, another file) would mix their shares of
-            # them into one answer, or hang with clouds of other sizes
-            def read():
-                p = load_points(points)
-                return p, point_weights(weights, len(p))
+        # rank 0's cloud, as create_body takes rank 0's mesh: ranks with clouds of their
+        # own (an unseeded noise, another file) would mix their shares of them into one
+        # answer, or hang with clouds of other sizes (in serial, a plain call)
+        def read():
+            p = load_points(points)
+            return p, point_weights(weights, len(p))
 
-            pts, w = on_root(comm, read)
+        pts, w = on_root(self.body.comm, read)
         m = len(pts)
         #: warnings on the cloud (duplicated points); bad clouds raise `CloudError`
         if check or not hasattr(self, "warnings"):

@@ -117,12 +117,13 @@ def output_dir(path: str | os.PathLike, force: bool = False,
 
     def rename() -> None:
         old = None
-        if not force and path.exists() and not (path.is_dir() and not any(path.iterdir())):
+        occupied = path.exists() and not (path.is_dir() and not any(path.iterdir()))
+        if occupied and not force:
             # another run wrote it meanwhile: not replaced without force (nothing lost)
             raise OutputExistsError(f"{path} was written by another run meanwhile; this "
                                     f"run's result is in {tmp} (rename it, or run again "
                                     "with --force)")
-        if path.exists() and not (path.is_dir() and not any(path.iterdir())):
+        if occupied:
             try:  # (again: it may have appeared meanwhile)
                 _check_replaceable(path, inputs)
             except OutputExistsError as e:

@@ -160,6 +160,16 @@ class ResidualWhiteness:
         return (self.moran(residuals) - self.expected) / self.std
 
 
+def _check_pose_loss(loss: str) -> None:
+    """Refuse a loss a pose fitted with the load cannot go with: the pose minimises the
+    misfit only if the ICP fits the same (weighted least squares) sum."""
+    if loss == "huber":
+        raise ValueError("a pose fitted with the load (refine_pose; the pose projection's "
+                         "ICP) is a weighted least squares fit: loss='huber' cannot go with "
+                         "it; use loss='trimmed', or give the pose (rigid=False or a "
+                         "transform)")
+
+
 #: a trimmed loss's outliers, for its noise level: points beyond this many sigma of the
 #: surface (noise alone puts 0.27 % there)
 OUTLIER_Z = 3.0
@@ -353,11 +363,7 @@ class PoseProjectedFunctional(SparseFunctional):
     """
 
     def __init__(self, model, control, misfit, cloud, pose, icp_options=None, **kw):
-        if misfit.loss == "huber":
-            # the pose minimises the misfit only if the ICP fits the same sum
-            raise ValueError("a pose fitted with the load (refine_pose) is a weighted least "
-                             "squares fit: loss='huber' cannot go with it; use loss='trimmed', "
-                             "or give the pose (rigid=T)")
+        _check_pose_loss(misfit.loss)
         super().__init__(model, control, misfit, **kw)
         self.cloud = np.asarray(cloud, dtype=float)
         self.pose = as_transform(pose)
@@ -736,11 +742,8 @@ class SparseRegistration:
             raise ValueError(f"noise must be finite and >= 0, got {noise}")
         check_loss(misfit_options.get("loss", "l2"), misfit_options.get("delta"),
                    misfit_options.get("trim", 0.1))
-        if misfit_options.get("loss") == "huber" and (rigid is True if refine_pose is None
-                                                       else refine_pose):
-            raise ValueError("the pose projection refits the pose by a least-squares ICP: "
-                             "loss='huber' cannot go with it; use loss='trimmed', or give "
-                             "the pose (rigid=False or a transform)")
+        if rigid is True if refine_pose is None else refine_pose:
+            _check_pose_loss(misfit_options.get("loss", "l2"))
         T, r = self.align(cloud, rigid, **(icp_options or {}))
         t1 = time.perf_counter()
         estimated = noise is None and not cv
