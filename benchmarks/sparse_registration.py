@@ -48,13 +48,13 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "meshes"))
 
 import liverreg as lr  # noqa: E402
+from liverreg import sparse  # noqa: E402
 from liverreg.sparse import SparseRegistration, view_zones  # noqa: E402
 from liverreg.synthetic import COVERAGE_BANDS, generate_sparse_case  # noqa: E402
 from liverreg.targets import TargetInterpolator, tre  # noqa: E402
 
 MATERIAL = lr.LinearElastic(20e3, 0.45)
 CASES = 12
-SPRING_GRID = (0.3, 1.0, 3.0, 10.0, 30.0, 100.0)  # N/m per cloud point
 TUNING_SEEDS = (9001, 9002)
 METHODS = ("rigid", "springs", "optimal-control")
 MESHES = ("phantom", "liver")
@@ -101,7 +101,8 @@ def run_methods(sr, case, interp, stiffness, misaligned, methods=METHODS, stop="
     r = sr.rigid_only(case.cloud)
     out["rigid"] = (r, tre(r.map(interp), case.targets_true))
     if stiffness is not None and "springs" in methods:
-        r = sr.spring_baseline(case.cloud, stiffness, rigid=rigid, max_iterations=15, tol=1e-2)
+        r = sr.spring_baseline(case.cloud, stiffness, rigid=rigid,
+                               max_iterations=sparse.SPRING_UPDATES, tol=sparse.SPRING_TOL)
         out["springs"] = (r, tre(r.map(interp), case.targets_true))
     r = sr.register(case.cloud, rigid=rigid, **STOP_OPTIONS[stop])  # noise never given
     out["optimal-control"] = (r, tre(r.map(interp), case.targets_true))
@@ -112,16 +113,7 @@ def tune_springs(gen, gm, sr, misaligned) -> tuple[float, dict]:
     cases = [generate_sparse_case(gen, MATERIAL, s, coverage=COVERAGE_BANDS[k % 3],
                                   noise=0.001 * (k % 2), misalign=misaligned, model=gm)
              for k, s in enumerate(TUNING_SEEDS)]
-    interps = [TargetInterpolator(sr.body, c.targets) for c in cases]
-    scores = {}
-    for k in SPRING_GRID:
-        errs = []
-        for c, ti in zip(cases, interps, strict=True):
-            r = sr.spring_baseline(c.cloud, k, rigid=misaligned, max_iterations=15, tol=1e-2)
-            errs.append(tre(r.map(ti), c.targets_true).mean)
-        scores[k] = float(np.mean(errs))
-    best = min(scores, key=scores.get)
-    return best, scores
+    return sr.tune_springs(cases, rigid=misaligned, grid=sparse.SPRING_GRID)
 
 
 def summarise(rows, method) -> dict:

@@ -112,6 +112,14 @@ CV_FOLDS = 5
 CV_MIN_POINTS = 10
 #: The stopping rules of `SparseRegistration.register`.
 STOPS = ("discrepancy", "cv")
+#: The spring stiffnesses (N/m per cloud point) `SparseRegistration.tune_springs` tries,
+#: a log grid, for a body of Young's modulus and a cloud of point spacing
+#: `SPRING_REFERENCE` (20 kPa, 5 mm: the benchmark's liver); `spring_grid` scales it.
+SPRING_GRID = (0.3, 1.0, 3.0, 10.0, 30.0, 100.0)
+SPRING_REFERENCE = (20e3, 0.005)
+#: The spring baseline's closest-point updates at most, and its stop (the surface moves
+#: by less than this fraction of its largest displacement), as the benchmark runs it.
+SPRING_UPDATES, SPRING_TOL = 15, 1e-2
 
 
 class ResidualWhiteness:
@@ -1083,6 +1091,43 @@ class SparseRegistration:
                             force=forces.sum(axis=0),
                             timings={"rigid": t1 - t0, "elastic": t2 - t1})
 
+    def tune_springs(self, cases, rigid=True, grid=None, max_iterations: int = SPRING_UPDATES,
+                     tol: float = SPRING_TOL, callback=None) -> tuple[float, dict[float, float]]:
+        """The spring stiffness with the least mean target error over cases of known truth.
+
+        The baseline's one parameter, chosen as the issue's benchmark does: once, on
+        cases other than those it is compared on (`liverreg.synthetic` makes them).
+
+        Args:
+            cases: objects with ``cloud``, ``targets`` and ``targets_true`` (as
+                `liverreg.synthetic.SparseCase`), in metres.
+            rigid: as in `spring_baseline`.
+            grid: the stiffnesses tried (N/m per cloud point); default
+                `spring_grid` for this material at the cases' point spacing.
+            callback: called with no argument after each baseline run (progress).
+
+        Returns:
+            The best stiffness, and the mean target error (m) of each one tried.
+        """
+        cases = list(cases)
+        if not cases:
+            raise ValueError("tune_springs needs at least one case")
+        if grid is None:
+            grid = spring_grid(self.material.E, point_spacing(cases[0].cloud))
+        interps = [TargetInterpolator(self.body, c.targets) for c in cases]
+        scores = {}
+        for k in grid:
+            errors = []
+            for c, ti in zip(cases, interps, strict=True):
+                r = self.spring_baseline(c.cloud, k, rigid=rigid, max_iterations=max_iterations,
+                                         tol=tol)
+                errors.append(float(np.mean(np.linalg.norm(r.map(ti) - c.targets_true,
+                                                           axis=1))))
+                if callback is not None:
+                    callback()
+            scores[float(k)] = float(np.mean(errors))
+        return min(scores, key=scores.get), scores
+
     def _stiffness(self) -> PETSc.Mat:
         """The model's stiffness matrix K with its fixed rows (`ForwardModel.stiffness`),
         assembled once."""
@@ -1103,6 +1148,25 @@ class SparseRegistration:
             self._spring_ksp = ksp
             self._held.insert(0, ksp)  # (destroyed before the matrices it uses)
         return self._spring_ksp
+
+
+def point_spacing(cloud: np.ndarray) -> float:
+    """The spacing of a cloud's points: 1 / sqrt(points per unit area) for points drawn
+    uniformly by area, which is twice their mean nearest-neighbour distance (m)."""
+    cloud = np.asarray(cloud, dtype=float)
+    if len(cloud) < 2:
+        raise ValueError("the spacing of a cloud needs at least 2 points")
+    d, _ = cKDTree(cloud).query(cloud, k=2)
+    return 2.0 * float(np.mean(d[:, 1]))
+
+
+def spring_grid(young: float, spacing: float) -> tuple[float, ...]:
+    """`SPRING_GRID` for a material of Young's modulus ``young`` (Pa) and clouds of that
+    point spacing (m): a spring per point of area spacing^2 is a stiffness per area,
+    which scales with the tissue's E / length; the grid is the benchmark's at E 20 kPa
+    and 5 mm."""
+    scale = (young / SPRING_REFERENCE[0]) * (spacing / SPRING_REFERENCE[1])
+    return tuple(scale * k for k in SPRING_GRID)
 
 
 def _destroy(objects: list) -> None:
@@ -1142,6 +1206,6 @@ def _barycentric(p, a, b, c) -> np.ndarray:
 
 __all__ = ["MAX_ITERATIONS", "TAU", "WHITENESS_Z", "PoseProjectedFunctional",
            "ResidualWhiteness", "SparseFunctional", "SparseRegistration",
-           "SparseResult", "available_cores", "estimate_noise", "fitted_noise_ratio",
-           "seen_thickness",
-           "spatial_folds", "view_zones"]
+           "SPRING_GRID", "SparseResult", "available_cores", "estimate_noise",
+           "fitted_noise_ratio", "point_spacing", "seen_thickness", "spatial_folds",
+           "spring_grid", "view_zones"]

@@ -128,6 +128,42 @@ def test_springs_and_misaligned_case_round_trip(setting, tmp_path):
     assert np.array_equal(springs.transform, rigid.transform)
 
 
+def test_spring_tuning_scores_each_stiffness_by_its_target_error(setting):
+    gen, gm, sr = setting
+    cases = [generate_sparse_case(gen, MATERIAL, seed=s, coverage=(0.36, 0.44), model=gm,
+                                  n_targets=30) for s in (21, 22)]
+    runs = []
+    best, scores = sr.tune_springs(cases, rigid=False, grid=(0.3, 30.0), max_iterations=3,
+                                   callback=lambda: runs.append(1))
+    assert len(runs) == 4 and set(scores) == {0.3, 30.0} and scores[best] == min(
+        scores.values())
+    # each score is the mean TRE of the baseline run at that stiffness, over the cases
+    for k in (0.3, 30.0):
+        mean = np.mean([tre(sr.spring_baseline(c.cloud, k, rigid=False, max_iterations=3)
+                            .map(TargetInterpolator(sr.body, c.targets)), c.targets_true).mean
+                        for c in cases])
+        assert np.isclose(scores[k], mean, rtol=1e-10), (k, scores[k], mean)
+    # stiffer springs pull the surface closer to the cloud: the scores differ
+    assert not np.isclose(scores[0.3], scores[30.0])
+    with pytest.raises(ValueError, match="at least one case"):
+        sr.tune_springs([])
+
+
+def test_the_spring_grid_scales_with_the_tissue_and_the_point_spacing():
+    from liverreg.sparse import SPRING_GRID, point_spacing, spring_grid
+
+    assert np.allclose(spring_grid(20e3, 0.005), SPRING_GRID)
+    assert np.allclose(spring_grid(40e3, 0.01), 4 * np.array(SPRING_GRID))
+    # points uniform by area at a density rho are 1 / sqrt(rho) apart
+    rng = np.random.default_rng(0)
+    rho = 4e4  # per m^2: 5 mm
+    xy = rng.uniform(0, 0.3, size=(int(rho * 0.09), 2))
+    plane = np.column_stack([xy, np.zeros(len(xy))])
+    assert abs(point_spacing(plane) / 0.005 - 1) < 0.05
+    with pytest.raises(ValueError, match="at least 2"):
+        point_spacing(plane[:1])
+
+
 @pytest.mark.parametrize("weighted", [False, True])
 def test_pose_projected_gradient_is_exact(setting, weighted):
     """Taylor test of the variable-projection functional (rate 2): by the envelope
