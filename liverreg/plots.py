@@ -4,7 +4,9 @@
   magnitude, the point cloud, the estimated nodal forces as arrows, and the
   initial boundary ghosted;
 * `plot_convergence`: objective and projected-gradient norm per iteration;
-* `plot_forces`: force components over the steps of a sequence, with the truth.
+* `plot_forces`: force components over the steps of a sequence, with the truth;
+* `plot_target_errors`: the target registration errors of several methods side by
+  side: their distributions, and each target's error against the first method's.
 
 Lengths are drawn in whatever unit the arrays are given in (``unit`` labels them).
 """
@@ -157,6 +159,65 @@ def plot_forces(path: str | os.PathLike, forces: np.ndarray, truth: np.ndarray |
     return _save(plt, fig, path)
 
 
+def plot_target_errors(path: str | os.PathLike, errors: dict[str, np.ndarray],
+                       unit: str = "m", title: str | None = None) -> Path:
+    """Target registration errors of several methods, side by side.
+
+    Left, each method's cumulative distribution over the targets (its mean in the
+    legend); right, each target's error by the last method (the registration) against
+    the other method of least mean error (its strongest baseline): below the
+    diagonal, closer.
+
+    Args:
+        errors: method label -> (k,) errors of the same k targets, in ``unit``; in
+            the order to compare, the registration last.
+    """
+    if not errors:
+        raise ValueError("plot_target_errors needs at least one method")
+    arrays = {m: np.asarray(e, float).ravel() for m, e in errors.items()}
+    sizes = {len(e) for e in arrays.values()}
+    if len(sizes) != 1 or 0 in sizes:
+        raise ValueError(f"every method needs an error for each of the same targets, got "
+                         f"{ {m: len(e) for m, e in arrays.items()} }")
+    plt = _pyplot()
+    pair = len(arrays) >= 2
+    fig, axes = plt.subplots(1, 2 if pair else 1, figsize=(9.5 if pair else 5, 4))
+    ax = axes[0] if pair else axes
+    for m, e in arrays.items():
+        x = np.sort(e)
+        ax.step(x, np.arange(1, len(x) + 1) / len(x), where="post",
+                label=f"{m}: mean {e.mean():.3g}")
+    ax.set_xlabel(f"target registration error ({unit})")
+    ax.set_ylabel("fraction of targets")
+    ax.set_xlim(left=0)
+    ax.set_ylim(0, 1.02)
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=8, loc="lower right")
+    if pair:
+        name, e = list(arrays.items())[-1]
+        base = min(list(arrays)[:-1], key=lambda m: arrays[m].mean())
+        b = arrays[base]
+        ax = axes[1]
+        top = max(b.max(), e.max()) * 1.05 or 1.0
+        ax.plot([0, top], [0, top], "k--", lw=0.8)
+        ax.scatter(b, e, s=8)
+        ax.set_xlim(0, top)
+        ax.set_ylim(0, top)
+        ax.set_aspect("equal")
+        from matplotlib.ticker import MaxNLocator
+
+        for axis in (ax.xaxis, ax.yaxis):  # (metres' long labels would overlap)
+            axis.set_major_locator(MaxNLocator(5))
+        ax.set_xlabel(f"{base} ({unit})")
+        ax.set_ylabel(f"{name} ({unit})")
+        better = int(np.sum(e < b))
+        ax.set_title(f"per target: {better} of {len(e)} closer", fontsize=9)
+        ax.grid(True, alpha=0.3)
+    if title:
+        fig.suptitle(title)
+    return _save(plt, fig, path)
+
+
 def _save(plt, fig, path: str | os.PathLike) -> Path:
     fig.tight_layout()
     path = Path(path)
@@ -165,4 +226,4 @@ def _save(plt, fig, path: str | os.PathLike) -> Path:
     return path
 
 
-__all__ = ["plot_convergence", "plot_forces", "plot_registration"]
+__all__ = ["plot_convergence", "plot_forces", "plot_registration", "plot_target_errors"]

@@ -230,3 +230,11 @@ def test_pictures(registration, tmp_path):
         assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and p.stat().st_size > 10_000
     with pytest.raises(ValueError, match="rows"):
         plots.plot_forces(tmp_path / "x.png", [result.force], truth=np.zeros((2, 3)))
+    e = np.random.default_rng(0).uniform(0, 3, size=(2, 20))
+    for errors in ({"rigid": e[0], "registration": e[1]}, {"registration": e[1]}):
+        p = plots.plot_target_errors(tmp_path / "t.png", errors, unit="mm")
+        assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and p.stat().st_size > 10_000
+    with pytest.raises(ValueError, match="same targets"):
+        plots.plot_target_errors(tmp_path / "y.png", {"a": e[0], "b": e[1][:5]})
+    with pytest.raises(ValueError, match="at least one"):
+        plots.plot_target_errors(tmp_path / "y.png", {})
