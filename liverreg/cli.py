@@ -110,6 +110,21 @@ def _scene_options(p: argparse.ArgumentParser, track: bool) -> None:
                        "the iteration count cross-validated on 5 patches of the cloud (6 runs "
                        "of the elastic stage, the folds on every core); with --rigid icp the "
                        "pose is refined with the load (see liverreg.sparse)")
+    if not track:
+        t = p.add_argument_group("targets and baselines")
+        t.add_argument("--targets", metavar="FILE", help="points inside the organ (the "
+                       "model's frame, --units; .npy or text, x y z a row), e.g. a tumour: "
+                       "their registered positions are written (targets.npy, the cloud's "
+                       "frame)")
+        t.add_argument("--targets-true", metavar="FILE", help="their true positions (the "
+                       "cloud's frame, --units, the same order): the target registration "
+                       "error of the registration and of its baselines (no registration, "
+                       "the rigid fit alone, --springs), side by side")
+        t.add_argument("--springs", metavar="K|auto", help="with --noise and a linear "
+                       "material, also the fictive-spring baseline (non-rigid ICP on the same "
+                       "model): K N/m per cloud point, or auto: the stiffness with the least "
+                       "target error on 2 synthetic cases made on this mesh like the cloud "
+                       "(liverreg.synthetic; the benchmark's tuning)")
     g.add_argument("--units", choices=sorted(UNITS), help="length unit of every file in and "
                    "out (default m); forces stay in N, tractions in Pa")
     g.add_argument("--mesh-units", choices=sorted(UNITS), help="the mesh's unit, if not --units")
@@ -339,7 +354,8 @@ class Settings:
 
         values = {k: v for k, v in vars(args).items()}
         if args.scene:
-            allowed = set(KEYS) - ({"cloud", "noise"} if track else {"clouds", "truth"})
+            allowed = set(KEYS) - ({"cloud", "noise", "targets", "targets_true", "springs"}
+                                   if track else {"clouds", "truth"})
             for k, v in load_scene(args.scene, allowed).items():
                 if values.get(k) is None:
                     values[k] = v
@@ -382,6 +398,9 @@ class Settings:
                     raise CLIError(f"--noise {self.noise!r}: give auto, cv or a number") from None
                 if not (np.isfinite(self.noise_m) and self.noise_m >= 0):
                     raise CLIError(f"--noise {self.noise!r}: must be >= 0")
+        self.spring_stiffness = None  # --springs: N/m per point, or "auto"
+        if not track:
+            self._check_target_options()
         if self.max_traction is not None and not self.max_traction > 0:
             raise CLIError(f"--max-traction must be > 0, got {self.max_traction}")
         if self.control not in CONTROLS:
@@ -400,10 +419,37 @@ class Settings:
             except ImportError:
                 raise CLIError("--png needs matplotlib (Debian: python3-matplotlib)") from None
 
+    def _check_target_options(self) -> None:
+        if self.__dict__.get("targets_true") and not self.__dict__.get("targets"):
+            raise CLIError("--targets-true needs --targets (the same targets in the model's "
+                           "frame, before the deformation)")
+        spec = self.__dict__.get("springs")
+        if spec is None:
+            return
+        if self.noise_m is None:
+            raise CLIError("--springs is a baseline of the sparse-data pipeline: give --noise "
+                           "(auto, cv or a level) too")
+        if MATERIAL_NAMES.get(str(self.material).lower()) != "linear":
+            raise CLIError(f"--springs: the fictive-spring baseline needs the linear material "
+                           f"(--material linear), not {self.material}")
+        text = str(spec).strip().lower()
+        if text == "auto":
+            self.spring_stiffness = "auto"
+            return
+        try:
+            k = float(text)
+        except ValueError:
+            raise CLIError(f"--springs {spec!r}: give auto or a stiffness in N/m per cloud "
+                           "point") from None
+        if not (np.isfinite(k) and k > 0):
+            raise CLIError(f"--springs {spec!r}: the stiffness must be > 0 (N/m per point)")
+        self.spring_stiffness = k
+
     def inputs(self) -> dict:
         keys = ["scene", "mesh", "fixed", "loaded", "matching", "cloud", "clouds", "truth",
                 "material", "young", "poisson", "control", "max_traction", "rigid", "max_iter",
-                "gtol_rel", "petsc_options", "units", "mesh_units"]
+                "gtol_rel", "petsc_options", "units", "mesh_units", "targets", "targets_true",
+                "springs"]
         out = {k: self.__dict__.get(k) for k in keys if self.__dict__.get(k) is not None}
         if out.get("mesh_units") == out.get("units"):  # said or not, the same run
             out.pop("mesh_units", None)
@@ -586,6 +632,189 @@ def resolve_rigid(st: Settings, body, first_cloud_path: str) -> np.ndarray | Non
     return read_matrix(spec, st.length_scale)
 
 
+# -- targets and baselines (register) ---------------------------------------------------
+#: the methods a target report compares, in the order printed
+TARGET_METHODS = {"none": "no registration", "rigid": "rigid fit alone",
+                  "springs": "fictive springs", "optimal-control": "optimal control"}
+#: seeds of the synthetic cases `--springs auto` tunes the stiffness on (the benchmark's)
+SPRING_TUNING_SEEDS = (9001, 9002)
+
+
+def _read_points(option: str, path: str, st: Settings) -> np.ndarray:
+    """Points of a --targets/--targets-true file, in metres (rank 0's, on every rank)."""
+    from mpi4py import MPI
+
+    import liverreg as lr
+    from liverreg import results
+
+    if not os.path.isfile(path):
+        raise CLIError(f"{option} {path}: file not found")
+    try:
+        return results.on_root(MPI.COMM_WORLD, lr.read_cloud, path, scale=st.length_scale)
+    except lr.CloudError as e:
+        raise CLIError(f"{option}: {e}".replace("point cloud", "points file")) from None
+
+
+class TargetReport:
+    """The targets of a registration: their positions by each method and, given their
+    truth, the target registration errors side by side (``--targets``)."""
+
+    def __init__(self, st: Settings, body):
+        from liverreg.targets import TargetInterpolator
+
+        self.st = st
+        self.targets = _read_points("--targets", st.targets, st)  # model frame, metres
+        self.truth = None
+        if st.__dict__.get("targets_true"):
+            self.truth = _read_points("--targets-true", st.targets_true, st)  # cloud frame
+            if self.truth.shape != self.targets.shape:
+                raise CLIError(f"--targets-true {st.targets_true}: {len(self.truth)} points "
+                               f"for the {len(self.targets)} of --targets {st.targets} (the "
+                               "same targets, in the same order)")
+        try:
+            self.interp = TargetInterpolator(body, self.targets)
+        except ValueError as e:
+            raise CLIError(f"--targets {st.targets}: {e}") from None
+        self.positions: dict[str, np.ndarray] = {}  # method -> (k, 3), cloud frame, metres
+        #: "rigid" is the rigid stage's own fit (icp), or the pose given (a file)
+        self.pose_given = str(st.rigid).lower() not in ("icp", "none")
+        self.springs: dict | None = None
+        n_out = int(self.interp.outside.sum())
+        if n_out:  # (into report.json's warnings too, as every logged one)
+            log.warning("--targets: %d of %d targets lie outside the mesh (up to %.2g cell "
+                        "sizes): each is moved by the field of the cell it is least outside "
+                        "of, extrapolated", n_out, len(self.targets),
+                        self.interp.distance_outside.max())
+
+    def add(self, method: str, transform: np.ndarray | None,
+            displacement: np.ndarray | None = None) -> None:
+        """The targets moved by a displacement (input order, model frame; None: none) and
+        then a rigid transform model -> cloud (None: none)."""
+        from liverreg.rigid import apply_transform
+
+        x = (self.targets if displacement is None
+             else self.interp.positions(np.asarray(displacement, dtype=float)))
+        self.positions[method] = x if transform is None else apply_transform(transform, x)
+
+    def errors(self) -> dict[str, np.ndarray]:
+        """Method -> target registration error of each target (metres)."""
+        if self.truth is None:
+            return {}
+        return {m: np.linalg.norm(x - self.truth, axis=1) for m, x in self.positions.items()}
+
+    def report(self) -> dict:
+        """report.json's ``targets`` entry (lengths in the run's unit)."""
+        from liverreg.targets import TREStats
+
+        s = self.st.length_scale
+        out = {"count": len(self.targets), "outside": int(self.interp.outside.sum()),
+               "files": {m: self._file(m) for m in self.positions if m != "none"},
+               "truth": bool(self.truth is not None)}
+        errors = self.errors()
+        if errors:
+            out["tre"] = {m: {k: v / s for k, v in TREStats(e).as_dict().items()}
+                          for m, e in errors.items()}
+        if self.springs is not None:
+            out["springs"] = self.springs
+        return out
+
+    @staticmethod
+    def _file(method: str) -> str:
+        return "targets.npy" if method == "optimal-control" else f"targets_{method}.npy"
+
+    def write(self, d: Path) -> None:
+        """The positions (targets*.npy, the run's unit) and, with the truth, tre.csv and,
+        with --png, tre.png (rank 0)."""
+        from liverreg import results
+
+        s = self.st.length_scale
+        for m, x in self.positions.items():
+            if m != "none":  # (the targets as given)
+                results.save_npy(d / self._file(m), x / s)
+        errors = self.errors()
+        if not errors:
+            return
+        names = list(errors)
+        table = np.column_stack([np.arange(len(self.targets))] + [errors[m] / s for m in names])
+        results.atomic_write(d / "tre.csv", lambda p: np.savetxt(
+            p, table, delimiter=",", fmt=["%d"] + ["%.9g"] * len(names), comments="",
+            header="target," + ",".join(m.replace("-", "_") for m in names)))
+        if self.st.png and len(errors) > 1:
+            from liverreg import plots
+
+            # (not the targets left where they were: another scale, drawn, it would
+            # squeeze the methods together)
+            labels = {self._label(m): e / s for m, e in errors.items() if m != "none"}
+            plots.plot_target_errors(d / "tre.png", labels, unit=self.st.units,
+                                     title=f"target registration error, {len(self.targets)} "
+                                     "targets")
+
+    def _label(self, method: str) -> str:
+        if method == "rigid" and self.pose_given:
+            return "the pose given alone"
+        if method == "springs" and self.springs is not None:
+            return f"{TARGET_METHODS[method]} (k {self.springs['stiffness']:.3g} N/m)"
+        return TARGET_METHODS[method]
+
+    def print(self) -> None:
+        u = self.st.units
+        files = ", ".join(self._file(m) for m in self.positions if m != "none")
+        print(f"targets: {len(self.targets)}; registered positions in {files} (the cloud's "
+              "frame)")
+        errors = self.errors()
+        if not errors:
+            return
+        s = self.st.length_scale
+        width = max(len(self._label(m)) for m in errors)
+        print(f"  target registration error ({u}):")
+        print(f"    {'':<{width}}     mean      std   median      max")
+        for m, e in errors.items():
+            e = e / s
+            print(f"    {self._label(m):<{width}}  {e.mean():7.3g}  {e.std():7.3g}  "
+                  f"{np.median(e):7.3g}  {e.max():7.3g}")
+
+
+def _spring_baseline(st: Settings, sr, raw: np.ndarray, rigid, noise: float | None):
+    """The fictive-spring baseline of `--springs` on the cloud (cloud frame, metres): its
+    result and what report.json says of it."""
+    from liverreg import sparse
+
+    k, scores, t0 = st.spring_stiffness, None, time.perf_counter()
+    t_tuning = 0.0
+    if k == "auto":
+        from liverreg import synthetic
+
+        spacing = sparse.point_spacing(raw)
+        cases = []
+        with _context("--springs auto (its synthetic cases)"):
+            for j, seed in enumerate(SPRING_TUNING_SEEDS):
+                cases.append(synthetic.generate_sparse_case(
+                    sr.body, sr.material, seed, coverage=synthetic.COVERAGE_BANDS[j % 3],
+                    noise=noise or 0.0, misalign=rigid is True, density=1.0 / spacing**2,
+                    model=sr.model))
+            bar = _progress(len(cases) * len(sparse.SPRING_GRID), "--springs auto", st)
+            try:
+                k, scores = sr.tune_springs(
+                    cases, rigid=rigid, callback=None if bar is None else lambda: bar.update(1))
+            finally:
+                if bar is not None:
+                    bar.close()
+        log.info("--springs auto: %.3g N/m per point (mean target error per stiffness: %s)",
+                 k, scores)
+        t_tuning = time.perf_counter() - t0
+    with _context("--springs"):
+        res = sr.spring_baseline(raw, k, rigid=rigid, max_iterations=sparse.SPRING_UPDATES,
+                                 tol=sparse.SPRING_TOL)
+    s = st.length_scale
+    info = {"stiffness": float(k), "tuned": scores is not None,
+            "tuning_seeds": list(SPRING_TUNING_SEEDS) if scores is not None else None,
+            "tuning_tre": ({f"{kk:.6g}": v / s for kk, v in scores.items()}
+                           if scores is not None else None),
+            "updates": int(res.iterations), "reason": res.reason, "rms": res.rms / s,
+            "time_s": time.perf_counter() - t0 - t_tuning, "tuning_s": t_tuning}
+    return res, info
+
+
 # -- register --------------------------------------------------------------------------
 def _progress(total: int, desc: str, st: Settings):
     from mpi4py import MPI
@@ -609,8 +838,10 @@ def cmd_register(args) -> int:
     with results.output_dir(st.out, force=st.force,
                             inputs=_input_files(st.inputs().values())) as tmp:
         body, tets, model, control = build_model(st)
+        # (read and located now: a bad file is said before the registration runs)
+        targets = TargetReport(st, body) if st.__dict__.get("targets") else None
         if st.noise_m is not None:
-            return _register_sparse(st, body, tets, model, control, tmp)
+            return _register_sparse(st, body, tets, model, control, tmp, targets)
         rigid = resolve_rigid(st, body, st.cloud)
         cloud = read_cloud_model_frame(st.cloud, st, rigid)
         with _context(f"--cloud {st.cloud}", st):
@@ -630,6 +861,12 @@ def cmd_register(args) -> int:
             if bar is not None:
                 bar.close()
         extra = {"rigid": st.rigid_report} if st.rigid_report else {}
+        if targets is not None:
+            targets.add("none", None)
+            if rigid is not None:
+                targets.add("rigid", rigid)
+            targets.add("optimal-control", rigid, result.displacement)
+            extra["targets"] = targets.report()
         petsc_warnings(model, st)
         # every warning of the run: the library's (logged: cloud, material, clamped
         # nodes, bounds, plausibility) and the result's own
@@ -641,17 +878,21 @@ def cmd_register(args) -> int:
             fields = results.result_fields(result, control, rigid, st.length_scale)
             results.on_root(comm, _pictures_register, tmp, body, tets, result, fields, cloud,
                             rigid, st)
+        if targets is not None:
+            results.on_root(comm, targets.write, tmp)
     if comm.rank == 0:
         rep = results.read_result(st.out)["report"]
         if not st.quiet:
             _print_register(st, body, control, len(cloud), rep)
+            if targets is not None:
+                targets.print()
         if not result.success:
             print(f"liverreg register: warning: not converged ({result.reason}); the last "
                   f"iterate is in {st.out}", file=sys.stderr)
     return 0
 
 
-def _register_sparse(st, body, tets, model, control, tmp) -> int:
+def _register_sparse(st, body, tets, model, control, tmp, targets=None) -> int:
     """`register --noise`: rigid, then elastic stopped at the noise (liverreg.sparse)."""
     from mpi4py import MPI
 
@@ -685,6 +926,19 @@ def _register_sparse(st, body, tets, model, control, tmp) -> int:
         extra["rigid"] = {"method": "icp", "rms": sp.rigid.rms / s,
                           "iterations": sp.rigid.iterations,
                           "converged": bool(sp.rigid.converged)}
+    if targets is not None:
+        targets.add("none", None)
+        if rigid is not False:  # the rigid stage's own pose (icp), or the one given
+            targets.add("rigid", sp.rigid.matrix if sp.rigid is not None else rigid)
+    if st.spring_stiffness is not None:
+        springs, info = _spring_baseline(st, sr, raw, rigid, sp.noise)
+        extra["springs"] = info
+        if targets is not None:
+            targets.springs = info
+            targets.add("springs", springs.transform, springs.displacement)
+    if targets is not None:
+        targets.add("optimal-control", sp.transform, sp.displacement)
+        extra["targets"] = targets.report()
     petsc_warnings(sr.model, st)
     extra["warnings"] = list(dict.fromkeys(collected_warnings() + result.warnings))
     results.save_result(st.out, result, sr.control, cloud=cloud, rigid=sp.transform, tets=tets,
@@ -694,6 +948,8 @@ def _register_sparse(st, body, tets, model, control, tmp) -> int:
         fields = results.result_fields(result, sr.control, sp.transform, s)
         results.on_root(comm, _pictures_register, tmp, body, tets, result, fields, cloud,
                         sp.transform, st)
+    if targets is not None:
+        results.on_root(comm, targets.write, tmp)
     if comm.rank == 0 and not st.quiet:
         f = results.to_cloud_frame(sp.transform, result.force)  # as report.json has it
         print(f"mesh {st.mesh}: {body.n_input} nodes; cloud {st.cloud}: {len(raw)} points")
@@ -702,6 +958,15 @@ def _register_sparse(st, body, tets, model, control, tmp) -> int:
                else "  ") + f"stop: {sp.reason}")
         print(f"  force [{f[0]:.4g} {f[1]:.4g} {f[2]:.4g}] N, {sp.iterations} iterations, "
               f"{sp.time:.2f} s; results in {st.out}/")
+        if "springs" in extra:
+            sk = extra["springs"]
+            print(f"  springs: {sk['stiffness']:.3g} N/m per point"
+                  + (f" (tuned on 2 synthetic cases of this mesh in {sk['tuning_s']:.1f} s)"
+                     if sk["tuned"] else "")
+                  + f", {sk['updates']} closest-point updates, RMS distance "
+                  f"{sk['rms']:.3g} {st.units}, {sk['time_s']:.2f} s")
+        if targets is not None:
+            targets.print()
     return 0
 
 
@@ -1066,6 +1331,12 @@ def cmd_synth(args) -> int:
               + (f", force {np.round(f, 4)} N" if f is not None else ""))
         print(f"wrote {args.out}/: cloud.xyz targets.npy targets_true.npy misalignment.txt "
               f"({args.units}) case.json case.npz (metres; liverreg.synthetic.SparseCase.load)")
+        o = shlex.quote(str(args.out))
+        print(f"register it: liverreg register --mesh {shlex.quote(mesh)} --mesh-units "
+              f"{args.mesh_units} --material {args.material} --young {args.young:g} "
+              f"--poisson {args.poisson:g} --cloud {o}/cloud.xyz --units {args.units} "
+              f"--rigid {'icp' if args.misalign else 'none'} --noise auto "
+              f"--targets {o}/targets.npy --targets-true {o}/targets_true.npy --out REG --png")
     return 0
 
 

@@ -8,6 +8,8 @@ for example::
     loaded = "ball:0.02,0.1,0,0.02"
     matching = "matching"
     cloud = "clouds/pc10.txt"            # register
+    targets = "tumour.txt"               # register: points inside, and their truth
+    targets_true = "tumour_true.txt"
     clouds = ["clouds/pc01.txt", "clouds/pc02.txt"]   # track
     material = "linear"
     young = 4500.0                       # Pa
@@ -35,10 +37,11 @@ KEYS: dict[str, tuple[type, ...]] = {
     "max_traction": (int, float), "rigid": (str,), "max_iter": (int,),
     "gtol_rel": (int, float), "petsc_options": (str,), "units": (str,), "mesh_units": (str,),
     "out": (str,), "force": (bool,), "png": (bool,), "quiet": (bool,), "verbose": (bool,),
-    "noise": (str, int, float),
+    "noise": (str, int, float), "targets": (str,), "targets_true": (str,),
+    "springs": (str, int, float),
 }
 #: keys whose values are paths (resolved from the scene's folder)
-PATH_KEYS = {"mesh", "cloud", "clouds", "truth", "out"}
+PATH_KEYS = {"mesh", "cloud", "clouds", "truth", "out", "targets", "targets_true"}
 #: keys that may be a path or something else (a group name, a selector, ``icp``)
 MAYBE_PATH_KEYS = {"fixed", "loaded", "matching", "rigid"}
 

@@ -23,6 +23,7 @@ from scenes import BOX, MATERIALS, make_body, observed_cloud, true_traction
 
 import liverreg as lr
 from liverreg import cli, results
+from liverreg.targets import TargetInterpolator
 
 pytestmark = pytest.mark.skipif(MPI.COMM_WORLD.size > 1, reason="starts its own processes")
 
@@ -174,6 +175,44 @@ def test_permuted_mesh_and_rigid_transform(case, run_m):
     assert np.allclose(got["report"]["rigid_transform"], T)
 
 
+def test_targets_of_a_registration_with_a_pose_given(case, capsys, tmp_path):
+    """register --targets on the plain pipeline (in-process): the pose given moves the
+    targets onto a truth made by it exactly; the registration's targets are its field at
+    them; a target a little outside the mesh is extrapolated, with a warning."""
+    d, T = case["dir"], case["T"]
+    rng = np.random.default_rng(3)
+    inside = rng.uniform(0.1, 0.9, size=(12, 3)) * np.array(BOX)
+    outside = np.array([[0.5 * BOX[0], 0.5 * BOX[1], BOX[2] + 0.002]])  # 2 mm above the top
+    targets = np.vstack([inside, outside])
+    np.savetxt(tmp_path / "t.txt", targets)
+    np.save(tmp_path / "tt.npy", targets @ T[:3, :3].T + T[:3, 3])
+    code = cli.main([str(a) for a in (
+        "register", "--mesh", case["mesh"], "--fixed", FIXED, "--loaded", LOADED, "--matching",
+        MATCHING, "--cloud", d / "moved.ply", "--young", 5000, "--rigid", d / "rigid.txt",
+        "--max-iter", 20, "--targets", tmp_path / "t.txt", "--targets-true", tmp_path / "tt.npy",
+        "--out", tmp_path / "r")])
+    out = capsys.readouterr().out
+    assert code == 0
+    rep = lr.read_result(tmp_path / "r")["report"]
+    tg = rep["targets"]
+    assert tg["outside"] == 1 and any("outside the mesh" in w for w in rep["warnings"])
+    assert tg["tre"]["rigid"]["max"] < 1e-12 and tg["tre"]["none"]["mean"] > 0.1
+    assert np.allclose(np.load(tmp_path / "r" / "targets_rigid.npy"), np.load(tmp_path / "tt.npy"))
+    body = make_body(case["mesh"])
+    got = np.load(tmp_path / "r" / "targets.npy")
+    expect = TargetInterpolator(body, targets).from_input_order(
+        lr.read_result(tmp_path / "r")["positions"])
+    assert np.allclose(got, expect, atol=1e-12)
+    # the load moved the targets (the cloud is of a loaded box): by up to the displacement
+    moved = np.linalg.norm(got - np.load(tmp_path / "tt.npy"), axis=1)
+    assert np.isclose(tg["tre"]["optimal-control"]["max"], moved.max())
+    assert 0 < moved.max() <= np.linalg.norm(lr.read_result(tmp_path / "r")["displacement"]
+                                             - (case["points"] @ T[:3, :3].T + T[:3, 3]
+                                                - case["points"]), axis=1).max() + 1e-12
+    assert "the pose given alone" in out and "springs" not in out
+    assert not (tmp_path / "r" / "tre.png").exists()  # (no --png)
+
+
 def test_millimetres_from_a_scene_file(case, run_m):
     d = case["dir"]
     (d / "scene.toml").write_text(
@@ -294,6 +333,9 @@ def test_error_messages(case, run_m, capsys, tmp_path):  # (d / "m" exists: run_
     base = ["register", "--mesh", mesh, "--loaded", LOADED, "--fixed", "left", "--matching",
             "top", "--cloud", d / "cloud.txt", "--young", 5000]
     (tmp_path / "T.txt").write_text("1 0 0 0\n0 2 0 0\n0 0 1 0\n0 0 0 1\n")
+    np.save(tmp_path / "flat.npy", np.zeros((4, 2)))
+    np.save(tmp_path / "two.npy", np.zeros((2, 3)))
+    np.save(tmp_path / "far.npy", case["points"][:3] + 100.0)  # 100 m away
     (tmp_path / "cm.toml").write_text(f'mesh = "{mesh}"\ncloud = "{d / "cloud.txt"}"\n'
                                       'units = "cm"\nyoung = 5000\n')
     for args, words in [
@@ -340,6 +382,24 @@ def test_error_messages(case, run_m, capsys, tmp_path):  # (d / "m" exists: run_
         (["synth", "--mesh", d / "mm.vtu", "--out", tmp_path / "a"], ["m across",
                                                                        "--mesh-units"]),
         (["synth", "--seed", "-3", "--out", tmp_path / "a"], ["--seed must be >= 0"]),
+        # targets and baselines: said before the registration runs
+        (base + ["--out", tmp_path / "a", "--targets-true", d / "cloud.txt"],
+         ["--targets-true needs --targets"]),
+        (base + ["--out", tmp_path / "a", "--targets", tmp_path / "no.npy"],
+         ["--targets", "no.npy", "not found"]),
+        (base + ["--out", tmp_path / "a", "--targets", tmp_path / "flat.npy"],
+         ["--targets", "flat.npy", "wrong shape"]),
+        (base + ["--out", tmp_path / "a", "--targets", d / "cloud.txt", "--targets-true",
+                 tmp_path / "two.npy"], ["--targets-true", "2 points for the"]),
+        (base + ["--out", tmp_path / "a", "--targets", tmp_path / "far.npy"],
+         ["--targets", "outside the mesh", "frame and units"]),
+        (base + ["--out", tmp_path / "a", "--springs", "3"], ["--springs", "--noise"]),
+        (base + ["--out", tmp_path / "a", "--noise", "auto", "--springs", "3", "--material",
+                 "svk"], ["--springs", "linear material"]),
+        (base + ["--out", tmp_path / "a", "--noise", "auto", "--springs", "-2"],
+         ["--springs", "must be > 0"]),
+        (base + ["--out", tmp_path / "a", "--noise", "auto", "--springs", "stiff"],
+         ["--springs", "auto or a stiffness"]),
     ]:
         code, err = _main(capsys, *args)
         assert code != 0, args
@@ -487,6 +547,60 @@ def test_synth_then_register_with_icp(tmp_path):
                    tmp_path / "case" / "cloud.xyz", "--units", "mm", "--young", 4500,
                    "--noise", "loud", "--out", tmp_path / "t")
     assert bad.returncode == 1 and "--noise" in bad.stderr and not (tmp_path / "t").exists()
+
+
+def test_targets_and_baselines_side_by_side(tmp_path):
+    """register --targets --targets-true --springs: each method's target positions, their
+    errors against the truth, and the picture; the positions are the registered field's
+    at the targets (read back from the files written)."""
+    pytest.importorskip("matplotlib")
+    phantom = ROOT / "meshes" / "phantom.msh"
+    proc = liverreg("synth", "--seed", 5, "--noise", 0.5, "--misalign", "--units", "mm",
+                    "--out", tmp_path / "case")
+    assert proc.returncode == 0, proc.stderr
+    c = tmp_path / "case"
+    # the true pose given: the rigid baseline is that pose, the rest is deformation
+    proc = liverreg("register", "--mesh", phantom, "--mesh-units", "m", "--cloud",
+                    c / "cloud.xyz", "--units", "mm", "--young", 4500, "--rigid",
+                    c / "misalignment.txt", "--noise", "auto", "--targets", c / "targets.npy",
+                    "--targets-true", c / "targets_true.npy", "--springs", 30, "--png",
+                    "--out", tmp_path / "r")
+    assert proc.returncode == 0, proc.stderr
+    r = tmp_path / "r"
+    rep = lr.read_result(r)["report"]
+    tg = rep["targets"]
+    assert tg["count"] == 150 and tg["truth"] and set(tg["tre"]) == {
+        "none", "rigid", "springs", "optimal-control"}
+    true = np.load(c / "targets_true.npy")
+    table = np.loadtxt(r / "tre.csv", delimiter=",", skiprows=1)
+    header = (r / "tre.csv").read_text().splitlines()[0].split(",")
+    assert header == ["target", "none", "rigid", "springs", "optimal_control"]
+    for col, name in enumerate(header[1:], start=1):
+        method = name.replace("_", "-")
+        x = np.load(c / "targets.npy") if method == "none" else np.load(
+            r / tg["files"][method])
+        e = np.linalg.norm(x - true, axis=1)
+        assert np.allclose(table[:, col], e, rtol=1e-6)
+        assert np.isclose(tg["tre"][method]["mean"], e.mean()) and np.isclose(
+            tg["tre"][method]["max"], e.max())
+    # the registration's targets are its displacement field at them: interpolated from
+    # positions.npy (the cloud frame: an affine map commutes with the interpolation)
+    body = lr.load_mesh(phantom)
+    interp = TargetInterpolator(body, 1e-3 * np.load(c / "targets.npy"))
+    expect = 1e3 * interp.from_input_order(1e-3 * np.load(r / "positions.npy"))
+    assert np.allclose(np.load(r / "targets.npy"), expect, atol=1e-6)
+    # the pose given moves the targets as it says
+    T = np.loadtxt(c / "misalignment.txt")
+    assert np.allclose(np.load(r / "targets_rigid.npy"),
+                       np.load(c / "targets.npy") @ T[:3, :3].T + T[:3, 3])
+    # the elastic stage explains deformation the pose alone cannot, and the springs
+    # move the targets towards their truth too
+    m = {k: v["mean"] for k, v in tg["tre"].items()}
+    assert m["optimal-control"] < 0.5 * m["rigid"] < 0.5 * m["none"], m
+    assert m["springs"] < m["rigid"], m
+    assert rep["springs"]["stiffness"] == 30 and not rep["springs"]["tuned"]
+    assert (r / "tre.png").stat().st_size > 0
+    assert "optimal control" in proc.stdout and "the pose given alone" in proc.stdout
 
 
 def test_an_interrupted_track_resumes_with_the_trackers_state_of_its_last_step(
