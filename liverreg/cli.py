@@ -1164,10 +1164,20 @@ def cmd_track(args) -> int:
             results.save_json(tmp / "report.json", report)
             if st.png:
                 from liverreg import plots
+                from liverreg.zones import boundary_triangles
 
                 last = steps[-1]
                 plots.plot_forces(tmp / "forces.png", forces, truth,
                                   title=f"{len(steps)} steps, {st.material}")
+                # the last step's registration, as register draws one
+                f = np.array(last["force"], dtype=float)
+                said = f"last step ({last['step']}): |F| = {np.linalg.norm(f):.3g} N" + (
+                    f" (true {np.linalg.norm(truth[-1]):.3g} N)" if truth is not None else "")
+                plots.plot_registration(
+                    tmp / "registration.png", body.input_points / s, fields[-1]["displacement"],
+                    body.zones["matching"].triangles, boundary_triangles(tets)[0],
+                    results.apply_transform(rigid, clouds[-1]) / s, fields[-1]["nodal_forces"],
+                    unit=st.units, title=said)
                 plots.plot_convergence(tmp / "convergence.png",
                                        [Iteration(**h) for h in last["history"]],
                                        title=f"last step: {last['reason']}")
@@ -1201,7 +1211,7 @@ def cmd_track(args) -> int:
             print("  force error vs truth: " + "; ".join(said))
         print(f"wrote {st.out}/: forces.csv displacement.npy positions.npy nodal_forces.npy "
               "(step, node, xyz) report.json result.xdmf (a time series)"
-              + (" forces.png convergence.png" if st.png else ""))
+              + (" forces.png registration.png convergence.png" if st.png else ""))
     failed = [x["step"] for x in steps if x["failed"]]
     if failed and comm.rank == 0:
         print(f"liverreg track: warning: steps {failed} failed (see report.json)",

@@ -265,7 +265,7 @@ def test_track(case):
         assert r.num_steps == 3
         _, data, _ = r.read_data(2)
         assert np.allclose(data["displacement"], disp[2])
-    for png in ("forces.png", "convergence.png"):
+    for png in ("forces.png", "registration.png", "convergence.png"):
         assert (t / png).stat().st_size > 10_000
     assert "force error vs truth" in proc.stdout
 
