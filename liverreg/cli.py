@@ -429,6 +429,9 @@ class Settings:
         if self.noise_m is None:
             raise CLIError("--springs is a baseline of the sparse-data pipeline: give --noise "
                            "(auto, cv or a level) too")
+        if not self.__dict__.get("targets"):
+            raise CLIError("--springs is compared with the registration on targets: give "
+                           "--targets (and --targets-true for their errors)")
         if MATERIAL_NAMES.get(str(self.material).lower()) != "linear":
             raise CLIError(f"--springs: the fictive-spring baseline needs the linear material "
                            f"(--material linear), not {self.material}")
@@ -442,7 +445,8 @@ class Settings:
             raise CLIError(f"--springs {spec!r}: give auto or a stiffness in N/m per cloud "
                            "point") from None
         if not (np.isfinite(k) and k > 0):
-            raise CLIError(f"--springs {spec!r}: the stiffness must be > 0 (N/m per point)")
+            raise CLIError(f"--springs {spec!r}: the stiffness must be finite and > 0 (N/m per "
+                           "point)")
         self.spring_stiffness = k
 
     def inputs(self) -> dict:
@@ -640,6 +644,11 @@ TARGET_METHODS = {"none": "no registration", "rigid": "rigid fit alone",
 SPRING_TUNING_SEEDS = (9001, 9002)
 
 
+def _span(points: np.ndarray) -> float:
+    """The diagonal of the points' bounding box."""
+    return float(np.linalg.norm(np.ptp(points, axis=0))) if len(points) else 0.0
+
+
 def _read_points(option: str, path: str, st: Settings) -> np.ndarray:
     """Points of a --targets/--targets-true file, in metres (rank 0's, on every rank)."""
     from mpi4py import MPI
@@ -647,8 +656,10 @@ def _read_points(option: str, path: str, st: Settings) -> np.ndarray:
     import liverreg as lr
     from liverreg import results
 
-    if not os.path.isfile(path):
+    if not os.path.exists(path):
         raise CLIError(f"{option} {path}: file not found")
+    if not os.path.isfile(path):
+        raise CLIError(f"{option} {path}: not a file")
     try:
         return results.on_root(MPI.COMM_WORLD, lr.read_cloud, path, scale=st.length_scale)
     except lr.CloudError as e:
@@ -657,11 +668,18 @@ def _read_points(option: str, path: str, st: Settings) -> np.ndarray:
 
 class TargetReport:
     """The targets of a registration: their positions by each method and, given their
-    truth, the target registration errors side by side (``--targets``)."""
+    truth, the target registration errors side by side (``--targets``).
 
-    def __init__(self, st: Settings, body):
-        from liverreg.targets import TargetInterpolator
+    Built from the files alone (read before the mesh: a bad file is said at once);
+    `locate` then finds them in the body, before the registration runs."""
 
+    #: a truth spanning this many times more (or less) than the targets is in other units
+    #: (a deformation does not change an organ's extent tenfold)
+    SPAN_RATIO = 10.0
+    #: targets spanning less than this fraction of the body are worth a look (m as mm?)
+    SMALL_SPAN = 1e-2
+
+    def __init__(self, st: Settings):
         self.st = st
         self.targets = _read_points("--targets", st.targets, st)  # model frame, metres
         self.truth = None
@@ -671,20 +689,42 @@ class TargetReport:
                 raise CLIError(f"--targets-true {st.targets_true}: {len(self.truth)} points "
                                f"for the {len(self.targets)} of --targets {st.targets} (the "
                                "same targets, in the same order)")
-        try:
-            self.interp = TargetInterpolator(body, self.targets)
-        except ValueError as e:
-            raise CLIError(f"--targets {st.targets}: {e}") from None
+            a, b = _span(self.targets), _span(self.truth)
+            if len(self.targets) > 1 and a > 0 and not (
+                    1 / self.SPAN_RATIO <= b / a <= self.SPAN_RATIO):
+                raise CLIError(f"--targets-true {st.targets_true}: its points span {b / a:.3g} "
+                               f"times what those of --targets {st.targets} do: the same "
+                               f"targets, both in --units ({st.units})?")
+        self.interp = None
         self.positions: dict[str, np.ndarray] = {}  # method -> (k, 3), cloud frame, metres
         #: "rigid" is the rigid stage's own fit (icp), or the pose given (a file)
         self.pose_given = str(st.rigid).lower() not in ("icp", "none")
         self.springs: dict | None = None
-        n_out = int(self.interp.outside.sum())
+
+    def locate(self, body) -> None:
+        """Each target's cell (collective); warnings for targets outside the mesh or
+        spanning a sliver of the body."""
+        from liverreg.checks import body_size
+        from liverreg.targets import TargetInterpolator
+
+        st, k = self.st, len(self.targets)
+        try:
+            self.interp = TargetInterpolator(body, self.targets)
+        except ValueError as e:
+            raise CLIError(f"--targets {st.targets}: {e}") from None
+        n_out, u = int(self.interp.outside.sum()), st.length_scale
         if n_out:  # (into report.json's warnings too, as every logged one)
-            log.warning("--targets: %d of %d targets lie outside the mesh (up to %.2g cell "
-                        "sizes): each is moved by the field of the cell it is least outside "
-                        "of, extrapolated", n_out, len(self.targets),
-                        self.interp.distance_outside.max())
+            log.warning("--targets: %d of %d targets lie outside the mesh (up to %.3g %s, the "
+                        "boundary's edges being %.3g %s): each is moved by the field of the "
+                        "cell it is least outside of, extrapolated", n_out, k,
+                        self.interp.distance_outside.max() / u, st.units,
+                        self.interp.edge / u, st.units)
+        size = body_size(body.input_points)
+        if k >= 3 and _span(self.targets) < self.SMALL_SPAN * size:
+            log.warning("--targets: the %d targets span %.3g %s, %.2g of the body's size: "
+                        "if they are to spread over the organ, are they in --units (%s)?", k,
+                        _span(self.targets) / u, st.units, _span(self.targets) / size,
+                        st.units)
 
     def add(self, method: str, transform: np.ndarray | None,
             displacement: np.ndarray | None = None) -> None:
@@ -710,6 +750,10 @@ class TargetReport:
         out = {"count": len(self.targets), "outside": int(self.interp.outside.sum()),
                "files": {m: self._file(m) for m in self.positions if m != "none"},
                "truth": bool(self.truth is not None)}
+        if self.truth is not None:
+            out["files"]["errors"] = "tre.csv"
+            if self.st.png:
+                out["files"]["picture"] = "tre.png"
         errors = self.errors()
         if errors:
             out["tre"] = {m: {k: v / s for k, v in TREStats(e).as_dict().items()}
@@ -739,7 +783,7 @@ class TargetReport:
         results.atomic_write(d / "tre.csv", lambda p: np.savetxt(
             p, table, delimiter=",", fmt=["%d"] + ["%.9g"] * len(names), comments="",
             header="target," + ",".join(m.replace("-", "_") for m in names)))
-        if self.st.png and len(errors) > 1:
+        if self.st.png:
             from liverreg import plots
 
             # (not the targets left where they were: another scale, drawn, it would
@@ -758,25 +802,33 @@ class TargetReport:
 
     def print(self) -> None:
         u = self.st.units
-        files = ", ".join(self._file(m) for m in self.positions if m != "none")
-        print(f"targets: {len(self.targets)}; registered positions in {files} (the cloud's "
-              "frame)")
+        files = [self._file(m) for m in self.positions if m != "none"]
+        if self.truth is not None:
+            files += ["tre.csv"] + (["tre.png"] if self.st.png else [])
+        print(f"targets: {len(self.targets)}; their registered positions (the cloud's frame) "
+              f"and errors in {' '.join(files)}")
         errors = self.errors()
         if not errors:
             return
         s = self.st.length_scale
         width = max(len(self._label(m)) for m in errors)
         print(f"  target registration error ({u}):")
-        print(f"    {'':<{width}}     mean      std   median      max")
+        print(f"    {'':<{width}}  " + "".join(f"{h:>10}" for h in ("mean", "std", "median",
+                                                                     "max")))
         for m, e in errors.items():
             e = e / s
-            print(f"    {self._label(m):<{width}}  {e.mean():7.3g}  {e.std():7.3g}  "
-                  f"{np.median(e):7.3g}  {e.max():7.3g}")
+            print(f"    {self._label(m):<{width}}  " + "".join(
+                f"{v:10.4g}" for v in (e.mean(), e.std(), np.median(e), e.max())))
 
 
 def _spring_baseline(st: Settings, sr, raw: np.ndarray, rigid, noise: float | None):
     """The fictive-spring baseline of `--springs` on the cloud (cloud frame, metres): its
-    result and what report.json says of it."""
+    result and what report.json says of it.
+
+    ``auto`` tunes the stiffness on synthetic cases made like the cloud: its noise level
+    (estimated when none was used, ``--noise cv``) and point spacing, misaligned when
+    the pose is fitted (``--rigid icp``), else aligned and registered without a pose
+    (a given pose is the cloud's, not theirs)."""
     from liverreg import sparse
 
     k, scores, t0 = st.spring_stiffness, None, time.perf_counter()
@@ -785,17 +837,20 @@ def _spring_baseline(st: Settings, sr, raw: np.ndarray, rigid, noise: float | No
         from liverreg import synthetic
 
         spacing = sparse.point_spacing(raw)
+        if noise is None:
+            noise = sparse.estimate_noise(raw)
+        fitted = rigid is True  # (the cases' own pose: a given one is this cloud's)
         cases = []
         with _context("--springs auto (its synthetic cases)"):
             for j, seed in enumerate(SPRING_TUNING_SEEDS):
                 cases.append(synthetic.generate_sparse_case(
                     sr.body, sr.material, seed, coverage=synthetic.COVERAGE_BANDS[j % 3],
-                    noise=noise or 0.0, misalign=rigid is True, density=1.0 / spacing**2,
+                    noise=noise, misalign=fitted, density=1.0 / spacing**2,
                     model=sr.model))
             bar = _progress(len(cases) * len(sparse.SPRING_GRID), "--springs auto", st)
             try:
                 k, scores = sr.tune_springs(
-                    cases, rigid=rigid, callback=None if bar is None else lambda: bar.update(1))
+                    cases, rigid=fitted, callback=None if bar is None else lambda: bar.update(1))
             finally:
                 if bar is not None:
                     bar.close()
@@ -837,9 +892,11 @@ def cmd_register(args) -> int:
     comm = MPI.COMM_WORLD
     with results.output_dir(st.out, force=st.force,
                             inputs=_input_files(st.inputs().values())) as tmp:
+        # (read, then located in the body: a bad file is said before the registration)
+        targets = TargetReport(st) if st.__dict__.get("targets") else None
         body, tets, model, control = build_model(st)
-        # (read and located now: a bad file is said before the registration runs)
-        targets = TargetReport(st, body) if st.__dict__.get("targets") else None
+        if targets is not None:
+            targets.locate(body)
         if st.noise_m is not None:
             return _register_sparse(st, body, tets, model, control, tmp, targets)
         rigid = resolve_rigid(st, body, st.cloud)
@@ -923,9 +980,12 @@ def _register_sparse(st, body, tets, model, control, tmp, targets=None) -> int:
                         "cross_validation": (None if sp.cross_validation is None else
                                              [r / s for r in sp.cross_validation])}}
     if sp.rigid is not None:
+        T_icp = np.array(sp.rigid.matrix, dtype=float)
+        T_icp[:3, 3] /= s
+        # (the rigid stage's own pose: rigid_transform is the one refined with the load)
         extra["rigid"] = {"method": "icp", "rms": sp.rigid.rms / s,
                           "iterations": sp.rigid.iterations,
-                          "converged": bool(sp.rigid.converged)}
+                          "converged": bool(sp.rigid.converged), "transform": T_icp}
     if targets is not None:
         targets.add("none", None)
         if rigid is not False:  # the rigid stage's own pose (icp), or the one given

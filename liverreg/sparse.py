@@ -1092,7 +1092,8 @@ class SparseRegistration:
                             timings={"rigid": t1 - t0, "elastic": t2 - t1})
 
     def tune_springs(self, cases, rigid=True, grid=None, max_iterations: int = SPRING_UPDATES,
-                     tol: float = SPRING_TOL, callback=None) -> tuple[float, dict[float, float]]:
+                     tol: float = SPRING_TOL, extend: int = 3, callback=None
+                     ) -> tuple[float, dict[float, float]]:
         """The spring stiffness with the least mean target error over cases of known truth.
 
         The baseline's one parameter, chosen as the issue's benchmark does: once, on
@@ -1102,8 +1103,11 @@ class SparseRegistration:
             cases: objects with ``cloud``, ``targets`` and ``targets_true`` (as
                 `liverreg.synthetic.SparseCase`), in metres.
             rigid: as in `spring_baseline`.
-            grid: the stiffnesses tried (N/m per cloud point); default
-                `spring_grid` for this material at the cases' point spacing.
+            grid: the stiffnesses tried (N/m per cloud point, increasing, a geometric
+                grid); default `spring_grid` for this material at the cases' spacing.
+            extend: while the best is at an end of what was tried, try up to this many
+                more beyond it, at the grid's ratio (a best at the edge of the grid is
+                not known to be the best).
             callback: called with no argument after each baseline run (progress).
 
         Returns:
@@ -1114,9 +1118,14 @@ class SparseRegistration:
             raise ValueError("tune_springs needs at least one case")
         if grid is None:
             grid = spring_grid(self.material.E, point_spacing(cases[0].cloud))
+        grid = [float(k) for k in grid]
+        if not grid or any(not (np.isfinite(k) and k > 0) for k in grid) or any(
+                b <= a for a, b in zip(grid[:-1], grid[1:], strict=True)):
+            raise ValueError(f"the grid must be increasing positive stiffnesses, got {grid}")
         interps = [TargetInterpolator(self.body, c.targets) for c in cases]
-        scores = {}
-        for k in grid:
+        scores: dict[float, float] = {}
+
+        def score(k: float) -> None:
             errors = []
             for c, ti in zip(cases, interps, strict=True):
                 r = self.spring_baseline(c.cloud, k, rigid=rigid, max_iterations=max_iterations,
@@ -1125,8 +1134,17 @@ class SparseRegistration:
                                                            axis=1))))
                 if callback is not None:
                     callback()
-            scores[float(k)] = float(np.mean(errors))
-        return min(scores, key=scores.get), scores
+            scores[k] = float(np.mean(errors))
+
+        for k in grid:
+            score(k)
+        ratio = grid[-1] / grid[-2] if len(grid) > 1 else 10.0
+        for _ in range(int(extend)):
+            best, tried = min(scores, key=scores.get), sorted(scores)
+            if len(tried) < 2 or tried[0] < best < tried[-1]:
+                break
+            score(best * ratio if best == tried[-1] else best / ratio)
+        return min(scores, key=scores.get), dict(sorted(scores.items()))
 
     def _stiffness(self) -> PETSc.Mat:
         """The model's stiffness matrix K with its fixed rows (`ForwardModel.stiffness`),

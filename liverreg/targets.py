@@ -10,10 +10,13 @@ displacement interpolated in the tetrahedron that contains ``x``:
   it best (largest smallest barycentric coordinate; ties to the lowest rank);
 * a target outside the mesh (a point near the surface of another mesh of the
   same organ, a little outside this one) is given the cell it is least outside
-  of among the nearest cells, and the affine field of that cell is extrapolated:
-  exact for an affine displacement, and within a cell size of the surface it is
-  as good as the closest-point value; a target more than `FAR_OUTSIDE` cell sizes
-  out is refused (another frame or unit, not another mesh);
+  of among the cells whose centroids lie within the nearest centroid's distance
+  plus two cell diameters (a set defined over the whole mesh, so the answer does
+  not depend on the partition), and the affine field of that cell is
+  extrapolated: exact for an affine displacement, and within a cell size of the
+  surface it is as good as the closest-point value; a target farther from the
+  mesh's boundary than `FAR_OUTSIDE` mean boundary edges is refused (another
+  frame or unit, not another mesh);
 * the values are gathered, so every rank gets every target, in the given order.
 """
 
@@ -23,18 +26,19 @@ from dataclasses import dataclass
 
 import numpy as np
 from dolfinx import fem
+from mpi4py import MPI
 from scipy.spatial import cKDTree
 
 from . import _compat
+from ._mpi import on_root
 from .mesh import Body
 
 #: A point is inside a cell when its smallest barycentric coordinate is above -INSIDE_TOL.
 INSIDE_TOL = 1e-10
-#: Farthest a target may lie outside the mesh (barycentric units, about cell sizes):
-#: beyond, it is refused, not extrapolated.
-FAR_OUTSIDE = 10.0
-#: How many nearest cells (by centroid) are tried for a target outside every cell.
-NEAREST_CELLS = 32
+#: Farthest a target may lie outside the mesh, in mean edge lengths of its boundary:
+#: beyond, it is refused, not extrapolated (another mesh of the same organ differs
+#: from this one by a fraction of an edge; two edges out is no longer the organ).
+FAR_OUTSIDE = 2.0
 
 
 def barycentric_tet(points: np.ndarray, vertices: np.ndarray) -> np.ndarray:
@@ -102,7 +106,8 @@ class TargetInterpolator:
 
     Attributes:
         outside: boolean mask of the targets that no cell contains (extrapolated).
-        distance_outside: how far outside (in barycentric units) each of them is.
+        distance_outside: each one's distance to the mesh's boundary (0 inside).
+        edge: the boundary's mean edge length (NaN when every target is inside).
     """
 
     def __init__(self, body: Body, targets: np.ndarray):
@@ -110,6 +115,7 @@ class TargetInterpolator:
         if targets.ndim != 2 or targets.shape[1] != 3 or not np.all(np.isfinite(targets)):
             raise ValueError(f"targets must be a finite (k, 3) array, got shape {targets.shape}")
         self.body, self.targets = body, targets
+        self.edge = np.nan  # the boundary's mean edge length, when a target is outside
         msh, k = body.mesh, len(targets)
         n_own = msh.topology.index_map(msh.topology.dim).size_local
         geo = _compat.geometry_dofmap(msh)[:n_own]
@@ -117,26 +123,48 @@ class TargetInterpolator:
         cells = np.arange(n_own, dtype=np.int32)
 
         # candidates from the bounding box tree, decided by barycentric coordinates
+        comm = body.comm
         score = np.full(k, -np.inf)
         cell = np.full(k, -1, dtype=np.int64)
         lam = np.zeros((k, 4))
+        centroids = X[geo].mean(axis=1) if n_own > 0 else np.zeros((0, 3))
         if n_own > 0 and k > 0:
             tree = _compat.bounding_box_tree(msh, msh.topology.dim, cells)
             offsets, cand = _compat.point_collisions(tree, targets)
             pt = np.repeat(np.arange(k), np.diff(offsets))
             self._pick(pt, cand, targets, X, geo, score, cell, lam)
-            # targets in no local cell: the least-outside of the nearest cells
-            missing = np.flatnonzero(score < -INSIDE_TOL)
-            if len(missing):
-                centroids = X[geo].mean(axis=1)
-                nn = min(NEAREST_CELLS, n_own)
-                _, near = cKDTree(centroids).query(targets[missing], k=nn)
-                near = np.asarray(near).reshape(len(missing), nn)
-                self._pick(np.repeat(missing, nn), near.ravel(), targets, X, geo,
-                           score, cell, lam)
+        # targets in no cell of any rank: refused when far from the boundary, else the
+        # least-outside cell among those whose centroid is within the nearest centroid's
+        # distance plus two cell diameters, both over the whole mesh (so the candidates
+        # do not depend on the partition)
+        best_inside = np.max(np.array(comm.allgather(score)), axis=0) if k else np.zeros(0)
+        missing = np.flatnonzero(best_inside < -INSIDE_TOL)
+        self.distance_outside = np.zeros(k)
+        if len(missing):
+            d = self._distance_to_boundary(body, targets[missing])
+            self.distance_outside[missing] = d
+            far = d > FAR_OUTSIDE * self.edge
+            if far.any():
+                # extrapolation is for points a little outside (another mesh of the
+                # organ); this far, the targets are in another frame or unit
+                raise ValueError(
+                    f"{int(far.sum())} of {k} targets lie outside the mesh by more than "
+                    f"{FAR_OUTSIDE:g} edge lengths ({FAR_OUTSIDE * self.edge:.3g}; up to "
+                    f"{d.max():.3g}): are they in the model's frame and units?")
+            near = np.full(len(missing), np.inf)
+            if n_own:
+                near = cKDTree(centroids).query(targets[missing])[0]
+            comm.Allreduce(MPI.IN_PLACE, near, op=MPI.MIN)
+            radius = float(np.max(np.linalg.norm(X[geo] - centroids[:, None, :], axis=2))
+                           ) if n_own else 0.0
+            radius = comm.allreduce(radius, op=MPI.MAX)
+            if n_own:
+                balls = cKDTree(centroids).query_ball_point(targets[missing], near + 4 * radius)
+                pt = np.repeat(missing, [len(b) for b in balls])
+                cand = np.concatenate([np.asarray(b, dtype=np.int64) for b in balls])
+                self._pick(pt, cand, targets, X, geo, score, cell, lam)
 
         # one owner per target: the best score over ranks, ties to the lowest rank
-        comm = body.comm
         all_scores = np.array(comm.allgather(score))  # (ranks, k)
         owner = np.argmax(all_scores, axis=0)
         best = all_scores[owner, np.arange(k)] if k else np.zeros(0)
@@ -146,16 +174,25 @@ class TargetInterpolator:
         self._index = mine
         self._weights = lam[mine]
         self._dofs = _compat.dofmap_list(body.V)[cell[mine]]
-        self.outside = best < -INSIDE_TOL
-        self.distance_outside = np.where(self.outside, -best, 0.0)
-        far = self.distance_outside > FAR_OUTSIDE
-        if far.any():
-            # extrapolation is for points a little outside (another mesh of the organ);
-            # this far, the targets are in another frame or unit than the mesh
-            raise ValueError(
-                f"{int(far.sum())} of {k} targets lie outside the mesh by more than "
-                f"{FAR_OUTSIDE:g} cell sizes (up to {self.distance_outside.max():.3g}): are they "
-                "in the model's frame and units?")
+        self.outside = np.zeros(k, dtype=bool)
+        self.outside[missing] = True
+
+    def _distance_to_boundary(self, body: Body, points: np.ndarray) -> np.ndarray:
+        """Distances of points to the mesh's boundary (rank 0's, on every rank); sets
+        ``edge``, the boundary's mean edge length."""
+        import igl
+
+        from .zones import boundary_triangles
+
+        def compute():
+            X = np.ascontiguousarray(body.input_points, dtype=float)
+            tris = np.ascontiguousarray(boundary_triangles(body.input_cells)[0])
+            edges = np.linalg.norm(X[tris] - X[np.roll(tris, 1, axis=1)], axis=2)
+            d2 = igl.point_mesh_squared_distance(np.ascontiguousarray(points), X, tris)[0]
+            return np.sqrt(np.maximum(d2, 0.0)), float(edges.mean())
+
+        d, self.edge = on_root(body.comm, compute)
+        return d
 
     @staticmethod
     def _pick(pt, cand, targets, X, geo, score, cell, lam) -> None:

@@ -213,6 +213,24 @@ def test_targets_of_a_registration_with_a_pose_given(case, capsys, tmp_path):
     assert not (tmp_path / "r" / "tre.png").exists()  # (no --png)
 
 
+def test_springs_tuned_for_a_cloud_whose_pose_is_given(case, capsys, tmp_path):
+    """--springs auto with --rigid FILE: the synthetic cases it tunes on are aligned and
+    registered without a pose (the pose given is this cloud's, not theirs)."""
+    d, T = case["dir"], case["T"]
+    np.save(tmp_path / "t.npy", np.array(BOX) * np.array([[0.5, 0.5, 0.5], [0.7, 0.4, 0.6]]))
+    code = cli.main([str(a) for a in (
+        "register", "--mesh", case["mesh"], "--fixed", FIXED, "--loaded", LOADED, "--matching",
+        MATCHING, "--cloud", d / "moved.ply", "--young", 5000, "--rigid", d / "rigid.txt",
+        "--noise", "auto", "--targets", tmp_path / "t.npy", "--springs", "auto",
+        "--out", tmp_path / "r")])
+    assert code == 0, capsys.readouterr().err
+    sk = lr.read_result(tmp_path / "r")["report"]["springs"]
+    assert sk["tuned"] and len(sk["tuning_tre"]) >= 6
+    # a tuning case moved by this cloud's pose would be off by its 0.2 m shift
+    assert max(sk["tuning_tre"].values()) < 0.1 * np.linalg.norm(T[:3, 3]), sk["tuning_tre"]
+    assert any(np.isclose(sk["stiffness"], float(k)) for k in sk["tuning_tre"])
+
+
 def test_millimetres_from_a_scene_file(case, run_m):
     d = case["dir"]
     (d / "scene.toml").write_text(
@@ -336,6 +354,7 @@ def test_error_messages(case, run_m, capsys, tmp_path):  # (d / "m" exists: run_
     np.save(tmp_path / "flat.npy", np.zeros((4, 2)))
     np.save(tmp_path / "two.npy", np.zeros((2, 3)))
     np.save(tmp_path / "far.npy", case["points"][:3] + 100.0)  # 100 m away
+    np.save(tmp_path / "in-mm.npy", 1e3 * np.loadtxt(d / "cloud.txt", skiprows=1))
     (tmp_path / "cm.toml").write_text(f'mesh = "{mesh}"\ncloud = "{d / "cloud.txt"}"\n'
                                       'units = "cm"\nyoung = 5000\n')
     for args, words in [
@@ -393,13 +412,17 @@ def test_error_messages(case, run_m, capsys, tmp_path):  # (d / "m" exists: run_
                  tmp_path / "two.npy"], ["--targets-true", "2 points for the"]),
         (base + ["--out", tmp_path / "a", "--targets", tmp_path / "far.npy"],
          ["--targets", "outside the mesh", "frame and units"]),
+        (base + ["--out", tmp_path / "a", "--targets", d / "cloud.txt", "--targets-true",
+                 tmp_path / "in-mm.npy"], ["--targets-true", "span", "--units"]),
         (base + ["--out", tmp_path / "a", "--springs", "3"], ["--springs", "--noise"]),
-        (base + ["--out", tmp_path / "a", "--noise", "auto", "--springs", "3", "--material",
-                 "svk"], ["--springs", "linear material"]),
-        (base + ["--out", tmp_path / "a", "--noise", "auto", "--springs", "-2"],
-         ["--springs", "must be > 0"]),
-        (base + ["--out", tmp_path / "a", "--noise", "auto", "--springs", "stiff"],
-         ["--springs", "auto or a stiffness"]),
+        (base + ["--out", tmp_path / "a", "--noise", "auto", "--springs", "3"],
+         ["--springs", "--targets"]),
+        (base + ["--out", tmp_path / "a", "--noise", "auto", "--targets", d / "cloud.txt",
+                 "--springs", "3", "--material", "svk"], ["--springs", "linear material"]),
+        (base + ["--out", tmp_path / "a", "--noise", "auto", "--targets", d / "cloud.txt",
+                 "--springs", "-2"], ["--springs", "finite and > 0"]),
+        (base + ["--out", tmp_path / "a", "--noise", "auto", "--targets", d / "cloud.txt",
+                 "--springs", "stiff"], ["--springs", "auto or a stiffness"]),
     ]:
         code, err = _main(capsys, *args)
         assert code != 0, args
@@ -518,6 +541,9 @@ def test_synth_then_register_with_icp(tmp_path):
     assert rep["sparse"]["noise_estimated"] and 0.25 < rep["sparse"]["noise"] < 1.0  # mm
     assert "discrepancy" in rep["sparse"]["reason"] or "rigid" in rep["sparse"]["reason"]
     R = np.array(rep["rigid_transform"])
+    # the rigid stage's own pose is kept too (rigid_transform is refined with the load)
+    icp = np.array(rep["rigid"]["transform"])
+    assert np.allclose(icp[:3, :3].T @ icp[:3, :3], np.eye(3), atol=1e-9)
     u = meshio.read(tmp_path / "s" / "result.xdmf").point_data["elastic_displacement"]
     assert np.allclose(res["positions"], (X + u) @ R[:3, :3].T + R[:3, 3])
     # it stops at the noise, not below it

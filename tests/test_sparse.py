@@ -134,7 +134,7 @@ def test_spring_tuning_scores_each_stiffness_by_its_target_error(setting):
                                   n_targets=30) for s in (21, 22)]
     runs = []
     best, scores = sr.tune_springs(cases, rigid=False, grid=(0.3, 30.0), max_iterations=3,
-                                   callback=lambda: runs.append(1))
+                                   extend=0, callback=lambda: runs.append(1))
     assert len(runs) == 4 and set(scores) == {0.3, 30.0} and scores[best] == min(
         scores.values())
     # each score is the mean TRE of the baseline run at that stiffness, over the cases
@@ -147,6 +147,17 @@ def test_spring_tuning_scores_each_stiffness_by_its_target_error(setting):
     assert not np.isclose(scores[0.3], scores[30.0])
     with pytest.raises(ValueError, match="at least one case"):
         sr.tune_springs([])
+    with pytest.raises(ValueError, match="increasing"):
+        sr.tune_springs(cases, grid=(3.0, 1.0))
+    # a best at an end of the grid is looked past, at the grid's ratio, until it is not
+    lo = sorted(scores, key=scores.get)[0]
+    runs.clear()
+    best2, scores2 = sr.tune_springs(cases[:1], rigid=False, grid=(lo / 100, lo / 10),
+                                     max_iterations=3, extend=4, callback=lambda: runs.append(1))
+    tried = sorted(scores2)
+    assert len(tried) > 2 and len(runs) == len(tried)
+    assert np.allclose(np.diff(np.log10(tried)), 1.0)  # at the grid's ratio
+    assert tried[0] < best2 < tried[-1] or len(tried) == 6  # inside, or out of extensions
 
 
 def test_the_spring_grid_scales_with_the_tissue_and_the_point_spacing():

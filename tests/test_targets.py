@@ -64,6 +64,58 @@ def test_bad_targets_are_refused(body):
     TargetInterpolator(body, inside)
     with pytest.raises(ValueError, match="frame and units"):
         TargetInterpolator(body, 1e3 * inside)
+    # a few centimetres off (another frame): refused too, not extrapolated from a cell
+    with pytest.raises(ValueError, match="edge lengths"):
+        TargetInterpolator(body, inside + np.array([0.0, 0.0, 0.08]))
+
+
+def near_outside(body) -> np.ndarray:
+    """Points 2 to 12 mm outside the phantom's surface (its boundary edges: 7 mm)."""
+    nodes = body.zones["matching"].nodes[::4]
+    X = body.input_points[nodes]
+    out = X - body.input_points.mean(axis=0)
+    out /= np.linalg.norm(out, axis=1)[:, None]
+    return X + np.linspace(0.002, 0.012, len(X))[:, None] * out
+
+
+def quadratic(x):
+    return np.column_stack([x[:, 0] ** 2, x[:, 1] * x[:, 2], np.sin(20 * x[:, 0])])
+
+
+@pytest.mark.mpi
+def test_targets_outside_are_extrapolated_from_a_cell_the_partition_does_not_choose(
+        body, tmp_path):
+    """The least-outside cell of a target outside the mesh is chosen among the same
+    cells on any number of ranks: a non-affine field gives the same values."""
+    import shutil
+    import sys
+
+    from mpi4py import MPI
+
+    targets = near_outside(body)
+    interp = TargetInterpolator(body, targets)
+    assert interp.outside.all() and np.all(interp.distance_outside > 0)
+    assert np.all(interp.distance_outside < 2 * interp.edge)
+    values = interp.from_input_order(quadratic(body.input_points))
+    if MPI.COMM_WORLD.size > 1 or shutil.which("mpirun") is None:
+        return
+    from test_mpi import _run
+
+    np.save(tmp_path / "targets.npy", targets)
+    np.save(tmp_path / "serial.npy", values)
+    script = (
+        "import sys, numpy as np, liverreg as lr\n"
+        "from test_targets import PHANTOM, quadratic\n"
+        "from liverreg.targets import TargetInterpolator\n"
+        "body = lr.load_mesh(PHANTOM)\n"
+        f"d = {str(tmp_path)!r}\n"
+        "v = TargetInterpolator(body, np.load(d + '/targets.npy')).from_input_order("
+        "quadratic(body.input_points))\n"
+        "err = float(np.abs(v - np.load(d + '/serial.npy')).max())\n"
+        "print('max difference', err)\n"
+        "sys.exit(0 if err < 1e-12 else 1)\n")
+    proc = _run(["mpirun", "-n", "2", sys.executable, "-c", script])
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
 
 
 @pytest.mark.mpi
