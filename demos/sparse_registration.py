@@ -118,24 +118,27 @@ if not args.quick:
 (out / "tre.json").write_text(json.dumps(summary, indent=1))
 
 # %% [markdown]
-# Optional picture (only when matplotlib is importable): the TRE of every target,
-# rigid-only against rigid + elastic.
+# Pictures (only when matplotlib is importable): each method's distribution of the
+# targets' errors, and each target's error against the best baseline's. From the
+# command line, `liverreg register ... --targets T --targets-true TT --png` draws
+# the same (`tre.png`), with `--springs` for the fictive-spring baseline too.
 
 # %%
 try:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib  # noqa: F401
 except ImportError:
-    plt = None
-if plt is not None:
-    fig, ax = plt.subplots(figsize=(4, 4))
-    ax.scatter(e_rigid.errors * 1e3, e_el.errors * 1e3, s=8)
-    m = 1e3 * max(e_rigid.max, e_el.max)
-    ax.plot([0, m], [0, m], "k--", lw=0.8)
-    ax.set_xlabel("rigid only: TRE (mm)")
-    ax.set_ylabel("rigid + elastic: TRE (mm)")
-    fig.tight_layout()
-    fig.savefig(out / "sparse_registration.png", dpi=120)
-    print(f"wrote {out / 'sparse_registration.png'}")
+    matplotlib = None
+if matplotlib is not None:
+    from liverreg import plots
+
+    pics = [plots.plot_target_errors(
+        out / "sparse_registration.png",
+        {"rigid ICP only": 1e3 * e_rigid.errors, "rigid + elastic": 1e3 * e_el.errors},
+        unit="mm", title=f"misaligned cloud, {len(case.targets)} targets")]
+    aligned_errors = {"rigid ICP only": 1e3 * e_rigid_a.errors,
+                      "elastic, discrepancy stop": 1e3 * e_el_a.errors}
+    if not args.quick:
+        aligned_errors["elastic, cross-validated stop"] = 1e3 * e_cv.errors
+    pics.append(plots.plot_target_errors(out / "sparse_aligned.png", aligned_errors, unit="mm",
+                                         title="aligned cloud (a tracked camera)"))
+    print("wrote " + ", ".join(str(p) for p in pics))

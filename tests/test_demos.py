@@ -47,7 +47,8 @@ def test_force_demos(tmp_path):
 def test_sparse_and_forward_demos(tmp_path):
     proc = _demo(tmp_path, "sparse", "forward")
     assert "rigid ICP only: TRE" in proc.stdout and "rigid + elastic: TRE" in proc.stdout
-    assert (tmp_path / "sparse" / "sparse_registration.png").stat().st_size > 0
+    for png in ("sparse_registration.png", "sparse_aligned.png"):
+        assert (tmp_path / "sparse" / png).stat().st_size > 0
     e = json.loads((tmp_path / "sparse" / "tre.json").read_text())["tre_mean_m"]
     # aligned, the elastic stage beats rigid-only; misaligned, not worse on this case
     # (with dolfinx 0.5 it goes on and gains; 0.9 draws another case from the seed, on
