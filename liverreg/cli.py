@@ -645,8 +645,11 @@ SPRING_TUNING_SEEDS = (9001, 9002)
 
 
 def _span(points: np.ndarray) -> float:
-    """The diagonal of the points' bounding box."""
-    return float(np.linalg.norm(np.ptp(points, axis=0))) if len(points) else 0.0
+    """How far the points spread: their RMS distance to their centroid (the same after a
+    rigid motion, as a bounding box's diagonal is not)."""
+    if not len(points):
+        return 0.0
+    return float(np.sqrt(np.mean(np.sum((points - points.mean(axis=0)) ** 2, axis=1))))
 
 
 def _read_points(option: str, path: str, st: Settings) -> np.ndarray:
@@ -673,9 +676,10 @@ class TargetReport:
     Built from the files alone (read before the mesh: a bad file is said at once);
     `locate` then finds them in the body, before the registration runs."""
 
-    #: a truth spanning this many times more (or less) than the targets is in other units
-    #: (a deformation does not change an organ's extent tenfold)
-    SPAN_RATIO = 10.0
+    #: a truth spreading this many times more (or less) than the targets is in other
+    #: units (a rigid motion keeps their spread, a deformation changes it by a fraction;
+    #: cm for mm is 10 times)
+    SPAN_RATIO = 3.0
     #: targets spanning less than this fraction of the body are worth a look (m as mm?)
     SMALL_SPAN = 1e-2
 
@@ -692,9 +696,10 @@ class TargetReport:
             a, b = _span(self.targets), _span(self.truth)
             if len(self.targets) > 1 and a > 0 and not (
                     1 / self.SPAN_RATIO <= b / a <= self.SPAN_RATIO):
-                raise CLIError(f"--targets-true {st.targets_true}: its points span {b / a:.3g} "
-                               f"times what those of --targets {st.targets} do: the same "
-                               f"targets, both in --units ({st.units})?")
+                raise CLIError(f"--targets-true {st.targets_true}: its points spread {b / a:.3g} "
+                               f"times as far as those of --targets {st.targets} (RMS distance "
+                               f"to their centroid): the same targets, both in --units "
+                               f"({st.units})?")
         self.interp = None
         self.positions: dict[str, np.ndarray] = {}  # method -> (k, 3), cloud frame, metres
         #: "rigid" is the rigid stage's own fit (icp), or the pose given (a file)
@@ -721,8 +726,9 @@ class TargetReport:
                         self.interp.edge / u, st.units)
         size = body_size(body.input_points)
         if k >= 3 and _span(self.targets) < self.SMALL_SPAN * size:
-            log.warning("--targets: the %d targets span %.3g %s, %.2g of the body's size: "
-                        "if they are to spread over the organ, are they in --units (%s)?", k,
+            log.warning("--targets: the %d targets spread over %.3g %s (RMS distance to "
+                        "their centroid), %.2g of the body's size: if they are to spread over "
+                        "the organ, are they in --units (%s)?", k,
                         _span(self.targets) / u, st.units, _span(self.targets) / size,
                         st.units)
 
@@ -826,20 +832,23 @@ def _spring_baseline(st: Settings, sr, raw: np.ndarray, rigid, noise: float | No
     result and what report.json says of it.
 
     ``auto`` tunes the stiffness on synthetic cases made like the cloud: its noise level
-    (estimated when none was used, ``--noise cv``) and point spacing, misaligned when
-    the pose is fitted (``--rigid icp``), else aligned and registered without a pose
-    (a given pose is the cloud's, not theirs)."""
+    (estimated when none was used, ``--noise cv``) and point spacing (`point_spacing`:
+    the grid is `spring_grid` at it), misaligned when the pose is fitted (``--rigid
+    icp``), else aligned and registered without a pose (a given pose is the cloud's,
+    not theirs)."""
     from liverreg import sparse
 
     k, scores, t0 = st.spring_stiffness, None, time.perf_counter()
-    t_tuning = 0.0
+    t_tuning, s = 0.0, st.length_scale
     if k == "auto":
         from liverreg import synthetic
 
-        spacing = sparse.point_spacing(raw)
-        if noise is None:
-            noise = sparse.estimate_noise(raw)
+        with _context("--springs auto"):
+            spacing = sparse.point_spacing(raw)
+            if noise is None:
+                noise = sparse.estimate_noise(raw)
         fitted = rigid is True  # (the cases' own pose: a given one is this cloud's)
+        grid = sparse.spring_grid(sr.material.E, spacing)
         cases = []
         with _context("--springs auto (its synthetic cases)"):
             for j, seed in enumerate(SPRING_TUNING_SEEDS):
@@ -847,20 +856,20 @@ def _spring_baseline(st: Settings, sr, raw: np.ndarray, rigid, noise: float | No
                     sr.body, sr.material, seed, coverage=synthetic.COVERAGE_BANDS[j % 3],
                     noise=noise, misalign=fitted, density=1.0 / spacing**2,
                     model=sr.model))
-            bar = _progress(len(cases) * len(sparse.SPRING_GRID), "--springs auto", st)
+            bar = _progress(len(cases) * len(grid), "--springs auto", st)
             try:
                 k, scores = sr.tune_springs(
-                    cases, rigid=fitted, callback=None if bar is None else lambda: bar.update(1))
+                    cases, rigid=fitted, grid=grid,
+                    callback=None if bar is None else lambda: bar.update(1))
             finally:
                 if bar is not None:
                     bar.close()
-        log.info("--springs auto: %.3g N/m per point (mean target error per stiffness: %s)",
-                 k, scores)
+        log.info("--springs auto: %.3g N/m per point (mean target error per stiffness, %s: "
+                 "%s)", k, st.units, {f"{kk:.3g}": round(v / s, 4) for kk, v in scores.items()})
         t_tuning = time.perf_counter() - t0
     with _context("--springs"):
         res = sr.spring_baseline(raw, k, rigid=rigid, max_iterations=sparse.SPRING_UPDATES,
                                  tol=sparse.SPRING_TOL)
-    s = st.length_scale
     info = {"stiffness": float(k), "tuned": scores is not None,
             "tuning_seeds": list(SPRING_TUNING_SEEDS) if scores is not None else None,
             "tuning_tre": ({f"{kk:.6g}": v / s for kk, v in scores.items()}
@@ -991,11 +1000,17 @@ def _register_sparse(st, body, tets, model, control, tmp, targets=None) -> int:
         if rigid is not False:  # the rigid stage's own pose (icp), or the one given
             targets.add("rigid", sp.rigid.matrix if sp.rigid is not None else rigid)
     if st.spring_stiffness is not None:
-        springs, info = _spring_baseline(st, sr, raw, rigid, sp.noise)
-        extra["springs"] = info
-        if targets is not None:
-            targets.springs = info
-            targets.add("springs", springs.transform, springs.displacement)
+        try:
+            springs, info = _spring_baseline(st, sr, raw, rigid, sp.noise)
+        except CLIError as e:
+            # the registration is done: a baseline that cannot run is left out, said
+            log.warning("--springs: the baseline is left out (%s)", e)
+            extra["springs"] = {"error": str(e)}
+        else:
+            extra["springs"] = info
+            if targets is not None:
+                targets.springs = info
+                targets.add("springs", springs.transform, springs.displacement)
     if targets is not None:
         targets.add("optimal-control", sp.transform, sp.displacement)
         extra["targets"] = targets.report()
@@ -1018,7 +1033,7 @@ def _register_sparse(st, body, tets, model, control, tmp, targets=None) -> int:
                else "  ") + f"stop: {sp.reason}")
         print(f"  force [{f[0]:.4g} {f[1]:.4g} {f[2]:.4g}] N, {sp.iterations} iterations, "
               f"{sp.time:.2f} s; results in {st.out}/")
-        if "springs" in extra:
+        if "springs" in extra and "error" not in extra["springs"]:
             sk = extra["springs"]
             print(f"  springs: {sk['stiffness']:.3g} N/m per point"
                   + (f" (tuned on 2 synthetic cases of this mesh in {sk['tuning_s']:.1f} s)"

@@ -6,7 +6,8 @@
 * `plot_convergence`: objective and projected-gradient norm per iteration;
 * `plot_forces`: force components over the steps of a sequence, with the truth;
 * `plot_target_errors`: the target registration errors of several methods side by
-  side: their distributions, and each target's error against the first method's.
+  side: their distributions, and each target's error by the last method against
+  the one of least mean error among the others.
 
 Lengths are drawn in whatever unit the arrays are given in (``unit`` labels them).
 """

@@ -65,6 +65,7 @@ closest points are taken again, and so on until the surface stops moving.
 
 from __future__ import annotations
 
+import logging
 import numbers
 import os
 import time
@@ -93,6 +94,8 @@ from .synthetic import sample_on_triangles, triangle_areas
 from .targets import TargetInterpolator
 from .zones import boundary_triangles, outward_normals
 
+log = logging.getLogger(__name__)
+
 #: Discrepancy-principle factor: stop at RMS distance <= TAU * sigma.
 TAU = 1.15
 #: Iterations of the elastic stage when no stop comes first: the time budget of an
@@ -120,6 +123,8 @@ SPRING_REFERENCE = (20e3, 0.005)
 #: The spring baseline's closest-point updates at most, and its stop (the surface moves
 #: by less than this fraction of its largest displacement), as the benchmark runs it.
 SPRING_UPDATES, SPRING_TOL = 15, 1e-2
+#: Neighbours of the density estimate of `point_spacing`.
+SPACING_NEIGHBOURS = 8
 
 
 class ResidualWhiteness:
@@ -1138,13 +1143,19 @@ class SparseRegistration:
 
         for k in grid:
             score(k)
-        ratio = grid[-1] / grid[-2] if len(grid) > 1 else 10.0
-        for _ in range(int(extend)):
-            best, tried = min(scores, key=scores.get), sorted(scores)
-            if len(tried) < 2 or tried[0] < best < tried[-1]:
-                break
-            score(best * ratio if best == tried[-1] else best / ratio)
-        return min(scores, key=scores.get), dict(sorted(scores.items()))
+        best = min(scores, key=scores.get)
+        if len(grid) > 1:  # (a single stiffness is a choice, not a search)
+            ratio = grid[-1] / grid[-2]
+            for _ in range(int(extend)):
+                if min(scores) < best < max(scores):
+                    break
+                score(best * ratio if best == max(scores) else best / ratio)
+                best = min(scores, key=scores.get)
+            if not min(scores) < best < max(scores):
+                log.warning("the spring stiffness with the least target error, %.3g N/m per "
+                            "point, is at an end of those tried (%.3g to %.3g): the best may "
+                            "lie beyond", best, min(scores), max(scores))
+        return best, dict(sorted(scores.items()))
 
     def _stiffness(self) -> PETSc.Mat:
         """The model's stiffness matrix K with its fixed rows (`ForwardModel.stiffness`),
@@ -1168,14 +1179,22 @@ class SparseRegistration:
         return self._spring_ksp
 
 
-def point_spacing(cloud: np.ndarray) -> float:
-    """The spacing of a cloud's points: 1 / sqrt(points per unit area) for points drawn
-    uniformly by area, which is twice their mean nearest-neighbour distance (m)."""
-    cloud = np.asarray(cloud, dtype=float)
-    if len(cloud) < 2:
-        raise ValueError("the spacing of a cloud needs at least 2 points")
-    d, _ = cKDTree(cloud).query(cloud, k=2)
-    return 2.0 * float(np.mean(d[:, 1]))
+def point_spacing(cloud: np.ndarray, k: int = SPACING_NEIGHBOURS) -> float:
+    """The spacing 1 / sqrt(rho) of a cloud's points on the surface, rho the points per
+    unit area: rho = (k - 1/3) / (pi median(r_k^2)), r_k the distance of a point to its
+    k-th nearest other point, whose pi rho r_k^2 is Gamma(k)-distributed, of median
+    about k - 1/3, for points drawn uniformly by area (a median: robust to a patch's
+    border); about 10 % low on a square grid; duplicates counted once.
+
+    Raises:
+        ValueError: fewer than k + 1 distinct points.
+    """
+    cloud = np.unique(np.asarray(cloud, dtype=float), axis=0)
+    if len(cloud) < k + 1:
+        raise ValueError(f"the spacing of a cloud needs at least {k + 1} distinct points, "
+                         f"got {len(cloud)}")
+    r = cKDTree(cloud).query(cloud, k=k + 1)[0][:, k]
+    return float(np.sqrt(np.pi * np.median(r**2) / (k - 1.0 / 3.0)))
 
 
 def spring_grid(young: float, spacing: float) -> tuple[float, ...]:

@@ -10,13 +10,15 @@ displacement interpolated in the tetrahedron that contains ``x``:
   it best (largest smallest barycentric coordinate; ties to the lowest rank);
 * a target outside the mesh (a point near the surface of another mesh of the
   same organ, a little outside this one) is given the cell it is least outside
-  of among the cells whose centroids lie within the nearest centroid's distance
-  plus two cell diameters (a set defined over the whole mesh, so the answer does
-  not depend on the partition), and the affine field of that cell is
-  extrapolated: exact for an affine displacement, and within a cell size of the
-  surface it is as good as the closest-point value; a target farther from the
-  mesh's boundary than `FAR_OUTSIDE` mean boundary edges is refused (another
-  frame or unit, not another mesh);
+  of among the cells within its nearest centroid's distance plus four times the
+  largest centroid-to-vertex distance of its `NEAR_CELLS` nearest cells (at least
+  two of their diameters; a set defined over the whole mesh, so the answer does
+  not depend on the partition), and the affine field of
+  that cell is extrapolated: exact for an affine displacement, and within a cell
+  size of the surface it is as good as the closest-point value; a target farther
+  from the mesh's boundary than `FAR_OUTSIDE` mean boundary edges (or
+  `FAR_OUTSIDE_BODY` of the body's size, if more) is refused (another frame or
+  unit, not another mesh);
 * the values are gathered, so every rank gets every target, in the given order.
 """
 
@@ -26,7 +28,6 @@ from dataclasses import dataclass
 
 import numpy as np
 from dolfinx import fem
-from mpi4py import MPI
 from scipy.spatial import cKDTree
 
 from . import _compat
@@ -35,10 +36,19 @@ from .mesh import Body
 
 #: A point is inside a cell when its smallest barycentric coordinate is above -INSIDE_TOL.
 INSIDE_TOL = 1e-10
-#: Farthest a target may lie outside the mesh, in mean edge lengths of its boundary:
-#: beyond, it is refused, not extrapolated (another mesh of the same organ differs
-#: from this one by a fraction of an edge; two edges out is no longer the organ).
+#: Farthest a target may lie outside the mesh: this many mean edge lengths of its
+#: boundary, or `FAR_OUTSIDE_BODY` of the body's size if more; beyond, it is refused,
+#: not extrapolated. Another mesh or segmentation of the same organ differs from this
+#: one by a fraction of an edge or a few millimetres; a target in another unit or
+#: frame is off by far more.
 FAR_OUTSIDE = 2.0
+FAR_OUTSIDE_BODY = 0.05
+#: A target outside the mesh is given the least-outside cell among those within its
+#: nearest centroid's distance plus 4 times the largest centroid-to-vertex distance of
+#: its NEAR_CELLS nearest cells (over the whole mesh).
+NEAR_CELLS = 8
+#: (target, cell) pairs tested at once (memory: about 0.3 kB each)
+PICK_CHUNK = 50_000
 
 
 def barycentric_tet(points: np.ndarray, vertices: np.ndarray) -> np.ndarray:
@@ -115,7 +125,9 @@ class TargetInterpolator:
         if targets.ndim != 2 or targets.shape[1] != 3 or not np.all(np.isfinite(targets)):
             raise ValueError(f"targets must be a finite (k, 3) array, got shape {targets.shape}")
         self.body, self.targets = body, targets
-        self.edge = np.nan  # the boundary's mean edge length, when a target is outside
+        # the boundary's mean edge length and the body's size (bounding-box diagonal),
+        # when a target is outside
+        self.edge = self.size = np.nan
         msh, k = body.mesh, len(targets)
         n_own = msh.topology.index_map(msh.topology.dim).size_local
         geo = _compat.geometry_dofmap(msh)[:n_own]
@@ -134,32 +146,42 @@ class TargetInterpolator:
             pt = np.repeat(np.arange(k), np.diff(offsets))
             self._pick(pt, cand, targets, X, geo, score, cell, lam)
         # targets in no cell of any rank: refused when far from the boundary, else the
-        # least-outside cell among those whose centroid is within the nearest centroid's
-        # distance plus two cell diameters, both over the whole mesh (so the candidates
-        # do not depend on the partition)
+        # least-outside cell among those whose centroid is within the reach of the
+        # module doc, over the whole mesh (so the candidates do not depend on the
+        # partition)
         best_inside = np.max(np.array(comm.allgather(score)), axis=0) if k else np.zeros(0)
         missing = np.flatnonzero(best_inside < -INSIDE_TOL)
         self.distance_outside = np.zeros(k)
         if len(missing):
             d = self._distance_to_boundary(body, targets[missing])
             self.distance_outside[missing] = d
-            far = d > FAR_OUTSIDE * self.edge
+            limit = max(FAR_OUTSIDE * self.edge, FAR_OUTSIDE_BODY * self.size)
+            far = d > limit
             if far.any():
                 # extrapolation is for points a little outside (another mesh of the
                 # organ); this far, the targets are in another frame or unit
                 raise ValueError(
                     f"{int(far.sum())} of {k} targets lie outside the mesh by more than "
-                    f"{FAR_OUTSIDE:g} edge lengths ({FAR_OUTSIDE * self.edge:.3g}; up to "
-                    f"{d.max():.3g}): are they in the model's frame and units?")
-            near = np.full(len(missing), np.inf)
+                    f"{limit:.3g} m (the larger of {FAR_OUTSIDE:g} boundary edges and "
+                    f"{FAR_OUTSIDE_BODY:.0%} of the body's size; up to {d.max():.3g} m): are "
+                    "they in the model's frame and units?")
+            # the nearest centroids over every rank (distance, and the cell's radius:
+            # its centroid's largest distance to a vertex)
+            m, kk = len(missing), min(NEAR_CELLS, n_own)
+            dist, rad = np.zeros((m, 0)), np.zeros((m, 0))
+            if kk:
+                dist, idx = cKDTree(centroids).query(targets[missing], k=kk)
+                dist, idx = dist.reshape(m, kk), idx.reshape(m, kk)
+                rad = np.max(np.linalg.norm(X[geo[idx]] - centroids[idx][:, :, None, :],
+                                            axis=3), axis=2)
+            pairs = comm.allgather((dist, rad))
+            dist = np.hstack([a for a, _ in pairs])
+            rad = np.hstack([b for _, b in pairs])
+            order = np.argsort(dist, axis=1, kind="stable")[:, :NEAR_CELLS]
+            rows = np.arange(m)[:, None]
+            reach = dist[rows, order][:, 0] + 4.0 * rad[rows, order].max(axis=1)
             if n_own:
-                near = cKDTree(centroids).query(targets[missing])[0]
-            comm.Allreduce(MPI.IN_PLACE, near, op=MPI.MIN)
-            radius = float(np.max(np.linalg.norm(X[geo] - centroids[:, None, :], axis=2))
-                           ) if n_own else 0.0
-            radius = comm.allreduce(radius, op=MPI.MAX)
-            if n_own:
-                balls = cKDTree(centroids).query_ball_point(targets[missing], near + 4 * radius)
+                balls = cKDTree(centroids).query_ball_point(targets[missing], reach)
                 pt = np.repeat(missing, [len(b) for b in balls])
                 cand = np.concatenate([np.asarray(b, dtype=np.int64) for b in balls])
                 self._pick(pt, cand, targets, X, geo, score, cell, lam)
@@ -179,7 +201,7 @@ class TargetInterpolator:
 
     def _distance_to_boundary(self, body: Body, points: np.ndarray) -> np.ndarray:
         """Distances of points to the mesh's boundary (rank 0's, on every rank); sets
-        ``edge``, the boundary's mean edge length."""
+        ``edge``, the boundary's mean edge length, and ``size``, the body's."""
         import igl
 
         from .zones import boundary_triangles
@@ -192,20 +214,22 @@ class TargetInterpolator:
             return np.sqrt(np.maximum(d2, 0.0)), float(edges.mean())
 
         d, self.edge = on_root(body.comm, compute)
+        self.size = float(np.linalg.norm(np.ptp(body.input_points, axis=0)))
         return d
 
     @staticmethod
     def _pick(pt, cand, targets, X, geo, score, cell, lam) -> None:
-        """Keep, for each point, the candidate cell with the best smallest barycentric."""
-        if len(pt) == 0:
-            return
-        b = barycentric_tet(targets[pt], X[geo[cand]])
-        s = b.min(axis=1)
-        best = _best_per_point(pt, s, len(targets))
-        has = np.flatnonzero(best >= 0)
-        better = has[s[best[has]] > score[has]]
-        j = best[better]
-        score[better], cell[better], lam[better] = s[j], cand[j], b[j]
+        """Keep, for each point, the candidate cell with the best smallest barycentric
+        (in chunks of `PICK_CHUNK` pairs: a target outside has hundreds of candidates)."""
+        for i in range(0, len(pt), PICK_CHUNK):
+            p, c = pt[i:i + PICK_CHUNK], cand[i:i + PICK_CHUNK]
+            b = barycentric_tet(targets[p], X[geo[c]])
+            s = b.min(axis=1)
+            best = _best_per_point(p, s, len(targets))
+            has = np.flatnonzero(best >= 0)
+            better = has[s[best[has]] > score[has]]
+            j = best[better]
+            score[better], cell[better], lam[better] = s[j], c[j], b[j]
 
     def __call__(self, values) -> np.ndarray:
         """The field at the targets, (k, c), on every rank.

@@ -225,10 +225,26 @@ def test_springs_tuned_for_a_cloud_whose_pose_is_given(case, capsys, tmp_path):
         "--out", tmp_path / "r")])
     assert code == 0, capsys.readouterr().err
     sk = lr.read_result(tmp_path / "r")["report"]["springs"]
-    assert sk["tuned"] and len(sk["tuning_tre"]) >= 6
+    assert sk["tuned"]
     # a tuning case moved by this cloud's pose would be off by its 0.2 m shift
     assert max(sk["tuning_tre"].values()) < 0.1 * np.linalg.norm(T[:3, 3]), sk["tuning_tre"]
-    assert any(np.isclose(sk["stiffness"], float(k)) for k in sk["tuning_tre"])
+    # the stiffness used is the one of least target error on them
+    best = min(sk["tuning_tre"], key=sk["tuning_tre"].get)
+    assert np.isclose(sk["stiffness"], float(best), rtol=1e-5), sk
+    # a baseline that cannot run (a cloud too sparse for a density) is left out, said;
+    # the registration is kept
+    moved = lr.read_cloud(d / "moved.ply")
+    np.save(tmp_path / "six.npy", moved[:: max(len(moved) // 6, 1)][:6])
+    code = cli.main([str(a) for a in (
+        "register", "--mesh", case["mesh"], "--fixed", FIXED, "--loaded", LOADED, "--matching",
+        MATCHING, "--cloud", tmp_path / "six.npy", "--young", 5000, "--rigid", d / "rigid.txt",
+        "--noise", 1e-4, "--targets", tmp_path / "t.npy", "--springs", "auto",
+        "--out", tmp_path / "six")])
+    err = capsys.readouterr().err
+    assert code == 0, err
+    rep = lr.read_result(tmp_path / "six")["report"]
+    assert "distinct points" in rep["springs"]["error"] and "left out" in err
+    assert "springs" not in rep["targets"]["files"]
 
 
 def test_millimetres_from_a_scene_file(case, run_m):
@@ -413,7 +429,7 @@ def test_error_messages(case, run_m, capsys, tmp_path):  # (d / "m" exists: run_
         (base + ["--out", tmp_path / "a", "--targets", tmp_path / "far.npy"],
          ["--targets", "outside the mesh", "frame and units"]),
         (base + ["--out", tmp_path / "a", "--targets", d / "cloud.txt", "--targets-true",
-                 tmp_path / "in-mm.npy"], ["--targets-true", "span", "--units"]),
+                 tmp_path / "in-mm.npy"], ["--targets-true", "spread", "--units"]),
         (base + ["--out", tmp_path / "a", "--springs", "3"], ["--springs", "--noise"]),
         (base + ["--out", tmp_path / "a", "--noise", "auto", "--springs", "3"],
          ["--springs", "--targets"]),

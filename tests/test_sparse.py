@@ -149,15 +149,35 @@ def test_spring_tuning_scores_each_stiffness_by_its_target_error(setting):
         sr.tune_springs([])
     with pytest.raises(ValueError, match="increasing"):
         sr.tune_springs(cases, grid=(3.0, 1.0))
-    # a best at an end of the grid is looked past, at the grid's ratio, until it is not
-    lo = sorted(scores, key=scores.get)[0]
-    runs.clear()
-    best2, scores2 = sr.tune_springs(cases[:1], rigid=False, grid=(lo / 100, lo / 10),
-                                     max_iterations=3, extend=4, callback=lambda: runs.append(1))
-    tried = sorted(scores2)
-    assert len(tried) > 2 and len(runs) == len(tried)
-    assert np.allclose(np.diff(np.log10(tried)), 1.0)  # at the grid's ratio
-    assert tried[0] < best2 < tried[-1] or len(tried) == 6  # inside, or out of extensions
+
+
+def test_spring_tuning_looks_past_an_end_of_the_grid(setting, monkeypatch, caplog):
+    """A best at an end of the grid is looked past, at the grid's ratio, until it is
+    inside what was tried (or the extensions run out, with a warning): on a baseline
+    whose target error is |log10 k - 1| + 0.1 mm, best at k = 10."""
+    from types import SimpleNamespace
+
+    gen, gm, sr = setting
+    case = generate_sparse_case(gen, MATERIAL, seed=21, coverage=(0.36, 0.44), model=gm,
+                                n_targets=5)
+
+    def fake(cloud, stiffness, **kw):
+        off = 1e-3 * (abs(np.log10(stiffness) - 1.0) + 0.1)
+        return SimpleNamespace(map=lambda ti: case.targets_true + np.array([off, 0, 0]))
+
+    monkeypatch.setattr(sr, "spring_baseline", fake)
+    for grid, extend, tried, best in [
+            ((0.01, 0.1), 4, [0.01, 0.1, 1.0, 10.0, 100.0], 10.0),  # upwards, then inside
+            ((100.0, 1000.0), 4, [1.0, 10.0, 100.0, 1000.0], 10.0),  # downwards
+            ((0.01, 0.1), 2, [0.01, 0.1, 1.0, 10.0], 10.0),  # out of extensions: at the end
+            ((1.0, 10.0, 100.0), 4, [1.0, 10.0, 100.0], 10.0),  # inside: nothing more
+            ((0.01, 0.1), 0, [0.01, 0.1], 0.1)]:
+        caplog.clear()
+        k, scores = sr.tune_springs([case], rigid=False, grid=grid, extend=extend)
+        assert np.allclose(sorted(scores), tried) and np.isclose(k, best), (grid, scores)
+        assert np.isclose(scores[k], 1e-3 * (abs(np.log10(k) - 1.0) + 0.1))
+        at_end = not min(scores) < k < max(scores)
+        assert at_end == ("at an end" in caplog.text), (grid, caplog.text)
 
 
 def test_the_spring_grid_scales_with_the_tissue_and_the_point_spacing():
@@ -165,14 +185,21 @@ def test_the_spring_grid_scales_with_the_tissue_and_the_point_spacing():
 
     assert np.allclose(spring_grid(20e3, 0.005), SPRING_GRID)
     assert np.allclose(spring_grid(40e3, 0.01), 4 * np.array(SPRING_GRID))
-    # points uniform by area at a density rho are 1 / sqrt(rho) apart
+    # points uniform by area at a density rho are 1 / sqrt(rho) apart, on a grid too,
+    # turned in space, and duplicates count once
     rng = np.random.default_rng(0)
     rho = 4e4  # per m^2: 5 mm
     xy = rng.uniform(0, 0.3, size=(int(rho * 0.09), 2))
     plane = np.column_stack([xy, np.zeros(len(xy))])
     assert abs(point_spacing(plane) / 0.005 - 1) < 0.05
-    with pytest.raises(ValueError, match="at least 2"):
-        point_spacing(plane[:1])
+    g = np.arange(0, 0.2, 0.005)
+    grid = np.column_stack([np.repeat(g, len(g)), np.tile(g, len(g)), np.zeros(len(g)**2)])
+    c, s_ = np.cos(0.7), np.sin(0.7)
+    grid = grid @ np.array([[1, 0, 0], [0, c, -s_], [0, s_, c]]).T
+    assert abs(point_spacing(grid) / 0.005 - 1) < 0.12
+    assert point_spacing(np.vstack([grid, grid[::3]])) == point_spacing(grid)
+    with pytest.raises(ValueError, match="at least 9 distinct"):
+        point_spacing(np.repeat(plane[:5], 3, axis=0))
 
 
 @pytest.mark.parametrize("weighted", [False, True])

@@ -65,7 +65,7 @@ def test_bad_targets_are_refused(body):
     with pytest.raises(ValueError, match="frame and units"):
         TargetInterpolator(body, 1e3 * inside)
     # a few centimetres off (another frame): refused too, not extrapolated from a cell
-    with pytest.raises(ValueError, match="edge lengths"):
+    with pytest.raises(ValueError, match="boundary edges"):
         TargetInterpolator(body, inside + np.array([0.0, 0.0, 0.08]))
 
 
