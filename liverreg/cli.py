@@ -1003,7 +1003,11 @@ def _register_sparse(st, body, tets, model, control, tmp, targets=None) -> int:
         try:
             springs, info = _spring_baseline(st, sr, raw, rigid, sp.noise)
         except CLIError as e:
-            # the registration is done: a baseline that cannot run is left out, said
+            # the registration is done: a baseline that cannot run is left out, said (in
+            # serial: under MPI an error may be one rank's, and the others wait for it
+            # in a collective call, so it ends the run as any error does)
+            if comm.size > 1:
+                raise
             log.warning("--springs: the baseline is left out (%s)", e)
             extra["springs"] = {"error": str(e)}
         else:

@@ -1183,8 +1183,11 @@ def point_spacing(cloud: np.ndarray, k: int = SPACING_NEIGHBOURS) -> float:
     """The spacing 1 / sqrt(rho) of a cloud's points on the surface, rho the points per
     unit area: rho = (k - 1/3) / (pi median(r_k^2)), r_k the distance of a point to its
     k-th nearest other point, whose pi rho r_k^2 is Gamma(k)-distributed, of median
-    about k - 1/3, for points drawn uniformly by area (a median: robust to a patch's
-    border); about 10 % low on a square grid; duplicates counted once.
+    about k - 1/3, for points drawn uniformly by area; about 10 % low on a square
+    grid; exact duplicates counted once. The points near a patch's border see fewer
+    neighbours: measured on uniform points in a square, the estimate is 1.26 times the
+    spacing for 20 points, 1.08 for 100, 1.04 for 300, 1.02 for 1000 (a cloud's few
+    hundred: within a few per cent).
 
     Raises:
         ValueError: fewer than k + 1 distinct points.

@@ -117,7 +117,8 @@ class TargetInterpolator:
     Attributes:
         outside: boolean mask of the targets that no cell contains (extrapolated).
         distance_outside: each one's distance to the mesh's boundary (0 inside).
-        edge: the boundary's mean edge length (NaN when every target is inside).
+        edge, size: the boundary's mean edge length and the body's bounding-box
+            diagonal (NaN when every target is inside).
     """
 
     def __init__(self, body: Body, targets: np.ndarray):
