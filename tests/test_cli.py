@@ -517,6 +517,26 @@ def test_readme_command_line(data_dir, tmp_path):
         < 0.15
 
 
+def test_readme_sparse_command_line(tmp_path):
+    """The README's sparse-data example runs as written and compares what it says."""
+    import re
+
+    text = (ROOT / "README.md").read_text()
+    block = next(b for b in re.findall(r"```sh\n(.*?)```", text, flags=re.S)
+                 if "--targets-true" in b)
+    script = block.replace("meshes/phantom.msh", str(ROOT / "meshes" / "phantom.msh"))
+    env = dict(os.environ)
+    env["PATH"] = str(Path(sys.executable).parent) + os.pathsep + env.get("PATH", "")
+    proc = subprocess.run(["bash", "-e", "-c", script], capture_output=True, text=True,
+                          env=env, cwd=tmp_path, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    header = (tmp_path / "reg" / "tre.csv").read_text().splitlines()[0]
+    assert header == "target,none,rigid,springs,optimal_control"
+    for label in ("no registration", "rigid fit alone", "fictive springs", "optimal control"):
+        assert label in proc.stdout
+    assert (tmp_path / "reg" / "tre.png").stat().st_size > 0
+
+
 def test_synth_then_register_with_icp(tmp_path):
     pytest.importorskip("liverreg.synthetic", reason="liverreg.synthetic (issue 8) not here")
     from liverreg.synthetic import SparseCase
