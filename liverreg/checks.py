@@ -43,6 +43,15 @@ def body_size(points: np.ndarray) -> float:
     return float(np.linalg.norm(points.max(axis=0) - points.min(axis=0)))
 
 
+def spread(points: np.ndarray) -> float:
+    """RMS distance of points to their centroid (m; unchanged by a rigid motion, as a
+    bounding box's diagonal is not)."""
+    points = np.asarray(points, dtype=float)
+    if not len(points):
+        return 0.0
+    return float(np.sqrt(np.mean(np.sum((points - points.mean(axis=0)) ** 2, axis=1))))
+
+
 def triangle_reach(points: np.ndarray, triangles: np.ndarray) -> float:
     """How far a point of a triangle can be from the triangle's centroid, at most (m)."""
     t = points[triangles]
@@ -101,8 +110,7 @@ def check_cloud(cloud: np.ndarray, surface_points: np.ndarray, triangles: np.nda
     if not reach_out <= FAR_COORDINATES * size:
         raise CloudError(f"{name} has coordinates up to {reach_out:.3g} m from the surface's "
                          f"centre, on a body of {size:.3g} m: no cloud of this body")
-    extent = np.sqrt(np.mean(np.sum((distinct - distinct.mean(axis=0)) ** 2, axis=1)))
-    surf_extent = np.sqrt(np.mean(np.sum((surf - surf.mean(axis=0)) ** 2, axis=1)))
+    extent, surf_extent = spread(distinct), spread(surf)
     ratio = extent / surf_extent if surf_extent > 0 else np.inf
     # a partial cloud is smaller than the surface (a tool's patch, a tenth of it or
     # less), never much larger: only a far smaller one means other units

@@ -644,14 +644,6 @@ TARGET_METHODS = {"none": "no registration", "rigid": "rigid fit alone",
 SPRING_TUNING_SEEDS = (9001, 9002)
 
 
-def _span(points: np.ndarray) -> float:
-    """How far the points spread: their RMS distance to their centroid (the same after a
-    rigid motion, as a bounding box's diagonal is not)."""
-    if not len(points):
-        return 0.0
-    return float(np.sqrt(np.mean(np.sum((points - points.mean(axis=0)) ** 2, axis=1))))
-
-
 def _read_points(option: str, path: str, st: Settings) -> np.ndarray:
     """Points of a --targets/--targets-true file, in metres (rank 0's, on every rank)."""
     from mpi4py import MPI
@@ -693,7 +685,9 @@ class TargetReport:
                 raise CLIError(f"--targets-true {st.targets_true}: {len(self.truth)} points "
                                f"for the {len(self.targets)} of --targets {st.targets} (the "
                                "same targets, in the same order)")
-            a, b = _span(self.targets), _span(self.truth)
+            from liverreg.checks import spread
+
+            a, b = spread(self.targets), spread(self.truth)
             if len(self.targets) > 1 and a > 0 and not (
                     1 / self.SPAN_RATIO <= b / a <= self.SPAN_RATIO):
                 raise CLIError(f"--targets-true {st.targets_true}: its points spread {b / a:.3g} "
@@ -709,7 +703,7 @@ class TargetReport:
     def locate(self, body) -> None:
         """Each target's cell (collective); warnings for targets outside the mesh or
         spanning a sliver of the body."""
-        from liverreg.checks import body_size
+        from liverreg.checks import body_size, spread
         from liverreg.targets import TargetInterpolator
 
         st, k = self.st, len(self.targets)
@@ -724,13 +718,12 @@ class TargetReport:
                         "cell it is least outside of, extrapolated", n_out, k,
                         self.interp.distance_outside.max() / u, st.units,
                         self.interp.edge / u, st.units)
-        size = body_size(body.input_points)
-        if k >= 3 and _span(self.targets) < self.SMALL_SPAN * size:
+        size, spread_ = body_size(body.input_points), spread(self.targets)
+        if k >= 3 and spread_ < self.SMALL_SPAN * size:
             log.warning("--targets: the %d targets spread over %.3g %s (RMS distance to "
                         "their centroid), %.2g of the body's size: if they are to spread over "
-                        "the organ, are they in --units (%s)?", k,
-                        _span(self.targets) / u, st.units, _span(self.targets) / size,
-                        st.units)
+                        "the organ, are they in --units (%s)?", k, spread_ / u, st.units,
+                        spread_ / size, st.units)
 
     def add(self, method: str, transform: np.ndarray | None,
             displacement: np.ndarray | None = None) -> None:
@@ -744,9 +737,11 @@ class TargetReport:
 
     def errors(self) -> dict[str, np.ndarray]:
         """Method -> target registration error of each target (metres)."""
+        from liverreg.targets import tre
+
         if self.truth is None:
             return {}
-        return {m: np.linalg.norm(x - self.truth, axis=1) for m, x in self.positions.items()}
+        return {m: tre(x, self.truth).errors for m, x in self.positions.items()}
 
     def report(self) -> dict:
         """report.json's ``targets`` entry (lengths in the run's unit)."""
@@ -754,12 +749,7 @@ class TargetReport:
 
         s = self.st.length_scale
         out = {"count": len(self.targets), "outside": int(self.interp.outside.sum()),
-               "files": {m: self._file(m) for m in self.positions if m != "none"},
-               "truth": bool(self.truth is not None)}
-        if self.truth is not None:
-            out["files"]["errors"] = "tre.csv"
-            if self.st.png:
-                out["files"]["picture"] = "tre.png"
+               "files": self._files(), "truth": bool(self.truth is not None)}
         errors = self.errors()
         if errors:
             out["tre"] = {m: {k: v / s for k, v in TREStats(e).as_dict().items()}
@@ -771,6 +761,16 @@ class TargetReport:
     @staticmethod
     def _file(method: str) -> str:
         return "targets.npy" if method == "optimal-control" else f"targets_{method}.npy"
+
+    def _files(self) -> dict[str, str]:
+        """What `write` writes: each method's positions, with the truth the errors and,
+        with --png, their picture."""
+        out = {m: self._file(m) for m in self.positions if m != "none"}
+        if self.truth is not None:
+            out["errors"] = "tre.csv"
+            if self.st.png:
+                out["picture"] = "tre.png"
+        return out
 
     def write(self, d: Path) -> None:
         """The positions (targets*.npy, the run's unit) and, with the truth, tre.csv and,
@@ -808,11 +808,8 @@ class TargetReport:
 
     def print(self) -> None:
         u = self.st.units
-        files = [self._file(m) for m in self.positions if m != "none"]
-        if self.truth is not None:
-            files += ["tre.csv"] + (["tre.png"] if self.st.png else [])
         print(f"targets: {len(self.targets)}; their registered positions (the cloud's frame) "
-              f"and errors in {' '.join(files)}")
+              f"and errors in {' '.join(self._files().values())}")
         errors = self.errors()
         if not errors:
             return

@@ -33,6 +33,8 @@ import igl
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from .checks import spread
+
 #: Condition number of the point-to-plane normal matrix above which it is not trusted.
 MAX_CONDITION = 1e8
 
@@ -229,7 +231,7 @@ def icp(cloud: np.ndarray, vertices: np.ndarray, triangles: np.ndarray, init=Non
     normals = _surface_normals(V, F)
     tree = igl.AABB()
     tree.init(V, F)
-    size = max(np.sqrt(np.mean(np.sum((cloud - cloud.mean(axis=0)) ** 2, axis=1))), 1e-300)
+    size = max(spread(cloud), 1e-300)
 
     A = invert(as_transform(init))  # cloud frame -> model frame
     history: list[float] = []

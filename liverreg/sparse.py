@@ -91,7 +91,7 @@ from .pointcloud import CloudError
 from .reduced import ReducedFunctional
 from .rigid import RigidResult, apply_transform, as_transform, icp, invert
 from .synthetic import sample_on_triangles, triangle_areas
-from .targets import TargetInterpolator
+from .targets import TargetInterpolator, tre
 from .zones import boundary_triangles, outward_normals
 
 log = logging.getLogger(__name__)
@@ -1135,8 +1135,7 @@ class SparseRegistration:
             for c, ti in zip(cases, interps, strict=True):
                 r = self.spring_baseline(c.cloud, k, rigid=rigid, max_iterations=max_iterations,
                                          tol=tol)
-                errors.append(float(np.mean(np.linalg.norm(r.map(ti) - c.targets_true,
-                                                           axis=1))))
+                errors.append(tre(r.map(ti), c.targets_true).mean)
                 if callback is not None:
                     callback()
             scores[k] = float(np.mean(errors))

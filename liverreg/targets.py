@@ -32,6 +32,7 @@ from scipy.spatial import cKDTree
 
 from . import _compat
 from ._mpi import on_root
+from .checks import body_size
 from .mesh import Body
 
 #: A point is inside a cell when its smallest barycentric coordinate is above -INSIDE_TOL.
@@ -215,7 +216,7 @@ class TargetInterpolator:
             return np.sqrt(np.maximum(d2, 0.0)), float(edges.mean())
 
         d, self.edge = on_root(body.comm, compute)
-        self.size = float(np.linalg.norm(np.ptp(body.input_points, axis=0)))
+        self.size = body_size(body.input_points)
         return d
 
     @staticmethod
