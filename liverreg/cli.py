@@ -31,6 +31,8 @@ MATERIAL_NAMES = {"linear": "linear", "svk": "svk", "neo-hookean": "neohookean",
 DEMOS = {"force": "force_estimation.py", "sparse": "sparse_registration.py",
          "hyperelastic": "hyperelastic.py", "forward": "forward_phantom.py"}
 DEFAULT_DEMOS = ("force", "sparse")
+SYNTH_KINDS = ("sparse", "sequence")
+SEQUENCE_STEPS = 50  # the published sequences' length
 
 EXAMPLES = {
     "register": """example:
@@ -41,8 +43,16 @@ EXAMPLES = {
   liverreg track --mesh liver.msh --fixed fixed --loaded loaded --matching matching \\
       --clouds pc01.txt pc02.txt pc03.txt --young 4500 --out seq --png --truth forces.npy
   # interrupted (Ctrl-C, killed)? the same command with --resume continues it""",
-    "synth": """example:
-  liverreg synth --mesh meshes/phantom.msh --out case1""",
+    "synth": """sparse (the default): one partial, noisy cloud of the seen face deformed by contact
+loads on the hidden one, interior targets and their truth (liverreg.synthetic.
+generate_sparse_case). sequence: a tool pulling on the matching surface, one cloud
+per frame and the true force of each (generate_force_sequence, drawn like the
+published sequences). Each prints the command that registers what it made.
+
+example:
+  liverreg synth --mesh meshes/phantom.msh --out case1
+  liverreg synth sequence --material neo-hookean --young 4500 --poisson 0.49 \\
+      --steps 20 --noise 0.0002 --out seq1""",
     "mesh": """example:
   liverreg mesh phantom --size 0.01 --out phantom.msh
   liverreg mesh box --lx 0.1 --ly 0.05 --lz 0.05 --size 0.0125 --out box.msh""",
@@ -167,7 +177,8 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     helps = {"register": "register the model onto one point cloud",
              "track": "register a sequence of clouds (warm starts), forces per step",
-             "synth": "make a synthetic case (cloud, true forces) on a mesh",
+             "synth": "make a synthetic case on a mesh: a sparse cloud with targets, or a force "
+                      "sequence",
              "mesh": "build the phantom liver or a test mesh with gmsh",
              "demo": "run the demos (force estimation, sparse registration, ...)"}
     ps = {}
@@ -180,8 +191,16 @@ def build_parser() -> argparse.ArgumentParser:
     _common(ps["track"])
 
     s = ps["synth"]
-    s.add_argument("--mesh", metavar="FILE", help="the generating mesh, with groups fixed, "
-                   "loaded (hidden face) and matching (seen face) (default: meshes/phantom.msh)")
+    s.add_argument("kind", nargs="?", choices=SYNTH_KINDS, default="sparse",
+                   help="what to make (default sparse)")
+    s.add_argument("--mesh", metavar="FILE", help="the generating mesh (default: "
+                   "meshes/phantom.msh)")
+    s.add_argument("--fixed", metavar="ZONE", help="clamped zone, as for register (default: "
+                   "group 'fixed')")
+    s.add_argument("--loaded", metavar="ZONE", help="sparse: the hidden face the contact "
+                   "loads act on (default: group 'loaded'); a sequence draws its tool")
+    s.add_argument("--matching", metavar="ZONE", help="the seen face the clouds are drawn on "
+                   "(default: group 'matching')")
     s.add_argument("--material", choices=sorted(MATERIAL_NAMES), default="linear",
                    help="generating law (default linear)")
     s.add_argument("--young", type=float, default=4500.0, metavar="PA", help="Young's modulus "
@@ -192,10 +211,13 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     s.add_argument("--noise", type=float, default=0.0, metavar="SIGMA",
                    help="Gaussian noise per coordinate, in --units (default 0)")
-    s.add_argument("--coverage", metavar="LO,HI", default="0.28,0.36",
-                   help="band of the fraction of the seen surface's area (default 0.28,0.36)")
-    s.add_argument("--misalign", action="store_true", help="also move the cloud and targets "
-                   "by a random rigid transform (up to 10 degrees and 2 cm)")
+    s.add_argument("--coverage", metavar="LO,HI",
+                   help="sparse: band of the fraction of the seen surface's area (default "
+                   "0.28,0.36)")
+    s.add_argument("--misalign", action="store_true", help="sparse: also move the cloud and "
+                   "targets by a random rigid transform (up to 10 degrees and 2 cm)")
+    s.add_argument("--steps", type=int, metavar="N", help="sequence: number of frames "
+                   f"(default {SEQUENCE_STEPS})")
     s.add_argument("--units", choices=sorted(UNITS), default="m",
                    help="length unit of the files written (default m)")
     s.add_argument("--mesh-units", choices=sorted(UNITS), default="m",
@@ -1353,26 +1375,28 @@ def _check_body_size(points, tets, mesh: str, unit: str, hint: str) -> None:
                        + hint)
 
 
-def cmd_synth(args) -> int:
-    """A synthetic sparse case: cloud, interior targets and their truth, misalignment."""
+def _synth_inputs(args):
+    """What both kinds of synth read: the mesh (metres), its body with the zones given,
+    and the material (collective)."""
     from mpi4py import MPI
 
     import liverreg as lr
     from liverreg import results
 
-    try:
-        from liverreg import synthetic
-    except ImportError:
-        raise CLIError("synth needs liverreg.synthetic, not in this version") from None
+    sparse = args.kind == "sparse"
+    wrong = [o for o, v in (("--coverage", args.coverage), ("--misalign", args.misalign or None),
+                            ("--loaded", args.loaded)) if v is not None and not sparse]
+    wrong += ["--steps"] if sparse and args.steps is not None else []
+    if wrong:
+        other = "sequence" if sparse else "sparse"
+        raise CLIError(f"{', '.join(wrong)}: for synth {other}, not synth {args.kind}")
     if not args.out:
         raise CLIError("give --out DIR, the case folder")
-    s = UNITS[args.units]
-    mesh = args.mesh or str(ROOT / "meshes" / "phantom.msh")
-    lo, hi = parse_floats(args.coverage, 2, "--coverage")
     if not (np.isfinite(args.noise) and args.noise >= 0):
         raise CLIError(f"--noise must be finite and >= 0, got {args.noise}")
     if args.seed < 0:
         raise CLIError(f"--seed must be >= 0, got {args.seed}")
+    mesh = args.mesh or str(ROOT / "meshes" / "phantom.msh")
     comm = MPI.COMM_WORLD
     try:
         points, tets, groups, tags = results.on_root(comm, lr.read_mesh_file, mesh)
@@ -1380,17 +1404,59 @@ def cmd_synth(args) -> int:
         raise CLIError(str(e)) from None
     points = points * UNITS[args.mesh_units]
     _check_body_size(points, tets, mesh, args.mesh_units, "is --mesh-units right?")
+    need = ("fixed", "loaded", "matching") if sparse else ("fixed", "matching")
+    zones = {z: parse_zone(getattr(args, z), f"--{z}", UNITS[args.mesh_units]) for z in need}
+    try:
+        body = lr.create_body(points, tets, groups=groups, group_tags=tags, comm=comm, **zones)
+    except lr.ZoneError as e:  # (said as register says it: the option and its value)
+        raise CLIError(_zone_message(argparse.Namespace(**{**vars(args), "mesh": mesh}),
+                                     str(e))) from e
+    except (ValueError, OSError, RuntimeError) as e:
+        raise CLIError(f"--mesh {mesh}: {e}") from e
+    missing = [z for z in need if z not in body.zones]
+    if missing:  # the generator needs them, named by the mesh's physical groups or given
+        raise CLIError(f"--mesh {mesh}: no {', '.join(missing)} zone (no physical group of "
+                       f"that name): synth {args.kind} needs "
+                       + ("fixed, loaded (the hidden face) and matching (the seen face)"
+                          if sparse else "fixed and matching (the surface the tool pulls on)")
+                       + "; give " + " ".join(f"--{z}" for z in missing))
+    for z in need[1:]:
+        if not len(body.zones[z].triangles):
+            raise CLIError(f"--{z} {getattr(args, z) or z}: selects no boundary facet "
+                           f"(triangle) of the mesh {mesh}, only {len(body.zones[z].nodes)} "
+                           "node(s)")
+    with _context("--material/--young/--poisson"):
+        mat = lr.material(MATERIAL_NAMES[args.material], args.young, args.poisson)
+    return mesh, points, tets, body, mat
+
+
+def _zone_flags(args) -> str:
+    """The zone options a synth run was given, to repeat in the command it prints."""
+    return "".join(f" --{z} {shlex.quote(str(getattr(args, z)))}"
+                   for z in ("fixed", "loaded", "matching") if getattr(args, z) is not None)
+
+
+def cmd_synth(args) -> int:
+    """A synthetic case: a sparse cloud with targets, or a force sequence."""
+    try:
+        from liverreg import synthetic  # noqa: F401
+    except ImportError:
+        raise CLIError("synth needs liverreg.synthetic, not in this version") from None
+    return _synth_sequence(args) if args.kind == "sequence" else _synth_sparse(args)
+
+
+def _synth_sparse(args) -> int:
+    """A synthetic sparse case: cloud, interior targets and their truth, misalignment."""
+    from mpi4py import MPI
+
+    from liverreg import results, synthetic
+
+    s = UNITS[args.units]
+    lo, hi = parse_floats(args.coverage or "0.28,0.36", 2, "--coverage")
+    comm = MPI.COMM_WORLD
+    mesh, points, tets, body, mat = _synth_inputs(args)
     with results.output_dir(args.out, force=args.force,
                             inputs=_input_files(vars(args).values())) as tmp:
-        with _context(f"--mesh {mesh}"):
-            body = lr.create_body(points, tets, groups=groups, group_tags=tags, comm=comm)
-            missing = [z for z in ("fixed", "loaded", "matching") if z not in body.zones]
-            if missing:  # the generator needs them, named by the mesh's physical groups
-                raise CLIError(f"--mesh {mesh}: no {', '.join(missing)} zone (no physical "
-                               f"group of that name): synth needs fixed, loaded (the hidden "
-                               "face) and matching (the seen face)")
-        with _context("--material/--young/--poisson"):
-            mat = lr.material(MATERIAL_NAMES[args.material], args.young, args.poisson)
         with _context("--coverage/--noise"):
             case = synthetic.generate_sparse_case(body, mat, args.seed, coverage=(lo, hi),
                                                   noise=args.noise * s, misalign=args.misalign,
@@ -1419,10 +1485,87 @@ def cmd_synth(args) -> int:
               f"({args.units}) case.json case.npz (metres; liverreg.synthetic.SparseCase.load)")
         o = shlex.quote(str(args.out))
         print(f"register it: liverreg register --mesh {shlex.quote(mesh)} --mesh-units "
-              f"{args.mesh_units} --material {args.material} --young {args.young:g} "
-              f"--poisson {args.poisson:g} --cloud {o}/cloud.xyz --units {args.units} "
-              f"--rigid {'icp' if args.misalign else 'none'} --noise auto "
+              f"{args.mesh_units}{_zone_flags(args)} --material {args.material} --young "
+              f"{args.young:g} --poisson {args.poisson:g} --cloud {o}/cloud.xyz --units "
+              f"{args.units} --rigid {'icp' if args.misalign else 'none'} --noise auto "
               f"--targets {o}/targets.npy --targets-true {o}/targets_true.npy --out REG --png")
+    return 0
+
+
+def _synth_sequence(args) -> int:
+    """A synthetic force sequence: a tool pulls on the matching surface; a cloud and the
+    true resultant per frame, the frames' node positions, the tool and the admissible zone
+    (the matching nodes near the tool, the zone `track` may load)."""
+    from mpi4py import MPI
+
+    from liverreg import results, synthetic
+    from liverreg.forward import ConvergenceError
+
+    s = UNITS[args.units]
+    steps = SEQUENCE_STEPS if args.steps is None else args.steps
+    if steps < 1:
+        raise CLIError(f"--steps must be >= 1, got {steps}")
+    comm = MPI.COMM_WORLD
+    mesh, points, tets, body, mat = _synth_inputs(args)
+    fixed, matching = body.zones["fixed"].nodes, body.zones["matching"].triangles
+    with results.output_dir(args.out, force=args.force,
+                            inputs=_input_files(vars(args).values())) as tmp:
+        try:
+            sq = synthetic.generate_force_sequence(
+                points, tets, fixed, matching, mat, args.seed, steps=steps,
+                noise=args.noise * s, source=str(Path(mesh).absolute()), comm=comm)
+        except (ValueError, ConvergenceError) as e:
+            from liverreg.checks import body_size
+
+            if str(e).startswith(("no matching node", "no tool of radius")):  # (draw_tool)
+                raise CLIError(f"--mesh {mesh}: no tool fits: {e}; the recipe's lengths "
+                               "(liverreg.synthetic.SEQUENCE_RECIPE) are a liver's, and this "
+                               f"body is {body_size(points):.3g} m across") from e
+            raise CLIError(f"--seed {args.seed}: no sequence drawn on this mesh and material: "
+                           f"{e}. Another --seed draws another tool and pull") from e
+        R = sq.metadata["recipe"]
+        adm_radius = R["admissible"] * sq.tool_radius
+        admissible = synthetic.admissible_nodes(points, matching, sq.tool_centre, adm_radius)
+        width = max(2, len(str(steps - 1)))
+
+        def write() -> None:
+            (tmp / "pointclouds").mkdir(exist_ok=True)
+            for k, c in enumerate(sq.clouds):
+                results.atomic_write(tmp / "pointclouds" / f"pc{k:0{width}d}.txt",
+                                     lambda p, c=c: np.savetxt(p, c / s))
+            results.save_npy(tmp / "true-forces.npy", sq.forces)
+            results.save_npy(tmp / "positions.npy", sq.positions / s)
+            results.save_npy(tmp / "tool-nodes.npy", np.asarray(sq.tool_nodes, np.int64))
+            results.save_npy(tmp / "admissible.npy", np.asarray(admissible, np.int64))
+            results.save_json(tmp / "sequence.json", {  # (in --units; the metadata in m)
+                "units": args.units, "steps": steps, "noise": args.noise,
+                "points_per_cloud": int(sq.clouds.shape[1]),
+                "tool_centre": (np.asarray(sq.tool_centre) / s).tolist(),
+                "tool_radius": sq.tool_radius / s, "admissible_radius": adm_radius / s,
+                "admissible_nodes": len(admissible),
+                "peak_displacement": sq.metadata["peak_displacement"] / s,
+                "metadata": sq.metadata, "versions": results.versions()})
+        results.on_root(comm, write)
+    if comm.rank == 0 and not args.quiet:
+        t = sq.metadata["trajectory"]
+        path = ("let go at the end" if t["release"]
+                else f"its size x{t['growth']:.2f} by the last frame")
+        print(f"mesh {mesh}: sequence seed {args.seed}, {steps} frames of "
+              f"{sq.clouds.shape[1]} points; a tool of {len(sq.tool_nodes)} nodes pulls "
+              f"{t['first_force_N']:.3g} N at {t['angle_to_normal_deg']:.0f} deg to the normal, "
+              f"turning {t['turn_deg']:.0f} deg, {path}; peak displacement "
+              f"{sq.metadata['peak_displacement'] / s:.3g} {args.units}")
+        print(f"wrote {args.out}/: pointclouds/pc*.txt positions.npy ({args.units}) "
+              "true-forces.npy (N, the frames' resultants) tool-nodes.npy admissible.npy "
+              "(node indices of the mesh) sequence.json")
+        o = shlex.quote(str(args.out))
+        zones = "".join(f" --{z} {shlex.quote(str(getattr(args, z)))}"
+                        for z in ("fixed", "matching") if getattr(args, z) is not None)
+        print(f"track it: liverreg track --mesh {shlex.quote(mesh)} --mesh-units "
+              f"{args.mesh_units}{zones} --loaded {o}/admissible.npy --material "
+              f"{args.material} --young {args.young:g} --poisson {args.poisson:g} --clouds "
+              f"{o}/pointclouds/pc*.txt --units {args.units} --truth {o}/true-forces.npy "
+              "--out TRACK --png")
     return 0
 
 

@@ -362,7 +362,7 @@ def test_demo_without_demos(capsys, tmp_path, monkeypatch):
     assert not (tmp_path / "out").exists()
 
 
-def test_error_messages(case, run_m, capsys, tmp_path):  # (d / "m" exists: run_m)
+def test_error_messages(case, run_m, capsys, tmp_path, cap_mesh):  # (d / "m": run_m)
     d, mesh = case["dir"], case["mesh"]
     base = ["register", "--mesh", mesh, "--loaded", LOADED, "--fixed", "left", "--matching",
             "top", "--cloud", d / "cloud.txt", "--young", 5000]
@@ -417,6 +417,18 @@ def test_error_messages(case, run_m, capsys, tmp_path):  # (d / "m" exists: run_
         (["synth", "--mesh", d / "mm.vtu", "--out", tmp_path / "a"], ["m across",
                                                                        "--mesh-units"]),
         (["synth", "--seed", "-3", "--out", tmp_path / "a"], ["--seed must be >= 0"]),
+        (["synth", "sequence", "--coverage", "0.2,0.3", "--out", tmp_path / "a"],
+         ["--coverage", "for synth sparse"]),
+        (["synth", "--steps", "3", "--out", tmp_path / "a"], ["--steps", "for synth sequence"]),
+        (["synth", "sequence", "--steps", "0", "--out", tmp_path / "a"],
+         ["--steps must be >= 1"]),
+        (["synth", "sequence", "--mesh", mesh, "--fixed", "left", "--matching", "nosuch",
+          "--out", tmp_path / "a"], ["--matching nosuch", "neither a physical group"]),
+        (["synth", "sequence", "--mesh", mesh, "--matching", "top", "--out", tmp_path / "a"],
+         ["no fixed zone", "--fixed"]),
+        (["synth", "sequence", "--mesh", cap_mesh(), "--fixed", "flat", "--matching", "cap",
+          "--out", tmp_path / "a"], ["no tool fits", "0.04 m from the fixed zone",
+                                     "SEQUENCE_RECIPE"]),
         # targets and baselines: said before the registration runs
         (base + ["--out", tmp_path / "a", "--targets-true", d / "cloud.txt"],
          ["--targets-true needs --targets"]),
@@ -535,6 +547,78 @@ def test_readme_sparse_command_line(tmp_path):
     for label in ("no registration", "rigid fit alone", "fictive springs", "optimal control"):
         assert label in proc.stdout
     assert (tmp_path / "reg" / "tre.png").stat().st_size > 0
+
+
+def test_readme_sequence_command_line(tmp_path):
+    """The README's synthetic sequence runs as written: synth sequence writes a tool
+    pull's clouds (on the deformed matching surface, in --units), true forces and
+    admissible zone; the README's track command is the one synth prints; it converges
+    and recovers the forces."""
+    import glob
+    import shlex
+
+    import igl
+
+    text = (ROOT / "README.md").read_text()
+    block = next(b for b in re.findall(r"```sh\n(.*?)```", text, flags=re.S)
+                 if "synth sequence" in b)
+    phantom = ROOT / "meshes" / "phantom.msh"
+    script = block.replace("meshes/phantom.msh", str(phantom))
+    env = dict(os.environ)
+    env["PATH"] = str(Path(sys.executable).parent) + os.pathsep + env.get("PATH", "")
+    proc = subprocess.run(["bash", "-e", "-c", script], capture_output=True, text=True,
+                          env=env, cwd=tmp_path, timeout=900)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    c = tmp_path / "seq"
+    meta = json.loads((c / "sequence.json").read_text())
+    steps = meta["steps"]
+    assert meta["units"] == "mm" and steps == 5
+    clouds = sorted(glob.glob(str(c / "pointclouds" / "pc*.txt")))
+    assert [Path(f).name for f in clouds] == [f"pc{k:02d}.txt" for k in range(steps)]
+    forces = np.load(c / "true-forces.npy")
+    positions = np.load(c / "positions.npy")  # mm
+    points, tets, groups, _ = lr.read_mesh_file(phantom)
+    X = 1e3 * points
+    assert forces.shape == (steps, 3) and positions.shape == (steps, len(X), 3)
+    assert np.all(np.linalg.norm(forces, axis=1) > 0)
+    moved = np.linalg.norm(positions - X, axis=2).max(axis=1)
+    assert np.isclose(moved.max(), meta["peak_displacement"]) and moved.min() > 5.0  # mm
+    body = lr.create_body(points, tets, groups=groups)
+    tris = body.zones["matching"].triangles
+    for k, f in enumerate(clouds):  # on the frame's deformed matching surface, to the noise
+        cloud = lr.read_cloud(f)
+        d2, _, _ = igl.point_mesh_squared_distance(cloud, positions[k], tris)
+        assert len(cloud) == meta["points_per_cloud"]
+        assert np.sqrt(d2.mean()) < 2 * meta["noise"]
+        d0, _, _ = igl.point_mesh_squared_distance(cloud, X, tris)
+        assert np.sqrt(d0.mean()) > 5 * meta["noise"]  # (and not on the undeformed one)
+    adm, tool = np.load(c / "admissible.npy"), np.load(c / "tool-nodes.npy")
+    assert np.isin(tool, adm).all() and np.isin(adm, tris).all()
+    r = np.linalg.norm(X[adm] - meta["tool_centre"], axis=1)
+    assert r.max() <= meta["admissible_radius"] + 1e-9
+    # the README's track command is the one synth printed for its sequence
+    printed = next(x for x in proc.stdout.splitlines() if x.startswith("track it: "))
+
+    def options(cmd: str) -> dict:
+        words = shlex.split(cmd.replace("\\\n", " "))
+        words = words[words.index("track") + 1:]
+        opts, key = {}, None
+        for w in words:
+            if w.startswith("--"):
+                key = w
+                opts[key] = []
+            else:
+                opts[key].append(w)
+        return {k: v for k, v in opts.items() if k not in ("--out", "--mesh")}
+
+    readme = next(x for x in block.split("\nliverreg ") if x.startswith("track "))
+    assert options("liverreg " + readme) == options(printed[len("track it: "):])
+    rep = lr.read_result(tmp_path / "tracked")["report"]
+    est = np.array([x["force"] for x in rep["steps"]])
+    err = np.linalg.norm(est - forces, axis=1) / np.linalg.norm(forces, axis=1)
+    assert err.max() < 0.1, err
+    assert all(x["converged"] for x in rep["steps"])
+    assert (tmp_path / "tracked" / "forces.png").stat().st_size > 0
 
 
 def test_synth_then_register_with_icp(tmp_path):
