@@ -195,8 +195,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="what to make (default sparse)")
     s.add_argument("--mesh", metavar="FILE", help="the generating mesh (default: "
                    "meshes/phantom.msh)")
-    s.add_argument("--fixed", metavar="ZONE", help="clamped zone, as for register (default: "
-                   "group 'fixed')")
+    s.add_argument("--fixed", metavar="ZONE", help="clamped zone: a group name, tag:N, a "
+                   "node-index or triangle file, or a selector (box:, ball:, normal:, in "
+                   "--units), as for register (default: group 'fixed')")
     s.add_argument("--loaded", metavar="ZONE", help="sparse: the hidden face the contact "
                    "loads act on (default: group 'loaded'); a sequence draws its tool")
     s.add_argument("--matching", metavar="ZONE", help="the seen face the clouds are drawn on "
@@ -204,8 +205,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--material", choices=sorted(MATERIAL_NAMES), default="linear",
                    help="generating law (default linear)")
     s.add_argument("--young", type=float, default=4500.0, metavar="PA", help="Young's modulus "
-                   "(Pa, default 4500; the load is scaled to a peak deformation, so only the "
-                   "recorded force depends on it for a linear law)")
+                   "(Pa, default 4500; the load is scaled to a deformation, so only the "
+                   "recorded forces depend on it for a linear law, and for a sequence the "
+                   "largest first force allowed too, 6 N at 4500 Pa)")
     s.add_argument("--poisson", type=float, default=0.45, metavar="NU",
                    help="Poisson's ratio (default 0.45)")
     s.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
@@ -1405,7 +1407,8 @@ def _synth_inputs(args):
     points = points * UNITS[args.mesh_units]
     _check_body_size(points, tets, mesh, args.mesh_units, "is --mesh-units right?")
     need = ("fixed", "loaded", "matching") if sparse else ("fixed", "matching")
-    zones = {z: parse_zone(getattr(args, z), f"--{z}", UNITS[args.mesh_units]) for z in need}
+    # (selectors in --units, as register and track read them: the printed command's)
+    zones = {z: parse_zone(getattr(args, z), f"--{z}", UNITS[args.units]) for z in need}
     try:
         body = lr.create_body(points, tets, groups=groups, group_tags=tags, comm=comm, **zones)
     except lr.ZoneError as e:  # (said as register says it: the option and its value)
@@ -1430,10 +1433,16 @@ def _synth_inputs(args):
     return mesh, points, tets, body, mat
 
 
-def _zone_flags(args) -> str:
+def _exact(x: float) -> str:
+    """A number to repeat on a command line: short, and read back as the same float."""
+    short = f"{x:g}"
+    return short if float(short) == x else repr(x)
+
+
+def _zone_flags(args, zones=("fixed", "loaded", "matching")) -> str:
     """The zone options a synth run was given, to repeat in the command it prints."""
     return "".join(f" --{z} {shlex.quote(str(getattr(args, z)))}"
-                   for z in ("fixed", "loaded", "matching") if getattr(args, z) is not None)
+                   for z in zones if getattr(args, z) is not None)
 
 
 def cmd_synth(args) -> int:
@@ -1486,10 +1495,14 @@ def _synth_sparse(args) -> int:
         o = shlex.quote(str(args.out))
         print(f"register it: liverreg register --mesh {shlex.quote(mesh)} --mesh-units "
               f"{args.mesh_units}{_zone_flags(args)} --material {args.material} --young "
-              f"{args.young:g} --poisson {args.poisson:g} --cloud {o}/cloud.xyz --units "
-              f"{args.units} --rigid {'icp' if args.misalign else 'none'} --noise auto "
+              f"{_exact(args.young)} --poisson {_exact(args.poisson)} --cloud {o}/cloud.xyz "
+              f"--units {args.units} --rigid {'icp' if args.misalign else 'none'} --noise auto "
               f"--targets {o}/targets.npy --targets-true {o}/targets_true.npy --out REG --png")
     return 0
+
+
+#: what the frames' node positions of `synth sequence` may take in memory (bytes)
+SEQUENCE_MEMORY = 4 * 2**30
 
 
 def _synth_sequence(args) -> int:
@@ -1499,6 +1512,7 @@ def _synth_sequence(args) -> int:
     from mpi4py import MPI
 
     from liverreg import results, synthetic
+    from liverreg.checks import body_size
     from liverreg.forward import ConvergenceError
 
     s = UNITS[args.units]
@@ -1507,26 +1521,47 @@ def _synth_sequence(args) -> int:
         raise CLIError(f"--steps must be >= 1, got {steps}")
     comm = MPI.COMM_WORLD
     mesh, points, tets, body, mat = _synth_inputs(args)
+    need = steps * (len(points) + synthetic.SEQUENCE_RECIPE["points"]) * 3 * 8
+    if need > SEQUENCE_MEMORY:
+        raise CLIError(f"--steps {steps}: the frames' node positions and clouds of this mesh "
+                       f"({len(points)} nodes) would take {need / 2**30:.3g} GiB; at most "
+                       f"{SEQUENCE_MEMORY // 2**30} GiB, {SEQUENCE_MEMORY // need * steps} "
+                       "frames")
     fixed, matching = body.zones["fixed"].nodes, body.zones["matching"].triangles
+    # the recipe moves the tool by given lengths; the force that takes scales with E
+    recipe = {"max_force": synthetic.SEQUENCE_RECIPE["max_force"] * args.young
+              / synthetic.SEQUENCE_YOUNG}
     with results.output_dir(args.out, force=args.force,
                             inputs=_input_files(vars(args).values())) as tmp:
         try:
             sq = synthetic.generate_force_sequence(
                 points, tets, fixed, matching, mat, args.seed, steps=steps,
-                noise=args.noise * s, source=str(Path(mesh).absolute()), comm=comm)
+                noise=args.noise * s, recipe=recipe, source=str(Path(mesh).absolute()),
+                comm=comm)
+        except synthetic.ToolError as e:
+            edges = np.linalg.norm(points[matching] - np.roll(points[matching], 1, axis=1),
+                                   axis=2)
+            R = synthetic.SEQUENCE_RECIPE
+            raise CLIError(
+                f"--mesh {mesh}: no tool fits: {e}. The recipe (liverreg.synthetic."
+                f"SEQUENCE_RECIPE) is a liver's: a tool of {1e3 * R['tool_radius'][0]:g}-"
+                f"{1e3 * R['tool_radius'][1]:g} mm radius over two matching triangles or "
+                f"more, {1e3 * R['fixed_clearance']:g} mm from the fixed zone; this body is "
+                f"{1e3 * body_size(points):.3g} mm across, its matching triangles' edges "
+                f"{1e3 * np.mean(edges):.3g} mm on average") from e
         except (ValueError, ConvergenceError) as e:
-            from liverreg.checks import body_size
-
-            if str(e).startswith(("no matching node", "no tool of radius")):  # (draw_tool)
-                raise CLIError(f"--mesh {mesh}: no tool fits: {e}; the recipe's lengths "
-                               "(liverreg.synthetic.SEQUENCE_RECIPE) are a liver's, and this "
-                               f"body is {body_size(points):.3g} m across") from e
-            raise CLIError(f"--seed {args.seed}: no sequence drawn on this mesh and material: "
-                           f"{e}. Another --seed draws another tool and pull") from e
+            raise CLIError(f"--seed {args.seed}: no sequence drawn with this seed, mesh and "
+                           f"material: {e}. Another --seed draws another tool and pull") from e
         R = sq.metadata["recipe"]
         adm_radius = R["admissible"] * sq.tool_radius
         admissible = synthetic.admissible_nodes(points, matching, sq.tool_centre, adm_radius)
         width = max(2, len(str(steps - 1)))
+        o = shlex.quote(str(args.out))
+        command = (f"liverreg track --mesh {shlex.quote(mesh)} --mesh-units {args.mesh_units}"
+                   f"{_zone_flags(args, ('fixed', 'matching'))} --loaded {o}/admissible.npy "
+                   f"--material {args.material} --young {_exact(args.young)} --poisson "
+                   f"{_exact(args.poisson)} --clouds {o}/pointclouds/pc*.txt --units {args.units} "
+                   f"--truth {o}/true-forces.npy --out TRACK --png")
 
         def write() -> None:
             (tmp / "pointclouds").mkdir(exist_ok=True)
@@ -1537,14 +1572,19 @@ def _synth_sequence(args) -> int:
             results.save_npy(tmp / "positions.npy", sq.positions / s)
             results.save_npy(tmp / "tool-nodes.npy", np.asarray(sq.tool_nodes, np.int64))
             results.save_npy(tmp / "admissible.npy", np.asarray(admissible, np.int64))
-            results.save_json(tmp / "sequence.json", {  # (in --units; the metadata in m)
+            results.save_json(tmp / "sequence.json", {
                 "units": args.units, "steps": steps, "noise": args.noise,
                 "points_per_cloud": int(sq.clouds.shape[1]),
                 "tool_centre": (np.asarray(sq.tool_centre) / s).tolist(),
                 "tool_radius": sq.tool_radius / s, "admissible_radius": adm_radius / s,
                 "admissible_nodes": len(admissible),
                 "peak_displacement": sq.metadata["peak_displacement"] / s,
-                "metadata": sq.metadata, "versions": results.versions()})
+                "mesh": str(Path(mesh).absolute()), "mesh_units": args.mesh_units,
+                "zones": {z: getattr(args, z) or z for z in ("fixed", "matching")},
+                "material": args.material, "young": args.young, "poisson": args.poisson,
+                "track_command": command,
+                "metadata_units": "m", "metadata": sq.metadata,  # (as generate_... keeps it)
+                "versions": results.versions()})
         results.on_root(comm, write)
     if comm.rank == 0 and not args.quiet:
         t = sq.metadata["trajectory"]
@@ -1558,14 +1598,7 @@ def _synth_sequence(args) -> int:
         print(f"wrote {args.out}/: pointclouds/pc*.txt positions.npy ({args.units}) "
               "true-forces.npy (N, the frames' resultants) tool-nodes.npy admissible.npy "
               "(node indices of the mesh) sequence.json")
-        o = shlex.quote(str(args.out))
-        zones = "".join(f" --{z} {shlex.quote(str(getattr(args, z)))}"
-                        for z in ("fixed", "matching") if getattr(args, z) is not None)
-        print(f"track it: liverreg track --mesh {shlex.quote(mesh)} --mesh-units "
-              f"{args.mesh_units}{zones} --loaded {o}/admissible.npy --material "
-              f"{args.material} --young {args.young:g} --poisson {args.poisson:g} --clouds "
-              f"{o}/pointclouds/pc*.txt --units {args.units} --truth {o}/true-forces.npy "
-              "--out TRACK --png")
+        print(f"track it: {command}")
     return 0
 
 

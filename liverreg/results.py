@@ -151,7 +151,7 @@ def output_dir(path: str | os.PathLike, force: bool = False,
 #: the subfolder of a partial result folder that holds the completed steps of a sequence
 CHECKPOINT = "checkpoint"
 #: a folder holding one of these is a result folder, which ``force`` may replace
-RESULT_MARKERS = ("report.json", "case.json")
+RESULT_MARKERS = ("report.json", "case.json", "sequence.json")
 
 
 def _check_replaceable(path: Path, inputs) -> None:

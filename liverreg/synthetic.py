@@ -383,6 +383,16 @@ SEQUENCE_RECIPE = {"tool_radius": (0.014, 0.019), "fixed_clearance": 0.04,
                    "angle": (0.0, 120.0), "growth": (0.6, 2.0),
                    "release": 0.2, "turn": (0.0, 50.0), "view": (0.2, 0.3), "points": 500,
                    "admissible": 1.5}
+#: the Young's modulus of the published neo-Hookean sequences, which set
+#: ``SEQUENCE_RECIPE["max_force"]``: at a modulus E the same deformations need E / 4500
+#: times the force (stress is proportional to E at a given Poisson's ratio)
+SEQUENCE_YOUNG = 4500.0
+
+
+class ToolError(ValueError):
+    """No tool of the recipe fits the mesh (too close to the fixed zone everywhere, or
+    larger triangles than the tool): a property of the mesh, not of the seed."""
+
 
 
 @dataclass
@@ -456,7 +466,7 @@ def draw_tool(points: np.ndarray, matching: np.ndarray, fixed: np.ndarray, rng,
                                     axis=2), axis=1) if len(fixed) else np.full(len(nodes), np.inf)
     far = nodes[d_fixed >= clearance]
     if len(far) == 0:
-        raise ValueError(f"no matching node is {clearance} m from the fixed zone")
+        raise ToolError(f"no matching node is {clearance} m from the fixed zone")
     r = float(rng.uniform(*radius))
     for _ in range(100):
         centre = points[int(rng.choice(far))]
@@ -464,7 +474,7 @@ def draw_tool(points: np.ndarray, matching: np.ndarray, fixed: np.ndarray, rng,
         # the tool needs whole triangles to act on
         if np.isin(matching, tool).all(axis=1).sum() >= 2:
             return tool, centre, r
-    raise ValueError(f"no tool of radius {r:.3g} m covers two matching triangles")
+    raise ToolError(f"no tool of radius {r:.3g} m covers two matching triangles")
 
 
 def admissible_nodes(points: np.ndarray, matching: np.ndarray, centre, radius: float
@@ -532,6 +542,7 @@ def generate_force_sequence(points: np.ndarray, tets: np.ndarray, fixed: np.ndar
     Raises:
         ConvergenceError: when a frame's forward solve fails (the drawn pull is
             beyond what the body sustains): draw another seed.
+        ToolError: when no tool of the recipe fits the mesh (`draw_tool`).
         ValueError: when the first frame needs more than ``recipe["max_force"]``.
     """
     from mpi4py import MPI
@@ -608,6 +619,7 @@ def generate_force_sequence(points: np.ndarray, tets: np.ndarray, fixed: np.ndar
         model.close()
 
 
-__all__ = ["COVERAGE_BANDS", "ForceSequence", "SparseCase", "admissible_nodes",
+__all__ = ["COVERAGE_BANDS", "SEQUENCE_RECIPE", "SEQUENCE_YOUNG", "ForceSequence",
+           "SparseCase", "ToolError", "admissible_nodes",
            "connected_patch", "draw_tool", "generate_force_sequence", "generate_sparse_case",
            "input_tetrahedra", "interior_points", "random_rigid", "sample_on_triangles"]

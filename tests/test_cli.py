@@ -428,7 +428,9 @@ def test_error_messages(case, run_m, capsys, tmp_path, cap_mesh):  # (d / "m": r
          ["no fixed zone", "--fixed"]),
         (["synth", "sequence", "--mesh", cap_mesh(), "--fixed", "flat", "--matching", "cap",
           "--out", tmp_path / "a"], ["no tool fits", "0.04 m from the fixed zone",
-                                     "SEQUENCE_RECIPE"]),
+                                     "SEQUENCE_RECIPE", "edges"]),
+        (["synth", "sequence", "--steps", 10**9, "--out", tmp_path / "a"],
+         ["--steps 1000000000", "GiB", "frames"]),
         # targets and baselines: said before the registration runs
         (base + ["--out", tmp_path / "a", "--targets-true", d / "cloud.txt"],
          ["--targets-true needs --targets"]),
@@ -461,6 +463,22 @@ def test_error_messages(case, run_m, capsys, tmp_path, cap_mesh):  # (d / "m": r
     code, err = _main(capsys, *base, "--out", tmp_path / "a", "--fixed", "lft", "--debug")
     assert code == 1 and "Traceback" in err
     assert cli.main(["--version"]) == 0 and lr.__version__ in capsys.readouterr().out
+
+
+def test_synth_reads_selectors_in_units():
+    """synth's zone selectors are read in --units, as register and track read them (the
+    command synth prints repeats them): not in --mesh-units."""
+    phantom = ROOT / "meshes" / "phantom.msh"
+    points, tets, groups, _ = lr.read_mesh_file(phantom)
+    lo, hi = points.min(axis=0), points.mean(axis=0)  # (m) a corner of the body
+    in_mm = "box:" + ",".join(repr(1e3 * v) for v in (*lo, *hi))
+    args = cli.build_parser().parse_args(["synth", "sequence", "--units", "mm", "--fixed",
+                                          in_mm, "--out", "unused"])
+    body = cli._synth_inputs(args)[3]
+    expected = lr.create_body(points, tets, fixed=lr.Box(tuple(lo), tuple(hi)),
+                              matching="matching", groups=groups)
+    assert 0 < len(body.zones["fixed"].nodes) < 0.5 * len(points)
+    assert np.array_equal(body.zones["fixed"].nodes, expected.zones["fixed"].nodes)
 
 
 def test_a_mesh_unit_said_or_not_is_the_same_run(tmp_path):

@@ -183,6 +183,14 @@ def test_force_replaces_only_a_result_folder_without_inputs(tmp_path, monkeypatc
     monkeypatch.chdir(tmp_path.parent)
     replace(data)  # a result folder now, holding no input of this run: replaced
     assert sorted(p.name for p in data.iterdir()) == ["report.json"]
+    # what each command marks its folder with: register and track, synth, synth sequence
+    for marker in ("report.json", "case.json", "sequence.json"):
+        made = tmp_path / f"made-{marker}"
+        made.mkdir()
+        (made / marker).write_text("{}")
+        (made / "pc00.txt").write_text("0 0 0\n")
+        replace(made)
+        assert sorted(p.name for p in made.iterdir()) == ["report.json"]
 
 
 def test_write_xdmf_is_in_input_order(registration, tmp_path):
