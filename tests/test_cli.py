@@ -471,7 +471,7 @@ def test_synth_reads_selectors_in_units():
     phantom = ROOT / "meshes" / "phantom.msh"
     points, tets, groups, _ = lr.read_mesh_file(phantom)
     lo, hi = points.min(axis=0), points.mean(axis=0)  # (m) a corner of the body
-    in_mm = "box:" + ",".join(repr(1e3 * v) for v in (*lo, *hi))
+    in_mm = "box:" + ",".join(repr(1e3 * float(v)) for v in (*lo, *hi))
     args = cli.build_parser().parse_args(["synth", "sequence", "--units", "mm", "--fixed",
                                           in_mm, "--out", "unused"])
     body = cli._synth_inputs(args)[3]
