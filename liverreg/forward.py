@@ -1194,12 +1194,59 @@ class ForwardModel:
         loads = np.where(self.free[:, None], loads, 0.0)
         out = np.empty_like(loads)
         b, x = self._rhs.duplicate(), self._rhs.duplicate()
-        for k in range(loads.shape[1]):  # one back-substitution per column
-            b.array[:] = loads[:, k]
-            self._linear_solve(b, x)
-            out[:, k] = x.array
-        b.destroy()
-        x.destroy()
+        try:
+            k = 0
+            while k < loads.shape[1]:
+                if k > 0 and self._factor_solves_blocks():
+                    # the rest at once: a multi-right-hand-side solve of the factor, about
+                    # a fifth of the cost of as many single ones (the dense responses of
+                    # `ReducedFunctional` and `SparseRegistration`: thousands of columns)
+                    out[:, k:] = self._block_solve(loads[:, k:])
+                    break
+                # one back-substitution, which also factorises (and retries) first
+                b.array[:] = loads[:, k]
+                self._linear_solve(b, x)
+                out[:, k] = x.array
+                k += 1
+        finally:
+            b.destroy()
+            x.destroy()
+        return out
+
+    def _factor_solves_blocks(self) -> bool:
+        """Whether the linear solver is a direct factorisation (KSP preonly, PC lu or
+        cholesky) whose factor can solve several right-hand sides at once."""
+        try:
+            pc = self.ksp.getPC()
+            return (self.ksp.getType() == "preonly" and pc.getType() in ("lu", "cholesky")
+                    and self._pc_ready)
+        except PETSc.Error:
+            return False
+
+    def _block_solve(self, loads: np.ndarray, entries: int = 2**23) -> np.ndarray:
+        """K^{-1} loads with the current factor, a block of columns per MatMatSolve
+        (at most ``entries`` values per block: 64 MB)."""
+        no, N, comm = loads.shape[0], self._x.getSize(), self.body.comm
+        width = max(1, entries // max(N, 1))
+        out = np.empty_like(loads)
+        F = self.ksp.getPC().getFactorMatrix()
+        for k in range(0, loads.shape[1], width):
+            cols = slice(k, min(k + width, loads.shape[1]))
+            n = cols.stop - cols.start
+            B = PETSc.Mat().createDense(((no, N), (None, n)),
+                                        array=np.asfortranarray(loads[:, cols]), comm=comm)
+            B.assemble()
+            X = PETSc.Mat().createDense(((no, N), (None, n)), comm=comm)
+            X.setUp()
+            X.assemble()
+            try:
+                F.matSolve(B, X)
+                out[:, cols] = X.getDenseArray()
+            finally:
+                B.destroy()
+                X.destroy()
+        if not np.all(np.isfinite(out)):
+            raise LinearSolveError("the response is not finite (a singular stiffness?)")
         return out
 
     def tangent_stable(self) -> bool | None:

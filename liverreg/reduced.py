@@ -21,6 +21,18 @@ from .misfit import LinearSurface, Misfit
 
 #: "auto" uses the reduced operator for linear models up to this many control dofs
 DENSE_LIMIT = 600
+#: ... and while its arrays take at most this many bytes: they hold the whole
+#: displacement's response (3 n_nodes x control size), 0.34 GB for the sparse
+#: application's liver (3829 nodes, 3732 control values); a finer mesh's would take
+#: GBs and its precomputation minutes, where a solve per evaluation takes milliseconds
+DENSE_BYTES = 2**30
+
+
+def dense_fits(model: ForwardModel, size: int) -> bool:
+    """Whether a reduced operator of ``size`` control dofs on ``model`` keeps within
+    `DENSE_BYTES` (the global count: the same answer on every rank)."""
+    dofs = 3 * model.u.function_space.dofmap.index_map.size_global
+    return dofs * size * 8 <= DENSE_BYTES
 #: equilibria of recent evaluations kept (nonlinear model; a state each, 90 kB on the
 #: 3829-node liver): enough that an accepted iterate, asked for again at each L-BFGS-B
 #: iteration, outlives the line search's trial points
@@ -38,7 +50,9 @@ class ReducedFunctional:
         misfit: the data term.
         regularisation: optional Tikhonov / surface-gradient penalty.
         reduced_operator: ``"auto"``, True or False: whether to precompute the
-            exact linear response of the matching surface to each control dof.
+            exact linear response of the matching surface to each control dof;
+            ``"auto"``: for a linear material with at most `DENSE_LIMIT` control dofs,
+            within `DENSE_BYTES`.
         cache_size: how many recent evaluations are kept; a repeated control
             returns without solving.
         share: another functional on the same model and control whose reduced
@@ -76,7 +90,8 @@ class ReducedFunctional:
         # first one succeeded)
         self._states: OrderedDict[bytes, np.ndarray] = OrderedDict()
         self.dense = reduced_operator is True or (
-            reduced_operator == "auto" and model.material.is_linear and control.size <= DENSE_LIMIT)
+            reduced_operator == "auto" and model.material.is_linear and control.size <= DENSE_LIMIT
+            and dense_fits(model, control.size))
         if share is not None:
             if share.model is not model or share.control is not control or not share.dense \
                     or not np.array_equal(share.misfit.nodes, misfit.nodes):
@@ -90,8 +105,11 @@ class ReducedFunctional:
             self._build_operator()
             self.timings["setup"] += time.perf_counter() - t
 
-    def _build_operator(self, block: int = 32) -> None:
+    def _build_operator(self, block: int | None = None) -> None:
         u0 = self.model.solve(None).x.array.reshape(-1, 3).copy()
+        if block is None:  # dense load columns of 64 MB at most (the global size: collective)
+            block = max(32, 2**23 // max(self.model.u.function_space.dofmap.index_map.size_global
+                                         * 3, 1))
         self._u0 = self.misfit.surface_displacement(u0)
         body, B = self.model.body, self.control.B.tocsc()
         S = np.empty((len(self.misfit.nodes), 3, self.control.size))

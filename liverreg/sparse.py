@@ -88,7 +88,7 @@ from .mesh import Body
 from .misfit import Misfit, check_loss, load_points, point_weights
 from .optimize import RegistrationResult, minimize
 from .pointcloud import CloudError
-from .reduced import ReducedFunctional
+from .reduced import ReducedFunctional, dense_fits
 from .rigid import RigidResult, apply_transform, as_transform, icp, invert
 from .synthetic import sample_on_triangles, triangle_areas
 from .targets import TargetInterpolator, tre
@@ -576,9 +576,12 @@ class SparseRegistration:
         petsc_options: passed to the forward model.
         reduced_operator: ``"auto"`` (default): for a linear material, the response
             of the matching surface to every control dof is computed once here
-            (one back-substitution per dof: seconds, before the operation, when
-            the pre-operative model is known), so that each evaluation during
-            the registration is a dense product; True forces it, False never.
+            (multi-right-hand-side solves of the factorisation: 14 s on the liver,
+            before the operation, when the pre-operative model is known), so that
+            each evaluation during the registration is a dense product, unless its
+            arrays would exceed `liverreg.reduced.DENSE_BYTES` (a finer mesh: a
+            forward and an adjoint solve per evaluation instead); True forces it,
+            False never.
     """
 
     def __init__(self, body: Body, material: Material | None = None,
@@ -601,8 +604,9 @@ class SparseRegistration:
         zone = body.zones["matching"]
         self.surface_nodes = np.unique(zone.triangles)
         self.surface_triangles = np.searchsorted(self.surface_nodes, zone.triangles)
-        self.dense = reduced_operator is True or (reduced_operator == "auto"
-                                                  and self.material.is_linear)
+        self.dense = reduced_operator is True or (
+            reduced_operator == "auto" and self.material.is_linear
+            and dense_fits(self.model, self.control.size))
         self._operator = None
         if self.dense:  # built once: every cloud's functional shares it
             rf = ReducedFunctional(self.model, self.control,

@@ -60,6 +60,36 @@ def test_dense_operator_matches_solves(box_mesh):
     assert np.allclose(g1, g2, rtol=1e-7, atol=1e-9 * np.abs(g2).max())
 
 
+def test_auto_precomputes_within_the_memory_budget(box_mesh, monkeypatch):
+    """reduced_operator="auto" precomputes a linear model's response only while its
+    arrays (3 n_nodes x control size doubles) fit `DENSE_BYTES`, for the reduced
+    functional and the sparse registration alike; the response is K^{-1} B, whichever
+    way the factor solves its columns."""
+    from liverreg import reduced
+    from liverreg.sparse import SparseRegistration
+
+    rf, _ = scene(box_mesh, "linear", "l2")
+    need = 3 * rf.model.u.function_space.dofmap.index_map.size_global * rf.control.size * 8
+    assert rf.dense  # (the box's: well within)
+    body = rf.model.body
+    for budget, dense in ((need, True), (need - 1, False)):
+        monkeypatch.setattr(reduced, "DENSE_BYTES", budget)
+        rf2 = lr.ReducedFunctional(rf.model, rf.control, rf.misfit)
+        assert rf2.dense is dense
+        with SparseRegistration(body, MATERIALS["linear"]) as sr:
+            assert sr.dense is dense
+    # the block solve of the factor against one back-substitution per column
+    B = rf.control.B.toarray()
+    X = rf.model.sensitivity(B)
+    single = np.empty_like(B)
+    b, x = rf.model._rhs.duplicate(), rf.model._rhs.duplicate()
+    for k in range(B.shape[1]):
+        b.array[:] = np.where(rf.model.free, B[:, k], 0.0)
+        rf.model._linear_solve(b, x)
+        single[:, k] = x.array
+    assert B.shape[1] > 1 and np.allclose(X, single, rtol=0, atol=1e-12 * np.abs(single).max())
+
+
 def test_cache_returns_without_solving(box_mesh):
     rf, c_true = scene(box_mesh, "neohookean", "l2")
     v1, g1 = rf.evaluate(c_true * 0.5)
