@@ -1191,19 +1191,21 @@ class ForwardModel:
         if loads.ndim != 2 or loads.shape[0] != 3 * self.body.n_owned:
             raise ValueError(f"loads must have {3 * self.body.n_owned} rows (owned dofs) and "
                              f"one column a load, got shape {loads.shape}")
+        if not self.body.comm.allreduce(bool(np.all(np.isfinite(loads))), op=MPI.LAND):
+            raise ValueError("loads must be finite (on every rank)")
         loads = np.where(self.free[:, None], loads, 0.0)
         out = np.empty_like(loads)
         b, x = self._rhs.duplicate(), self._rhs.duplicate()
         try:
             k = 0
             while k < loads.shape[1]:
-                if k > 0 and self._factor_solves_blocks():
-                    # the rest at once: a multi-right-hand-side solve of the factor, about
-                    # a fifth of the cost of as many single ones (the dense responses of
-                    # `ReducedFunctional` and `SparseRegistration`: thousands of columns)
-                    out[:, k:] = self._block_solve(loads[:, k:])
+                # the rest at once, once a single solve has factorised (and retried):
+                # a multi-right-hand-side solve of the factor, about a fifth of the cost
+                # of as many single ones (the dense responses of `ReducedFunctional` and
+                # `SparseRegistration`: thousands of columns); one by one if it fails
+                if k > 0 and self._factor_solves_blocks() and self._block_solve(
+                        loads[:, k:], out[:, k:]):
                     break
-                # one back-substitution, which also factorises (and retries) first
                 b.array[:] = loads[:, k]
                 self._linear_solve(b, x)
                 out[:, k] = x.array
@@ -1215,7 +1217,10 @@ class ForwardModel:
 
     def _factor_solves_blocks(self) -> bool:
         """Whether the linear solver is a direct factorisation (KSP preonly, PC lu or
-        cholesky) whose factor can solve several right-hand sides at once."""
+        cholesky) of the matrix itself (no ``ksp_diagonal_scale``: its factor is of a
+        scaled one) whose factor can solve several right-hand sides at once."""
+        if PETSc.Options().hasName(f"{self.prefix}ksp_diagonal_scale"):
+            return False
         try:
             pc = self.ksp.getPC()
             return (self.ksp.getType() == "preonly" and pc.getType() in ("lu", "cholesky")
@@ -1223,12 +1228,12 @@ class ForwardModel:
         except PETSc.Error:
             return False
 
-    def _block_solve(self, loads: np.ndarray, entries: int = 2**23) -> np.ndarray:
-        """K^{-1} loads with the current factor, a block of columns per MatMatSolve
-        (at most ``entries`` values per block: 64 MB)."""
+    def _block_solve(self, loads: np.ndarray, out: np.ndarray, entries: int = 2**23) -> bool:
+        """out = K^{-1} loads with the current factor, a block of columns per
+        MatMatSolve (at most ``entries`` values per block: 64 MB); False (collective)
+        when the factor's package fails at it (the caller then solves one by one)."""
         no, N, comm = loads.shape[0], self._x.getSize(), self.body.comm
         width = max(1, entries // max(N, 1))
-        out = np.empty_like(loads)
         F = self.ksp.getPC().getFactorMatrix()
         for k in range(0, loads.shape[1], width):
             cols = slice(k, min(k + width, loads.shape[1]))
@@ -1240,14 +1245,16 @@ class ForwardModel:
             X.setUp()
             X.assemble()
             try:
-                F.matSolve(B, X)
+                F.matSolve(B, X)  # (a MUMPS error is every rank's: INFOG)
                 out[:, cols] = X.getDenseArray()
+            except PETSc.Error:
+                return False
             finally:
                 B.destroy()
                 X.destroy()
-        if not np.all(np.isfinite(out)):
+        if not comm.allreduce(bool(np.all(np.isfinite(out))), op=MPI.LAND):
             raise LinearSolveError("the response is not finite (a singular stiffness?)")
-        return out
+        return True
 
     def tangent_stable(self) -> bool | None:
         """Whether the last factorised tangent is positive definite: at an equilibrium
@@ -1335,6 +1342,6 @@ class ForwardModel:
             for m in (B, Bt, X):
                 if m is not None:
                     m.destroy()
-        if not np.all(np.isfinite(out)):
+        if not comm.allreduce(bool(np.all(np.isfinite(out))), op=MPI.LAND):
             raise LinearSolveError("the tangent response is not finite (a singular tangent?)")
         return np.where(self.free[:, None], out, 0.0)

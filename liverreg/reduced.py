@@ -107,7 +107,7 @@ class ReducedFunctional:
 
     def _build_operator(self, block: int | None = None) -> None:
         u0 = self.model.solve(None).x.array.reshape(-1, 3).copy()
-        if block is None:  # dense load columns of 64 MB at most (the global size: collective)
+        if block is None:  # dense load columns of 64 MB (32 at least; global: collective)
             block = max(32, 2**23 // max(self.model.u.function_space.dofmap.index_map.size_global
                                          * 3, 1))
         self._u0 = self.misfit.surface_displacement(u0)

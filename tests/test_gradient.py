@@ -78,16 +78,23 @@ def test_auto_precomputes_within_the_memory_budget(box_mesh, monkeypatch):
         assert rf2.dense is dense
         with SparseRegistration(body, MATERIALS["linear"]) as sr:
             assert sr.dense is dense
-    # the block solve of the factor against one back-substitution per column
-    B = rf.control.B.toarray()
-    X = rf.model.sensitivity(B)
-    single = np.empty_like(B)
-    b, x = rf.model._rhs.duplicate(), rf.model._rhs.duplicate()
-    for k in range(B.shape[1]):
-        b.array[:] = np.where(rf.model.free, B[:, k], 0.0)
-        rf.model._linear_solve(b, x)
-        single[:, k] = x.array
+
+
+@pytest.mark.parametrize("options", [{}, {"ksp_diagonal_scale": None,
+                                         "ksp_diagonal_scale_fix": None}])
+def test_block_solves_are_the_single_ones(box_mesh, options):
+    """sensitivity's columns solved together by the factor are the single
+    back-substitutions' (also when the solver scales the system: its factor is then
+    of another matrix); non-finite loads are refused."""
+    body = make_body(box_mesh(*BOX, 0.0125))
+    model = lr.ForwardModel(body, MATERIALS["linear"], petsc_options=options)
+    B = lr.Control(body, "l2").B.toarray()
+    X = model.sensitivity(B)
+    single = np.column_stack([model.sensitivity(B[:, [k]]) for k in range(B.shape[1])])
     assert B.shape[1] > 1 and np.allclose(X, single, rtol=0, atol=1e-12 * np.abs(single).max())
+    B[3, 2] = np.nan
+    with pytest.raises(ValueError, match="finite"):
+        model.sensitivity(B)
 
 
 def test_cache_returns_without_solving(box_mesh):
