@@ -1521,12 +1521,11 @@ def _synth_sequence(args) -> int:
         raise CLIError(f"--steps must be >= 1, got {steps}")
     comm = MPI.COMM_WORLD
     mesh, points, tets, body, mat = _synth_inputs(args)
-    need = steps * (len(points) + synthetic.SEQUENCE_RECIPE["points"]) * 3 * 8
-    if need > SEQUENCE_MEMORY:
+    frame = (len(points) + synthetic.SEQUENCE_RECIPE["points"]) * 3 * 8  # bytes
+    if steps * frame > SEQUENCE_MEMORY:
         raise CLIError(f"--steps {steps}: the frames' node positions and clouds of this mesh "
-                       f"({len(points)} nodes) would take {need / 2**30:.3g} GiB; at most "
-                       f"{SEQUENCE_MEMORY // 2**30} GiB, {SEQUENCE_MEMORY // need * steps} "
-                       "frames")
+                       f"({len(points)} nodes) would take {steps * frame / 2**30:.3g} GiB; at "
+                       f"most {SEQUENCE_MEMORY // 2**30} GiB, {SEQUENCE_MEMORY // frame} frames")
     fixed, matching = body.zones["fixed"].nodes, body.zones["matching"].triangles
     # the recipe moves the tool by given lengths; the force that takes scales with E
     recipe = {"max_force": synthetic.SEQUENCE_RECIPE["max_force"] * args.young

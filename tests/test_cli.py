@@ -370,6 +370,8 @@ def test_error_messages(case, run_m, capsys, tmp_path, cap_mesh):  # (d / "m": r
     np.save(tmp_path / "flat.npy", np.zeros((4, 2)))
     np.save(tmp_path / "two.npy", np.zeros((2, 3)))
     np.save(tmp_path / "far.npy", case["points"][:3] + 100.0)  # 100 m away
+    # a phantom frame's bytes: its node positions and a cloud
+    frame = 24 * (len(lr.read_mesh_file(ROOT / "meshes" / "phantom.msh")[0]) + 500)
     np.save(tmp_path / "in-mm.npy", 1e3 * np.loadtxt(d / "cloud.txt", skiprows=1))
     (tmp_path / "cm.toml").write_text(f'mesh = "{mesh}"\ncloud = "{d / "cloud.txt"}"\n'
                                       'units = "cm"\nyoung = 5000\n')
@@ -430,7 +432,7 @@ def test_error_messages(case, run_m, capsys, tmp_path, cap_mesh):  # (d / "m": r
           "--out", tmp_path / "a"], ["no tool fits", "0.04 m from the fixed zone",
                                      "SEQUENCE_RECIPE", "edges"]),
         (["synth", "sequence", "--steps", 10**9, "--out", tmp_path / "a"],
-         ["--steps 1000000000", "GiB", "frames"]),
+         ["--steps 1000000000", "GiB", f"{cli.SEQUENCE_MEMORY // frame} frames"]),
         # targets and baselines: said before the registration runs
         (base + ["--out", tmp_path / "a", "--targets-true", d / "cloud.txt"],
          ["--targets-true needs --targets"]),
