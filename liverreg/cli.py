@@ -582,8 +582,9 @@ def _zone_message(st: Settings, msg: str) -> str:
         if msg.startswith(f"{z} zone"):
             spec = getattr(st, z) or z
             rest = msg[len(f"{z} zone"):].lstrip(": ")
-            if rest == "is empty":
-                rest = f"selects no boundary facet (triangle) of the mesh {st.mesh}"
+            if rest == "is empty":  # (the fixed zone is of nodes, the others of facets)
+                rest = (f"selects no node of the mesh {st.mesh}" if z == "fixed" else
+                        f"selects no boundary facet (triangle) of the mesh {st.mesh}")
             return f"--{z} {spec}: {rest}"
     return f"--mesh {st.mesh}: {msg}"
 

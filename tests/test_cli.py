@@ -370,6 +370,7 @@ def test_error_messages(case, run_m, capsys, tmp_path, cap_mesh):  # (d / "m": r
     np.save(tmp_path / "flat.npy", np.zeros((4, 2)))
     np.save(tmp_path / "two.npy", np.zeros((2, 3)))
     np.save(tmp_path / "far.npy", case["points"][:3] + 100.0)  # 100 m away
+    (tmp_path / "empty.txt").write_text("")
     # a phantom frame's bytes: its node positions and a cloud
     frame = 24 * (len(lr.read_mesh_file(ROOT / "meshes" / "phantom.msh")[0]) + 500)
     np.save(tmp_path / "in-mm.npy", 1e3 * np.loadtxt(d / "cloud.txt", skiprows=1))
@@ -431,6 +432,8 @@ def test_error_messages(case, run_m, capsys, tmp_path, cap_mesh):  # (d / "m": r
         (["synth", "sequence", "--mesh", cap_mesh(), "--fixed", "flat", "--matching", "cap",
           "--out", tmp_path / "a"], ["no tool fits", "0.04 m from the fixed zone",
                                      "SEQUENCE_RECIPE", "edges"]),
+        (base[:5] + ["--fixed", tmp_path / "empty.txt"] + base[7:] + ["--out", tmp_path / "a"],
+         ["--fixed", "empty.txt", "selects no node of the mesh"]),
         (["synth", "sequence", "--steps", 10**9, "--out", tmp_path / "a"],
          ["--steps 1000000000", "GiB", f"{cli.SEQUENCE_MEMORY // frame} frames"]),
         # targets and baselines: said before the registration runs
