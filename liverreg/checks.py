@@ -52,6 +52,12 @@ def spread(points: np.ndarray) -> float:
     return float(np.sqrt(np.mean(np.sum((points - points.mean(axis=0)) ** 2, axis=1))))
 
 
+def mean_edge(points: np.ndarray, triangles: np.ndarray) -> float:
+    """Mean length of the triangles' edges (m; an edge shared by two counts twice)."""
+    t = points[triangles]
+    return float(np.linalg.norm(t - np.roll(t, 1, axis=1), axis=2).mean())
+
+
 def triangle_reach(points: np.ndarray, triangles: np.ndarray) -> float:
     """How far a point of a triangle can be from the triangle's centroid, at most (m)."""
     t = points[triangles]

@@ -589,9 +589,9 @@ def _zone_message(st: Settings, msg: str) -> str:
     return f"--mesh {st.mesh}: {msg}"
 
 
-def _check_zone_facets(st: Settings, body) -> None:
+def _check_zone_facets(st: Settings, body, zones=("loaded", "matching")) -> None:
     """Zones that select nodes but no boundary facet, where facets are needed."""
-    for z in ("loaded", "matching"):
+    for z in zones:
         if not len(body.zones[z].triangles):
             raise CLIError(f"--{z} {getattr(st, z) or z}: selects no boundary facet "
                            f"(triangle) of the mesh {st.mesh}, only "
@@ -1410,11 +1410,11 @@ def _synth_inputs(args):
     need = ("fixed", "loaded", "matching") if sparse else ("fixed", "matching")
     # (selectors in --units, as register and track read them: the printed command's)
     zones = {z: parse_zone(getattr(args, z), f"--{z}", UNITS[args.units]) for z in need}
+    said = argparse.Namespace(**{**vars(args), "mesh": mesh})  # (for register's messages)
     try:
         body = lr.create_body(points, tets, groups=groups, group_tags=tags, comm=comm, **zones)
-    except lr.ZoneError as e:  # (said as register says it: the option and its value)
-        raise CLIError(_zone_message(argparse.Namespace(**{**vars(args), "mesh": mesh}),
-                                     str(e))) from e
+    except lr.ZoneError as e:
+        raise CLIError(_zone_message(said, str(e))) from e
     except (ValueError, OSError, RuntimeError) as e:
         raise CLIError(f"--mesh {mesh}: {e}") from e
     missing = [z for z in need if z not in body.zones]
@@ -1424,11 +1424,7 @@ def _synth_inputs(args):
                        + ("fixed, loaded (the hidden face) and matching (the seen face)"
                           if sparse else "fixed and matching (the surface the tool pulls on)")
                        + "; give " + " ".join(f"--{z}" for z in missing))
-    for z in need[1:]:
-        if not len(body.zones[z].triangles):
-            raise CLIError(f"--{z} {getattr(args, z) or z}: selects no boundary facet "
-                           f"(triangle) of the mesh {mesh}, only {len(body.zones[z].nodes)} "
-                           "node(s)")
+    _check_zone_facets(said, body, need[1:])
     with _context("--material/--young/--poisson"):
         mat = lr.material(MATERIAL_NAMES[args.material], args.young, args.poisson)
     return mesh, points, tets, body, mat
@@ -1513,7 +1509,7 @@ def _synth_sequence(args) -> int:
     from mpi4py import MPI
 
     from liverreg import results, synthetic
-    from liverreg.checks import body_size
+    from liverreg.checks import body_size, mean_edge
     from liverreg.forward import ConvergenceError
 
     s = UNITS[args.units]
@@ -1539,8 +1535,6 @@ def _synth_sequence(args) -> int:
                 noise=args.noise * s, recipe=recipe, source=str(Path(mesh).absolute()),
                 comm=comm)
         except synthetic.ToolError as e:
-            edges = np.linalg.norm(points[matching] - np.roll(points[matching], 1, axis=1),
-                                   axis=2)
             R = synthetic.SEQUENCE_RECIPE
             raise CLIError(
                 f"--mesh {mesh}: no tool fits: {e}. The recipe (liverreg.synthetic."
@@ -1548,7 +1542,7 @@ def _synth_sequence(args) -> int:
                 f"{1e3 * R['tool_radius'][1]:g} mm radius over two matching triangles or "
                 f"more, {1e3 * R['fixed_clearance']:g} mm from the fixed zone; this body is "
                 f"{1e3 * body_size(points):.3g} mm across, its matching triangles' edges "
-                f"{1e3 * np.mean(edges):.3g} mm on average") from e
+                f"{1e3 * mean_edge(points, matching):.3g} mm on average") from e
         except (ValueError, ConvergenceError) as e:
             raise CLIError(f"--seed {args.seed}: no sequence drawn with this seed, mesh and "
                            f"material: {e}. Another --seed draws another tool and pull") from e

@@ -64,6 +64,9 @@ NONLINEAR_SOLVERS = ("newton", "snes-direct")
 #: ``refactor_iterations`` is given and large): past that many, a solve costs
 #: about a factorisation (15-25 iterations on the 3829-node liver)
 GMRES_MAX_IT = 20
+#: values in one block of a multi-right-hand-side solve (64 MB of dense columns;
+#: `ForwardModel.sensitivity`, and the blocks `ReducedFunctional` gives it)
+BLOCK_ENTRIES = 2**23
 #: the rent-or-buy threshold counted, not timed (``refactor_iterations=None``): a
 #: factorisation (with its assembly) costs about REFACTOR_ITERATIONS GMRES iterations
 #: when the factor has REFACTOR_DENSITY flops per entry (the 3829-node liver: timed as
@@ -1228,7 +1231,8 @@ class ForwardModel:
         except PETSc.Error:
             return False
 
-    def _block_solve(self, loads: np.ndarray, out: np.ndarray, entries: int = 2**23) -> bool:
+    def _block_solve(self, loads: np.ndarray, out: np.ndarray,
+                     entries: int = BLOCK_ENTRIES) -> bool:
         """out = K^{-1} loads with the current factor, a block of columns per
         MatMatSolve (at most ``entries`` values per block: 64 MB); False (collective)
         when the factor's package fails at it (the caller then solves one by one)."""

@@ -16,7 +16,7 @@ from collections import OrderedDict
 import numpy as np
 
 from .control import Control, Regularisation
-from .forward import ForwardModel
+from .forward import BLOCK_ENTRIES, ForwardModel
 from .misfit import LinearSurface, Misfit
 
 #: "auto" uses the reduced operator for linear models up to this many control dofs
@@ -26,19 +26,23 @@ DENSE_LIMIT = 600
 #: application's liver (3829 nodes, 3732 control values); a finer mesh's would take
 #: GBs and its precomputation minutes, where a solve per evaluation takes milliseconds
 DENSE_BYTES = 2**30
-
-
-def dense_fits(model: ForwardModel, size: int) -> bool:
-    """Whether a reduced operator of ``size`` control dofs on ``model`` keeps within
-    `DENSE_BYTES` (the global count: the same answer on every rank)."""
-    dofs = 3 * model.u.function_space.dofmap.index_map.size_global
-    return dofs * size * 8 <= DENSE_BYTES
 #: equilibria of recent evaluations kept (nonlinear model; a state each, 90 kB on the
 #: 3829-node liver): enough that an accepted iterate, asked for again at each L-BFGS-B
 #: iteration, outlives the line search's trial points
 STATES_KEPT = 32
 #: the arrays of a reduced operator (shared by functionals on one model, see ``share``)
 _OPERATOR = ("_u0", "_surface", "_X", "_u0_owned")
+
+
+def _global_dofs(model: ForwardModel) -> int:
+    """The model's displacement dofs over all ranks (the same on every rank)."""
+    return 3 * model.u.function_space.dofmap.index_map.size_global
+
+
+def dense_fits(model: ForwardModel, size: int) -> bool:
+    """Whether a reduced operator of ``size`` control dofs on ``model`` keeps within
+    `DENSE_BYTES` (the global count: the same answer on every rank)."""
+    return _global_dofs(model) * size * 8 <= DENSE_BYTES
 
 
 class ReducedFunctional:
@@ -107,9 +111,8 @@ class ReducedFunctional:
 
     def _build_operator(self, block: int | None = None) -> None:
         u0 = self.model.solve(None).x.array.reshape(-1, 3).copy()
-        if block is None:  # dense load columns of 64 MB (32 at least; global: collective)
-            block = max(32, 2**23 // max(self.model.u.function_space.dofmap.index_map.size_global
-                                         * 3, 1))
+        if block is None:  # sensitivity's blocks (32 columns at least; global: collective)
+            block = max(32, BLOCK_ENTRIES // max(_global_dofs(self.model), 1))
         self._u0 = self.misfit.surface_displacement(u0)
         body, B = self.model.body, self.control.B.tocsc()
         S = np.empty((len(self.misfit.nodes), 3, self.control.size))

@@ -394,7 +394,6 @@ class ToolError(ValueError):
     larger triangles than the tool): a property of the mesh, not of the seed."""
 
 
-
 @dataclass
 class ForceSequence:
     """A synthetic force-tracking sequence: a tool pulling on the matching surface.

@@ -32,7 +32,7 @@ from scipy.spatial import cKDTree
 
 from . import _compat
 from ._mpi import on_root
-from .checks import body_size
+from .checks import body_size, mean_edge
 from .mesh import Body
 
 #: A point is inside a cell when its smallest barycentric coordinate is above -INSIDE_TOL.
@@ -211,9 +211,8 @@ class TargetInterpolator:
         def compute():
             X = np.ascontiguousarray(body.input_points, dtype=float)
             tris = np.ascontiguousarray(boundary_triangles(body.input_cells)[0])
-            edges = np.linalg.norm(X[tris] - X[np.roll(tris, 1, axis=1)], axis=2)
             d2 = igl.point_mesh_squared_distance(np.ascontiguousarray(points), X, tris)[0]
-            return np.sqrt(np.maximum(d2, 0.0)), float(edges.mean())
+            return np.sqrt(np.maximum(d2, 0.0)), mean_edge(X, tris)
 
         d, self.edge = on_root(body.comm, compute)
         self.size = body_size(body.input_points)
