@@ -31,6 +31,7 @@ import ufl
 from dolfinx.fem import petsc as fem_petsc
 
 from . import _compat
+from .checks import mean_edge
 from .mesh import Body
 
 INNER_PRODUCTS = ("l2", "nodal")
@@ -224,9 +225,7 @@ def loaded_edge_length(body: Body) -> float:
     tri = body.zones["loaded"].triangles if "loaded" in body.zones else np.empty((0, 3))
     if len(tri) == 0:
         raise ValueError("the body has no loaded triangles to measure")
-    X = body.input_points
-    edges = [np.linalg.norm(X[tri[:, i]] - X[tri[:, (i + 1) % 3]], axis=1) for i in range(3)]
-    return float(np.mean(np.concatenate(edges)))
+    return mean_edge(body.input_points, tri)
 
 
 class SobolevControl(Control):

@@ -1257,7 +1257,7 @@ class ForwardModel:
                 B.destroy()
                 X.destroy()
         if not comm.allreduce(bool(np.all(np.isfinite(out))), op=MPI.LAND):
-            raise LinearSolveError("the response is not finite (a singular stiffness?)")
+            raise LinearSolveError("the response is not finite (a singular stiffness or tangent?)")
         return True
 
     def tangent_stable(self) -> bool | None:
@@ -1318,24 +1318,24 @@ class ForwardModel:
         k = loads.shape[1]
         if k == 0:
             return np.zeros((no, 0))
-        N = self._x.getSize()
-        comm = self.body.comm
-        if comm.size == 1:
-            # the loads as a sparse transposed matrix: MUMPS then skips the elimination
-            # of the zero blocks of each column (ICNTL(20)), 0.2 s against 0.3 s dense
-            # for the 141 nodal loads of a tool's zone on the liver
-            Bt = PETSc.Mat().createAIJ(((None, k), (no, N)), comm=comm)
-            Bt.setPreallocationNNZ((k, k))  # generous: rows are short and few
-            Bt.setOption(PETSc.Mat.Option.NEW_NONZERO_ALLOCATION_ERR, False)
-            for i, j, v in zip(loads.row, loads.col, loads.data, strict=True):
-                Bt.setValue(int(j), int(i), v, addv=PETSc.InsertMode.ADD_VALUES)
-            Bt.assemble()
-            B = PETSc.Mat().createTranspose(Bt)
-        else:  # (PETSc 3.18's distributed sparse right-hand sides fail: MUMPS -27)
-            Bt = None
-            B = PETSc.Mat().createDense(((no, N), (None, k)),
-                                        array=np.asfortranarray(loads.toarray()), comm=comm)
-            B.assemble()
+        if self.body.comm.size > 1:
+            # (PETSc 3.18's distributed sparse right-hand sides fail: MUMPS -27)
+            out = np.empty((no, k))
+            if not self._block_solve(loads.toarray(), out):
+                raise LinearSolveError("the factor of the tangent failed at a "
+                                       "multi-right-hand-side solve")
+            return np.where(self.free[:, None], out, 0.0)
+        # the loads as a sparse transposed matrix: MUMPS then skips the elimination
+        # of the zero blocks of each column (ICNTL(20)), 0.2 s against 0.3 s dense
+        # for the 141 nodal loads of a tool's zone on the liver
+        N, comm = self._x.getSize(), self.body.comm
+        Bt = PETSc.Mat().createAIJ(((None, k), (no, N)), comm=comm)
+        Bt.setPreallocationNNZ((k, k))  # generous: rows are short and few
+        Bt.setOption(PETSc.Mat.Option.NEW_NONZERO_ALLOCATION_ERR, False)
+        for i, j, v in zip(loads.row, loads.col, loads.data, strict=True):
+            Bt.setValue(int(j), int(i), v, addv=PETSc.InsertMode.ADD_VALUES)
+        Bt.assemble()
+        B = PETSc.Mat().createTranspose(Bt)
         X = PETSc.Mat().createDense(((no, N), (None, k)), comm=comm)
         X.setUp()
         X.assemble()
@@ -1344,8 +1344,7 @@ class ForwardModel:
             out = np.array(X.getDenseArray(), copy=True)
         finally:
             for m in (B, Bt, X):
-                if m is not None:
-                    m.destroy()
-        if not comm.allreduce(bool(np.all(np.isfinite(out))), op=MPI.LAND):
+                m.destroy()
+        if not np.all(np.isfinite(out)):
             raise LinearSolveError("the tangent response is not finite (a singular tangent?)")
         return np.where(self.free[:, None], out, 0.0)
