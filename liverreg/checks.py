@@ -148,13 +148,16 @@ def check_cloud(cloud: np.ndarray, surface_points: np.ndarray, triangles: np.nda
 
 
 def deformation_warnings(points: np.ndarray, tets: np.ndarray, displacement: np.ndarray,
-                         linear: bool) -> list[str]:
+                         linear: bool, hint: str = "check the cloud's units, its alignment "
+                         "and the bounds") -> list[str]:
     """Warnings on a displacement field (input order) of a tetrahedral body.
 
     Args:
         points, tets: the body's nodes and tetrahedra (input order).
         displacement: (n, 3) nodal displacement.
         linear: whether the model is small-strain (linear elasticity).
+        hint: what to check when the displacement is large for the body (by default
+            about an estimate's inputs).
     """
     u = np.asarray(displacement, dtype=float)
     out = []
@@ -164,8 +167,7 @@ def deformation_warnings(points: np.ndarray, tets: np.ndarray, displacement: np.
     umax = float(np.max(np.linalg.norm(u, axis=1)))
     if umax > LARGE_DISPLACEMENT * size:
         out.append(f"the largest displacement, {umax:.3g} m, is {umax / size:.0%} of the body's "
-                   f"size ({size:.3g} m): implausible for an organ; check the cloud's units, "
-                   "its alignment and the bounds")
+                   f"size ({size:.3g} m): implausible for an organ; {hint}")
     # deformation gradient per cell: F = I + (du) (dX)^-1 with edge matrices
     X = points[tets]
     dX = (X[:, 1:] - X[:, :1]).transpose(0, 2, 1)

@@ -1509,7 +1509,7 @@ def _synth_sequence(args) -> int:
     from mpi4py import MPI
 
     from liverreg import results, synthetic
-    from liverreg.checks import body_size, mean_edge
+    from liverreg.checks import body_size, deformation_warnings, mean_edge
     from liverreg.forward import ConvergenceError
 
     s = UNITS[args.units]
@@ -1546,6 +1546,16 @@ def _synth_sequence(args) -> int:
         except (ValueError, ConvergenceError) as e:
             raise CLIError(f"--seed {args.seed}: no sequence drawn with this seed, mesh and "
                            f"material: {e}. Another --seed draws another tool and pull") from e
+        # the recipe's pull is a liver's (its lengths in metres): said (logged) when it
+        # is too much for this body or material, as track would say it of its estimate
+        u = sq.positions - points[None]
+        worst = int(np.argmax(np.max(np.linalg.norm(u, axis=2), axis=1)))
+        lo, hi = synthetic.SEQUENCE_RECIPE["tool_displacement"]
+        warnings = [f"frame {worst}: {w}" for w in deformation_warnings(
+            points, tets, u[worst], mat.is_linear,
+            hint=f"the recipe moves the tool {1e3 * lo:g}-{1e3 * hi:g} mm, a liver's "
+            "(liverreg.synthetic.SEQUENCE_RECIPE; generate_force_sequence takes another "
+            "recipe)")]
         R = sq.metadata["recipe"]
         adm_radius = R["admissible"] * sq.tool_radius
         admissible = synthetic.admissible_nodes(points, matching, sq.tool_centre, adm_radius)
@@ -1576,7 +1586,7 @@ def _synth_sequence(args) -> int:
                 "mesh": str(Path(mesh).absolute()), "mesh_units": args.mesh_units,
                 "zones": {z: getattr(args, z) or z for z in ("fixed", "matching")},
                 "material": args.material, "young": args.young, "poisson": args.poisson,
-                "track_command": command,
+                "track_command": command, "warnings": warnings,
                 "metadata_units": "m", "metadata": sq.metadata,  # (as generate_... keeps it)
                 "versions": results.versions()})
         results.on_root(comm, write)

@@ -470,6 +470,20 @@ def test_error_messages(case, run_m, capsys, tmp_path, cap_mesh):  # (d / "m": r
     assert cli.main(["--version"]) == 0 and lr.__version__ in capsys.readouterr().out
 
 
+def test_synth_sequence_warns_of_a_pull_too_large_for_the_body(tmp_path, box_mesh, capsys):
+    """The sequence recipe's pull is a liver's: on a 10 cm box it moves the tool by a large
+    share of the body, which synth says (on stderr and in sequence.json), as track would of
+    its estimate; the README's case on the phantom is silent (its test)."""
+    mesh = box_mesh(0.1, 0.08, 0.08, 0.01)
+    code, err = _main(capsys, "synth", "sequence", "--mesh", mesh, "--fixed",
+                      "box:-1,-1,-1,0.001,1,1", "--matching", "box:-1,-1,0.079,1,1,1",
+                      "--steps", "2", "--young", "4500", "--out", tmp_path / "seq")
+    assert code == 0, err
+    said = json.loads((tmp_path / "seq" / "sequence.json").read_text())["warnings"]
+    assert any("of the body's size" in w and "the recipe moves the tool" in w for w in said)
+    assert "the recipe moves the tool" in err
+
+
 def test_synth_reads_selectors_in_units():
     """synth's zone selectors are read in --units, as register and track read them (the
     command synth prints repeats them): not in --mesh-units."""
@@ -596,6 +610,7 @@ def test_readme_sequence_command_line(tmp_path):
     meta = json.loads((c / "sequence.json").read_text())
     steps = meta["steps"]
     assert meta["units"] == "mm" and steps == 5
+    assert meta["warnings"] == []  # a pull this body takes (52 mm on 27 cm)
     clouds = sorted(glob.glob(str(c / "pointclouds" / "pc*.txt")))
     assert [Path(f).name for f in clouds] == [f"pc{k:02d}.txt" for k in range(steps)]
     forces = np.load(c / "true-forces.npy")
