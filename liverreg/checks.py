@@ -27,6 +27,16 @@ FAR_CLOUD = 0.5
 #: a cloud with a point this many body sizes from the surface is none of it (beyond any
 #: units mismatch, which SCALE_MISMATCH tells; 1e300 read from a file, a binary file)
 FAR_COORDINATES = 1e6
+#: a point farther than this many body sizes from its cloud's middle (the coordinate-wise
+#: median: inside the organ's bounding box when most points are on it) is on no part of
+#: the organ, however deformed or moved
+STRAY = 2.0
+#: after a fit, a point farther from the surface than this many times the noise the
+#: residuals show (their median over that of |N(0, 1)|) and than a triangle's edge is
+#: an outlier: Gaussian noise puts one point in 1.7 million there
+OUTLIER_SCALES = 5.0
+#: the median of |z| for z ~ N(0, 1): a point-to-surface distance's median under noise
+HALF_NORMAL_MEDIAN = 0.6745
 #: displacements beyond this fraction of the body's size are implausible
 LARGE_DISPLACEMENT = 0.25
 #: principal strains beyond this are outside small-strain (linear) elasticity
@@ -81,7 +91,8 @@ def _distinct(points: np.ndarray) -> np.ndarray:
 def check_cloud(cloud: np.ndarray, surface_points: np.ndarray, triangles: np.ndarray,
                 body_points: np.ndarray, name: str = "the point cloud",
                 tree: cKDTree | None = None, reach: float | None = None,
-                size: float | None = None) -> list[str]:
+                size: float | None = None, weights: np.ndarray | None = None,
+                loss: str = "l2") -> list[str]:
     """Refuse a cloud that cannot be registered onto the surface; return warnings.
 
     Args:
@@ -93,12 +104,18 @@ def check_cloud(cloud: np.ndarray, surface_points: np.ndarray, triangles: np.nda
         reach: the largest distance of a triangle's point to its nearest node bound
             (computed when None).
         size: `body_size` of ``body_points`` if known.
+        weights: the points' weights (zero-weight points are not checked).
+        loss: the misfit's loss: points that cannot be on the organ are refused for
+            ``"l2"``, which they would pull on; a robust loss is only warned of them.
 
     Raises:
-        CloudError: fewer than 3 distinct points, units off by a large factor, or
-            a cloud far from the surface.
+        CloudError: fewer than 3 distinct points, units off by a large factor, points
+            on no part of the organ (`STRAY`; with the l2 loss), or a cloud far from
+            the surface.
     """
     cloud = np.asarray(cloud, dtype=float)
+    if weights is not None:
+        cloud = cloud[np.asarray(weights) > 0]
     distinct = _distinct(cloud)
     if len(distinct) < 3:
         raise CloudError(f"{name} has {len(distinct)} distinct point(s): at least 3 are "
@@ -116,6 +133,22 @@ def check_cloud(cloud: np.ndarray, surface_points: np.ndarray, triangles: np.nda
     if not reach_out <= FAR_COORDINATES * size:
         raise CloudError(f"{name} has coordinates up to {reach_out:.3g} m from the surface's "
                          f"centre, on a body of {size:.3g} m: no cloud of this body")
+    # a few points on no part of the organ (a camera's background, a stray reflection):
+    # said as such, not as a units mismatch (the spread test below would read them so)
+    if len(distinct) >= 3:
+        r = np.linalg.norm(cloud - np.median(distinct, axis=0), axis=1)
+        stray = r > STRAY * size
+        if stray.any() and stray.mean() < 0.5:
+            what = (f"{name}: {int(stray.sum())} of {len(cloud)} points lie more than "
+                    f"{STRAY:g} body sizes ({STRAY * size:.3g} m) from the cloud's middle (the "
+                    f"farthest {r.max():.3g} m): they are on no part of the organ")
+            if loss == "l2":
+                raise CloudError(f"{what}; remove them, or use a robust loss (loss="
+                                 "'trimmed' or 'huber'; --loss on the command line)")
+            warnings.append(f"{what}; the {loss} loss weighs them less, which may not be "
+                            "enough: removing them is safer")
+            cloud = cloud[~stray]
+            distinct = _distinct(cloud)
     extent, surf_extent = spread(distinct), spread(surf)
     ratio = extent / surf_extent if surf_extent > 0 else np.inf
     # a partial cloud is smaller than the surface (a tool's patch, a tenth of it or
@@ -198,6 +231,42 @@ def deformation_warnings(points: np.ndarray, tets: np.ndarray, displacement: np.
     return out
 
 
+def outlier_warnings(distances: np.ndarray, edge: float, loss: str = "l2",
+                     weights: np.ndarray | None = None) -> list[str]:
+    """A warning when a few points stay far off the fitted surface.
+
+    Such points (a tool, a stray reflection, another organ in view) pull a least-squares
+    fit toward them. A point is counted when it is farther than `OUTLIER_SCALES` times
+    the noise level the residuals show (their median over `HALF_NORMAL_MEDIAN`) and
+    farther than ``edge``; more than half of the points so far is a failed fit, not
+    outliers, and is not said here.
+
+    Args:
+        distances: each point's distance to the registered surface (m).
+        edge: a length below which no point is called an outlier (the matching
+            triangles' mean edge: the model's own facets are not the data's outliers).
+        loss: the misfit's loss; only ``"l2"`` is warned about (a robust loss
+            discounts such points already).
+        weights: the points' weights (zero-weight points are not counted).
+    """
+    d = np.asarray(distances, dtype=float)
+    if weights is not None:
+        d = d[np.asarray(weights) > 0]
+    if loss != "l2" or len(d) < 3:
+        return []
+    median = float(np.median(d))
+    cut = max(OUTLIER_SCALES * median / HALF_NORMAL_MEDIAN, edge)
+    k = int(np.count_nonzero(d > cut))
+    if not k or 2 * k > len(d):
+        return []
+    w = (f"{k} of {len(d)} points are farther than {cut:.3g} m from the registered surface "
+         f"(the farthest {d.max():.3g} m; the median {median:.3g} m): outliers (not the "
+         "organ's surface) pull a least-squares fit toward them; remove them, or use a "
+         "robust loss (loss='trimmed' or 'huber'; --loss on the command line)")
+    log.warning(w)
+    return [w]
+
+
 def bound_warnings(z: np.ndarray, g: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> list[str]:
     """A warning when bounds hold the optimiser back (at a bound, gradient pushing out)."""
     at = ((z <= lo) & (g > 0)) | ((z >= hi) & (g < 0))  # descent (-g) points out
@@ -260,4 +329,4 @@ def unused_petsc_options(prefix: str, names) -> list[str] | None:
 
 
 __all__ = ["CloudError", "body_size", "bound_warnings", "check_cloud", "deformation_warnings",
-           "unused_petsc_options"]
+           "outlier_warnings", "unused_petsc_options"]

@@ -13,6 +13,7 @@ import contextlib
 import json
 import logging
 import os
+import re
 import shlex
 import subprocess
 import sys
@@ -149,8 +150,18 @@ def _scene_options(p: argparse.ArgumentParser, track: bool) -> None:
                    "--max-traction (default l2)")
     m.add_argument("--max-traction", type=float, metavar="M", help="bound |each component| "
                    "of the control (Pa for l2, N for nodal)")
+    m.add_argument("--loss", choices=LOSSES, help="how the points' distances count: l2 "
+                   "(least squares, the default), trimmed (the --trim share of the points "
+                   "farthest from the surface left out at each evaluation: for outliers) or "
+                   "huber (quadratic up to --huber-delta, then linear)")
+    m.add_argument("--trim", type=float, metavar="SHARE", help="with --loss trimmed: the share "
+                   "of points left out, in [0, 1) (default 0.1)")
+    m.add_argument("--huber-delta", type=float, metavar="LENGTH", help="with --loss huber: "
+                   "where the loss turns linear (in --units), e.g. 3 times the noise")
     m.add_argument("--rigid", metavar="icp|none|FILE", help="rigid pre-alignment: a 4x4 "
-                   "model-to-cloud transform file, or icp (default none)")
+                   "model-to-cloud transform file, or icp (default none; track: icp on the "
+                   "first cloud, already deformed, which the pose may partly take up: give "
+                   "the transform when it is known)")
     m.add_argument("--max-iter", type=int, metavar="N", help="L-BFGS-B iterations at most "
                    "(default 200 for register, 1000 per step for track)")
     m.add_argument("--gtol-rel", type=float, metavar="TOL", help="stop when the projected "
@@ -162,10 +173,12 @@ def _scene_options(p: argparse.ArgumentParser, track: bool) -> None:
 #: --control: liverreg.control.CONTROLS, spelt out here so that building the parser
 #: imports no dolfinx
 CONTROLS = ("l2", "nodal", "h1")
+#: --loss: liverreg.misfit.LOSSES (likewise)
+LOSSES = ("l2", "huber", "trimmed")
 # max_iter: None leaves the library's default (minimize 200, Tracker 1000, the sparse
 # pipeline's time budget liverreg.sparse.MAX_ITERATIONS)
 DEFAULTS = {"material": "linear", "poisson": 0.45, "control": "l2", "rigid": "none",
-            "gtol_rel": 5e-4, "units": "m", "force": False, "png": False,
+            "gtol_rel": 5e-4, "loss": "l2", "units": "m", "force": False, "png": False,
             "quiet": False, "verbose": False, "resume": False}
 
 
@@ -435,6 +448,7 @@ class Settings:
         if str(self.material).lower() not in MATERIAL_NAMES:
             raise CLIError(f"--material {self.material!r}: choose one of "
                            f"{', '.join(sorted(MATERIAL_NAMES))}")
+        self.misfit_options = self._loss_options()
         self.petsc = parse_petsc_options(self.petsc_options)
         self.rigid_report = None  # what --rigid icp found
         if self.png:
@@ -442,6 +456,29 @@ class Settings:
                 import matplotlib  # noqa: F401
             except ImportError:
                 raise CLIError("--png needs matplotlib (Debian: python3-matplotlib)") from None
+
+    def _loss_options(self) -> dict:
+        """`Misfit`'s loss options from --loss, --trim and --huber-delta (in metres)."""
+        loss, trim, delta = self.loss, self.__dict__.get("trim"), self.__dict__.get("huber_delta")
+        if loss not in LOSSES:
+            raise CLIError(f"--loss {loss!r}: choose one of {', '.join(LOSSES)}")
+        if trim is not None and loss != "trimmed":
+            raise CLIError(f"--trim is for --loss trimmed (the loss is {loss})")
+        if delta is not None and loss != "huber":
+            raise CLIError(f"--huber-delta is for --loss huber (the loss is {loss})")
+        if loss == "trimmed":
+            trim = 0.1 if trim is None else trim
+            if not 0 <= trim < 1:
+                raise CLIError(f"--trim must be in [0, 1), got {trim}")
+            return {"loss": loss, "trim": float(trim)}
+        if loss == "huber":
+            if delta is None:
+                raise CLIError("--loss huber needs --huber-delta (in --units): where the "
+                               "loss turns linear, e.g. 3 times the noise")
+            if not (np.isfinite(delta) and delta > 0):
+                raise CLIError(f"--huber-delta must be finite and > 0, got {delta}")
+            return {"loss": loss, "delta": float(delta) * self.length_scale}
+        return {"loss": loss}
 
     def _check_target_options(self) -> None:
         if self.__dict__.get("targets_true") and not self.__dict__.get("targets"):
@@ -476,8 +513,8 @@ class Settings:
     def inputs(self) -> dict:
         keys = ["scene", "mesh", "fixed", "loaded", "matching", "cloud", "clouds", "truth",
                 "material", "young", "poisson", "control", "max_traction", "rigid", "max_iter",
-                "gtol_rel", "petsc_options", "units", "mesh_units", "targets", "targets_true",
-                "springs"]
+                "gtol_rel", "loss", "trim", "huber_delta", "noise", "petsc_options", "units",
+                "mesh_units", "targets", "targets_true", "springs"]
         out = {k: self.__dict__.get(k) for k in keys if self.__dict__.get(k) is not None}
         if out.get("mesh_units") == out.get("units"):  # said or not, the same run
             out.pop("mesh_units", None)
@@ -631,9 +668,10 @@ def read_cloud_model_frame(path: str, st: Settings, rigid: np.ndarray | None) ->
 
     comm = MPI.COMM_WORLD
     try:
-        cloud = results.on_root(comm, lr.read_cloud, path, scale=st.length_scale)
+        cloud = results.on_root(comm, lr.read_cloud, path, scale=st.length_scale,
+                                units=st.units)
     except lr.CloudError as e:
-        raise CLIError(str(e)) from None
+        raise CLIError(_header_unit_hint(str(e))) from None
     if rigid is not None:
         from .rigid import apply_transform, invert
 
@@ -681,9 +719,22 @@ def _read_points(option: str, path: str, st: Settings) -> np.ndarray:
     if not os.path.isfile(path):
         raise CLIError(f"{option} {path}: not a file")
     try:
-        return results.on_root(MPI.COMM_WORLD, lr.read_cloud, path, scale=st.length_scale)
+        return results.on_root(MPI.COMM_WORLD, lr.read_cloud, path, scale=st.length_scale,
+                               units=st.units)
     except lr.CloudError as e:
-        raise CLIError(f"{option}: {e}".replace("point cloud", "points file")) from None
+        raise CLIError(_header_unit_hint(f"{option}: {e}".replace("point cloud", "points file"))
+                       ) from None
+
+
+def _header_unit_hint(msg: str) -> str:
+    """`read_cloud`'s refusal of a header's unit said with the command line's flags."""
+    m = re.search(r"read it in (\S+), or convert it$", msg)
+    if m is None:
+        return msg
+    unit = m.group(1)
+    hint = (f"give --units {unit} (and --mesh-units for the mesh's)" if unit in UNITS else
+            f"convert it to {' or '.join(UNITS)}, the units the command line reads")
+    return msg[: m.start()] + hint
 
 
 class TargetReport:
@@ -933,7 +984,8 @@ def cmd_register(args) -> int:
         rigid = resolve_rigid(st, body, st.cloud)
         cloud = read_cloud_model_frame(st.cloud, st, rigid)
         with _context(f"--cloud {st.cloud}", st):
-            rf = lr.ReducedFunctional(model, control, lr.Misfit(body, cloud))
+            rf = lr.ReducedFunctional(model, control, lr.Misfit(body, cloud,
+                                                                **st.misfit_options))
         maxiter = st.max_iter or 200
         bar = _progress(maxiter, "register", st)
 
@@ -1000,7 +1052,8 @@ def _register_sparse(st, body, tets, model, control, tmp, targets=None) -> int:
         stop = ({"stop": "cv"} if st.noise_m == "cv" else
                 {"noise": None if st.noise_m == "auto" else st.noise_m})
         sp = sr.register(raw, rigid=rigid, bounds=st.max_traction, **stop,
-                         **({"maxiter": st.max_iter} if st.max_iter else {}))
+                         **({"maxiter": st.max_iter} if st.max_iter else {}),
+                         **st.misfit_options)
     result = sp.registration
     cloud = apply_transform(invert(sp.transform), raw)  # the model's frame
     s = st.length_scale
@@ -1165,10 +1218,11 @@ def cmd_track(args) -> int:
         body, tets, model, control = build_model(st)
         rigid = resolve_rigid(st, body, st.clouds[0])
         clouds = [read_cloud_model_frame(p, st, rigid) for p in st.clouds]
+        _check_clouds(st, body, clouds)
         with _context("--clouds"):
             extra = {"maxiter": st.max_iter} if st.max_iter else {}
             tracker = lr.Tracker(model, control, bounds=st.max_traction, gtol=st.gtol_rel,
-                                 plausibility=True, **extra)
+                                 plausibility=True, **st.misfit_options, **extra)
         inputs = _jsonified(results.describe_inputs(st.inputs()))
         checkpoint = results.Checkpoint(tmp)
         done = _resume(st, checkpoint, inputs, tracker, clouds[0]) if st.resume else []
@@ -1327,6 +1381,24 @@ def _relative_errors(err: np.ndarray, truth: np.ndarray) -> list[float | None]:
     return [None if n == 0 else float(e / n) for e, n in zip(err, norm, strict=True)]
 
 
+def _check_clouds(st: Settings, body, clouds: list) -> None:
+    """Every cloud of a sequence checked against the matching surface at rest before the
+    first frame is solved (as each frame's misfit checks its own), so that a bad file
+    is said at once, not after the frames before it."""
+    from scipy.spatial import cKDTree
+
+    from .checks import body_size, check_cloud, triangle_reach
+
+    tris = body.zones["matching"].triangles
+    nodes = np.unique(tris)
+    ref, local = body.input_points[nodes], np.searchsorted(nodes, tris)
+    tree, reach, size = cKDTree(ref), triangle_reach(ref, local), body_size(body.input_points)
+    for path, cloud in zip(st.clouds, clouds, strict=True):
+        with _context(f"--clouds {path}", st):
+            check_cloud(cloud, ref, local, body.input_points, name=path, tree=tree,
+                        reach=reach, size=size, loss=st.misfit_options["loss"])
+
+
 def _same_inputs(old: dict, new: dict, where, what: str = "") -> None:
     """Refuse to resume a run of other inputs (the scene file's name aside)."""
     old = {k: v for k, v in old.items() if k != "scene"}
@@ -1344,8 +1416,15 @@ def _resume(st: Settings, checkpoint, inputs: dict, tracker, first_cloud) -> lis
     state = checkpoint.load_state()
     if state is None:
         return []
-    _same_inputs(state["inputs"], inputs, checkpoint.dir.parent, "interrupted ")
     done = checkpoint.load_steps()[:len(st.clouds)]
+    old, n = state["inputs"], len(done)
+    # a completed step depends on its cloud and the ones before it: the later clouds may
+    # differ (a bad frame replaced, the sequence extended), and are then the run's
+    _same_inputs({**old, "clouds": old.get("clouds", [])[:n]},
+                 {**inputs, "clouds": inputs.get("clouds", [])[:n]}, checkpoint.dir.parent,
+                 "interrupted ")
+    if old != inputs:
+        checkpoint.save_state({**state, "inputs": inputs})
     if not done:
         return []
     # the tracker as after those steps (its functional built on the first cloud): the

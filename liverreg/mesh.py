@@ -461,6 +461,16 @@ def _check_cells(points: np.ndarray, tets: np.ndarray) -> None:
     _, label = connected_components(graph, directed=False)
     pieces, sizes = np.unique(label[tets[:, 0]], return_counts=True)
     if len(pieces) > 1:
+        # cells that share no node though they touch: coincident copies of nodes (an
+        # exporter writing each cell's own corners), not a mesh of several bodies
+        used = points[np.unique(tets)]
+        distinct = len(np.unique(used, axis=0))
+        if distinct < len(used):
+            raise MeshError(f"the mesh has {len(pieces)} disconnected pieces, and "
+                            f"{len(used) - distinct} of its {len(used)} nodes are coincident "
+                            "copies of others: its cells do not share their corners; merge "
+                            "the coincident nodes (gmsh's Coherence Mesh, ParaView's Clean "
+                            "to Grid)")
         raise MeshError(f"the mesh has {len(pieces)} disconnected pieces (of "
                         f"{', '.join(map(str, sorted(sizes, reverse=True)[:5]))} tetrahedra): "
                         "keep one body per mesh")

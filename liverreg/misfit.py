@@ -50,7 +50,7 @@ from mpi4py import MPI
 from scipy.spatial import cKDTree
 
 from ._mpi import on_root
-from .checks import body_size, check_cloud, triangle_reach
+from .checks import body_size, check_cloud, mean_edge, triangle_reach
 from .mesh import Body
 from .pointcloud import read_cloud
 
@@ -328,6 +328,8 @@ class Misfit:
         # the triangles' mean radius in the reference state
         self._rbar = float(_balls(self.reference, self.triangles)[1].mean())
         self._size = body_size(body.input_points)
+        #: the matching triangles' mean edge (m): the model's own scale there
+        self.edge = mean_edge(self.reference, self.triangles)
         self.set_points(points, weights)
 
     def set_points(self, points, weights=None, check: bool = True) -> None:
@@ -354,7 +356,8 @@ class Misfit:
         if check or not hasattr(self, "warnings"):
             self.warnings = check_cloud(pts, self.reference, self.triangles,
                                         self.body.input_points, tree=self._node_tree,
-                                        reach=self._reach, size=self._size)
+                                        reach=self._reach, size=self._size, weights=w,
+                                        loss=self.loss)
         self.points, self.weights = np.ascontiguousarray(pts), w
         near = self._near
         if near is not None:

@@ -9,7 +9,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.optimize
 
-from .checks import body_size, bound_warnings, deformation_warnings
+from .checks import body_size, bound_warnings, deformation_warnings, outlier_warnings
 from .forward import ConvergenceError
 from .reduced import ReducedFunctional
 
@@ -364,6 +364,9 @@ def minimize(rf: ReducedFunctional, c0: np.ndarray | None = None, bounds=None,
     if plausibility:
         warnings += deformation_warnings(body.input_points, body.input_cells,
                                          np.nan_to_num(displacement), rf.model.material.is_linear)
+        last = rf.projections(c)
+        warnings += outlier_warnings(last["distances"], rf.misfit.edge, rf.misfit.loss,
+                                     rf.misfit.weights)
     return RegistrationResult(
         control=c, force=ctl.resultant(c),
         displacement=displacement,

@@ -44,18 +44,29 @@ class CloudNotFoundError(CloudError, FileNotFoundError):
     """A point-cloud file that does not exist."""
 
 
-def read_cloud(source, scale: float = 1.0) -> np.ndarray:
+#: length units a text cloud's header may give in brackets ("x [mm]"), in metres
+LENGTH_UNITS = {"m": 1.0, "cm": 1e-2, "mm": 1e-3, "um": 1e-6, "µm": 1e-6, "μm": 1e-6}
+
+
+def read_cloud(source, scale: float = 1.0, units: str | None = None) -> np.ndarray:
     """An (m, 3) float array from an array or a point-cloud file (see the module doc).
 
     Args:
         source: an array-like (m, 3) or a path.
         scale: multiplies the coordinates (e.g. 1e-3 from millimetres to metres).
+        units: the unit the caller reads the coordinates in (a key of `LENGTH_UNITS`):
+            a text file whose header gives another ("x [cm]") is refused, not read
+            wrong by a factor.
 
     Raises:
         CloudError: an unreadable or malformed file or array (its message names
-            the file); `CloudNotFoundError` (also a FileNotFoundError) for a missing one.
+            the file), or one whose header's unit is not ``units``;
+            `CloudNotFoundError` (also a FileNotFoundError) for a missing one.
     """
+    if units is not None and units not in LENGTH_UNITS:
+        raise ValueError(f"units must be one of {', '.join(LENGTH_UNITS)}, got {units!r}")
     name = "the point cloud"
+    declared = None  # the unit a text file's header gives
     if isinstance(source, (str, os.PathLike)):
         path = os.fspath(source)
         name = path
@@ -72,7 +83,7 @@ def read_cloud(source, scale: float = 1.0) -> np.ndarray:
             elif suffix in (".vtu", ".vtp"):
                 points = _read_vtk_xml(path)
             elif suffix in TEXT_SUFFIXES:
-                points = _read_text(path)
+                points, declared = _read_text(path)
             else:
                 raise CloudError(f"unknown point cloud format {suffix!r}; use one of "
                                  + ", ".join(SUFFIXES))
@@ -80,6 +91,10 @@ def read_cloud(source, scale: float = 1.0) -> np.ndarray:
             raise CloudError(f"{path}: {e}") from None
         except (OSError, ValueError, KeyError, struct.error, zlib.error, ET.ParseError) as e:
             raise CloudError(f"{path}: cannot read it as a {suffix} point cloud ({e})") from e
+        if declared is not None and units is not None and (
+                LENGTH_UNITS[declared] != LENGTH_UNITS[units]):
+            raise CloudError(f"{path}: its header gives the coordinates in {declared}, but "
+                             f"they are read in {units}: read it in {declared}, or convert it")
     else:
         points = source
     try:
@@ -110,13 +125,35 @@ def _header_names(s: str) -> list[str]:
     """Column names of a header line, units in brackets dropped ("x (mm)" is x): split
     at its commas or semicolons when it has any (names may hold spaces), else at
     whitespace."""
+    return [n for n, _ in _header_columns(s)]
+
+
+def _header_columns(s: str) -> list[tuple[str, str | None]]:
+    """(name, unit in brackets or None) of each column of a header line (`_header_names`)."""
     parts = re.split(r"[,;]", s) if re.search(r"[,;]", s) else s.split()
-    names = [re.sub(r"[\(\[].*?[\)\]]", "", t).strip().strip('"').strip() for t in parts]
-    return [t.lower() for t in names if t]
+    out = []
+    for t in parts:
+        name = re.sub(r"[\(\[].*?[\)\]]", "", t).strip().strip('"').strip().lower()
+        unit = re.search(r"[\(\[]\s*([^\)\]]*?)\s*[\)\]]", t)
+        if name:
+            out.append((name, unit.group(1).strip().lower() if unit else None))
+    return out
 
 
-def _read_text(path: str) -> np.ndarray:
-    rows, header, first = [], None, None
+def _declared_unit(header: str | None) -> str | None:
+    """The length unit a header line gives its x, y and z columns (None if none)."""
+    if header is None:
+        return None
+    units = {u for n, u in _header_columns(header) if n in ("x", "y", "z") and u}
+    units = {u for u in units if u in LENGTH_UNITS}
+    if len(units) > 1:
+        raise CloudError(f"the header gives x, y and z in different units ({', '.join(units)})")
+    return units.pop() if units else None
+
+
+def _read_text(path: str) -> tuple[np.ndarray, str | None]:
+    """The x, y, z columns, and the length unit the header gives them (or None)."""
+    rows, header, first, line_of = [], None, None, {}
     slashed = None  # a '//' line's names: CloudCompare's header, if no other comes
     pts = path.lower().endswith(".pts")
     # (utf-8-sig: a byte-order mark, as spreadsheets write, is no part of the first line)
@@ -134,6 +171,7 @@ def _read_text(path: str) -> np.ndarray:
                 if not rows and names[:3] == ["x", "y", "z"] and not any(
                         _is_number(t) for t in _SPLIT.split(named) if t):
                     slashed = names
+                    line_of["slashed"] = named
                 continue
             fields = [t for t in _SPLIT.split(s) if t]
             try:
@@ -146,6 +184,7 @@ def _read_text(path: str) -> np.ndarray:
                         "control bytes (a binary file? .ply and .vtk/.vtp/.vtu are read by "
                         "their extension)" if binary else repr(s[:60]))) from None
                 header = _header_names(s)
+                line_of["header"] = s
                 continue
             if pts and not rows and first is None and len(values) == 1:
                 continue  # a .pts file's first line: its point count
@@ -158,16 +197,18 @@ def _read_text(path: str) -> np.ndarray:
     if not rows:
         raise CloudError("the point cloud is empty (no data line)")
     data = np.array(rows, dtype=float)
+    used = "header"
     if header is None and slashed is not None and len(slashed) == data.shape[1]:
-        header = slashed
+        header, used = slashed, "slashed"
+    unit = _declared_unit(line_of.get(used))
     if header is not None and {"x", "y", "z"} <= set(header):
         # the header's order, whatever the column count (z y x is no x y z)
         if len(header) != data.shape[1]:
             raise CloudError(f"the header names {len(header)} columns ({', '.join(header)}), "
                              f"the data lines have {data.shape[1]}")
-        return data[:, [header.index(c) for c in "xyz"]]
+        return data[:, [header.index(c) for c in "xyz"]], unit
     if data.shape[1] == 3 or (pts and data.shape[1] > 3):
-        return data[:, :3]  # (.pts: x y z, then intensity and colour)
+        return data[:, :3], unit  # (.pts: x y z, then intensity and colour)
     raise CloudError(f"{data.shape[1]} columns; expected 3 (x y z), or a header line naming "
                      "the x, y and z columns")
 

@@ -117,7 +117,7 @@ import numpy as np
 import scipy.sparse.linalg
 
 from ._mpi import on_root
-from .checks import bound_warnings, deformation_warnings
+from .checks import bound_warnings, deformation_warnings, outlier_warnings
 from .control import Control, Regularisation, loaded_edge_length
 from .forward import ConvergenceError, ForwardModel, LinearSolveError
 from .misfit import Misfit, check_loss, load_points
@@ -783,6 +783,9 @@ class Tracker:
             warnings += deformation_warnings(body.input_points, body.input_cells,
                                              np.nan_to_num(displacement),
                                              self.model.material.is_linear)
+            if mf.last is not None:
+                warnings += outlier_warnings(mf.last["distances"], mf.edge, mf.loss,
+                                             mf.weights)
         r, _ = ctl.regularisation(self.regularisation, c)
         return TrackingStep(
             step=k, force=ctl.resultant(c), moment=ctl.moment(c, self.moment_point),

@@ -7,7 +7,7 @@ import pytest
 from scenes import BOX, make_body, observed_cloud, true_traction
 
 import liverreg as lr
-from liverreg.checks import CloudError, deformation_warnings
+from liverreg.checks import CloudError, deformation_warnings, outlier_warnings
 
 
 @pytest.fixture(scope="module")
@@ -39,6 +39,50 @@ def test_bad_clouds_are_refused(scene):
     assert "5 duplicated" in mf.warnings[0]
     near = cloud[np.linalg.norm(cloud - cloud[0], axis=1) < 0.03]
     assert len(lr.Misfit(body, near).points) == len(near)
+
+
+def test_points_on_no_part_of_the_organ(scene):
+    """Points beyond twice the body's size from the cloud's middle are on no part of it:
+    refused for the l2 loss, which they would pull on, and said as such (not as other
+    units, which the spread they add looked like); a robust loss is warned of them, and
+    a zero weight leaves them out."""
+    body, _, _, cloud = scene
+    far = np.vstack([cloud, cloud[:3] + [5.0, 0.0, 0.0]])  # 5 m off a 12 cm box
+    with pytest.raises(CloudError, match="3 of .* points lie more than 2 body sizes .* on no "
+                                         "part of the organ"):
+        lr.Misfit(body, far)
+    mf = lr.Misfit(body, far, loss="trimmed", trim=0.1)
+    assert any("on no part of the organ" in w for w in mf.warnings), mf.warnings
+    w = np.r_[np.ones(len(cloud)), np.zeros(3)]
+    assert not lr.Misfit(body, far, weights=w).warnings
+
+
+def test_outliers_after_a_fit_are_said(scene):
+    """A few points far off the registered surface (beyond 5 noise levels and a triangle
+    edge) are said for the l2 loss, with their count; noise alone, a robust loss, or
+    more than half of the points off (a failed fit) are not."""
+    rng = np.random.default_rng(0)
+    d = np.abs(rng.normal(0.0, 1e-3, 2000))
+    assert outlier_warnings(d, edge=0.0) == []
+    d[:7] = 0.05  # 50 sigma
+    (w,) = outlier_warnings(d, edge=0.01)
+    assert w.startswith("7 of 2000 points are farther than")
+    assert outlier_warnings(d, edge=0.06) == []  # (within a triangle's edge)
+    assert outlier_warnings(d, edge=0.0, loss="trimmed") == []
+    weights = np.ones(len(d))
+    weights[:7] = 0.0
+    assert outlier_warnings(d, edge=0.0, weights=weights) == []
+    assert outlier_warnings(np.r_[d[:1000] * 0, d[:1001] + 1.0], edge=0.0) == []
+    # in a registration's warnings: three points 5 cm above the top face
+    body, model, control, cloud = scene
+    off = cloud.copy()
+    off[:3, 2] += 0.05
+    rf = lr.ReducedFunctional(model, control, lr.Misfit(body, off))
+    res = lr.minimize(rf, maxiter=30)
+    assert any(x.startswith("3 of") and "outliers" in x for x in res.warnings), res.warnings
+    clean = lr.minimize(lr.ReducedFunctional(model, control, lr.Misfit(body, cloud)),
+                        maxiter=30)
+    assert not any("outliers" in x for x in clean.warnings), clean.warnings
 
 
 def test_active_bounds_are_said(scene):

@@ -370,6 +370,10 @@ def test_error_messages(case, run_m, capsys, tmp_path, cap_mesh):  # (d / "m": r
     np.save(tmp_path / "flat.npy", np.zeros((4, 2)))
     np.save(tmp_path / "two.npy", np.zeros((2, 3)))
     np.save(tmp_path / "far.npy", case["points"][:3] + 100.0)  # 100 m away
+    cloud = np.loadtxt(d / "cloud.txt", skiprows=1)
+    np.savetxt(tmp_path / "cm.csv", 1e2 * cloud, delimiter=",", header="x [cm],y [cm],z [cm]",
+               comments="")
+    np.savetxt(tmp_path / "stray.txt", np.vstack([cloud, [50.0, 0.0, 0.0]]))  # 50 m away
     (tmp_path / "empty.txt").write_text("")
     # a phantom frame's bytes: its node positions and a cloud
     frame = 24 * (len(lr.read_mesh_file(ROOT / "meshes" / "phantom.msh")[0]) + 500)
@@ -406,6 +410,19 @@ def test_error_messages(case, run_m, capsys, tmp_path, cap_mesh):  # (d / "m": r
          ["--max-traction", "h1"]),
         (["register", "--scene", tmp_path / "none.toml", "--out", tmp_path / "a"], ["none.toml"]),
         (["demo", "nosuch"], ["unknown demo"]),
+        (base + ["--out", tmp_path / "a", "--trim", "0.2"], ["--trim is for --loss trimmed"]),
+        (base + ["--out", tmp_path / "a", "--loss", "huber"],
+         ["--loss huber needs --huber-delta"]),
+        (base + ["--out", tmp_path / "a", "--loss", "trimmed", "--trim", "1"],
+         ["--trim must be in [0, 1)"]),
+        (base + ["--out", tmp_path / "a", "--loss", "huber", "--huber-delta", "0"],
+         ["--huber-delta must be finite and > 0"]),
+        # a header's unit that is not the one read: refused, not read 10 times too large
+        (base[:10] + [tmp_path / "cm.csv"] + base[11:] + ["--out", tmp_path / "a"],
+         ["cm.csv", "header gives the coordinates in cm", "read in m", "convert it"]),
+        # a point on no part of the organ: said as such (not as other units)
+        (base[:10] + [tmp_path / "stray.txt"] + base[11:] + ["--out", tmp_path / "a"],
+         ["stray.txt", "1 of", "on no part of the organ", "--loss"]),
         (["synth", "--mesh", mesh, "--out", tmp_path / "a"], ["no fixed, loaded, matching zone"]),
         # the zone's default name is named as the option (it read as said already)
         (["register", "--mesh", ROOT / "meshes" / "phantom.msh", "--fixed", "loaded",
@@ -697,6 +714,8 @@ def test_synth_then_register_with_icp(tmp_path):
     res = lr.read_result(tmp_path / "s")
     rep = res["report"]
     assert rep["sparse"]["noise_estimated"] and 0.25 < rep["sparse"]["noise"] < 1.0  # mm
+    # the options that chose the pipeline are among the inputs
+    assert rep["inputs"]["noise"] == "auto" and rep["inputs"]["loss"] == "l2"
     assert "discrepancy" in rep["sparse"]["reason"] or "rigid" in rep["sparse"]["reason"]
     R = np.array(rep["rigid_transform"])
     # the rigid stage's own pose is kept too (rigid_transform is refined with the load)
@@ -825,6 +844,55 @@ def test_an_interrupted_track_resumes_with_the_trackers_state_of_its_last_step(
     assert seen["at"]["radius"] is not None  # (a radius the run had set)
     given, at = seen["given"], json.loads(json.dumps(seen["at"]))
     assert np.array_equal(given.pop("current"), at.pop("current")) and given == at
+
+
+def test_track_checks_every_cloud_before_the_first_frame(case, tmp_path, monkeypatch, capsys):
+    """A bad cloud late in a sequence is said before any frame is solved, not after them."""
+    d = case["dir"]
+    np.savetxt(tmp_path / "far.txt", np.load(d / "seq0.npy") + 5.0)  # 5 m off
+    calls = []
+    update = lr.Tracker.update
+    monkeypatch.setattr(lr.Tracker, "update",
+                        lambda self, *a, **k: calls.append(1) or update(self, *a, **k))
+    code, err = _main(capsys, "track", "--mesh", case["mesh"], "--fixed", "left", "--loaded",
+                      LOADED, "--matching", "top", "--young", 5000, "--clouds", d / "seq0.npy",
+                      d / "seq1.vtk", tmp_path / "far.txt", "--out", tmp_path / "t")
+    assert code == 1 and "far.txt" in err and "far from the matching surface" in err, err
+    assert calls == [] and not (tmp_path / "t").exists()
+
+
+def test_a_resumed_track_takes_later_clouds_that_changed(case, tmp_path, monkeypatch):
+    """The clouds after the completed steps may be replaced (a bad frame fixed, the
+    sequence extended) when a run is resumed; those of the completed steps may not."""
+    d = case["dir"]
+    clouds = [d / "seq0.npy", d / "seq1.vtk", tmp_path / "third.npy"]
+    np.save(clouds[2], lr.read_cloud(d / "seq1.vtk"))  # (a wrong frame: the second's again)
+    args = [str(a) for a in ["track", "--mesh", case["mesh"], "--fixed", "left", "--loaded",
+                             LOADED, "--matching", "top", "--young", 5000, "--quiet",
+                             "--out", tmp_path / "t", "--clouds"]]
+    update = lr.Tracker.update
+
+    def interrupted(self, cloud, weights=None):
+        if len(self.steps) == 2:
+            raise KeyboardInterrupt
+        return update(self, cloud, weights)
+
+    monkeypatch.setattr(lr.Tracker, "update", interrupted)
+    assert cli.main(args + [str(c) for c in clouds]) == 130
+    monkeypatch.setattr(lr.Tracker, "update", update)
+    # the first cloud changed: refused
+    assert cli.main(args + [str(clouds[2]), str(clouds[1]), str(clouds[2]), "--resume"]) == 1
+    # the third replaced by the second's file, and a fourth frame: resumed, and a later
+    # resume compares with these clouds
+    later = [str(clouds[0]), str(clouds[1]), str(d / "seq2.vtu"), str(d / "seq2.vtu")]
+    assert cli.main(args + later + ["--resume"]) == 0
+    rep = lr.read_result(tmp_path / "t")["report"]
+    assert [x["cloud"] for x in rep["steps"]] == later
+    # as a run of those clouds from the start (to what the stopping rule resolves)
+    assert cli.main(args[:-3] + ["--out", str(tmp_path / "whole"), "--clouds"] + later) == 0
+    whole = lr.read_result(tmp_path / "whole")["report"]
+    est, ref = (np.array([x["force"] for x in r["steps"]]) for r in (rep, whole))
+    assert np.allclose(est, ref, rtol=1e-3, atol=0), (est, ref)
 
 
 def test_the_body_size_is_that_of_the_nodes_a_tetrahedron_uses(case):

@@ -335,6 +335,10 @@ def test_inverted_and_disconnected_meshes_are_refused(box_mesh):
     twice = np.vstack([points, points + [1.0, 0, 0]])
     with pytest.raises(lr.MeshError, match="2 disconnected pieces"):
         lr.create_body(twice, np.vstack([tets, tets + len(points)]))
+    # each cell with its own copies of its corners (as some exporters write): said so
+    with pytest.raises(lr.MeshError, match="coincident copies of others: its cells do not "
+                                           "share their corners; merge"):
+        lr.create_body(points[tets.ravel()], np.arange(tets.size).reshape(-1, 4))
     lr.create_body(points, tets)  # the mesh itself is fine
 
 

@@ -177,6 +177,29 @@ def test_text_clouds_as_scanners_write_them(tmp_path):
         read_cloud(tmp_path / "nan.txt")
 
 
+def test_a_headers_unit_must_be_the_one_read(tmp_path):
+    """A header's unit in brackets is compared with the unit the caller reads in: another
+    one is refused (a cloud in cm read as mm comes out 10 times too small)."""
+    P = np.array([[1.0, 2.0, 3.0], [4.0, 5.0, 6.5], [-1.0, 0.0, 2.0]])
+    rows = "\n".join(",".join(map(str, p)) for p in P)
+    (tmp_path / "cm.csv").write_text("x [cm],y [cm],z [cm]\n" + rows + "\n")
+    (tmp_path / "mm.csv").write_text("X (mm);Y (mm);Z (mm)\n" + rows.replace(",", ";") + "\n")
+    (tmp_path / "mixed.csv").write_text("x [mm],y [cm],z [mm]\n" + rows + "\n")
+    (tmp_path / "other.csv").write_text("x [px],y [px],z [px],i [a.u.]\n"
+                                        + "\n".join(r + ",7" for r in rows.split("\n")) + "\n")
+    with pytest.raises(CloudError, match="header gives the coordinates in cm, but they are "
+                                         "read in mm"):
+        read_cloud(tmp_path / "cm.csv", scale=1e-3, units="mm")
+    assert np.array_equal(read_cloud(tmp_path / "cm.csv", units="cm"), P)
+    assert np.array_equal(read_cloud(tmp_path / "mm.csv", scale=1e-3, units="mm"), 1e-3 * P)
+    assert np.array_equal(read_cloud(tmp_path / "cm.csv"), P)  # (no unit said: as written)
+    assert np.array_equal(read_cloud(tmp_path / "other.csv", units="m"), P)  # (no length)
+    with pytest.raises(CloudError, match="different units"):
+        read_cloud(tmp_path / "mixed.csv", units="mm")
+    with pytest.raises(ValueError, match="units must be one of"):
+        read_cloud(tmp_path / "mm.csv", units="inch")
+
+
 def test_a_cloud_is_copied():
     """The caller may refill its array with the next frame."""
     a = np.ones((4, 3))
