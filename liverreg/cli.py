@@ -1804,7 +1804,10 @@ class _Warnings(logging.Handler):
 
 
 class _Once(logging.Filter):
-    """Print a warning once on stderr (a sequence repeats them every step)."""
+    """Print a warning once on stderr: a sequence repeats them every step, with other
+    figures (the steps' own lists in report.json keep each)."""
+
+    _FIGURES = re.compile(r"[-+]?\d+(\.\d+)?(e[-+]?\d+)?%?")
 
     def __init__(self):
         super().__init__()
@@ -1813,10 +1816,10 @@ class _Once(logging.Filter):
     def filter(self, record):
         if record.levelno < logging.WARNING:
             return True
-        msg = record.getMessage()
-        if msg in self.seen:
+        kind = self._FIGURES.sub("#", record.getMessage())
+        if kind in self.seen:
             return False
-        self.seen.add(msg)
+        self.seen.add(kind)
         return True
 
 

@@ -916,3 +916,22 @@ def test_quiet_says_nothing_and_keeps_the_warnings(case, tmp_path, capsys):
     assert any("duplicated" in w for w in warnings), warnings
     assert cli.main([str(a) for a in args + ["--out", tmp_path / "v"]]) == 0
     assert "duplicated" in capsys.readouterr().err  # (said without --quiet)
+
+
+def test_stderr_says_each_kind_of_warning_once():
+    """A sequence repeats a warning every step with other figures: printed once."""
+    import logging
+
+    once = cli._Once()
+
+    def rec(msg):
+        return logging.LogRecord("liverreg", logging.WARNING, "", 0, msg, None, None)
+
+    said = [once.filter(rec(m)) for m in (
+        "15% of the body's volume has a principal strain beyond 0.1 (largest 0.85)",
+        "16% of the body's volume has a principal strain beyond 0.1 (largest 0.88)",
+        "3 of 500 points are farther than 0.00691 m from the registered surface",
+        "step 4: the forward solve failed at 2 of this frame's trial points")]
+    assert said == [True, False, True, True]
+    info = logging.LogRecord("liverreg", logging.INFO, "", 0, "step 1", None, None)
+    assert once.filter(info) and once.filter(info)
