@@ -1323,7 +1323,8 @@ def cmd_track(args) -> int:
 
                 last = steps[-1]
                 plots.plot_forces(tmp / "forces.png", forces, truth,
-                                  title=f"{len(steps)} steps, {st.material}")
+                                  title=f"{len(steps)} step{'s' if len(steps) != 1 else ''}, "
+                                        f"{st.material}")
                 # the last step's registration, as register draws one
                 f = np.array(last["force"], dtype=float)
                 said = f"last step ({last['step']}): |F| = {np.linalg.norm(f):.3g} N" + (

@@ -15,6 +15,7 @@ Lengths are drawn in whatever unit the arrays are given in (``unit`` labels them
 from __future__ import annotations
 
 import os
+import textwrap
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -118,15 +119,18 @@ def plot_convergence(path: str | os.PathLike, history: Sequence, title: str | No
     it = np.arange(len(history))
     obj = np.array([get(h, "objective") for h in history], float)
     grad = np.array([get(h, "gradient_norm") for h in history], float)
+    from matplotlib.ticker import MaxNLocator
+
     fig, axes = plt.subplots(1, 2, figsize=(9, 3.5))
-    for ax, y, label in ((axes[0], obj, "objective (misfit)"),
+    for ax, y, label in ((axes[0], obj, "objective (misfit, m²)"),
                          (axes[1], grad, "projected gradient norm")):
         ax.semilogy(it, np.where(y > 0, y, np.nan), "o-", ms=3)
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
         ax.set_xlabel("iteration")
         ax.set_ylabel(label)
         ax.grid(True, which="both", alpha=0.3)
-    if title:
-        fig.suptitle(title)
+    if title:  # (a stop reason is long: wrapped to the figure's width, not cut)
+        fig.suptitle(textwrap.fill(title, 110), fontsize=9)
     return _save(plt, fig, path)
 
 
@@ -147,10 +151,13 @@ def plot_forces(path: str | os.PathLike, forces: np.ndarray, truth: np.ndarray |
             raise ValueError(f"the truth has {len(truth)} rows for {len(forces)} steps")
         tc = [truth[:, 0], truth[:, 1], truth[:, 2], np.linalg.norm(truth, axis=1)]
         for y, name, col in zip(tc, ("fx", "fy", "fz", "|F|"), colors, strict=True):
-            ax.plot(steps, y, "--", color=col, alpha=0.7, label=f"{name} true")
+            ax.plot(steps, y, "x--", ms=5, color=col, alpha=0.7, label=f"{name} true")
     from matplotlib.ticker import MaxNLocator
 
     ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+    if len(steps) == 1:  # (no range to find integer ticks in)
+        ax.set_xlim(steps[0] - 1, steps[0] + 1)
+        ax.set_xticks([steps[0]])
     ax.set_xlabel("step")
     ax.set_ylabel("force (N)")
     ax.grid(True, alpha=0.3)
