@@ -235,8 +235,9 @@ def build_parser() -> argparse.ArgumentParser:
                    f"(default {SEQUENCE_STEPS})")
     s.add_argument("--units", choices=sorted(UNITS), default="m",
                    help="length unit of the files written (default m)")
-    s.add_argument("--mesh-units", choices=sorted(UNITS), default="m",
-                   help="length unit of the mesh file (default m)")
+    s.add_argument("--mesh-units", choices=sorted(UNITS),
+                   help="length unit of the mesh file (default: --units for a --mesh, as "
+                   "register and track read it; m for the shipped phantom)")
     s.add_argument("--out", metavar="DIR", help="the case folder (required)")
     s.add_argument("--force", action="store_true", help="replace an existing --out")
     s.add_argument("--quiet", action="store_true", help="print nothing on success")
@@ -1485,6 +1486,8 @@ def _synth_inputs(args):
         points, tets, groups, tags = results.on_root(comm, lr.read_mesh_file, mesh)
     except lr.MeshError as e:
         raise CLIError(str(e)) from None
+    if args.mesh_units is None:  # (the shipped phantom is in metres)
+        args.mesh_units = args.units if args.mesh else "m"
     points = points * UNITS[args.mesh_units]
     _check_body_size(points, tets, mesh, args.mesh_units, "is --mesh-units right?")
     need = ("fixed", "loaded", "matching") if sparse else ("fixed", "matching")

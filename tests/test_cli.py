@@ -515,6 +515,22 @@ def test_synth_reads_selectors_in_units():
                               matching="matching", groups=groups)
     assert 0 < len(body.zones["fixed"].nodes) < 0.5 * len(points)
     assert np.array_equal(body.zones["fixed"].nodes, expected.zones["fixed"].nodes)
+    assert args.mesh_units == "m"  # (the shipped phantom's)
+
+
+def test_synth_reads_a_mesh_in_units_unless_told(tmp_path):
+    """synth reads a --mesh in --units unless --mesh-units says otherwise, as register
+    and track do: a mesh in mm with --units mm is the body it is."""
+    points, tets, _, _ = lr.read_mesh_file(ROOT / "meshes" / "phantom.msh")
+    meshio.write(tmp_path / "mm.vtu", meshio.Mesh(1e3 * points, [("tetra", tets)]))
+    meshio.write(tmp_path / "m.vtu", meshio.Mesh(points, [("tetra", tets)]))
+    for mesh, extra in (("mm.vtu", []), ("m.vtu", ["--mesh-units", "m"])):
+        args = cli.build_parser().parse_args(
+            ["synth", "sequence", "--mesh", str(tmp_path / mesh), "--units", "mm", "--fixed",
+             "box:-1e9,-1e9,-1e9,1e9,1e9,-40", "--matching", "normal:0,0,1,60", *extra,
+             "--out", "unused"])
+        body = cli._synth_inputs(args)[3]
+        assert np.allclose(body.input_points, points)
 
 
 def test_a_mesh_unit_said_or_not_is_the_same_run(tmp_path):
