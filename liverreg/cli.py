@@ -589,10 +589,10 @@ def build_model(st: Settings):
         raise CLIError(_zone_message(st, str(e))) from e
     except (ValueError, OSError, RuntimeError) as e:
         raise CLIError(f"--mesh {st.mesh}: {e}") from e
-    for z in ("fixed", "loaded", "matching"):
-        if z not in body.zones:
-            raise CLIError(f"--mesh {st.mesh}: no {z} zone (no physical group {z!r}); "
-                           f"give --{z}")
+    missing = [z for z in ("fixed", "loaded", "matching") if z not in body.zones]
+    if missing:
+        raise CLIError(_missing_zones(st.mesh, missing, groups, "register and track need "
+                                      "fixed, loaded and matching"))
     _check_zone_facets(st, body)
     try:
         mat = lr.material(MATERIAL_NAMES[str(st.material).lower()], st.young, st.poisson)
@@ -612,6 +612,16 @@ def build_model(st: Settings):
     with _context(f"--loaded {st.loaded or 'loaded'}"):
         control = lr.control.make_control(body, st.control)
     return body, tets, model, control
+
+
+def _missing_zones(mesh: str, missing: list[str], groups: dict | None, need: str) -> str:
+    """Zones neither given nor named by the mesh's groups: all of them, with the groups
+    the mesh has (a VTU's or Medit's are numbers, not names)."""
+    have = (f"its groups are {', '.join(map(repr, groups))}" if groups else
+            "it has no groups")
+    return (f"--mesh {mesh}: no {', '.join(missing)} zone (no group of that name; {have}): "
+            f"{need}; give " + " ".join(f"--{z}" for z in missing)
+            + " (a group name, tag:N, a file of indices or a selector)")
 
 
 def _zone_message(st: Settings, msg: str) -> str:
@@ -1502,11 +1512,9 @@ def _synth_inputs(args):
         raise CLIError(f"--mesh {mesh}: {e}") from e
     missing = [z for z in need if z not in body.zones]
     if missing:  # the generator needs them, named by the mesh's physical groups or given
-        raise CLIError(f"--mesh {mesh}: no {', '.join(missing)} zone (no physical group of "
-                       f"that name): synth {args.kind} needs "
-                       + ("fixed, loaded (the hidden face) and matching (the seen face)"
-                          if sparse else "fixed and matching (the surface the tool pulls on)")
-                       + "; give " + " ".join(f"--{z}" for z in missing))
+        raise CLIError(_missing_zones(mesh, missing, groups, f"synth {args.kind} needs " + (
+            "fixed, loaded (the hidden face) and matching (the seen face)" if sparse
+            else "fixed and matching (the surface the tool pulls on)")))
     _check_zone_facets(said, body, need[1:])
     with _context("--material/--young/--poisson"):
         mat = lr.material(MATERIAL_NAMES[args.material], args.young, args.poisson)

@@ -424,6 +424,10 @@ def test_error_messages(case, run_m, capsys, tmp_path, cap_mesh):  # (d / "m": r
         (base[:10] + [tmp_path / "stray.txt"] + base[11:] + ["--out", tmp_path / "a"],
          ["stray.txt", "1 of", "on no part of the organ", "--loss"]),
         (["synth", "--mesh", mesh, "--out", tmp_path / "a"], ["no fixed, loaded, matching zone"]),
+        # every missing zone at once, with the groups the mesh has
+        (["register", "--mesh", mesh, "--cloud", d / "cloud.txt", "--young", 5000, "--out",
+          tmp_path / "a"], ["no fixed, loaded, matching zone", "its groups are 'left'",
+                            "give --fixed --loaded --matching"]),
         # the zone's default name is named as the option (it read as said already)
         (["register", "--mesh", ROOT / "meshes" / "phantom.msh", "--fixed", "loaded",
           "--cloud", d / "cloud.txt", "--young", 5000, "--out", tmp_path / "a"],
