@@ -14,6 +14,7 @@ Lengths are drawn in whatever unit the arrays are given in (``unit`` labels them
 
 from __future__ import annotations
 
+import itertools
 import os
 import textwrap
 from collections.abc import Sequence
@@ -191,9 +192,10 @@ def plot_target_errors(path: str | os.PathLike, errors: dict[str, np.ndarray],
     pair = len(arrays) >= 2
     fig, axes = plt.subplots(1, 2 if pair else 1, figsize=(9.5 if pair else 5, 4))
     ax = axes[0] if pair else axes
-    for m, e in arrays.items():
-        x = np.sort(e)
-        ax.step(x, np.arange(1, len(x) + 1) / len(x), where="post",
+    for (m, e), style in zip(arrays.items(), itertools.cycle(("-", "--", "-.", ":")),
+                             strict=False):
+        x = np.sort(e)  # (a line style each: a method that ends where another does is seen)
+        ax.step(x, np.arange(1, len(x) + 1) / len(x), where="post", ls=style,
                 label=f"{m}: mean {e.mean():.3g}")
     ax.set_xlabel(f"target registration error ({unit})")
     ax.set_ylabel("fraction of targets")
@@ -216,8 +218,8 @@ def plot_target_errors(path: str | os.PathLike, errors: dict[str, np.ndarray],
 
         for axis in (ax.xaxis, ax.yaxis):  # (metres' long labels would overlap)
             axis.set_major_locator(MaxNLocator(5))
-        ax.set_xlabel(f"{base} ({unit})")
-        ax.set_ylabel(f"{name} ({unit})")
+        ax.set_xlabel(f"{base}: error ({unit})")
+        ax.set_ylabel(f"{name}: error ({unit})")
         better = int(np.sum(e < b))
         ax.set_title(f"per target: {better} of {len(e)} closer", fontsize=9)
         ax.grid(True, alpha=0.3)
