@@ -846,7 +846,9 @@ class SparseRegistration:
                      + f" (noise {sigma * 1e3:.3g} mm" + (" estimated" if estimated else "")
                      + f", surface discretisation {delta_h * 1e3:.2g} mm)")
             if white is None:
-                bound = (f"the rigid fit's {rigid_rms * 1e3:.3g} mm <= " if rigid_rms is not None
+                # (a rigid fit is made for this bound with any pose, given or not)
+                bound = (f"a rigid fit's {rigid_rms * 1e3:.3g} mm (the noise's bound) <= "
+                         if rigid_rms is not None
                          and rigid_rms <= tau * fitted * sigma_eff else "")
                 return (f"discrepancy principle: RMS distance {rms * 1e3:.3g} mm <= {bound}"
                         + level)
