@@ -96,12 +96,24 @@ class SparseCase:
 def input_tetrahedra(body: Body) -> np.ndarray:
     """The body's tetrahedra in input node numbering, (c, 4), on every rank.
 
-    In dolfinx's cell order, rank after rank, not the file's (`Body.input_cells`):
-    the seeded cases of ``benchmarks/sparse_registration.py`` were drawn from this
-    order, so changing it would change them (and it depends on the partition).
+    In dolfinx's serial cell order, not the file's (`Body.input_cells`): the seeded
+    cases of ``benchmarks/sparse_registration.py`` were drawn from this order, so
+    changing it would change them. On several ranks it is the order of the same mesh
+    built on rank 0 alone: the partition's order (rank after rank) varies from run to
+    run (SCOTCH's), and a seed would draw other targets each time.
     """
-    from . import _compat
+    from mpi4py import MPI
 
+    from . import _compat
+    from ._mpi import on_root
+
+    if body.comm.size > 1:
+        def serial():
+            from .mesh import create_body
+
+            return input_tetrahedra(create_body(body.input_points, body.input_cells,
+                                                comm=MPI.COMM_SELF))
+        return on_root(body.comm, serial)
     msh = body.mesh
     n_own = msh.topology.index_map(msh.topology.dim).size_local
     node_input = np.asarray(msh.geometry.input_global_indices, dtype=np.int64)

@@ -108,3 +108,20 @@ def test_register_with_pictures_on_two_ranks(box_mesh, tmp_path):
         assert (tmp_path / "par" / png).stat().st_size > 10_000
     a, b = (lr.read_result(tmp_path / d)["report"] for d in ("serial", "par"))
     assert np.allclose(a["force"], b["force"], rtol=1e-6, atol=1e-9)
+
+
+def test_synth_draws_the_same_case_on_two_ranks(tmp_path):
+    """A seed draws one case however many ranks make it: the targets were drawn in the
+    partition's cell order, which changes from run to run."""
+    args = ["-m", "liverreg.cli", "synth", "--seed", "3", "--noise", "1", "--units", "mm",
+            "--quiet"]
+    serial = _run([sys.executable, *args, "--out", str(tmp_path / "serial")])
+    assert serial.returncode == 0, serial.stderr[-3000:]
+    par = _run(["mpirun", "-n", "2", sys.executable, *args, "--out", str(tmp_path / "par")],
+               timeout=300)
+    assert par.returncode == 0, par.stdout[-3000:] + par.stderr[-3000:]
+    for f in ("targets.npy", "targets_true.npy"):
+        a, b = (np.load(tmp_path / d / f) for d in ("serial", "par"))
+        assert np.allclose(a, b, rtol=0, atol=1e-9), f  # (mm)
+    a, b = (np.loadtxt(tmp_path / d / "cloud.xyz", skiprows=1) for d in ("serial", "par"))
+    assert np.allclose(a, b, rtol=0, atol=1e-9)
