@@ -21,9 +21,11 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from functools import partial
 from pathlib import Path
 
 import numpy as np
+from mpi4py import MPI
 
 import liverreg as lr
 from liverreg import plots, results
@@ -31,6 +33,8 @@ from liverreg.zones import boundary_triangles
 
 ROOT = Path(__file__).resolve().parents[1]
 MESH = ROOT / "meshes" / "phantom.msh"
+#: print on rank 0 (collective): the demos run under mpirun too
+say = partial(results.on_root, MPI.COMM_WORLD, print)
 sys.path.insert(0, str(ROOT / "meshes"))
 from phantom import tool_patch  # noqa: E402
 
@@ -100,15 +104,7 @@ def run(out: Path, material: lr.Material, steps: int = 10, label: str = "linear"
                            "nodal_forces": s.nodal_forces,
                            "traction": results.traction_field(control, s.control)})
         forces = np.array([s.force for s in tracker.steps])
-        results.write_series_xdmf(tmp / "result.xdmf", body.input_points, tets, fields)
-        plots.plot_forces(tmp / "forces.png", forces, truth,
-                          title=f"tool force over {steps} frames ({label})")
         last = tracker.steps[-1]
-        plots.plot_registration(tmp / "registration.png", body.input_points, last.displacement,
-                                body.zones["matching"].triangles, boundary_triangles(tets)[0],
-                                clouds[-1], last.nodal_forces,
-                                title=f"last frame: |F| = {np.linalg.norm(last.force):.3f} N "
-                                      f"(true {np.linalg.norm(truth[-1]):.3f} N)")
         err = np.linalg.norm(forces - truth, axis=1) / np.linalg.norm(truth, axis=1)
         summary = {"material": label, "steps": steps, "nodes": body.n_input,
                    "patch_nodes": len(control.nodes), "truth": truth, "forces": forces,
@@ -116,15 +112,29 @@ def run(out: Path, material: lr.Material, steps: int = 10, label: str = "linear"
                    "tracking_s": sum(s.time for s in tracker.steps),
                    "evaluations": [s.evaluations for s in tracker.steps],
                    "converged": [bool(s.converged) for s in tracker.steps]}
-        results.save_json(tmp / "report.json", summary)
-    print(f"{label}: phantom {body.n_input} nodes, patch {len(control.nodes)} nodes, "
-          f"{steps} frames tracked in {summary['tracking_s']:.1f} s "
-          f"(set-up and synthetic clouds {t_setup:.1f} s)")
+
+        def write() -> None:
+            results.write_series_xdmf(tmp / "result.xdmf", body.input_points, tets, fields)
+            plots.plot_forces(tmp / "forces.png", forces, truth,
+                              title=f"tool force over {steps} frames ({label})")
+            plots.plot_registration(
+                tmp / "registration.png", body.input_points, last.displacement,
+                body.zones["matching"].triangles, boundary_triangles(tets)[0], clouds[-1],
+                last.nodal_forces, title=f"last frame: |F| = {np.linalg.norm(last.force):.3f} "
+                f"N (true {np.linalg.norm(truth[-1]):.3f} N)")
+            results.save_json(tmp / "report.json", summary)
+
+        # (every rank has the answers; the files are rank 0's, and an error writing them
+        # reaches every rank, so that none waits for the others under mpirun)
+        results.on_root(body.comm, write)
+    say(f"{label}: phantom {body.n_input} nodes, patch {len(control.nodes)} nodes, "
+        f"{steps} frames tracked in {summary['tracking_s']:.1f} s "
+        f"(set-up and synthetic clouds {t_setup:.1f} s)")
     for k in sorted({0, steps // 2, steps - 1}):
-        print(f"  frame {k + 1:2d}: |F| estimated {np.linalg.norm(forces[k]):.3f} N, "
-              f"true {np.linalg.norm(truth[k]):.3f} N ({err[k]:.0%} error)")
-    print(f"  median force error {np.median(err):.1%}; pictures {out}/forces.png, "
-          f"{out}/registration.png; ParaView {out}/result.xdmf (Xdmf3 reader, a time series)")
+        say(f"  frame {k + 1:2d}: |F| estimated {np.linalg.norm(forces[k]):.3f} N, "
+            f"true {np.linalg.norm(truth[k]):.3f} N ({err[k]:.0%} error)")
+    say(f"  median force error {np.median(err):.1%}; pictures {out}/forces.png, "
+        f"{out}/registration.png; ParaView {out}/result.xdmf (Xdmf3 reader, a time series)")
     return summary
 
 

@@ -12,12 +12,17 @@
 import argparse
 import sys
 import time
+from functools import partial
 from pathlib import Path
 
 import numpy as np
+from mpi4py import MPI
 
 import liverreg as lr
 from liverreg.io import write_deformed_mesh, write_xdmf
+from liverreg.results import on_root
+
+say = partial(on_root, MPI.COMM_WORLD, print)  # print on rank 0: it runs under mpirun too
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "meshes"))
@@ -39,7 +44,7 @@ mesh_file = ROOT / "meshes" / "phantom.msh"
 points, tets, groups, _ = lr.read_mesh_file(mesh_file)
 patch, centre = tool_patch(points, groups)
 body = lr.load_mesh(mesh_file, fixed="fixed", loaded=patch, matching="matching")
-print(f"phantom: {body.n_input} nodes, patch of {len(body.zones['loaded'].nodes)} nodes "
+say(f"phantom: {body.n_input} nodes, patch of {len(body.zones['loaded'].nodes)} nodes "
       f"around {np.round(centre, 3)} m")
 
 # %% [markdown]
@@ -58,7 +63,7 @@ for name, material in [("neohookean", lr.NeoHookean(4500.0, 0.45)),
     elapsed = time.perf_counter() - t0
     disp = body.to_input_order(u.x.array.reshape(-1, 3))
     fields[name] = disp
-    print(f"{name:>10}: resultant force {np.round(control.resultant(c), 3)} N, "
+    say(f"{name:>10}: resultant force {np.round(control.resultant(c), 3)} N, "
           f"max displacement {1e3 * np.nanmax(np.linalg.norm(disp, axis=1)):.2f} mm, "
           f"solved in {elapsed:.2f} s")
     u.name = f"displacement_{name}"
@@ -67,8 +72,8 @@ for name, material in [("neohookean", lr.NeoHookean(4500.0, 0.45)),
 # %%
 write_deformed_mesh(out / "phantom_deformed.vtu", body, fields["neohookean"], tets,
                     point_data={"displacement_linear": np.nan_to_num(fields["linear"])})
-np.save(out / "phantom_displacement.npy", fields["neohookean"])
+on_root(body.comm, np.save, out / "phantom_displacement.npy", fields["neohookean"])
 gap = np.nanmax(np.linalg.norm(fields["neohookean"] - fields["linear"], axis=1))
-print(f"largest neo-Hookean vs linear difference: {1e3 * gap:.2f} mm")
-print(f"wrote {out}/phantom_*.xdmf (ParaView: Warp By Vector), phantom_deformed.vtu, "
+say(f"largest neo-Hookean vs linear difference: {1e3 * gap:.2f} mm")
+say(f"wrote {out}/phantom_*.xdmf (ParaView: Warp By Vector), phantom_deformed.vtu, "
       "phantom_displacement.npy (input node order)")

@@ -17,9 +17,13 @@ import argparse
 import json
 import sys
 import time
+from functools import partial
 from pathlib import Path
 
+from mpi4py import MPI
+
 import liverreg as lr
+from liverreg.results import on_root
 from liverreg.sparse import SparseRegistration
 from liverreg.synthetic import generate_sparse_case
 from liverreg.targets import TargetInterpolator, tre
@@ -35,6 +39,7 @@ cli.add_argument("--quick", action="store_true",
                  help="leave out the cross-validated stop (what the tests run)")
 args = cli.parse_args()
 out = args.out
+say = partial(on_root, MPI.COMM_WORLD, print)  # print on rank 0: it runs under mpirun too
 material = lr.LinearElastic(E=20e3, nu=0.45)
 
 # %% [markdown]
@@ -48,7 +53,7 @@ gen = load_phantom(0.0065)
 body = lr.load_mesh(ROOT / "meshes" / "phantom.msh")
 case = generate_sparse_case(gen, material, seed=4, coverage=(0.28, 0.36), noise=0.001,
                             misalign=True, source="phantom 6.5 mm")
-print(f"cloud: {len(case.cloud)} points on {case.coverage:.0%} of the anterior face, "
+say(f"cloud: {len(case.cloud)} points on {case.coverage:.0%} of the anterior face, "
       f"noise 1 mm, peak deformation {case.metadata['peak'] * 1e3:.1f} mm, "
       f"{len(case.targets)} targets")
 
@@ -66,10 +71,10 @@ elastic = sr.register(case.cloud)  # rigid, then elastic; noise estimated
 e_none = tre(case.targets, case.targets_true)
 e_rigid = tre(rigid.map(interp), case.targets_true)
 e_el = tre(elastic.map(interp), case.targets_true)
-print(f"noise estimated from the cloud: {elastic.noise * 1e3:.2f} mm; stop: {elastic.reason}")
+say(f"noise estimated from the cloud: {elastic.noise * 1e3:.2f} mm; stop: {elastic.reason}")
 for name, e in [("no registration", e_none), ("rigid ICP only", e_rigid),
                 ("rigid + elastic", e_el)]:
-    print(f"{name:>16}: TRE mean {e.mean * 1e3:5.2f}  median {e.median * 1e3:5.2f}  "
+    say(f"{name:>16}: TRE mean {e.mean * 1e3:5.2f}  median {e.median * 1e3:5.2f}  "
           f"max {e.max * 1e3:5.2f} mm")
 
 # %% [markdown]
@@ -93,7 +98,7 @@ aligned = generate_sparse_case(gen, material, seed=4, coverage=(0.28, 0.36), noi
 interp_a = TargetInterpolator(body, aligned.targets)
 e_rigid_a = tre(sr.rigid_only(aligned.cloud).map(interp_a), aligned.targets_true)
 e_el_a = tre(sr.register(aligned.cloud, rigid=False).map(interp_a), aligned.targets_true)
-print(f"aligned frames: rigid ICP only {e_rigid_a.mean * 1e3:.2f} mm, "
+say(f"aligned frames: rigid ICP only {e_rigid_a.mean * 1e3:.2f} mm, "
       f"elastic alone {e_el_a.mean * 1e3:.2f} mm (mean TRE)")
 
 # %% [markdown]
@@ -106,16 +111,22 @@ print(f"aligned frames: rigid ICP only {e_rigid_a.mean * 1e3:.2f} mm, "
 if not args.quick:
     cv = sr.register(aligned.cloud, rigid=False, stop="cv")
     e_cv = tre(cv.map(interp_a), aligned.targets_true)
-    print(f"aligned frames, cross-validated stop: {e_cv.mean * 1e3:.2f} mm (mean TRE); "
+    say(f"aligned frames, cross-validated stop: {e_cv.mean * 1e3:.2f} mm (mean TRE); "
           f"{cv.reason}")
-print(f"total {time.perf_counter() - t0:.1f} s")
-out.mkdir(parents=True, exist_ok=True)
+say(f"total {time.perf_counter() - t0:.1f} s")
 summary = {"seed": 4, "noise_estimated_m": elastic.noise, "stop": elastic.reason,
            "tre_mean_m": {"none": e_none.mean, "rigid": e_rigid.mean, "rigid+elastic": e_el.mean,
                           "aligned rigid": e_rigid_a.mean, "aligned elastic": e_el_a.mean}}
 if not args.quick:
     summary["tre_mean_m"]["aligned cv"] = e_cv.mean
-(out / "tre.json").write_text(json.dumps(summary, indent=1))
+
+
+def write_summary() -> None:
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "tre.json").write_text(json.dumps(summary, indent=1))
+
+
+on_root(body.comm, write_summary)  # (rank 0 writes; its error reaches every rank)
 
 # %% [markdown]
 # Pictures (only when matplotlib is importable): each method's distribution of the
@@ -128,7 +139,9 @@ try:
     import matplotlib  # noqa: F401
 except ImportError:
     matplotlib = None
-if matplotlib is not None:
+
+
+def pictures() -> list:
     from liverreg import plots
 
     pics = [plots.plot_target_errors(
@@ -141,4 +154,8 @@ if matplotlib is not None:
         aligned_errors["elastic, cross-validated stop"] = 1e3 * e_cv.errors
     pics.append(plots.plot_target_errors(out / "sparse_aligned.png", aligned_errors, unit="mm",
                                          title="aligned cloud (a tracked camera)"))
-    print("wrote " + ", ".join(str(p) for p in pics))
+    return pics
+
+
+if matplotlib is not None:
+    say("wrote " + ", ".join(str(p) for p in on_root(body.comm, pictures)))

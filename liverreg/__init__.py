@@ -41,6 +41,20 @@ from .tracking import Tracker, TrackingError, TrackingStep, track  # noqa: E402
 from .zones import Ball, Box, NormalCone, ZoneError  # noqa: E402
 
 
+class _RankZero(_logging.Filter):
+    """Under MPI, the library's warnings and notes are rank 0's: every rank computes
+    them alike, and a script run with mpirun printed each once per rank (errors pass)."""
+
+    def filter(self, record):
+        from mpi4py import MPI
+
+        return record.levelno >= _logging.ERROR or MPI.COMM_WORLD.rank == 0
+
+
+for _name in ("liverreg", "liverreg.mesh", "liverreg.sparse"):
+    _logging.getLogger(_name).addFilter(_RankZero())
+
+
 def _is_build_chatter(record: _logging.LogRecord) -> bool:
     # the JIT compiles forms with setuptools' distutils, which logs every compiler
     # command at INFO on the root logger (and sets the root level to INFO)

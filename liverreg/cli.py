@@ -1764,6 +1764,12 @@ def cmd_mesh(args) -> int:
 # -- demo ------------------------------------------------------------------------------
 def cmd_demo(args) -> int:
     names = args.names or list(DEFAULT_DEMOS)
+    from mpi4py import MPI
+
+    if MPI.COMM_WORLD.size > 1:  # (each rank would start the demos as children of its own)
+        raise CLIError("demo runs the demos one after another in child processes: not "
+                       "under mpirun; run a demo's script with mpirun instead (mpirun -n 2 "
+                       "python demos/force_estimation.py OUT)")
     unknown = [n for n in names if n not in DEMOS]
     if unknown:
         raise CLIError(f"unknown demo {', '.join(unknown)}; choose from {', '.join(DEMOS)}")

@@ -125,3 +125,35 @@ def test_synth_draws_the_same_case_on_two_ranks(tmp_path):
         assert np.allclose(a, b, rtol=0, atol=1e-9), f  # (mm)
     a, b = (np.loadtxt(tmp_path / d / "cloud.xyz", skiprows=1) for d in ("serial", "par"))
     assert np.allclose(a, b, rtol=0, atol=1e-9)
+
+
+def test_library_warnings_are_said_once_on_two_ranks(box_mesh, tmp_path):
+    """A script under mpirun gets each of the library's warnings once, not once a rank."""
+    script = tmp_path / "warn.py"
+    script.write_text(
+        "import logging, sys\nimport numpy as np\nimport liverreg as lr\n"
+        "logging.basicConfig(format='%(name)s: %(message)s')\n"
+        "body = lr.load_mesh(sys.argv[1])\n"
+        "lr.checks.deformation_warnings(body.input_points, body.input_cells,\n"
+        "                               np.ones((body.n_input, 3)), True)\n"
+        "logging.getLogger('liverreg.sparse').warning('a note of the sparse layer')\n"
+        "logging.getLogger('liverreg').error('an error: every rank says its own')\n")
+    proc = _run(["mpirun", "-n", "2", sys.executable, str(script), str(box_mesh(*BOX, 0.025))],
+                timeout=300)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    assert proc.stderr.count("the largest displacement") == 1, proc.stderr
+    assert proc.stderr.count("a note of the sparse layer") == 1, proc.stderr
+    assert proc.stderr.count("every rank says its own") == 2, proc.stderr
+
+
+def test_a_demo_runs_on_two_ranks(tmp_path):
+    """The demos are scripts a user runs with mpirun too: the files are written once, by
+    rank 0 (two ranks writing one HDF5 file failed on a lock and left the other waiting),
+    and the summary printed once."""
+    proc = _run(["mpirun", "-n", "2", sys.executable, str(ROOT / "demos" / "force_estimation.py"),
+                 str(tmp_path / "force"), "--quick"], timeout=600)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    assert proc.stdout.count("median force error") == 1, proc.stdout
+    rep = lr.read_result(tmp_path / "force")["report"]
+    assert len(rep["forces"]) == 3 and max(rep["relative_error"]) < 0.1
+    assert (tmp_path / "force" / "result.h5").stat().st_size > 0
