@@ -633,6 +633,9 @@ def _zone_message(st: Settings, msg: str) -> str:
             if rest == "is empty":  # (the fixed zone is of nodes, the others of facets)
                 rest = (f"selects no node of the mesh {st.mesh}" if z == "fixed" else
                         f"selects no boundary facet (triangle) of the mesh {st.mesh}")
+                if any(p.strip().lower().startswith(("box:", "ball:"))
+                       for p in str(spec).split("&")):
+                    rest += f" (its lengths are read in --units, {st.units}: are they?)"
             return f"--{z} {spec}: {rest}"
     return f"--mesh {st.mesh}: {msg}"
 

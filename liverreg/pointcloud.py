@@ -105,8 +105,10 @@ def read_cloud(source, scale: float = 1.0, units: str | None = None) -> np.ndarr
         raise CloudError(f"{name}: not an array of numbers ({e})") from None
     if points.ndim != 2 or points.shape[1] != 3 or len(points) == 0:
         what = "is empty" if points.size == 0 else "has the wrong shape"
+        hint = (" (transposed? an (m, 3) array is one point a row)"
+                if points.ndim == 2 and points.shape[0] == 3 and points.shape[1] > 3 else "")
         raise CloudError(f"{name} {what}: a point cloud must be a non-empty (m, 3) array, "
-                         f"got shape {points.shape}")
+                         f"got shape {points.shape}{hint}")
     bad = ~np.all(np.isfinite(points), axis=1)
     if bad.any():
         raise CloudError(f"{name}: {np.count_nonzero(bad)} of {len(points)} points have "
@@ -204,8 +206,10 @@ def _read_text(path: str) -> tuple[np.ndarray, str | None]:
     if header is not None and {"x", "y", "z"} <= set(header):
         # the header's order, whatever the column count (z y x is no x y z)
         if len(header) != data.shape[1]:
+            comma = (" (decimal commas? numbers are read with a decimal point)"
+                     if data.shape[1] == 2 * len(header) else "")
             raise CloudError(f"the header names {len(header)} columns ({', '.join(header)}), "
-                             f"the data lines have {data.shape[1]}")
+                             f"the data lines have {data.shape[1]}{comma}")
         return data[:, [header.index(c) for c in "xyz"]], unit
     if data.shape[1] == 3 or (pts and data.shape[1] > 3):
         return data[:, :3], unit  # (.pts: x y z, then intensity and colour)

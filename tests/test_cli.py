@@ -455,6 +455,10 @@ def test_error_messages(case, run_m, capsys, tmp_path, cap_mesh):  # (d / "m": r
                                      "SEQUENCE_RECIPE", "edges"]),
         (base[:5] + ["--fixed", tmp_path / "empty.txt"] + base[7:] + ["--out", tmp_path / "a"],
          ["--fixed", "empty.txt", "selects no node of the mesh"]),
+        # a selector in other units than the run's: said to be read in --units
+        (base[:5] + ["--fixed", "box:100,100,100,200,200,200"] + base[7:] + ["--out",
+                                                                            tmp_path / "a"],
+         ["--fixed box:100", "selects no node", "read in --units, m"]),
         (["synth", "sequence", "--steps", 10**9, "--out", tmp_path / "a"],
          ["--steps 1000000000", "GiB", f"{cli.SEQUENCE_MEMORY // frame} frames"]),
         # targets and baselines: said before the registration runs

@@ -200,6 +200,15 @@ def test_a_headers_unit_must_be_the_one_read(tmp_path):
         read_cloud(tmp_path / "mm.csv", units="inch")
 
 
+def test_hints_for_transposed_arrays_and_decimal_commas(tmp_path):
+    np.save(tmp_path / "t.npy", np.zeros((3, 40)))
+    with pytest.raises(CloudError, match=r"shape \(3, 40\) \(transposed\?"):
+        read_cloud(tmp_path / "t.npy")
+    (tmp_path / "c.csv").write_text("x;y;z\n1,5;2,25;3,0\n4,0;5,5;6,75\n")
+    with pytest.raises(CloudError, match="the data lines have 6 .decimal commas"):
+        read_cloud(tmp_path / "c.csv")
+
+
 def test_a_cloud_is_copied():
     """The caller may refill its array with the next frame."""
     a = np.ones((4, 3))
