@@ -43,7 +43,9 @@ from .zones import Ball, Box, NormalCone, ZoneError  # noqa: E402
 
 class _RankZero(_logging.Filter):
     """Under MPI, the library's warnings and notes are rank 0's: every rank computes
-    them alike, and a script run with mpirun printed each once per rank (errors pass)."""
+    them alike, and a script run with mpirun printed each once per rank (errors pass).
+    A script that runs independent serial bodies (COMM_SELF) on each rank sees rank 0's
+    only: it can remove this filter from the ``liverreg`` loggers."""
 
     def filter(self, record):
         from mpi4py import MPI

@@ -37,6 +37,9 @@ STRAY = 2.0
 OUTLIER_SCALES = 5.0
 #: the median of |z| for z ~ N(0, 1): a point-to-surface distance's median under noise
 HALF_NORMAL_MEDIAN = 0.6745
+#: beyond this share of the points off the surface, a fit that failed (or a cloud of
+#: something else), not outliers: the trimmed loss's default trim (10 %) and more
+OUTLIER_SHARE = 0.25
 #: displacements beyond this fraction of the body's size are implausible
 LARGE_DISPLACEMENT = 0.25
 #: principal strains beyond this are outside small-strain (linear) elasticity
@@ -92,7 +95,7 @@ def check_cloud(cloud: np.ndarray, surface_points: np.ndarray, triangles: np.nda
                 body_points: np.ndarray, name: str = "the point cloud",
                 tree: cKDTree | None = None, reach: float | None = None,
                 size: float | None = None, weights: np.ndarray | None = None,
-                loss: str = "l2") -> list[str]:
+                loss: str = "l2", log_warnings: bool = True) -> list[str]:
     """Refuse a cloud that cannot be registered onto the surface; return warnings.
 
     Args:
@@ -107,6 +110,7 @@ def check_cloud(cloud: np.ndarray, surface_points: np.ndarray, triangles: np.nda
         weights: the points' weights (zero-weight points are not checked).
         loss: the misfit's loss: points that cannot be on the organ are refused for
             ``"l2"``, which they would pull on; a robust loss is only warned of them.
+        log_warnings: log the warnings too (a check ahead of the misfit's own: not).
 
     Raises:
         CloudError: fewer than 3 distinct points, units off by a large factor, points
@@ -118,8 +122,9 @@ def check_cloud(cloud: np.ndarray, surface_points: np.ndarray, triangles: np.nda
         cloud = cloud[np.asarray(weights) > 0]
     distinct = _distinct(cloud)
     if len(distinct) < 3:
-        raise CloudError(f"{name} has {len(distinct)} distinct point(s): at least 3 are "
-                         "needed to register anything")
+        raise CloudError(f"{name} has {len(distinct)} distinct point(s)"
+                         + (" of positive weight" if weights is not None else "")
+                         + ": at least 3 are needed to register anything")
     warnings = []
     if len(distinct) < len(cloud):
         warnings.append(f"{name} has {len(cloud) - len(distinct)} duplicated points "
@@ -175,7 +180,7 @@ def check_cloud(cloud: np.ndarray, surface_points: np.ndarray, triangles: np.nda
         raise CloudError(f"{name} is far from the matching surface: median distance over "
                          f"{median:.3g} m on a body of {size:.3g} m; align it first (a rigid "
                          "pre-alignment or a transform)")
-    for w in warnings:
+    for w in warnings if log_warnings else []:
         log.warning(w)
     return warnings
 
@@ -238,8 +243,8 @@ def outlier_warnings(distances: np.ndarray, edge: float, loss: str = "l2",
     Such points (a tool, a stray reflection, another organ in view) pull a least-squares
     fit toward them. A point is counted when it is farther than `OUTLIER_SCALES` times
     the noise level the residuals show (their median over `HALF_NORMAL_MEDIAN`) and
-    farther than ``edge``; more than half of the points so far is a failed fit, not
-    outliers, and is not said here.
+    farther than ``edge``. More than `OUTLIER_SHARE` of the points so far are not said
+    to be outliers (to remove) but a fit that did not explain them.
 
     Args:
         distances: each point's distance to the registered surface (m).
@@ -257,12 +262,18 @@ def outlier_warnings(distances: np.ndarray, edge: float, loss: str = "l2",
     median = float(np.median(d))
     cut = max(OUTLIER_SCALES * median / HALF_NORMAL_MEDIAN, edge)
     k = int(np.count_nonzero(d > cut))
-    if not k or 2 * k > len(d):
+    if not k:
         return []
     w = (f"{k} of {len(d)} points are farther than {cut:.3g} m from the registered surface "
-         f"(the farthest {d.max():.3g} m; the median {median:.3g} m): outliers (not the "
-         "organ's surface) pull a least-squares fit toward them; remove them, or use a "
-         "robust loss (loss='trimmed' or 'huber'; --loss on the command line)")
+         f"(the farthest {d.max():.3g} m; the median {median:.3g} m): ")
+    if k > OUTLIER_SHARE * len(d):
+        w += (f"over {OUTLIER_SHARE:.0%} of them, so rather a fit that did not explain "
+              "part of the cloud than outliers: check the zones (is the loaded zone where "
+              "the load acts?), the bounds and the cloud")
+    else:
+        w += ("outliers (not the organ's surface) pull a least-squares fit toward them; "
+              "remove them, or use a robust loss (loss='trimmed' or 'huber'; --loss on the "
+              "command line)")
     log.warning(w)
     return [w]
 

@@ -468,7 +468,7 @@ class Settings:
         if delta is not None and loss != "huber":
             raise CLIError(f"--huber-delta is for --loss huber (the loss is {loss})")
         if loss == "trimmed":
-            trim = 0.1 if trim is None else trim
+            trim = self.trim = 0.1 if trim is None else trim  # (the report says the default)
             if not 0 <= trim < 1:
                 raise CLIError(f"--trim must be in [0, 1), got {trim}")
             return {"loss": loss, "trim": float(trim)}
@@ -1410,8 +1410,10 @@ def _check_clouds(st: Settings, body, clouds: list) -> None:
     tree, reach, size = cKDTree(ref), triangle_reach(ref, local), body_size(body.input_points)
     for path, cloud in zip(st.clouds, clouds, strict=True):
         with _context(f"--clouds {path}", st):
+            # (errors only: the warnings are each frame's misfit's, said once)
             check_cloud(cloud, ref, local, body.input_points, name=path, tree=tree,
-                        reach=reach, size=size, loss=st.misfit_options["loss"])
+                        reach=reach, size=size, loss=st.misfit_options["loss"],
+                        log_warnings=False)
 
 
 def _same_inputs(old: dict, new: dict, where, what: str = "") -> None:
@@ -1434,10 +1436,14 @@ def _resume(st: Settings, checkpoint, inputs: dict, tracker, first_cloud) -> lis
     done = checkpoint.load_steps()[:len(st.clouds)]
     old, n = state["inputs"], len(done)
     # a completed step depends on its cloud and the ones before it: the later clouds may
-    # differ (a bad frame replaced, the sequence extended), and are then the run's
-    _same_inputs({**old, "clouds": old.get("clouds", [])[:n]},
-                 {**inputs, "clouds": inputs.get("clouds", [])[:n]}, checkpoint.dir.parent,
-                 "interrupted ")
+    # differ (a bad frame replaced, the sequence extended), and are then the run's; the
+    # truth computes nothing; an option a checkpoint predates is as its default was
+    before = {**{k: v for k, v in inputs.items() if k not in old and DEFAULTS.get(k) == v},
+              **old}
+    _same_inputs({k: v for k, v in {**before, "clouds": old.get("clouds", [])[:n]}.items()
+                  if k != "truth"},
+                 {k: v for k, v in {**inputs, "clouds": inputs.get("clouds", [])[:n]}.items()
+                  if k != "truth"}, checkpoint.dir.parent, "interrupted ")
     if old != inputs:
         checkpoint.save_state({**state, "inputs": inputs})
     if not done:
@@ -1828,7 +1834,8 @@ class _Once(logging.Filter):
     """Print a warning once on stderr: a sequence repeats them every step, with other
     figures (the steps' own lists in report.json keep each)."""
 
-    _FIGURES = re.compile(r"[-+]?\d+(\.\d+)?(e[-+]?\d+)?%?")
+    # (numbers, not the digits of a name: pc01.txt and pc02.txt are other files)
+    _FIGURES = re.compile(r"(?<![\w./-])[-+]?\d+(\.\d+)?(e[-+]?\d+)?%?(?![\w/])")
 
     def __init__(self):
         super().__init__()

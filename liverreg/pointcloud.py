@@ -132,7 +132,9 @@ def _header_names(s: str) -> list[str]:
 
 def _header_columns(s: str) -> list[tuple[str, str | None]]:
     """(name, unit in brackets or None) of each column of a header line (`_header_names`)."""
-    parts = re.split(r"[,;]", s) if re.search(r"[,;]", s) else s.split()
+    # (split at whitespace, "x [cm] y [cm]" keeps each unit with its name)
+    parts = re.split(r"[,;]", s) if re.search(r"[,;]", s) else re.sub(
+        r"\s+(?=[\(\[])", "", s).split()
     out = []
     for t in parts:
         name = re.sub(r"[\(\[].*?[\)\]]", "", t).strip().strip('"').strip().lower()

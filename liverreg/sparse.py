@@ -941,7 +941,8 @@ class SparseRegistration:
         sizes = np.bincount(labels, minlength=folds)
         if sizes.min() < CV_MIN_POINTS:
             raise ValueError(f"a spatial fold of the cloud holds {sizes.min()} points, fewer "
-                             f"than {CV_MIN_POINTS}: use fewer folds")
+                             f"than {CV_MIN_POINTS}: points far from the rest (stray ones: "
+                             "remove them) make folds of their own; or use fewer folds")
         for k in range(folds):
             if not np.any(w[labels != k]) or not np.any(w[labels == k]):
                 raise ValueError(f"fold {k} has no weighted point to fit or to hold out")

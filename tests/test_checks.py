@@ -55,12 +55,16 @@ def test_points_on_no_part_of_the_organ(scene):
     assert any("on no part of the organ" in w for w in mf.warnings), mf.warnings
     w = np.r_[np.ones(len(cloud)), np.zeros(3)]
     assert not lr.Misfit(body, far, weights=w).warnings
+    few = np.zeros(len(far))
+    few[:2] = 1.0
+    with pytest.raises(CloudError, match="2 distinct point.s. of positive weight"):
+        lr.Misfit(body, far, weights=few)
 
 
 def test_outliers_after_a_fit_are_said(scene):
     """A few points far off the registered surface (beyond 5 noise levels and a triangle
     edge) are said for the l2 loss, with their count; noise alone, a robust loss, or
-    more than half of the points off (a failed fit) are not."""
+    a large share of the points off (a failed fit) is said to be that."""
     rng = np.random.default_rng(0)
     d = np.abs(rng.normal(0.0, 1e-3, 2000))
     assert outlier_warnings(d, edge=0.0) == []
@@ -72,7 +76,11 @@ def test_outliers_after_a_fit_are_said(scene):
     weights = np.ones(len(d))
     weights[:7] = 0.0
     assert outlier_warnings(d, edge=0.0, weights=weights) == []
-    assert outlier_warnings(np.r_[d[:1000] * 0, d[:1001] + 1.0], edge=0.0) == []
+    # a large share far off is no set of outliers to remove: a fit that failed
+    far = np.r_[np.abs(rng.normal(0.0, 1e-3, 550)), np.full(450, 0.05)]
+    (w,) = outlier_warnings(far, edge=0.0)
+    assert w.startswith("450 of 1000") and "a fit that did not explain" in w
+    assert "remove them" not in w
     # in a registration's warnings: three points 5 cm above the top face
     body, model, control, cloud = scene
     off = cloud.copy()

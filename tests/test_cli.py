@@ -885,6 +885,21 @@ def test_track_checks_every_cloud_before_the_first_frame(case, tmp_path, monkeyp
     assert calls == [] and not (tmp_path / "t").exists()
 
 
+def test_tracks_cloud_warnings_are_said_once(case, tmp_path, capsys):
+    """The check of every cloud ahead of the frames says nothing the frames' own checks
+    say again."""
+    d = case["dir"]
+    c = np.load(d / "seq0.npy")
+    np.savetxt(tmp_path / "dup.txt", np.vstack([c, c[:5]]))
+    code, err = _main(capsys, "track", "--mesh", case["mesh"], "--fixed", "left", "--loaded",
+                      LOADED, "--matching", "top", "--young", 5000, "--clouds", d / "seq0.npy",
+                      tmp_path / "dup.txt", "--out", tmp_path / "t")
+    assert code == 0, err
+    assert err.count("5 duplicated points") == 1, err
+    rep = lr.read_result(tmp_path / "t")["report"]
+    assert sum("duplicated" in w for w in rep["warnings"]) == 1, rep["warnings"]
+
+
 def test_a_resumed_track_takes_later_clouds_that_changed(case, tmp_path, monkeypatch):
     """The clouds after the completed steps may be replaced (a bad frame fixed, the
     sequence extended) when a run is resumed; those of the completed steps may not."""
@@ -906,14 +921,20 @@ def test_a_resumed_track_takes_later_clouds_that_changed(case, tmp_path, monkeyp
     monkeypatch.setattr(lr.Tracker, "update", update)
     # the first cloud changed: refused
     assert cli.main(args + [str(clouds[2]), str(clouds[1]), str(clouds[2]), "--resume"]) == 1
-    # the third replaced by the second's file, and a fourth frame: resumed, and a later
-    # resume compares with these clouds
+    # a checkpoint of a release before --loss: the same command, its default, resumes
+    state = next(tmp_path.glob(".t.partial-*")) / results.CHECKPOINT / "state.json"
+    saved = json.loads(state.read_text())
+    assert saved["inputs"].pop("loss") == "l2"
+    state.write_text(json.dumps(saved))
+    # the third replaced by the second's file, a fourth frame and its truth: resumed
     later = [str(clouds[0]), str(clouds[1]), str(d / "seq2.vtu"), str(d / "seq2.vtu")]
-    assert cli.main(args + later + ["--resume"]) == 0
+    np.save(tmp_path / "truth.npy", np.array([*case["truth"], case["truth"][2]]))
+    assert cli.main(args + later + ["--truth", str(tmp_path / "truth.npy"), "--resume"]) == 0
     rep = lr.read_result(tmp_path / "t")["report"]
     assert [x["cloud"] for x in rep["steps"]] == later
     # as a run of those clouds from the start (to what the stopping rule resolves)
-    assert cli.main(args[:-3] + ["--out", str(tmp_path / "whole"), "--clouds"] + later) == 0
+    assert cli.main(args[:-3] + ["--out", str(tmp_path / "whole"), "--truth",
+                                 str(tmp_path / "truth.npy"), "--clouds"] + later) == 0
     whole = lr.read_result(tmp_path / "whole")["report"]
     est, ref = (np.array([x["force"] for x in r["steps"]]) for r in (rep, whole))
     assert np.allclose(est, ref, rtol=1e-3, atol=0), (est, ref)
@@ -955,7 +976,10 @@ def test_stderr_says_each_kind_of_warning_once():
         "15% of the body's volume has a principal strain beyond 0.1 (largest 0.85)",
         "16% of the body's volume has a principal strain beyond 0.1 (largest 0.88)",
         "3 of 500 points are farther than 0.00691 m from the registered surface",
-        "step 4: the forward solve failed at 2 of this frame's trial points")]
-    assert said == [True, False, True, True]
+        "step 4: the forward solve failed at 2 of this frame's trial points",
+        "/data/pc01.txt has 5 duplicated points (kept: they weigh twice)",
+        "/data/pc02.txt has 10 duplicated points (kept: they weigh twice)",  # another file
+        "/data/pc02.txt has 12 duplicated points (kept: they weigh twice)")]
+    assert said == [True, False, True, True, True, True, False]
     info = logging.LogRecord("liverreg", logging.INFO, "", 0, "step 1", None, None)
     assert once.filter(info) and once.filter(info)

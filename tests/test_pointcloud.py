@@ -185,12 +185,20 @@ def test_a_headers_unit_must_be_the_one_read(tmp_path):
     (tmp_path / "cm.csv").write_text("x [cm],y [cm],z [cm]\n" + rows + "\n")
     (tmp_path / "mm.csv").write_text("X (mm);Y (mm);Z (mm)\n" + rows.replace(",", ";") + "\n")
     (tmp_path / "mixed.csv").write_text("x [mm],y [cm],z [mm]\n" + rows + "\n")
+    spaced = "\n".join(" ".join(map(str, p)) for p in P)
+    (tmp_path / "ws.txt").write_text("x [cm] y [cm] z [cm]\n" + spaced + "\n")
+    (tmp_path / "tab.txt").write_text("x (cm)\ty (cm)\tz (cm)\n" + spaced + "\n")
+    (tmp_path / "cc.txt").write_text("//X [cm] Y [cm] Z [cm]\n" + spaced + "\n")
     (tmp_path / "other.csv").write_text("x [px],y [px],z [px],i [a.u.]\n"
                                         + "\n".join(r + ",7" for r in rows.split("\n")) + "\n")
     with pytest.raises(CloudError, match="header gives the coordinates in cm, but they are "
                                          "read in mm"):
         read_cloud(tmp_path / "cm.csv", scale=1e-3, units="mm")
     assert np.array_equal(read_cloud(tmp_path / "cm.csv", units="cm"), P)
+    for name in ("ws.txt", "tab.txt", "cc.txt"):  # (split at whitespace: the same)
+        with pytest.raises(CloudError, match="header gives the coordinates in cm"):
+            read_cloud(tmp_path / name, units="mm")
+        assert np.array_equal(read_cloud(tmp_path / name, units="cm"), P)
     assert np.array_equal(read_cloud(tmp_path / "mm.csv", scale=1e-3, units="mm"), 1e-3 * P)
     assert np.array_equal(read_cloud(tmp_path / "cm.csv"), P)  # (no unit said: as written)
     assert np.array_equal(read_cloud(tmp_path / "other.csv", units="m"), P)  # (no length)
