@@ -1433,7 +1433,11 @@ def _resume(st: Settings, checkpoint, inputs: dict, tracker, first_cloud) -> lis
     state = checkpoint.load_state()
     if state is None:
         return []
-    done = checkpoint.load_steps()[:len(st.clouds)]
+    done = checkpoint.load_steps()
+    if len(done) > len(st.clouds):  # (fewer clouds would drop completed steps)
+        raise CLIError(f"--resume: the interrupted run in {checkpoint.dir.parent} completed "
+                       f"{len(done)} steps, and --clouds gives {len(st.clouds)} clouds: give "
+                       "at least the clouds of those steps, or drop --resume to start again")
     old, n = state["inputs"], len(done)
     # a completed step depends on its cloud and the ones before it: the later clouds may
     # differ (a bad frame replaced, the sequence extended), and are then the run's; the

@@ -12,6 +12,8 @@ import liverreg as lr
 from liverreg.zones import boundary_triangles
 
 serial = pytest.mark.skipif(MPI.COMM_WORLD.size > 1, reason="writes files from one rank")
+#: the library's warnings are rank 0's (liverreg._RankZero): what other ranks log is none
+OTHER_RANK = MPI.COMM_WORLD.rank > 0
 
 
 def _shuffled_copy(path, tmp_path, fmt, ext):
@@ -350,7 +352,7 @@ def test_material_edge_cases(box_mesh, caplog):
     assert np.abs(u.x.array).max() > 0
     with caplog.at_level("WARNING", logger="liverreg"):
         lr.LinearElastic(5000.0, 0.4999)
-    assert "locking" in caplog.text
+    assert "locking" in caplog.text or OTHER_RANK
     caplog.clear()
     with caplog.at_level("WARNING", logger="liverreg"):
         lr.LinearElastic(5000.0, 0.49)
@@ -363,7 +365,8 @@ def test_loaded_zone_partly_fixed_is_said(box_mesh, caplog):
                         loaded=lr.Box((-1, -1, BOX[2] - 1e-9), (0.06, 1, BOX[2] + 1e-9)))
     with caplog.at_level("WARNING", logger="liverreg"):
         control = lr.Control(body, "nodal")
-    assert len(control.clamped) > 0 and "nodes of the loaded zone are in the fixed" in caplog.text
+    assert len(control.clamped) > 0
+    assert "nodes of the loaded zone are in the fixed" in caplog.text or OTHER_RANK
     assert set(control.clamped) <= set(body.zones["fixed"].nodes)
     # a traction zone that only borders the support is as it should be
     caplog.clear()
@@ -374,7 +377,7 @@ def test_loaded_zone_partly_fixed_is_said(box_mesh, caplog):
                         loaded=lr.Box((-1, -1, -1), (0.06, 1, 1)))  # the left face too
     with caplog.at_level("WARNING", logger="liverreg"):
         lr.Control(over, "l2")
-    assert "triangles of the loaded zone lie in the fixed zone" in caplog.text
+    assert "triangles of the loaded zone lie in the fixed zone" in caplog.text or OTHER_RANK
     both = lr.load_mesh(box_mesh(*BOX, 0.025), fixed="left", loaded="left")
     with caplog.at_level("WARNING", logger="liverreg"), pytest.raises(ValueError, match="every"):
         lr.Control(both, "l2")

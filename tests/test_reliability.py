@@ -180,11 +180,14 @@ def test_track_killed_then_resumed(tmp_path):
     rows, files = robustness._completed_steps(out)
     assert 3 <= files < 12 and files >= rows, (rows, files)  # killed mid-run, nothing lost
     assert not out.exists()
-    # other inputs: refused, and the completed steps stay
-    bad = subprocess.run(_cmd(args[:-1] + ["--resume"]), capture_output=True, text=True,
-                         env=env, timeout=300)
-    assert bad.returncode != 0 and "--resume" in bad.stderr and "clouds" in bad.stderr
-    assert robustness._completed_steps(out)[1] == files
+    # other inputs: refused (a completed step's cloud changed; fewer clouds than the
+    # completed steps), and the completed steps stay
+    swapped = robustness.track_args(case, [clouds[1], clouds[0], *clouds[2:]], out)
+    for other in (swapped, args[:-(12 - files + 1)]):
+        bad = subprocess.run(_cmd(other + ["--resume"]), capture_output=True, text=True,
+                             env=env, timeout=300)
+        assert bad.returncode != 0 and "--resume" in bad.stderr and "clouds" in bad.stderr
+        assert robustness._completed_steps(out)[1] == files
     # resumed, then interrupted by Ctrl-C (SIGINT): exit 130, the steps kept and named
     p = subprocess.Popen(_cmd(args + ["--resume"]), stdout=subprocess.DEVNULL,
                          stderr=subprocess.PIPE, env=env, text=True)
