@@ -65,6 +65,14 @@ def spread(points: np.ndarray) -> float:
     return float(np.sqrt(np.mean(np.sum((points - points.mean(axis=0)) ** 2, axis=1))))
 
 
+def format_length(x: float) -> str:
+    """A length (m) for a message: in millimetres below a metre (an organ's scale, and the
+    unit the sparse pipeline reports in), else in metres; either way with its unit, so
+    it reads the same whatever unit the inputs were given in."""
+    x = float(x)
+    return f"{x * 1e3:.3g} mm" if abs(x) < 1.0 else f"{x:.3g} m"
+
+
 def mean_edge(points: np.ndarray, triangles: np.ndarray) -> float:
     """Mean length of the triangles' edges (m; an edge shared by two counts twice)."""
     t = points[triangles]
@@ -136,8 +144,9 @@ def check_cloud(cloud: np.ndarray, surface_points: np.ndarray, triangles: np.nda
     # such, not as a units mismatch (nor with an overflow warning before it)
     reach_out = float(np.max(np.abs(distinct - surf.mean(axis=0))))
     if not reach_out <= FAR_COORDINATES * size:
-        raise CloudError(f"{name} has coordinates up to {reach_out:.3g} m from the surface's "
-                         f"centre, on a body of {size:.3g} m: no cloud of this body")
+        raise CloudError(f"{name} has coordinates up to {format_length(reach_out)} from the "
+                         f"surface's centre, on a body of {format_length(size)}: no cloud of "
+                         "this body")
     # a few points on no part of the organ (a camera's background, a stray reflection):
     # said as such, not as a units mismatch (the spread test below would read them so)
     if len(distinct) >= 3:
@@ -145,8 +154,9 @@ def check_cloud(cloud: np.ndarray, surface_points: np.ndarray, triangles: np.nda
         stray = r > STRAY * size
         if stray.any() and stray.mean() < 0.5:
             what = (f"{name}: {int(stray.sum())} of {len(cloud)} points lie more than "
-                    f"{STRAY:g} body sizes ({STRAY * size:.3g} m) from the cloud's middle (the "
-                    f"farthest {r.max():.3g} m): they are on no part of the organ")
+                    f"{STRAY:g} body sizes ({format_length(STRAY * size)}) from the cloud's "
+                    f"middle (the farthest {format_length(r.max())}): they are on no part of "
+                    "the organ")
             if loss == "l2":
                 raise CloudError(f"{what}; remove them, or use a robust loss (loss="
                                  "'trimmed' or 'huber'; --loss on the command line)")
@@ -178,8 +188,8 @@ def check_cloud(cloud: np.ndarray, surface_points: np.ndarray, triangles: np.nda
     median = float(np.median(np.maximum(d - reach, 0.0)))
     if median > FAR_CLOUD * size:
         raise CloudError(f"{name} is far from the matching surface: median distance over "
-                         f"{median:.3g} m on a body of {size:.3g} m; align it first (a rigid "
-                         "pre-alignment or a transform)")
+                         f"{format_length(median)} on a body of {format_length(size)}; align "
+                         "it first (a rigid pre-alignment or a transform)")
     for w in warnings if log_warnings else []:
         log.warning(w)
     return warnings
@@ -204,8 +214,8 @@ def deformation_warnings(points: np.ndarray, tets: np.ndarray, displacement: np.
     size = body_size(points)
     umax = float(np.max(np.linalg.norm(u, axis=1)))
     if umax > LARGE_DISPLACEMENT * size:
-        out.append(f"the largest displacement, {umax:.3g} m, is {umax / size:.0%} of the body's "
-                   f"size ({size:.3g} m): implausible for an organ; {hint}")
+        out.append(f"the largest displacement, {format_length(umax)}, is {umax / size:.0%} of "
+                   f"the body's size ({format_length(size)}): implausible for an organ; {hint}")
     # deformation gradient per cell: F = I + (du) (dX)^-1 with edge matrices
     X = points[tets]
     dX = (X[:, 1:] - X[:, :1]).transpose(0, 2, 1)
@@ -264,8 +274,8 @@ def outlier_warnings(distances: np.ndarray, edge: float, loss: str = "l2",
     k = int(np.count_nonzero(d > cut))
     if not k:
         return []
-    w = (f"{k} of {len(d)} points are farther than {cut:.3g} m from the registered surface "
-         f"(the farthest {d.max():.3g} m; the median {median:.3g} m): ")
+    w = (f"{k} of {len(d)} points are farther than {format_length(cut)} from the registered "
+         f"surface (the farthest {format_length(d.max())}; the median {format_length(median)}): ")
     if k > OUTLIER_SHARE * len(d):
         w += (f"over {OUTLIER_SHARE:.0%} of them, so rather a fit that did not explain "
               "part of the cloud than outliers: check the zones (is the loaded zone where "

@@ -1473,13 +1473,13 @@ def _check_body_size(points, tets, mesh: str, unit: str, hint: str) -> None:
         points) else points  # (nodes no tetrahedron uses play no part; bad cells: later)
     if not len(used) or not np.all(np.isfinite(used)):
         return  # (create_body says what is wrong)
-    from .checks import body_size
+    from .checks import body_size, format_length
 
     size = body_size(used)
     if not BODY_SIZES[0] <= size <= BODY_SIZES[1]:
-        raise CLIError(f"--mesh {mesh}: read in {unit}, the body is {size:.3g} m across (an "
-                       f"organ or phantom is {BODY_SIZES[0] * 1e3:g} mm to {BODY_SIZES[1]:g} m): "
-                       + hint)
+        raise CLIError(f"--mesh {mesh}: read in {unit}, the body is {format_length(size)} "
+                       f"across (an organ or phantom is {format_length(BODY_SIZES[0])} to "
+                       f"{format_length(BODY_SIZES[1])}): " + hint)
 
 
 def _synth_inputs(args):

@@ -9,7 +9,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.optimize
 
-from .checks import body_size, bound_warnings, deformation_warnings, outlier_warnings
+from .checks import body_size, bound_warnings, deformation_warnings, format_length, outlier_warnings
 from .forward import ConvergenceError
 from .reduced import ReducedFunctional
 
@@ -353,8 +353,8 @@ def minimize(rf: ReducedFunctional, c0: np.ndarray | None = None, bounds=None,
         rms = float(np.sqrt(np.mean(rf.projections(c)["distances"] ** 2)))
         floor = ROUND_OFF * body_size(body.input_points)
         if rms <= floor:
-            reason, success = (f"the cloud is fitted to round-off (RMS distance {rms:.3g} m "
-                               f"<= {floor:.3g} m)"), True
+            reason, success = ("the cloud is fitted to round-off (RMS distance "
+                               f"{format_length(rms)} <= {format_length(floor)})"), True
     if displacement:
         displacement = body.to_input_order(rf.displacement(c).x.array.reshape(-1, 3))
     else:

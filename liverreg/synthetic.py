@@ -43,6 +43,7 @@ import scipy.sparse as sp
 from scipy.sparse.csgraph import dijkstra
 from scipy.spatial.transform import Rotation
 
+from .checks import format_length
 from .control import Control
 from .forward import ForwardModel
 from .materials import Material
@@ -184,7 +185,7 @@ def interior_points(points, tets, n, rng, depth, boundary=None) -> np.ndarray:
         out = np.vstack([out, x[d2 >= depth**2]])
         if len(out) >= n:
             return out[:n]
-    raise ValueError(f"could not place {n} targets {depth} m deep in the volume: "
+    raise ValueError(f"could not place {n} targets {format_length(depth)} deep in the volume: "
                      "is the organ thinner than twice the depth?")
 
 
@@ -477,7 +478,7 @@ def draw_tool(points: np.ndarray, matching: np.ndarray, fixed: np.ndarray, rng,
                                     axis=2), axis=1) if len(fixed) else np.full(len(nodes), np.inf)
     far = nodes[d_fixed >= clearance]
     if len(far) == 0:
-        raise ToolError(f"no matching node is {clearance} m from the fixed zone")
+        raise ToolError(f"no matching node is {format_length(clearance)} from the fixed zone")
     r = float(rng.uniform(*radius))
     for _ in range(100):
         centre = points[int(rng.choice(far))]
@@ -485,7 +486,7 @@ def draw_tool(points: np.ndarray, matching: np.ndarray, fixed: np.ndarray, rng,
         # the tool needs whole triangles to act on
         if np.isin(matching, tool).all(axis=1).sum() >= 2:
             return tool, centre, r
-    raise ToolError(f"no tool of radius {r:.3g} m covers two matching triangles")
+    raise ToolError(f"no tool of radius {format_length(r)} covers two matching triangles")
 
 
 def admissible_nodes(points: np.ndarray, matching: np.ndarray, centre, radius: float
@@ -589,7 +590,7 @@ def generate_force_sequence(points: np.ndarray, tets: np.ndarray, fixed: np.ndar
         prev = (0.0, 0.0)
         for _ in range(30):
             if scale > R["max_force"]:
-                raise ValueError(f"moving the tool by {target:.3g} m needs more than "
+                raise ValueError(f"moving the tool by {format_length(target)} needs more than "
                                  f"{R['max_force']} N")
             move = tool_move(scale)
             if abs(move - target) <= 1e-3 * target or move == prev[1]:
@@ -597,7 +598,7 @@ def generate_force_sequence(points: np.ndarray, tets: np.ndarray, fixed: np.ndar
             new = scale + (target - move) * (scale - prev[0]) / (move - prev[1])
             prev, scale = (scale, move), float(np.clip(new, 0.5 * scale, 2.0 * scale))
         if scale > R["max_force"]:
-            raise ValueError(f"moving the tool by {target:.3g} m needs more than "
+            raise ValueError(f"moving the tool by {format_length(target)} needs more than "
                              f"{R['max_force']} N")
         forces = scale * forces
         traj["first_force_N"], traj["tool_displacement"] = float(scale), target

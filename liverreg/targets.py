@@ -32,7 +32,7 @@ from scipy.spatial import cKDTree
 
 from . import _compat
 from ._mpi import on_root
-from .checks import body_size, mean_edge
+from .checks import body_size, format_length, mean_edge
 from .mesh import Body
 
 #: A point is inside a cell when its smallest barycentric coordinate is above -INSIDE_TOL.
@@ -164,9 +164,9 @@ class TargetInterpolator:
                 # organ); this far, the targets are in another frame or unit
                 raise ValueError(
                     f"{int(far.sum())} of {k} targets lie outside the mesh by more than "
-                    f"{limit:.3g} m (the larger of {FAR_OUTSIDE:g} boundary edges and "
-                    f"{FAR_OUTSIDE_BODY:.0%} of the body's size; up to {d.max():.3g} m): are "
-                    "they in the model's frame and units?")
+                    f"{format_length(limit)} (the larger of {FAR_OUTSIDE:g} boundary edges and "
+                    f"{FAR_OUTSIDE_BODY:.0%} of the body's size; up to "
+                    f"{format_length(d.max())}): are they in the model's frame and units?")
             # the nearest centroids over every rank (distance, and the cell's radius:
             # its centroid's largest distance to a vertex)
             m, kk = len(missing), min(NEAR_CELLS, n_own)

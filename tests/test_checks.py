@@ -48,8 +48,9 @@ def test_points_on_no_part_of_the_organ(scene):
     a zero weight leaves them out."""
     body, _, _, cloud = scene
     far = np.vstack([cloud, cloud[:3] + [5.0, 0.0, 0.0]])  # 5 m off a 12 cm box
-    with pytest.raises(CloudError, match="3 of .* points lie more than 2 body sizes .* on no "
-                                         "part of the organ"):
+    size = lr.checks.body_size(body.input_points)
+    with pytest.raises(CloudError, match=f"3 of .* points lie more than 2 body sizes "
+                                         f"[(]{2e3 * size:.3g} mm[)] .* on no part of the organ"):
         lr.Misfit(body, far)
     mf = lr.Misfit(body, far, loss="trimmed", trim=0.1)
     assert any("on no part of the organ" in w for w in mf.warnings), mf.warnings
@@ -70,7 +71,8 @@ def test_outliers_after_a_fit_are_said(scene):
     assert outlier_warnings(d, edge=0.0) == []
     d[:7] = 0.05  # 50 sigma
     (w,) = outlier_warnings(d, edge=0.01)
-    assert w.startswith("7 of 2000 points are farther than")
+    # lengths in millimetres, an organ's scale, whatever unit the inputs came in
+    assert w.startswith("7 of 2000 points are farther than 10 mm") and "farthest 50 mm" in w
     assert outlier_warnings(d, edge=0.06) == []  # (within a triangle's edge)
     assert outlier_warnings(d, edge=0.0, loss="trimmed") == []
     weights = np.ones(len(d))

@@ -975,7 +975,7 @@ def test_stderr_says_each_kind_of_warning_once():
     said = [once.filter(rec(m)) for m in (
         "15% of the body's volume has a principal strain beyond 0.1 (largest 0.85)",
         "16% of the body's volume has a principal strain beyond 0.1 (largest 0.88)",
-        "3 of 500 points are farther than 0.00691 m from the registered surface",
+        "3 of 500 points are farther than 6.91 mm from the registered surface",
         "step 4: the forward solve failed at 2 of this frame's trial points",
         "/data/pc01.txt has 5 duplicated points (kept: they weigh twice)",
         "/data/pc02.txt has 10 duplicated points (kept: they weigh twice)",  # another file
