@@ -1027,7 +1027,8 @@ def cmd_register(args) -> int:
         extra["warnings"] = list(dict.fromkeys(collected_warnings() + result.warnings))
         results.save_result(st.out, result, control, cloud=cloud, rigid=rigid, tets=tets,
                             length_scale=st.length_scale, length_unit=st.units,
-                            inputs=st.inputs(), extra=extra, directory=tmp)
+                            inputs=st.inputs(), extra=extra, directory=tmp,
+                            misfit_options=st.misfit_options)
         if st.png:  # (the fields on every rank: a traction's is collective)
             fields = results.result_fields(result, control, rigid, st.length_scale)
             results.on_root(comm, _pictures_register, tmp, body, tets, result, fields, cloud,
@@ -1111,7 +1112,7 @@ def _register_sparse(st, body, tets, model, control, tmp, targets=None) -> int:
     extra["warnings"] = list(dict.fromkeys(collected_warnings() + result.warnings))
     results.save_result(st.out, result, sr.control, cloud=cloud, rigid=sp.transform, tets=tets,
                         length_scale=s, length_unit=st.units, inputs=st.inputs(), extra=extra,
-                        directory=tmp)
+                        directory=tmp, misfit_options=st.misfit_options)
     if st.png:  # (the fields on every rank: a traction's is collective)
         fields = results.result_fields(result, sr.control, sp.transform, s)
         results.on_root(comm, _pictures_register, tmp, body, tets, result, fields, cloud,
@@ -1163,8 +1164,12 @@ def _print_register(st, body, control, m, rep) -> None:
           f"max {'elastic ' if 'rigid_transform' in rep else ''}displacement "
           f"{rep['max_displacement']:.4g} {u}")
     if "rms_start" in rep:
-        print(f"RMS distance {rep['rms_start']:.4g} -> {rep['rms_end']:.4g} {u}; "
-              f"{rep['iterations']} iterations, {rep['evaluations']} evaluations, "
+        rms = f"RMS distance {rep['rms_start']:.4g} -> {rep['rms_end']:.4g} {u}"
+        if "rms_fitted_end" in rep:  # (a robust loss: its outliers would hide the fit)
+            rms = (f"RMS distance of the points the {st.loss} loss fits "
+                   f"{rep['rms_fitted_start']:.4g} -> {rep['rms_fitted_end']:.4g} {u} (of all "
+                   f"points {rep['rms_start']:.4g} -> {rep['rms_end']:.4g})")
+        print(f"{rms}; {rep['iterations']} iterations, {rep['evaluations']} evaluations, "
               f"{rep['time_s']:.2f} s; stop: {rep['reason']}")
     print(f"wrote {st.out}/: displacement.npy positions.npy nodal_forces.npy report.json "
           "result.xdmf" + (" registration.png convergence.png" if st.png else ""))

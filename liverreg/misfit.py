@@ -460,12 +460,7 @@ class Misfit:
         w = np.array(weights, dtype=float)
         m = len(r)
         if self.loss == "trimmed":
-            # the fraction trimmed is of the points weighed: a zero-weight point is out
-            # already, and trimming it would spare an outlier
-            pos = np.flatnonzero(w > 0)
-            keep = int(np.ceil((1 - self.trim) * len(pos)))
-            w[pos[np.argsort(r[pos], kind="stable")[keep:]]] = 0.0
-            m = keep
+            w, m = _trimmed(r, w, self.trim)
         if self.loss == "huber":
             far = r > self.delta
             rho = np.where(far, self.delta * r - self.delta**2 / 2, r**2 / 2)
@@ -606,12 +601,45 @@ class Misfit:
         if self.last is None:
             raise RuntimeError("no evaluation yet")
         r, w = self.last["distances"], np.array(self.last["weights"], dtype=float)
-        if self.loss == "huber":
-            w[r > self.delta] = 0.0
-        if not w.any():  # every point beyond Huber's threshold: all of them, then
-            return self.rms()
-        return float(np.sqrt(w @ r**2 / w.sum()))
+        return _fitted_rms(r, w, self.loss, self.delta)
 
 
-__all__ = ["LOSSES", "TREE_MARGIN", "LinearSurface", "Misfit", "check_loss", "load_points",
-           "point_weights"]
+def _trimmed(r: np.ndarray, w: np.ndarray, trim: float) -> tuple[np.ndarray, int]:
+    """Weights w with the fraction trim of the farthest points set to 0, and how many are
+    kept. The fraction is of the points weighed: a zero-weight point is out already,
+    and trimming it would spare an outlier."""
+    w = np.array(w, dtype=float)
+    pos = np.flatnonzero(w > 0)
+    keep = int(np.ceil((1 - trim) * len(pos)))
+    w[pos[np.argsort(r[pos], kind="stable")[keep:]]] = 0.0
+    return w, keep
+
+
+def _fitted_rms(r: np.ndarray, w: np.ndarray, loss: str, delta: float | None) -> float:
+    """RMS of distances r under weights w (trimming applied), less Huber's outliers."""
+    w = np.array(w, dtype=float)
+    if loss == "huber":
+        w[r > delta] = 0.0
+    if not w.any():  # every point beyond Huber's threshold: all of them, then
+        return float(np.sqrt(np.mean(r**2)))
+    return float(np.sqrt(w @ r**2 / w.sum()))
+
+
+def fit_rms(distances: np.ndarray, loss: str = "l2", trim: float = 0.1,
+            delta: float | None = None, weights: np.ndarray | None = None) -> float:
+    """RMS distance of the points a loss fits (`Misfit.fit_rms` for given distances).
+
+    Args:
+        distances: each point's distance to the surface.
+        loss, trim, delta: as `Misfit`'s.
+        weights: the points' weights (ones when None).
+    """
+    r = np.asarray(distances, dtype=float)
+    w = np.ones(len(r)) if weights is None else np.array(weights, dtype=float)
+    if loss == "trimmed":
+        w, _ = _trimmed(r, w, trim)
+    return _fitted_rms(r, w, loss, delta)
+
+
+__all__ = ["LOSSES", "TREE_MARGIN", "LinearSurface", "Misfit", "check_loss", "fit_rms",
+           "load_points", "point_weights"]

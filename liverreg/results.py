@@ -317,13 +317,19 @@ def zone_field(body: Body) -> np.ndarray:
 
 def rms_distance(points: np.ndarray, cloud: np.ndarray, triangles: np.ndarray) -> float:
     """RMS distance (points' unit) of a cloud to a triangulated surface over ``points``."""
+    return float(np.sqrt(np.mean(surface_distances(points, cloud, triangles) ** 2)))
+
+
+def surface_distances(points: np.ndarray, cloud: np.ndarray, triangles: np.ndarray
+                      ) -> np.ndarray:
+    """Each cloud point's distance (points' unit) to a triangulated surface over ``points``."""
     import igl
 
     nodes = np.unique(triangles)
     tri = np.searchsorted(nodes, triangles).astype(np.int64)
     d2, _, _ = igl.point_mesh_squared_distance(np.ascontiguousarray(cloud, float),
                                                np.ascontiguousarray(points[nodes], float), tri)
-    return float(np.sqrt(np.mean(d2)))
+    return np.sqrt(d2)
 
 
 def apply_transform(T: np.ndarray | None, x: np.ndarray) -> np.ndarray:
@@ -407,11 +413,15 @@ def moment_to_cloud_frame(rigid: np.ndarray | None, moment, force) -> np.ndarray
 def registration_report(result, control, cloud: np.ndarray | None = None,
                         rigid: np.ndarray | None = None, length_scale: float = 1.0,
                         length_unit: str = "m", inputs: dict | None = None,
-                        extra: dict | None = None) -> dict:
+                        extra: dict | None = None, misfit_options: dict | None = None
+                        ) -> dict:
     """The content of report.json for a `RegistrationResult` (lengths in the user's unit).
 
     Args:
         cloud: the registered cloud in the model's frame (metres), for the RMS.
+        misfit_options: the misfit's ``loss``, ``trim``, ``delta`` (metres): with a
+            robust loss, the RMS distance of the points it fits is reported too
+            (``rms_fitted_start``, ``rms_fitted_end``), beside that of all points.
         rigid: the 4x4 model-to-cloud transform composed into every output: positions,
             force, moment (about the cloud frame's origin) and tractions are in the
             cloud's frame; ``elastic_displacement`` stays in the model's.
@@ -435,9 +445,18 @@ def registration_report(result, control, cloud: np.ndarray | None = None,
     if cloud is not None and "matching" in body.zones:
         tris = body.zones["matching"].triangles
         report["points"] = int(len(cloud))
-        report["rms_start"] = rms_distance(body.input_points, cloud, tris) * s
-        report["rms_end"] = rms_distance(body.input_points + np.nan_to_num(result.displacement),
-                                         cloud, tris) * s
+        d0 = surface_distances(body.input_points, cloud, tris)
+        d1 = surface_distances(body.input_points + np.nan_to_num(result.displacement), cloud,
+                               tris)
+        report["rms_start"] = float(np.sqrt(np.mean(d0**2))) * s
+        report["rms_end"] = float(np.sqrt(np.mean(d1**2))) * s
+        options = dict(misfit_options or {})
+        if options.get("loss", "l2") != "l2":
+            # what the loss fits, which a robust loss's outliers would hide in the RMS
+            from .misfit import fit_rms
+
+            report["rms_fitted_start"] = fit_rms(d0, **options) * s
+            report["rms_fitted_end"] = fit_rms(d1, **options) * s
     if rigid is not None:
         T = np.array(rigid, dtype=float)
         T[:3, 3] *= s
@@ -475,7 +494,8 @@ def result_fields(result, control, rigid: np.ndarray | None = None,
 def save_result(out: str | os.PathLike, result, control, *, cloud=None, rigid=None,
                 tets: np.ndarray | None = None, length_scale: float = 1.0,
                 length_unit: str = "m", inputs: dict | None = None, extra: dict | None = None,
-                force: bool = False, directory: Path | None = None) -> Path:
+                force: bool = False, directory: Path | None = None,
+                misfit_options: dict | None = None) -> Path:
     """Save a `RegistrationResult` to a folder (see the module doc for the files).
 
     Args:
@@ -490,6 +510,7 @@ def save_result(out: str | os.PathLike, result, control, *, cloud=None, rigid=No
         extra: more report entries.
         directory: write into this existing folder instead (no atomic rename;
             the CLI uses it inside its own `output_dir`).
+        misfit_options: the misfit's loss options (see `registration_report`).
 
     Returns:
         The folder. Collective (every rank calls it; rank 0 writes).
@@ -505,7 +526,7 @@ def save_result(out: str | os.PathLike, result, control, *, cloud=None, rigid=No
         tets = body.input_cells
     fields = result_fields(result, control, rigid, length_scale)
     report = registration_report(result, control, cloud, rigid, length_scale, length_unit,
-                                 inputs, extra)
+                                 inputs, extra, misfit_options)
     if directory is not None:
         _write_result_files(Path(directory), body, tets, fields, report, length_scale)
         return Path(directory)

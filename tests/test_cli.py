@@ -149,6 +149,26 @@ def test_track_with_a_rigid_transform_and_a_frame_at_rest(case, tmp_path, capsys
     assert "1 step(s) of zero true force" in out and "e+" not in out.split("median")[1], out
 
 
+def test_robust_loss_reports_the_fit_of_its_points(case, tmp_path, capsys):
+    """With a trimmed loss, the RMS distance of the points it fits is reported beside
+    that of all points, which its outliers (left out of the fit) keep large."""
+    d = case["dir"]
+    cloud = np.load(d / "seq0.npy")
+    off = cloud.copy()
+    off[: len(off) // 25, 2] += 0.02  # 4 % of the points 2 cm above the top face
+    np.save(tmp_path / "off.npy", off)
+    code = cli.main([str(a) for a in [
+        "register", "--mesh", case["mesh"], "--fixed", "left", "--loaded", LOADED,
+        "--matching", "top", "--cloud", tmp_path / "off.npy", "--young", 5000, "--gtol-rel",
+        1e-6, "--loss", "trimmed", "--trim", 0.05, "--out", tmp_path / "r"]])
+    out = capsys.readouterr().out
+    assert code == 0
+    rep = json.loads((tmp_path / "r" / "report.json").read_text())
+    assert rep["rms_fitted_end"] < 0.1 * rep["rms_end"], rep
+    assert rep["rms_fitted_end"] < 1e-2 * rep["rms_fitted_start"], rep
+    assert f"the trimmed loss fits {rep['rms_fitted_start']:.4g} -> " in out, out
+
+
 def test_permuted_mesh_and_rigid_transform(case, run_m):
     d, perm, T = case["dir"], case["perm"], case["T"]
     proc = liverreg("register", "--mesh", d / "permuted.vtu", "--fixed", FIXED, "--loaded",
