@@ -450,6 +450,13 @@ class Settings:
             raise CLIError(f"--material {self.material!r}: choose one of "
                            f"{', '.join(sorted(MATERIAL_NAMES))}")
         self.misfit_options = self._loss_options()
+        if (self.noise_m is not None and self.loss == "huber"
+                and str(self.rigid).lower() == "icp"):
+            # (the library's refusal, said in the command line's flags)
+            raise CLIError("--loss huber with --noise and --rigid icp: the pose is then fitted "
+                           "with the load by a least-squares ICP, which a Huber loss cannot "
+                           "go with; use --loss trimmed, or give the pose (--rigid none, or "
+                           "a 4x4 transform file)")
         self.petsc = parse_petsc_options(self.petsc_options)
         self.rigid_report = None  # what --rigid icp found
         if self.png:

@@ -437,6 +437,9 @@ def test_error_messages(case, run_m, capsys, tmp_path, cap_mesh):  # (d / "m": r
          ["--trim must be in [0, 1)"]),
         (base + ["--out", tmp_path / "a", "--loss", "huber", "--huber-delta", "0"],
          ["--huber-delta must be finite and > 0"]),
+        # said in the command line's flags, not the library's keywords
+        (base + ["--out", tmp_path / "a", "--loss", "huber", "--huber-delta", "1e-3",
+                 "--noise", "auto", "--rigid", "icp"], ["--loss trimmed", "--rigid none"]),
         # a header's unit that is not the one read: refused, not read 10 times too large
         (base[:10] + [tmp_path / "cm.csv"] + base[11:] + ["--out", tmp_path / "a"],
          ["cm.csv", "header gives the coordinates in cm", "read in m", "convert it"]),
@@ -471,7 +474,7 @@ def test_error_messages(case, run_m, capsys, tmp_path, cap_mesh):  # (d / "m": r
         (["synth", "sequence", "--mesh", mesh, "--matching", "top", "--out", tmp_path / "a"],
          ["no fixed zone", "--fixed"]),
         (["synth", "sequence", "--mesh", cap_mesh(), "--fixed", "flat", "--matching", "cap",
-          "--out", tmp_path / "a"], ["no tool fits", "0.04 m from the fixed zone",
+          "--out", tmp_path / "a"], ["no tool fits", "40 mm from the fixed zone",
                                      "SEQUENCE_RECIPE", "edges"]),
         (base[:5] + ["--fixed", tmp_path / "empty.txt"] + base[7:] + ["--out", tmp_path / "a"],
          ["--fixed", "empty.txt", "selects no node of the mesh"]),
