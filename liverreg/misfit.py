@@ -42,6 +42,7 @@ is small) and returns the derivative on the dofs it owns.
 from __future__ import annotations
 
 import copy
+import os
 import threading
 
 import igl
@@ -297,10 +298,11 @@ class Misfit:
             each evaluation).
         delta: Huber threshold (metres), required for ``"huber"``.
         trim: fraction in [0, 1) of points dropped by ``"trimmed"``.
+        name: the cloud's name in messages (a file's path by default).
     """
 
     def __init__(self, body: Body, points, weights=None, loss: str = "l2",
-                 delta: float | None = None, trim: float = 0.1):
+                 delta: float | None = None, trim: float = 0.1, name: str | None = None):
         if "matching" not in body.zones or len(body.zones["matching"].triangles) == 0:
             raise ValueError("the body has no matching zone with triangles")
         check_loss(loss, delta, trim)
@@ -324,15 +326,17 @@ class Misfit:
         # lowest value: an optimiser's answer, where the next cloud starts), with its value
         self._farthest, self._best = 0.0, np.inf
         self._node_tree = cKDTree(self.reference)
+        self._rest_tree = None  # libigl's tree of the undeformed surface (`rest_value`)
         self._reach = triangle_reach(self.reference, self.triangles)
         # the triangles' mean radius in the reference state
         self._rbar = float(_balls(self.reference, self.triangles)[1].mean())
         self._size = body_size(body.input_points)
         #: the matching triangles' mean edge (m): the model's own scale there
         self.edge = mean_edge(self.reference, self.triangles)
-        self.set_points(points, weights)
+        self.set_points(points, weights, name=name)
 
-    def set_points(self, points, weights=None, check: bool = True) -> None:
+    def set_points(self, points, weights=None, check: bool = True,
+                   name: str | None = None) -> None:
         """Observe another cloud (e.g. the next camera frame), keeping the surface set-up.
 
         Args:
@@ -342,6 +346,7 @@ class Misfit:
                 refuses a cloud far from it). False for the same cloud moved by an
                 optimiser (a pose fitted to a deformed surface may lie far from the
                 undeformed one); the warnings of the last check are kept.
+            name: the cloud's name in messages (a file's path by default).
         """
         # rank 0's cloud, as create_body takes rank 0's mesh: ranks with clouds of their
         # own (an unseeded noise, another file) would mix their shares of them into one
@@ -354,8 +359,12 @@ class Misfit:
         m = len(pts)
         #: warnings on the cloud (duplicated points); bad clouds raise `CloudError`
         if check or not hasattr(self, "warnings"):
+            if name is None:
+                name = str(points) if isinstance(points, (str, os.PathLike)) else (
+                    "the point cloud")
             self.warnings = check_cloud(pts, self.reference, self.triangles,
-                                        self.body.input_points, tree=self._node_tree,
+                                        self.body.input_points, name=name,
+                                        tree=self._node_tree,
                                         reach=self._reach, size=self._size, weights=w,
                                         loss=self.loss)
         self.points, self.weights = np.ascontiguousarray(pts), w
@@ -579,6 +588,36 @@ class Misfit:
         out = np.zeros((self.body.n_owned, 3))
         out[self._dofs] = g[self._pos]
         return value, out.ravel()
+
+    def rest_value(self, below: float | None = None) -> float:
+        """J of the undeformed surface (zero displacement) for the current cloud, without
+        a solve and without touching what the evaluations keep.
+
+        Args:
+            below: if given, a lower bound of J that reaches it is returned instead
+                (from each point's distance to the nearest surface node less a
+                triangle's reach, for which J is nondecreasing in every distance): enough
+                to tell J >= below without a closest-point query.
+        """
+        if below is not None:
+            # a sixteenth of the points first: the l2 and Huber sums over some points
+            # are lower bounds too (a sequence's warm start is hundreds of times below)
+            trimmed = self.loss == "trimmed"  # (its sum is over the points it keeps)
+            for part in (slice(None),) if trimmed else (slice(None, None, 16), slice(None)):
+                d, _ = self._node_tree.query(self.points[part])
+                r = np.maximum(d - self._reach, 0.0)
+                w, rho, _, m = self.loss_terms(r, self.weights[part])
+                bound = float(w @ rho) / (m if trimmed else len(self.points))
+                if bound >= below:
+                    return bound
+        if self._rest_tree is None:
+            self._rest_tree = igl.AABB()
+            self._rest_tree.init(self.reference, self.triangles)
+        sq, _, _ = self._closest(lambda y: self._rest_tree.squared_distance(
+            self.reference, self.triangles, np.ascontiguousarray(y)))
+        r = np.sqrt(np.maximum(sq, 0.0))
+        w, rho, _, m = self.loss_terms(r, self.weights)
+        return float(w @ rho) / m
 
     def rms_of(self, value: float) -> float | None:
         """The RMS distance from J's value, when J is half the mean squared distance

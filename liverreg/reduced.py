@@ -153,14 +153,15 @@ class ReducedFunctional:
         X = self.model.tangent_response(self.control.B)
         return s, self._surface_rows(X).reshape(-1, self.control.size), X
 
-    def set_points(self, points, weights=None, check: bool = True) -> None:
+    def set_points(self, points, weights=None, check: bool = True,
+                   name: str | None = None) -> None:
         """Observe another cloud: the misfit's points change, everything else is kept
         (factorisation, reduced operator, the model's state as a warm start).
 
         Args:
-            points, weights, check: as for `Misfit.set_points`.
+            points, weights, check, name: as for `Misfit.set_points`.
         """
-        self.misfit.set_points(points, weights, check)
+        self.misfit.set_points(points, weights, check, name)
         self._cache.clear()  # the cached values are those of the old cloud
 
     def surface_displacement(self, c: np.ndarray) -> np.ndarray:

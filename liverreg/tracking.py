@@ -23,7 +23,11 @@ order of magnitude less than the sequence does. A warm start near its cloud does
 get there, nor does a pull that starts weak and grows frame by frame; below that
 ratio the paper's rule is kept as it is (a first frame that ended unconverged gives
 its next frame a start 3.7 times the reference on the held-out h16: raising the
-threshold there made the errors worse).
+threshold there made the errors worse). Only a reference that showed no deformation
+is replaced so: one whose RMS distance at zero control is at most `SEEN_RATIO` (2)
+times its fit's, as noise is. After one that did, a far larger pull is a harder frame,
+tracked with the same threshold (re-based on it, every later frame stopped earlier:
+27-49 % errors against 1-4 %).
 
 First step (``first_step="gauss-newton"``, the default): L-BFGS-B's first step has
 unit length in its variable whatever the problem's scale (a 1 N trial for a 0.5 N
@@ -132,6 +136,10 @@ RULES = ("sequence", "relative")
 #: reference becomes the reference and starts from zero (see the module): the first
 #: cloud showed an order of magnitude less than the sequence does (a cloud at rest)
 RESTART_RATIO = 10.0
+#: a reference cloud showed a deformation when its RMS distance at zero control is more
+#: than this many times its fit's: a fit of noise alone by p of m values keeps
+#: sqrt(1 - p/m) of its RMS, over half unless p > 3m/4
+SEEN_RATIO = 2.0
 #: default ``solve_accuracy``: the gradient error of the solves, relative to the
 #: stopping threshold (see the module)
 SOLVE_ACCURACY = 1e-2
@@ -170,7 +178,8 @@ class TrackingStep:
         failed: True when a solve failed: force, displacement and control are then
             NaN and the tracker goes on from the last good control.
         error: the failure's message, if any.
-        history: the L-BFGS-B iterations of this frame.
+        history: the L-BFGS-B iterations of this frame (linearised mode: its accepted
+            trust-region steps, a linearisation each).
         warnings: what a careful user should read (cloud, bounds, plausibility; the
             forward solves that failed in a line search on Phi, and those at the trial
             points of a frame that did not converge).
@@ -313,7 +322,11 @@ class Tracker:
         #: the projected gradient (inf-norm, L-BFGS-B's variable) the threshold is gtol
         #: times: the first cloud's at zero control, raised by a later cloud's start
         self.reference: float | None = None
-        self.current = np.zeros(control.size)  # the last good control
+        #: the next frame's start: the last frame's control (of the last one that did
+        #: not fail), unless the organ at rest fits the next cloud better
+        self.current = np.zeros(control.size)
+        #: the steps of this object's updates (a `restore` does not bring back earlier
+        #: ones: `frames` counts them)
         self.steps: list[TrackingStep] = []
         self.frames = 0  # frames registered in this sequence (restored ones included)
         self._first_rms: float | None = None  # the first good frame's RMS distance
@@ -326,7 +339,8 @@ class Tracker:
 
     # -- one frame ------------------------------------------------------------------
     def update(self, cloud, weights=None) -> TrackingStep:
-        """Register the next cloud, warm-started from the last good control.
+        """Register the next cloud, warm-started from the last control (of the last
+        frame that did not fail; from zero when the organ at rest fits the cloud better).
 
         Args:
             cloud: (m, 3) points (metres) or a file of them.
@@ -363,9 +377,10 @@ class Tracker:
         t0 = time.perf_counter()
         # rank 0's (a file only it can read, or a bad one, raises on every rank)
         points = on_root(self.model.body.comm, load_points, cloud)
+        name = str(cloud) if isinstance(cloud, (str, os.PathLike)) else None  # (messages)
         ctl = self.control
         if self.rf is None:
-            phi0, g = self._setup(points, weights)
+            phi0, g = self._setup(points, weights, name)
             self.setup_time = time.perf_counter() - t0
             z = np.zeros(ctl.size)
             # L-BFGS-B's decrease test is relative to max(|Phi|, 1): with Phi in m^2
@@ -377,7 +392,7 @@ class Tracker:
                 self.tolerance = self.gtol * self.reference
                 self._set_solve_accuracy()
         else:
-            self.rf.set_points(points, weights)
+            self.rf.set_points(points, weights, name=name)
         rf, k = self.rf, self.frames
         evals0, newton0 = rf.evaluations, self.model.newton_iterations
         try:
@@ -406,10 +421,12 @@ class Tracker:
         self.frames += 1
         return step
 
-    def _setup(self, points: np.ndarray, weights=None) -> tuple[float, np.ndarray]:
+    def _setup(self, points: np.ndarray, weights=None, name: str | None = None
+               ) -> tuple[float, np.ndarray]:
         """The functional on the sequence's first cloud (and its RMS distance at zero
         control); Phi and its gradient at zero."""
-        misfit = Misfit(self.model.body, points, weights=weights, **self.misfit_options)
+        misfit = Misfit(self.model.body, points, weights=weights, name=name,
+                        **self.misfit_options)
         rf = ReducedFunctional(self.model, self.control, misfit, self.regularisation,
                                reduced_operator=self.reduced_operator)
         phi0, g = rf(np.zeros(self.control.size))
@@ -428,6 +445,11 @@ class Tracker:
         if self.rule != "sequence" or k == 0 or self.reference is None or not (
                 gn > RESTART_RATIO * self.reference):
             return [], False
+        if self._first_rms is not None and self.rms0 > SEEN_RATIO * self._first_rms:
+            # the reference cloud showed the deformation: it is the sequence's measure,
+            # and a larger pull since is a harder frame, not a better measure (re-based
+            # on it, every later frame would stop earlier)
+            return [], False
         w = (f"step {k}: this cloud starts far farther from the last control (projected "
              f"gradient {gn:.3g}) than the sequence's first cloud from zero control "
              f"({self.reference:.3g}), which was then no measure of the problem (a cloud of "
@@ -442,6 +464,24 @@ class Tracker:
         if self.model_settings.pop("load_rtol", None) is not None:
             self.model.load_rtol = self._own_settings["load_rtol"]
         return [w], True
+
+    def _rest_start(self, k: int, c: np.ndarray, phi: float) -> list[str]:
+        """Whether frame k is to start from zero rather than from the last control c, at
+        which Phi is ``phi``: when the organ at rest fits the cloud better (a frame with
+        a wrong estimate, a cloud of something else, a pull that let go). A warm start
+        stands for a prior near the last answer, which early stopping keeps; one
+        farther from the cloud than no load at all is no prior to keep. The step's
+        warning if so (logged)."""
+        if k == 0 or not np.any(c) or not np.isfinite(phi):
+            return []
+        r0, _ = self.control.regularisation(self.regularisation, np.zeros_like(c))
+        j0 = self.rf.misfit.rest_value(below=phi - r0)
+        if not j0 + r0 < phi:
+            return []
+        w = (f"step {k}: the organ at rest fits this cloud better than the last frame's "
+             f"estimate (Phi {j0 + r0:.3g} against {phi:.3g}): registered from zero")
+        log.warning(w)
+        return [w]
 
     def _first_cloud(self, rf, c: np.ndarray) -> None:
         """Phi's scale and the RMS distance at c = 0 of a frame registered from zero as
@@ -537,17 +577,23 @@ class Tracker:
         lo, hi = self.bounds
         c0 = np.clip(self.current, lo, hi)
         first = self._first_step(c0) if self.first_step == "gauss-newton" else None
-        rebased = []
-        if self.rule == "sequence":  # (the first step evaluated c0: from the cache)
+        # (the first step evaluated c0: from the cache)
+        rebased = self._rest_start(k, c0, rf(ctl.to_optimizer(c0))[0])
+        if rebased:
+            c0 = np.clip(np.zeros_like(c0), lo, hi)
+            first = self._first_step(c0) if self.first_step == "gauss-newton" else None
+        if self.rule == "sequence":
             z0 = ctl.to_optimizer(c0)
             zlo, zhi = (ctl.to_optimizer(b) for b in (lo, hi))
-            rebased, restart = self._rebase(
+            more, restart = self._rebase(
                 float(np.max(np.abs(_projected(z0, rf(z0)[1], zlo, zhi)))), k)
+            rebased = more or rebased  # (a re-based frame is registered from zero, said)
             if restart:  # this cloud is the sequence's first measure: from zero, as one
                 c0 = np.clip(np.zeros_like(c0), lo, hi)
                 self._first_cloud(rf, c0)
                 first = self._first_step(c0) if self.first_step == "gauss-newton" else None
-        options = {"gtol": self.gtol} if self.rule == "relative" else {
+        # (the inf-norm in both rules, as the linearised frames measure it)
+        options = {"gtol": self.gtol, "norm": "inf"} if self.rule == "relative" else {
             "gtol_abs": self.tolerance, "norm": "inf"}
         res = minimize(rf, c0=c0, bounds=(lo, hi), maxiter=self.maxiter, memory=self.memory,
                        factr=self.factr, first_step=first,
@@ -600,14 +646,24 @@ class Tracker:
         # the last linearisation built (not carried): its state is known to be stable
         verified = lin if lin.exact else self._verified
         phi, g = lin.evaluate(c)  # Phi and its gradient at c (exact to first order)
-        gn = gradient_norm(c, g)
-        rebased, restart = self._rebase(gn, k)
-        if restart:  # this cloud is the sequence's first measure: from zero, as one
+        at_rest = self._rest_start(k, c, phi)
+        if at_rest:  # from zero, with the threshold as it is
             c = np.clip(np.zeros_like(c), lo, hi)
             with self.model.from_rest():
                 lin = self._lin = verified = LinearisedFunctional(rf, c)
             used.append(lin)
             radius = self._radius = np.inf
+            phi, g = lin.evaluate(c)
+        gn = gradient_norm(c, g)
+        rebased, restart = self._rebase(gn, k)
+        rebased = rebased or at_rest  # (a re-based frame is registered from zero, said)
+        if restart:  # this cloud is the sequence's first measure: from zero, as one
+            if not at_rest:  # (else at zero already)
+                c = np.clip(np.zeros_like(c), lo, hi)
+                with self.model.from_rest():
+                    lin = self._lin = verified = LinearisedFunctional(rf, c)
+                used.append(lin)
+                radius = self._radius = np.inf
             self._first_cloud(lin, c)
             phi, g = lin.evaluate(c)
             gn = gradient_norm(c, g)

@@ -44,6 +44,28 @@ def test_projection_is_exact(cap):
     assert np.isclose(value, np.mean(mf.last["distances"] ** 2) / 2)
 
 
+@pytest.mark.parametrize("loss,kw", [("l2", {}), ("huber", {"delta": 2e-3}),
+                                     ("trimmed", {"trim": 0.2})])
+def test_rest_value_is_the_undeformed_surfaces(cap, loss, kw):
+    """J at zero displacement without an evaluation: the evaluation's value, and with
+    ``below`` a lower bound, returned only when it reaches ``below``; what an evaluation
+    keeps (its last details) is left as it was."""
+    rng = np.random.default_rng(3)
+    y = _cloud(cap, rng, m=80, offset=6e-3)
+    weights = rng.uniform(0.5, 2.0, len(y))
+    mf = lr.Misfit(cap, y, weights=weights, loss=loss, **kw)
+    moved = 1e-3 * rng.standard_normal((len(mf.nodes), 3))
+    mf.surface_value_and_gradient(moved)
+    kept = mf.last
+    exact, _ = lr.Misfit(cap, y, weights=weights, loss=loss, **kw).surface_value_and_gradient(
+        np.zeros((len(mf.nodes), 3)))
+    assert mf.rest_value() == pytest.approx(exact, rel=1e-12)
+    assert mf.rest_value(below=10 * exact) == pytest.approx(exact, rel=1e-12)
+    bound = mf.rest_value(below=0.0)
+    assert 0.0 <= bound <= exact
+    assert mf.last is kept
+
+
 def test_each_rank_queries_its_share_of_the_points(cap):
     # on several ranks the closest-point queries are divided among them and gathered:
     # every rank has the whole, exact answer, and queried about m / size points

@@ -84,6 +84,32 @@ def test_a_first_cloud_at_rest_does_not_set_the_threshold(box_mesh, material):
         tracker.tolerance / tracker.gtol)
 
 
+@pytest.mark.parametrize("material", ["linear", "neohookean"])
+def test_a_jump_in_the_force_is_tracked_and_forgotten(box_mesh, material):
+    """One frame with a far larger pull (a tool's jerk; its start a hundred times the
+    first cloud's gradient): the first cloud showed the deformation, so the threshold
+    stays (re-based on the jerk, every later frame stopped earlier); the next frame,
+    which the organ at rest fits better than the jerk's estimate, starts from zero, and
+    the frames after it are tracked as without the jerk (its estimate, kept as a warm
+    start, was 75-110 % off in each)."""
+    model, control, truths, clouds = _sequence(box_mesh, material)
+    big = true_traction(control, (0.0, 0.0, 200.0 * 12))
+    jerk = observed_cloud(model.body, model, control, big, n_per_triangle=2, seed=50)
+    model.solve(None)
+    tracker = lr.Tracker(model, control)
+    steps = tracker.run(clouds[:2] + [jerk] + clouds[2:], progress=False)
+    plain = lr.Tracker(lr.ForwardModel(model.body, MATERIALS[material]), control)
+    plain.run(clouds, progress=False)
+    assert tracker.tolerance == pytest.approx(plain.tolerance, rel=1e-9)
+    assert not any("stopping threshold" in w for s in steps for w in s.warnings)
+    said = [any("the organ at rest fits this cloud better" in w for w in s.warnings)
+            for s in steps]
+    assert said == [False, False, False, True] + [False] * (STEPS - 3), said
+    for s, p, f in zip(steps[3:], plain.steps[2:], truths[2:], strict=True):
+        assert s.converged, s.reason
+        assert np.linalg.norm(s.force - p.force) < 0.1 * np.linalg.norm(f), (s.step, s.force)
+
+
 def test_clouds_are_taken_as_they_come(box_mesh):
     """run() takes a generator one cloud at a time, as from a camera that refills one
     buffer: each step registers its own frame (not the last one, eight times), and
@@ -600,12 +626,16 @@ def test_an_unstable_trial_state_is_never_taken(box_mesh, monkeypatch):
     assert tracker._radius < np.inf  # the rejection shrank the trust region
 
 
-def test_bad_input_changes_nothing(box_mesh):
+def test_bad_input_changes_nothing(box_mesh, tmp_path):
     model, control, truths, clouds = _sequence(box_mesh)
     tracker = lr.Tracker(model, control)
     tracker.update(clouds[0])
     with pytest.raises(ValueError, match="non-finite"):
         tracker.update(np.full((10, 3), np.nan))
+    # a file refused is named (millimetres read as metres)
+    np.savetxt(tmp_path / "frame-mm.txt", 1e3 * clouds[1])
+    with pytest.raises(lr.CloudError, match="frame-mm.txt is .* times the size"):
+        tracker.update(tmp_path / "frame-mm.txt")
     assert len(tracker.steps) == 1
     with pytest.raises(ValueError, match="rule"):
         lr.Tracker(model, control, rule="paper")
