@@ -29,6 +29,8 @@ log = logging.getLogger("liverreg.cli")
 UNITS = {"m": 1.0, "mm": 1e-3}
 MATERIAL_NAMES = {"linear": "linear", "svk": "svk", "neo-hookean": "neohookean",
                   "neohookean": "neohookean"}
+MATERIAL_TITLES = {"linear": "linear elastic", "svk": "Saint Venant-Kirchhoff",
+                   "neohookean": "neo-Hookean"}
 DEMOS = {"force": "force_estimation.py", "sparse": "sparse_registration.py",
          "hyperelastic": "hyperelastic.py", "forward": "forward_phantom.py"}
 DEFAULT_DEMOS = ("force", "sparse")
@@ -1123,7 +1125,8 @@ def _register_sparse(st, body, tets, model, control, tmp, targets=None) -> int:
     if st.png:  # (the fields on every rank: a traction's is collective)
         fields = results.result_fields(result, sr.control, sp.transform, s)
         results.on_root(comm, _pictures_register, tmp, body, tets, result, fields, cloud,
-                        sp.transform, st)
+                        sp.transform, st, rms=[r / s for r in sp.rms_history],
+                        rms_target=None if sp.discrepancy is None else sp.discrepancy / s)
     if targets is not None:
         results.on_root(comm, targets.write, tmp)
     if comm.rank == 0 and not st.quiet:
@@ -1146,20 +1149,35 @@ def _register_sparse(st, body, tets, model, control, tmp, targets=None) -> int:
     return 0
 
 
-def _pictures_register(d, body, tets, result, fields, cloud, rigid, st) -> None:
+def _shown_rest(body, rigid, s):
+    """The rest shape as drawn (the rigid pre-alignment's pose, in the output unit), and
+    what the colour measures from it: the elastic displacement only."""
+    from liverreg import results
+
+    label = "displacement magnitude" if rigid is None else "elastic displacement magnitude"
+    return results.apply_transform(rigid, body.input_points) / s, label
+
+
+def _pictures_register(d, body, tets, result, fields, cloud, rigid, st, rms=None,
+                       rms_target=None) -> None:
     from liverreg import plots, results
     from liverreg.zones import boundary_triangles
 
     s = st.length_scale
-    X = body.input_points / s
+    # drawn in the cloud's frame: the rest shape at the rigid pose, so that the colour
+    # and the gap to the ghost are the deformation, not the pose
+    rest, label = _shown_rest(body, rigid, s)
     shown_cloud = results.apply_transform(rigid, cloud) / s
     f = np.linalg.norm(result.force)
-    plots.plot_registration(d / "registration.png", X, fields["displacement"],
+    title = (f"|F| = {f:.3g} N, {result.iterations} iterations"
+             + ("" if result.success else ", NOT CONVERGED"))
+    plots.plot_registration(d / "registration.png", rest, fields["positions"] - rest,
                             body.zones["matching"].triangles, boundary_triangles(tets)[0],
-                            shown_cloud, fields["nodal_forces"], unit=st.units,
-                            title=f"|F| = {f:.3g} N, {result.iterations} iterations")
+                            shown_cloud, fields["nodal_forces"], unit=st.units, title=title,
+                            colour_label=label)
     plots.plot_convergence(d / "convergence.png", result.history,
-                           title=f"stopped: {result.reason}")
+                           title=f"stopped: {result.reason}", rms=rms,
+                           rms_target=rms_target, unit=st.units)
 
 
 def _print_register(st, body, control, m, rep) -> None:
@@ -1348,21 +1366,31 @@ def cmd_track(args) -> int:
                 from liverreg.zones import boundary_triangles
 
                 last = steps[-1]
-                plots.plot_forces(tmp / "forces.png", forces, truth,
-                                  title=f"{len(steps)} step{'s' if len(steps) != 1 else ''}, "
-                                        f"{st.material}")
+                title = (f"{len(steps)} step{'s' if len(steps) != 1 else ''}, "
+                         f"{MATERIAL_TITLES[MATERIAL_NAMES[str(st.material).lower()]]}")
+                if truth is not None:
+                    rel = [e for e in report["relative_force_error"] if e is not None]
+                    if rel:
+                        title += (f"; error |f - f_true| / |f_true| median {np.median(rel):.1%},"
+                                  f" max {np.max(rel):.1%}")
+                plots.plot_forces(tmp / "forces.png", forces, truth, title=title)
                 # the last step's registration, as register draws one
                 f = np.array(last["force"], dtype=float)
                 said = f"last step ({last['step']}): |F| = {np.linalg.norm(f):.3g} N" + (
                     f" (true {np.linalg.norm(truth[-1]):.3g} N)" if truth is not None else "")
+                said += "" if last["converged"] else ", NOT CONVERGED"
+                rest, label = _shown_rest(body, rigid, s)
                 plots.plot_registration(
-                    tmp / "registration.png", body.input_points / s, fields[-1]["displacement"],
+                    tmp / "registration.png", rest, fields[-1]["positions"] - rest,
                     body.zones["matching"].triangles, boundary_triangles(tets)[0],
                     results.apply_transform(rigid, clouds[-1]) / s, fields[-1]["nodal_forces"],
-                    unit=st.units, title=said)
+                    unit=st.units, title=said, colour_label=label)
+                # a linearised frame's history is its accepted steps, a linearisation each
                 plots.plot_convergence(tmp / "convergence.png",
                                        [Iteration(**h) for h in last["history"]],
-                                       title=f"last step: {last['reason']}")
+                                       title=f"last step: {last['reason']}",
+                                       xlabel="accepted step (a linearisation each)"
+                                       if last.get("linearisations") else "iteration")
         results.on_root(comm, write)
     if comm.rank == 0:  # the result is whole: the checkpoint has done its work
         import shutil

@@ -35,17 +35,21 @@ def _pyplot():
 def plot_registration(path: str | os.PathLike, points: np.ndarray, displacement: np.ndarray,
                       matching: np.ndarray, boundary: np.ndarray | None = None,
                       cloud: np.ndarray | None = None, nodal_forces: np.ndarray | None = None,
-                      unit: str = "m", title: str | None = None, max_points: int = 1500) -> Path:
+                      unit: str = "m", title: str | None = None, max_points: int = 1500,
+                      colour_label: str = "displacement magnitude", max_arrows: int = 150
+                      ) -> Path:
     """Draw the registered surface, the cloud and the forces.
 
     Args:
-        points: (n, 3) reference node coordinates.
+        points: (n, 3) reference node coordinates (with a rigid pre-alignment, the
+            rest shape moved by it: the colour is then the elastic displacement).
         displacement: (n, 3) displacement (positions = points + displacement).
         matching: (k, 3) triangles of the matching surface (coloured, deformed).
         boundary: (b, 3) triangles of the whole boundary, drawn ghosted at rest.
         cloud: (m, 3) observed points (at most ``max_points`` of them drawn).
-        nodal_forces: (n, 3) in N; drawn as arrows where non-zero, scaled so that
-            the largest is a sixth of the body's size.
+        nodal_forces: (n, 3) in N; drawn as arrows where non-zero (the ``max_arrows``
+            largest), scaled so that the largest is a sixth of the body's size.
+        colour_label: what the colour bar measures (in ``unit``).
     """
     plt = _pyplot()
     from mpl_toolkits.mplot3d.art3d import Poly3DCollection
@@ -74,26 +78,39 @@ def plot_registration(path: str | os.PathLike, points: np.ndarray, displacement:
         c = np.asarray(cloud, float)
         if len(c) > max_points:
             c = c[np.random.default_rng(0).choice(len(c), max_points, replace=False)]
-        ax.scatter(c[:, 0], c[:, 1], c[:, 2], s=1.5, c="crimson", alpha=0.7,
-                   depthshade=False, label="point cloud", zorder=3)
+        # white, outlined: seen on every colour of the map, and in greyscale
+        ax.scatter(c[:, 0], c[:, 1], c[:, 2], s=5, c="white", edgecolors="black",
+                   linewidths=0.3, depthshade=False, label="point cloud", zorder=3)
     extent = float(np.ptp(points, axis=0).max()) or 1.0
     if nodal_forces is not None:
         f = np.nan_to_num(np.asarray(nodal_forces, float))
-        on = np.linalg.norm(f, axis=1) > 0
-        if on.any():
-            scale = extent / 6 / np.linalg.norm(f[on], axis=1).max()
+        norm = np.linalg.norm(f, axis=1)
+        on = np.flatnonzero(norm > 0)
+        if len(on):
+            # a distributed load on hundreds of nodes is a forest: its largest arrows
+            on = on[np.argsort(norm[on])[::-1][:max_arrows]]
+            fmax = float(norm[on].max())
+            scale = extent / 6 / fmax
             a = x[on]
-            ax.quiver(a[:, 0], a[:, 1], a[:, 2], *(scale * f[on]).T, color="black",
-                      linewidth=1.2, arrow_length_ratio=0.25, label="nodal forces", zorder=4)
+            shown = "" if len(on) == int(np.count_nonzero(norm)) else (
+                f", the {len(on)} largest of {int(np.count_nonzero(norm))}")
+            ax.quiver(a[:, 0], a[:, 1], a[:, 2], *(scale * f[on]).T, color="tab:red",
+                      linewidth=1.2, arrow_length_ratio=0.25, zorder=4,
+                      label=f"nodal forces (longest {fmax:.3g} N{shown})")
     lo, hi = x.min(axis=0), x.max(axis=0)
     mid, half = (lo + hi) / 2, (hi - lo).max() / 2 * 1.05
     ax.set_xlim(mid[0] - half, mid[0] + half)
     ax.set_ylim(mid[1] - half, mid[1] + half)
     ax.set_zlim(mid[2] - half, mid[2] + half)
+    ax.set_box_aspect((1, 1, 1))  # (matplotlib's default squashes z by a quarter)
     for setter, name in ((ax.set_xlabel, "x"), (ax.set_ylabel, "y"), (ax.set_zlabel, "z")):
-        setter(f"{name} ({unit})")
+        setter(f"{name} ({unit})", labelpad=8)
+    from matplotlib.ticker import MaxNLocator
+
+    for axis in (ax.xaxis, ax.yaxis, ax.zaxis):  # (metres' long labels would touch)
+        axis.set_major_locator(MaxNLocator(5))
     sm = plt.cm.ScalarMappable(cmap=cmap, norm=plt.Normalize(0, vmax))
-    fig.colorbar(sm, ax=ax, shrink=0.6, label=f"displacement magnitude ({unit})")
+    fig.colorbar(sm, ax=ax, shrink=0.6, pad=0.12, label=f"{colour_label} ({unit})")
     if title:
         ax.set_title(title)
     if cloud is not None or nodal_forces is not None:
@@ -104,34 +121,50 @@ def plot_registration(path: str | os.PathLike, points: np.ndarray, displacement:
     return path
 
 
-def plot_convergence(path: str | os.PathLike, history: Sequence, title: str | None = None
-                     ) -> Path:
-    """Objective and projected-gradient norm per iteration (log scale).
+def plot_convergence(path: str | os.PathLike, history: Sequence, title: str | None = None,
+                     xlabel: str = "iteration", rms: Sequence[float] | None = None,
+                     rms_target: float | None = None, unit: str = "m") -> Path:
+    """Objective and projected-gradient norm per iteration (log scale), and the RMS
+    distance of the cloud when given (with the level a noise stop aims at).
 
     Args:
         history: `liverreg.Iteration` objects, or dicts with ``objective`` and
             ``gradient_norm``.
+        xlabel: what an entry of ``history`` is (e.g. a linearised step).
+        rms: RMS distance per iteration, in ``unit`` (a third panel).
+        rms_target: the RMS distance the stop aimed at, in ``unit`` (a line there).
     """
     plt = _pyplot()
+    from matplotlib.ticker import LogLocator, MaxNLocator
 
     def get(h, k):
         return h[k] if isinstance(h, dict) else getattr(h, k)
 
-    it = np.arange(len(history))
     obj = np.array([get(h, "objective") for h in history], float)
     grad = np.array([get(h, "gradient_norm") for h in history], float)
-    from matplotlib.ticker import MaxNLocator
-
-    fig, axes = plt.subplots(1, 2, figsize=(9, 3.5))
-    for ax, y, label in ((axes[0], obj, "objective (misfit, m²)"),
-                         (axes[1], grad, "projected gradient norm")):
-        ax.semilogy(it, np.where(y > 0, y, np.nan), "o-", ms=3)
+    panels = [(obj, "objective Φ (SI: m², misfit + regularisation)"),
+              (grad, "projected gradient norm (L-BFGS-B's variable)")]
+    if rms is not None and len(rms):
+        panels.append((np.asarray(rms, float), f"RMS distance ({unit})"))
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.5 * len(panels), 3.5))
+    for ax, (y, label) in zip(axes, panels, strict=True):
+        ax.semilogy(np.arange(len(y)), np.where(y > 0, y, np.nan), "o-", ms=3)
         ax.xaxis.set_major_locator(MaxNLocator(integer=True))
-        ax.set_xlabel("iteration")
-        ax.set_ylabel(label)
+        if len(y) == 1:  # (no range to find integer ticks in)
+            ax.set_xlim(-1, 1)
+            ax.set_xticks([0])
+        good = y[np.isfinite(y) & (y > 0)]
+        if len(good) and good.max() < 10 * good.min():  # less than a decade: 1, 2, 5
+            ax.yaxis.set_major_locator(LogLocator(subs=(1.0, 2.0, 5.0)))
+        ax.set_xlabel(xlabel)
+        ax.set_ylabel(label, fontsize=8)
         ax.grid(True, which="both", alpha=0.3)
+    if rms_target is not None and len(panels) == 3:
+        axes[2].axhline(rms_target, color="tab:red", ls="--", lw=1,
+                        label=f"the stop's level {rms_target:.3g} {unit}")
+        axes[2].legend(fontsize=7)
     if title:  # (a stop reason is long: wrapped to the figure's width, not cut)
-        fig.suptitle(textwrap.fill(title, 110), fontsize=9)
+        fig.suptitle(textwrap.fill(title, 55 * len(panels)), fontsize=9)
     return _save(plt, fig, path)
 
 
@@ -142,17 +175,22 @@ def plot_forces(path: str | os.PathLike, forces: np.ndarray, truth: np.ndarray |
     forces = np.asarray(forces, float).reshape(-1, 3)
     steps = np.arange(len(forces)) if steps is None else np.asarray(steps)
     fig, ax = plt.subplots(figsize=(7, 4))
-    colors = ("tab:red", "tab:green", "tab:blue", "black")
+    # a marker each as well as a colour: told apart in greyscale and by colour-blind eyes
+    colors = ("tab:orange", "tab:purple", "tab:blue", "black")
+    markers = ("s", "^", "D", "o")
     comps = [forces[:, 0], forces[:, 1], forces[:, 2], np.linalg.norm(forces, axis=1)]
-    for y, name, col in zip(comps, ("fx", "fy", "fz", "|F|"), colors, strict=True):
-        ax.plot(steps, y, "o-", ms=3, color=col, label=f"{name} estimated")
+    for y, name, col, mk in zip(comps, ("fx", "fy", "fz", "|F|"), colors, markers,
+                                strict=True):
+        ax.plot(steps, y, "-", marker=mk, ms=4, color=col, label=f"{name} estimated")
     if truth is not None:
         truth = np.asarray(truth, float).reshape(-1, 3)
         if len(truth) != len(forces):
             raise ValueError(f"the truth has {len(truth)} rows for {len(forces)} steps")
         tc = [truth[:, 0], truth[:, 1], truth[:, 2], np.linalg.norm(truth, axis=1)]
-        for y, name, col in zip(tc, ("fx", "fy", "fz", "|F|"), colors, strict=True):
-            ax.plot(steps, y, "x--", ms=5, color=col, alpha=0.7, label=f"{name} true")
+        for y, name, col, mk in zip(tc, ("fx", "fy", "fz", "|F|"), colors, markers,
+                                    strict=True):
+            ax.plot(steps, y, "--", marker=mk, ms=5, mfc="none", color=col, alpha=0.8,
+                    label=f"{name} true")
     from matplotlib.ticker import MaxNLocator
 
     ax.xaxis.set_major_locator(MaxNLocator(integer=True))
@@ -162,9 +200,10 @@ def plot_forces(path: str | os.PathLike, forces: np.ndarray, truth: np.ndarray |
     ax.set_xlabel("step")
     ax.set_ylabel("force (N)")
     ax.grid(True, alpha=0.3)
-    ax.legend(fontsize=7, ncol=2)
+    # beside the axes, never over the curves
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     if title:
-        ax.set_title(title)
+        ax.set_title(textwrap.fill(title, 70), fontsize=10)
     return _save(plt, fig, path)
 
 
@@ -220,8 +259,12 @@ def plot_target_errors(path: str | os.PathLike, errors: dict[str, np.ndarray],
             axis.set_major_locator(MaxNLocator(5))
         ax.set_xlabel(f"{base}: error ({unit})")
         ax.set_ylabel(f"{name}: error ({unit})")
-        better = int(np.sum(e < b))
-        ax.set_title(f"per target: {better} of {len(e)} closer", fontsize=9)
+        # within round-off of each other: equal (a registration that kept the baseline)
+        tol = 1e-9 * max(float(top), 1e-300)
+        better, worse = int(np.sum(e < b - tol)), int(np.sum(e > b + tol))
+        same = len(e) - better - worse
+        ax.set_title(f"per target: {better} of {len(e)} closer, {worse} farther"
+                     + (f", {same} equal" if same else ""), fontsize=9)
         ax.grid(True, alpha=0.3)
     if title:
         fig.suptitle(title)
