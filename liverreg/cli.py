@@ -1119,9 +1119,11 @@ def _register_sparse(st, body, tets, model, control, tmp, targets=None) -> int:
         extra["targets"] = targets.report()
     petsc_warnings(sr.model, st)
     extra["warnings"] = list(dict.fromkeys(collected_warnings() + result.warnings))
+    # (the elastic stage started at the rigid stage's pose, refined with the load since)
+    start = None if sp.rigid is None else apply_transform(invert(sp.rigid.matrix), raw)
     results.save_result(st.out, result, sr.control, cloud=cloud, rigid=sp.transform, tets=tets,
                         length_scale=s, length_unit=st.units, inputs=st.inputs(), extra=extra,
-                        directory=tmp, misfit_options=st.misfit_options)
+                        directory=tmp, misfit_options=st.misfit_options, start_cloud=start)
     if st.png:  # (the fields on every rank: a traction's is collective)
         fields = results.result_fields(result, sr.control, sp.transform, s)
         results.on_root(comm, _pictures_register, tmp, body, tets, result, fields, cloud,
@@ -1275,8 +1277,9 @@ def cmd_track(args) -> int:
 
         def keep(entry: dict, arrays: dict) -> None:
             steps.append(entry)
+            # (a failed step's NaN kept: no rest shape passed off as its answer)
             positions = results.apply_transform(rigid, body.input_points
-                                                + np.nan_to_num(arrays["displacement"]))
+                                                + arrays["displacement"])
             fields.append({"displacement": (positions - body.input_points) / s,
                            "positions": positions / s,
                            "nodal_forces": results.to_cloud_frame(rigid, arrays["nodal_forces"]),
@@ -1298,10 +1301,13 @@ def cmd_track(args) -> int:
                 checkpoint.save_state({"inputs": inputs, **tracker.state()})
             entry = _jsonified({
                 # in the clouds' frame, as the positions are (about its origin)
-                "step": k, "cloud": path, "force": results.to_cloud_frame(rigid, step.force),
+                "step": k, "cloud": str(Path(path).absolute()),
+                "force": results.to_cloud_frame(rigid, step.force),
                 "moment": results.moment_to_cloud_frame(rigid, step.moment, step.force),
                 "misfit": step.misfit, "rms": step.rms / s if step.rms is not None else None,
                 "evaluations": step.evaluations, "iterations": step.iterations,
+                "newton_iterations": step.newton_iterations,
+                "linearisations": step.linearisations, "restart": bool(step.restart),
                 "time_s": step.time, "reason": step.reason, "converged": bool(step.converged),
                 "failed": bool(step.failed), "error": step.error,
                 "warnings": list(dict.fromkeys(step.warnings)),

@@ -413,8 +413,8 @@ def moment_to_cloud_frame(rigid: np.ndarray | None, moment, force) -> np.ndarray
 def registration_report(result, control, cloud: np.ndarray | None = None,
                         rigid: np.ndarray | None = None, length_scale: float = 1.0,
                         length_unit: str = "m", inputs: dict | None = None,
-                        extra: dict | None = None, misfit_options: dict | None = None
-                        ) -> dict:
+                        extra: dict | None = None, misfit_options: dict | None = None,
+                        start_cloud: np.ndarray | None = None) -> dict:
     """The content of report.json for a `RegistrationResult` (lengths in the user's unit).
 
     Args:
@@ -422,6 +422,8 @@ def registration_report(result, control, cloud: np.ndarray | None = None,
         misfit_options: the misfit's ``loss``, ``trim``, ``delta`` (metres): with a
             robust loss, the RMS distance of the points it fits is reported too
             (``rms_fitted_start``, ``rms_fitted_end``), beside that of all points.
+        start_cloud: the cloud in the model's frame at the elastic stage's start, when
+            not ``cloud`` (a pose refined with the load started at the rigid stage's).
         rigid: the 4x4 model-to-cloud transform composed into every output: positions,
             force, moment (about the cloud frame's origin) and tractions are in the
             cloud's frame; ``elastic_displacement`` stays in the model's.
@@ -445,7 +447,8 @@ def registration_report(result, control, cloud: np.ndarray | None = None,
     if cloud is not None and "matching" in body.zones:
         tris = body.zones["matching"].triangles
         report["points"] = int(len(cloud))
-        d0 = surface_distances(body.input_points, cloud, tris)
+        d0 = surface_distances(body.input_points, cloud if start_cloud is None else
+                               start_cloud, tris)
         d1 = surface_distances(body.input_points + np.nan_to_num(result.displacement), cloud,
                                tris)
         report["rms_start"] = float(np.sqrt(np.mean(d0**2))) * s
@@ -495,7 +498,7 @@ def save_result(out: str | os.PathLike, result, control, *, cloud=None, rigid=No
                 tets: np.ndarray | None = None, length_scale: float = 1.0,
                 length_unit: str = "m", inputs: dict | None = None, extra: dict | None = None,
                 force: bool = False, directory: Path | None = None,
-                misfit_options: dict | None = None) -> Path:
+                misfit_options: dict | None = None, start_cloud=None) -> Path:
     """Save a `RegistrationResult` to a folder (see the module doc for the files).
 
     Args:
@@ -510,7 +513,7 @@ def save_result(out: str | os.PathLike, result, control, *, cloud=None, rigid=No
         extra: more report entries.
         directory: write into this existing folder instead (no atomic rename;
             the CLI uses it inside its own `output_dir`).
-        misfit_options: the misfit's loss options (see `registration_report`).
+        misfit_options, start_cloud: see `registration_report`.
 
     Returns:
         The folder. Collective (every rank calls it; rank 0 writes).
@@ -526,7 +529,7 @@ def save_result(out: str | os.PathLike, result, control, *, cloud=None, rigid=No
         tets = body.input_cells
     fields = result_fields(result, control, rigid, length_scale)
     report = registration_report(result, control, cloud, rigid, length_scale, length_unit,
-                                 inputs, extra, misfit_options)
+                                 inputs, extra, misfit_options, start_cloud)
     if directory is not None:
         _write_result_files(Path(directory), body, tets, fields, report, length_scale)
         return Path(directory)

@@ -324,6 +324,36 @@ def test_track(case):
     assert "force error vs truth" in proc.stdout
 
 
+def test_a_failed_step_is_written_as_nan(case, tmp_path, capsys, monkeypatch):
+    """A step whose solve fails is NaN in every array written (not the rest shape, which
+    a pipeline would take for its answer), and the next step goes on."""
+    from liverreg.forward import ConvergenceError
+
+    d = case["dir"]
+    real = lr.Tracker._register
+
+    def failing(self, k, t0):
+        if k == 1:
+            raise ConvergenceError("Newton diverged (injected)")
+        return real(self, k, t0)
+
+    monkeypatch.setattr(lr.Tracker, "_register", failing)
+    code = cli.main([str(a) for a in [
+        "track", "--mesh", case["mesh"], "--fixed", "left", "--loaded", LOADED, "--matching",
+        "top", "--clouds", d / "seq0.npy", d / "seq1.vtk", d / "seq2.vtu", "--young", 5000,
+        "--out", tmp_path / "t"]])
+    capsys.readouterr()
+    assert code == 0
+    res = lr.read_result(tmp_path / "t")
+    for name in ("displacement", "positions", "nodal_forces"):
+        assert np.isnan(res[name][1]).all(), name
+        assert np.isfinite(res[name][[0, 2]]).all(), name
+    steps = res["report"]["steps"]
+    assert steps[1]["failed"] and not steps[2]["failed"]
+    assert steps[2]["cloud"] == str((d / "seq2.vtu").absolute())
+    assert {"newton_iterations", "linearisations", "restart"} <= set(steps[2])
+
+
 def test_track_with_the_h1_control(case):
     # the h1 control from the command line: the same traction, another inner product
     # (at the loaded zone's mesh scale); the forces are recovered as with l2
@@ -721,6 +751,23 @@ def test_readme_sequence_command_line(tmp_path):
     assert err.max() < 0.1, err
     assert all(x["converged"] for x in rep["steps"])
     assert (tmp_path / "tracked" / "forces.png").stat().st_size > 0
+
+
+def test_a_pose_refined_with_the_load_starts_at_the_rigid_stages(tmp_path, capsys):
+    """The RMS distance at the start is the elastic stage's start, at the rigid stage's
+    pose: not the undeformed model at the pose refined with the load, which it never
+    was (2.8 mm there against 0.36 mm)."""
+    assert cli.main([str(a) for a in ("synth", "--seed", 5, "--noise", 0.2, "--misalign",
+                                      "--units", "mm", "--out", tmp_path / "case")]) == 0
+    assert cli.main([str(a) for a in (
+        "register", "--mesh", ROOT / "meshes" / "phantom.msh", "--mesh-units", "m", "--cloud",
+        tmp_path / "case" / "cloud.xyz", "--units", "mm", "--young", 4500, "--rigid", "icp",
+        "--noise", "auto", "--out", tmp_path / "r")]) == 0
+    capsys.readouterr()
+    rep = lr.read_result(tmp_path / "r")["report"]
+    assert rep["iterations"] > 0  # (the pose did move with the load)
+    first = rep["sparse"]["rms_history"][0]  # an untrimmed refit of the rigid stage's pose
+    assert first <= rep["rms_start"] + 1e-9 and rep["rms_start"] < 1.2 * first, rep["rms_start"]
 
 
 def test_synth_then_register_with_icp(tmp_path):
