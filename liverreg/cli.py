@@ -1617,6 +1617,13 @@ def _synth_sparse(args) -> int:
             case = synthetic.generate_sparse_case(body, mat, args.seed, coverage=(lo, hi),
                                                   noise=args.noise * s, misalign=args.misalign,
                                                   source=str(Path(mesh).absolute()))
+        o = shlex.quote(str(args.out))
+        command = (f"liverreg register --mesh {shlex.quote(mesh)} --mesh-units "
+                   f"{args.mesh_units}{_zone_flags(args)} --material {args.material} --young "
+                   f"{_exact(args.young)} --poisson {_exact(args.poisson)} --cloud "
+                   f"{o}/cloud.xyz --units {args.units} --rigid "
+                   f"{'icp' if args.misalign else 'none'} --noise auto --targets "
+                   f"{o}/targets.npy --targets-true {o}/targets_true.npy --out REG --png")
 
         def write() -> None:
             case.save(tmp / "case.npz")  # metres, as liverreg.synthetic writes it
@@ -1630,7 +1637,15 @@ def _synth_sparse(args) -> int:
             results.save_json(tmp / "case.json", {
                 "noise": case.noise / s, "coverage": case.coverage, "units": args.units,
                 "points": len(case.cloud), "targets": len(case.targets),
-                "metadata": case.metadata, "versions": results.versions()})
+                # what made it, to make it again (as sequence.json says it)
+                "seed": args.seed, "coverage_band": [lo, hi], "misalign": bool(args.misalign),
+                "mesh": str(Path(mesh).absolute()), "mesh_units": args.mesh_units,
+                "mesh_sha256": results.file_hash(mesh),
+                "zones": {z: getattr(args, z) or z for z in ("fixed", "loaded", "matching")},
+                "material": args.material, "young": args.young, "poisson": args.poisson,
+                "register_command": command,
+                "metadata_units": "m", "metadata": case.metadata,  # (as generate_... keeps it)
+                "versions": results.versions()})
         results.on_root(comm, write)
     if comm.rank == 0 and not args.quiet:
         f = case.metadata.get("resultant_force")
@@ -1639,12 +1654,7 @@ def _synth_sparse(args) -> int:
               + (f", force {np.round(f, 4)} N" if f is not None else ""))
         print(f"wrote {args.out}/: cloud.xyz targets.npy targets_true.npy misalignment.txt "
               f"({args.units}) case.json case.npz (metres; liverreg.synthetic.SparseCase.load)")
-        o = shlex.quote(str(args.out))
-        print(f"register it: liverreg register --mesh {shlex.quote(mesh)} --mesh-units "
-              f"{args.mesh_units}{_zone_flags(args)} --material {args.material} --young "
-              f"{_exact(args.young)} --poisson {_exact(args.poisson)} --cloud {o}/cloud.xyz "
-              f"--units {args.units} --rigid {'icp' if args.misalign else 'none'} --noise auto "
-              f"--targets {o}/targets.npy --targets-true {o}/targets_true.npy --out REG --png")
+        print(f"register it: {command}")
     return 0
 
 

@@ -783,7 +783,11 @@ def test_synth_then_register_with_icp(tmp_path):
     assert np.allclose(np.load(tmp_path / "case" / "targets_true.npy"), 1e3 * case.targets_true)
     T = np.loadtxt(tmp_path / "case" / "misalignment.txt")
     assert np.allclose(T[:3, 3], 1e3 * case.misalignment[:3, 3]) and not np.allclose(T, np.eye(4))
-    assert json.loads((tmp_path / "case" / "case.json").read_text())["noise"] == 0.5
+    info = json.loads((tmp_path / "case" / "case.json").read_text())
+    assert info["noise"] == 0.5 and info["seed"] == 2 and info["metadata_units"] == "m"
+    # what made it, to make it again
+    assert info["mesh_sha256"] == results.file_hash(ROOT / "meshes" / "phantom.msh")
+    assert info["register_command"].startswith("liverreg register --mesh ")
     proc = liverreg("register", "--mesh", ROOT / "meshes" / "phantom.msh", "--cloud",
                     tmp_path / "case" / "cloud.xyz", "--units", "mm", "--mesh-units", "m",
                     "--young", 4500, "--rigid", "icp", "--max-iter", 3, "--out", tmp_path / "r")
