@@ -71,7 +71,7 @@ import os
 import time
 import weakref
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import igl
 import numpy as np
@@ -865,9 +865,19 @@ class SparseRegistration:
 
         res = minimize(rf, bounds=bounds, gtol=gtol, maxiter=maxiter, callback=stop)
         if refine_pose and res.iterations > 0:
-            # (stopped at its start, the elastic stage made no step: the answer is the
-            # rigid stage's, not the untrimmed refit of it that evaluated Phi there)
             T = rf.pose_of(res.control)
+        elif refine_pose:
+            # stopped at its start, the elastic stage made no step: the answer is the
+            # rigid stage's, not the untrimmed refit of it that evaluated Phi there; its
+            # misfit and RMS distance are said at that pose too
+            at_T = Misfit(self.body, apply_transform(invert(T), cloud), **misfit_options)
+            j, _ = at_T.surface_value_and_gradient(np.zeros((len(at_T.nodes), 3)))
+            r0, _ = self.control.regularisation(rf.regularisation, res.control)
+            res.misfit, res.objective = j, j + r0
+            if res.history:
+                res.history[0] = replace(res.history[0], objective=j + r0)
+            rms = at_T.rms_of(j)  # (as the path's: over the points the loss fits)
+            rms_hist[:1] = [at_T.fit_rms() if rms is None else rms]
         t3 = time.perf_counter()
         return self._result(
             "optimal-control", T, r, res.displacement, noise=None if cv else sigma,

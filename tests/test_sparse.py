@@ -367,6 +367,11 @@ def test_a_registration_that_stops_at_its_start_is_the_rigid_one(setting):
     assert np.array_equal(res.transform, rigid.transform)
     assert np.array_equal(res.positions, rigid.positions)
     assert not res.displacement.any()
+    # its misfit and RMS distance are those of that pose (not of the refit's)
+    assert res.rms == pytest.approx(rigid.rms, rel=1e-9)
+    d = np.sqrt(2 * res.registration.misfit)
+    assert d == pytest.approx(rigid.rms, rel=1e-9) and res.registration.history[0].objective == (
+        pytest.approx(res.registration.misfit, rel=1e-12))
 
 
 def test_misaligned_clean_case_pose_and_deformation_together(setting):
