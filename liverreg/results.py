@@ -33,6 +33,7 @@ import contextlib
 import csv
 import hashlib
 import json
+import logging
 import os
 import platform
 import shutil
@@ -87,6 +88,16 @@ def output_dir(path: str | os.PathLike, force: bool = False,
 
     def make() -> str:
         old = find_partial(path) if resume else None
+        # completed steps of runs that did not finish (kill -9, a crash: nothing could
+        # clean up), which this run will not use: said, not deleted
+        left = sorted(str(p) for p in path.parent.glob(f".{path.name}.partial-*")
+                      if p != old and _has_checkpoint(p))
+        if left:
+            logging.getLogger("liverreg").warning(
+                "%s: %d unfinished run(s) of this folder left completed steps in %s (killed, "
+                "or still running?): %s; remove them once not needed", path, len(left),
+                ", ".join(left), "this run resumes a newer one" if old is not None else
+                "--resume continues the newest")
         # the result goes in path's place at the end, resumed or not: what is there
         # is replaced only as a new run would replace it
         empty = path.is_dir() and not any(path.iterdir())

@@ -153,6 +153,27 @@ def test_resume_replaces_a_result_only_as_a_new_run_would(tmp_path):
     assert (res / "my_notes.txt").exists() and partial.exists()
 
 
+def test_steps_left_by_a_killed_run_are_said(tmp_path, caplog):
+    """A partial folder with completed steps that this run does not use (a run killed
+    with kill -9 left it) is named, and kept."""
+    partial = tmp_path / ".res.partial-old"
+    (partial / results.CHECKPOINT).mkdir(parents=True)
+    np.savez(partial / results.CHECKPOINT / "step-00000.npz", a=np.zeros(1))
+    (tmp_path / ".res.partial-empty").mkdir()  # (no steps: perhaps a run starting now)
+    with caplog.at_level("WARNING", logger="liverreg"):
+        with results.output_dir(tmp_path / "res") as d:
+            (d / "report.json").write_text("{}")
+    said = [r.getMessage() for r in caplog.records if "unfinished" in r.getMessage()]
+    assert len(said) == 1 and str(partial) in said[0] and "--resume" in said[0], said
+    assert "partial-empty" not in said[0]
+    assert partial.exists() and (tmp_path / "res" / "report.json").exists()
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="liverreg"):  # resumed: nothing else is left
+        with results.output_dir(tmp_path / "res", resume=True, force=True) as d:
+            assert d == partial
+    assert not [r for r in caplog.records if "unfinished" in r.getMessage()]
+
+
 def test_force_replaces_only_a_result_folder_without_inputs(tmp_path, monkeypatch):
     """``force`` replaces a folder as a whole: never one that is not a result folder,
     holds an input of the run, or holds the working folder (the user's data would go)."""
