@@ -311,6 +311,12 @@ def minimize(rf: ReducedFunctional, c0: np.ndarray | None = None, bounds=None,
             reason = res.message if isinstance(res.message, str) else res.message.decode()
             # L-BFGS-B's own tests (no relative decrease left, factr) are a convergence
             success = reason.startswith("CONVERGENCE")
+            if "ITERATIONS REACHED LIMIT" in reason:  # (said in words, scipy's kept)
+                reason = (f"the iteration limit ({int(maxiter)}) was reached before the "
+                          f"stopping rule: not converged (L-BFGS-B: {reason})")
+            elif "EVALUATIONS EXCEEDS LIMIT" in reason:
+                reason = (f"the evaluation limit ({options.get('maxfun', 15000)}) was reached "
+                          f"before the stopping rule: not converged (L-BFGS-B: {reason})")
             # L-BFGS-B may stop between callbacks (limits, an abnormal line search):
             # its x is kept when it is a computed state no worse than the last iterate
             zx = to_z(res.x)

@@ -95,6 +95,14 @@ def test_outliers_after_a_fit_are_said(scene):
     assert not any("outliers" in x for x in clean.warnings), clean.warnings
 
 
+def test_an_iteration_limit_is_said_in_words(scene):
+    body, model, control, cloud = scene
+    res = lr.minimize(lr.ReducedFunctional(model, control, lr.Misfit(body, cloud)), maxiter=2,
+                      gtol=1e-12)
+    assert not res.success
+    assert res.reason.startswith("the iteration limit (2) was reached"), res.reason
+
+
 def test_active_bounds_are_said(scene):
     body, model, control, cloud = scene
     rf = lr.ReducedFunctional(model, control, lr.Misfit(body, cloud))
