@@ -70,7 +70,8 @@ def format_length(x: float) -> str:
     unit the sparse pipeline reports in), else in metres; either way with its unit, so
     it reads the same whatever unit the inputs were given in."""
     x = float(x)
-    return f"{x * 1e3:.3g} mm" if abs(x) < 1.0 else f"{x:.3g} m"
+    mm = f"{x * 1e3:.3g}"
+    return f"{mm} mm" if abs(float(mm)) < 1e3 else f"{x:.3g} m"  # (0.9996 m: "1 m")
 
 
 def mean_edge(points: np.ndarray, triangles: np.ndarray) -> float:

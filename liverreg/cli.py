@@ -1256,9 +1256,7 @@ def cmd_track(args) -> int:
             print(f"liverreg track: warning: --png: {st.out} is complete and has no pictures; "
                   "they are drawn by a run (--force runs it again)", file=sys.stderr)
         return 0
-    if partial is not None and not st.resume and comm.rank == 0 and not st.quiet:
-        print(f"note: an interrupted run of {st.out} is in {partial}; --resume continues it",
-              file=sys.stderr)
+    # (an interrupted run's folder that --resume would continue is named by output_dir)
     with results.output_dir(st.out, force=st.force, resume=st.resume,
                             inputs=_input_files(st.inputs().values())) as tmp:
         body, tets, model, control = build_model(st)
@@ -1500,7 +1498,8 @@ def _resume(st: Settings, checkpoint, inputs: dict, tracker, first_cloud) -> lis
         return []
     # the tracker as after those steps (its functional built on the first cloud): the
     # first step's state, updated by the last step's (steps of earlier releases lack it)
-    keys = ("tolerance", "reference", "objective_scale", "first_rms", "radius", "rms0")
+    keys = ("tolerance", "reference", "objective_scale", "first_rms", "radius", "rms0",
+            "misfit0", "first_misfit")
     last = done[-1][1].get("tracker")
     restored = {k: v for k, v in {**state, **(last or {})}.items() if k in keys}
     if last is None:  # (step 0's radius would be stale at step N: afresh, as it was)

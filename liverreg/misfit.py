@@ -596,18 +596,28 @@ class Misfit:
         Args:
             below: if given, a lower bound of J that reaches it is returned instead
                 (from each point's distance to the nearest surface node less a
-                triangle's reach, for which J is nondecreasing in every distance): enough
-                to tell J >= below without a closest-point query.
+                triangle's reach): enough to tell J >= below without a closest-point
+                query.
         """
         if below is not None:
-            # a sixteenth of the points first: the l2 and Huber sums over some points
-            # are lower bounds too (a sequence's warm start is hundreds of times below)
-            trimmed = self.loss == "trimmed"  # (its sum is over the points it keeps)
+            # a sixteenth of the points first: the l2 and Huber sums, nondecreasing in
+            # every distance, over some points are lower bounds too (a sequence's warm
+            # start is hundreds of times below)
+            trimmed = self.loss == "trimmed"
             for part in (slice(None),) if trimmed else (slice(None, None, 16), slice(None)):
                 d, _ = self._node_tree.query(self.points[part])
                 r = np.maximum(d - self._reach, 0.0)
-                w, rho, _, m = self.loss_terms(r, self.weights[part])
-                bound = float(w @ rho) / (m if trimmed else len(self.points))
+                if trimmed:
+                    # the points the trim keeps change with the distances (with unequal
+                    # weights J is then no monotone function of them), but each kept
+                    # one weighs at least its bound: the smallest `keep` of those
+                    w = self.weights
+                    pos = w > 0
+                    keep = int(np.ceil((1 - self.trim) * np.count_nonzero(pos)))
+                    bound = float(np.sort(w[pos] * r[pos] ** 2 / 2)[:keep].sum()) / keep
+                else:
+                    w, rho, _, _ = self.loss_terms(r, self.weights[part])
+                    bound = float(w @ rho) / len(self.points)
                 if bound >= below:
                     return bound
         if self._rest_tree is None:

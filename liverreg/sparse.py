@@ -870,7 +870,8 @@ class SparseRegistration:
             # stopped at its start, the elastic stage made no step: the answer is the
             # rigid stage's, not the untrimmed refit of it that evaluated Phi there; its
             # misfit and RMS distance are said at that pose too
-            at_T = Misfit(self.body, apply_transform(invert(T), cloud), **misfit_options)
+            at_T = rf.misfit  # (its cloud moved to that pose; checked already)
+            at_T.set_points(apply_transform(invert(T), cloud), at_T.weights, check=False)
             j, _ = at_T.surface_value_and_gradient(np.zeros((len(at_T.nodes), 3)))
             r0, _ = self.control.regularisation(rf.regularisation, res.control)
             res.misfit, res.objective = j, j + r0

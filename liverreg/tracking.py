@@ -24,10 +24,11 @@ get there, nor does a pull that starts weak and grows frame by frame; below that
 ratio the paper's rule is kept as it is (a first frame that ended unconverged gives
 its next frame a start 3.7 times the reference on the held-out h16: raising the
 threshold there made the errors worse). Only a reference that showed no deformation
-is replaced so: one whose RMS distance at zero control is at most `SEEN_RATIO` (2)
-times its fit's, as noise is. After one that did, a far larger pull is a harder frame,
-tracked with the same threshold (re-based on it, every later frame stopped earlier:
-27-49 % errors against 1-4 %).
+is replaced so: one whose misfit at zero control is at most `SEEN_RATIO` (2) squared
+times its fit's (RMS distances over the points the loss fits within a factor of 2), as
+noise is. After one that did, a far larger pull is a harder frame, tracked with the same
+threshold (re-based on it, every later frame stopped earlier: on a review's beam
+sequence, 27-49 % errors against 1-4 %).
 
 First step (``first_step="gauss-newton"``, the default): L-BFGS-B's first step has
 unit length in its variable whatever the problem's scale (a 1 N trial for a 0.5 N
@@ -136,9 +137,10 @@ RULES = ("sequence", "relative")
 #: reference becomes the reference and starts from zero (see the module): the first
 #: cloud showed an order of magnitude less than the sequence does (a cloud at rest)
 RESTART_RATIO = 10.0
-#: a reference cloud showed a deformation when its RMS distance at zero control is more
-#: than this many times its fit's: a fit of noise alone by p of m values keeps
-#: sqrt(1 - p/m) of its RMS, over half unless p > 3m/4
+#: a reference cloud showed a deformation when its misfit at zero control is more than
+#: this squared times its fit's (its RMS distance over the points the loss fits, this
+#: many times): a fit of noise alone by p of m values keeps sqrt(1 - p/m) of its RMS,
+#: over half unless p > 3m/4
 SEEN_RATIO = 2.0
 #: default ``solve_accuracy``: the gradient error of the solves, relative to the
 #: stopping threshold (see the module)
@@ -330,6 +332,10 @@ class Tracker:
         self.steps: list[TrackingStep] = []
         self.frames = 0  # frames registered in this sequence (restored ones included)
         self._first_rms: float | None = None  # the first good frame's RMS distance
+        # J of the reference cloud at zero control, and of the first good frame's fit: what
+        # the loss fits (a robust loss's outliers, zero weights left out), unlike the RMS
+        self._misfit0: float | None = None
+        self._first_misfit: float | None = None
         self.setup_time = 0.0
         self.objective_scale = 1.0
         self.rms0 = 0.0  # RMS distance of the first cloud at zero control
@@ -415,7 +421,7 @@ class Tracker:
         step.newton_iterations = self.model.newton_iterations - newton0
         step.forward_reason = getattr(self.model, "newton_reason", "") or ""
         if self._first_rms is None and not step.failed:
-            self._first_rms = step.rms
+            self._first_rms, self._first_misfit = step.rms, step.misfit
             self._set_solve_accuracy(step.rms)
         self.steps.append(step)
         self.frames += 1
@@ -436,6 +442,7 @@ class Tracker:
         # the RMS distance at zero control (not sqrt(2 J): that is one only for the l2
         # loss with unit weights), which step.rms is compared with
         self.rms0 = float(misfit.rms())
+        self._misfit0 = float(rf.misfit_value(np.zeros(self.control.size)))  # (cached)
         return phi0, g
 
     def _rebase(self, gn: float, k: int) -> tuple[list[str], bool]:
@@ -445,7 +452,8 @@ class Tracker:
         if self.rule != "sequence" or k == 0 or self.reference is None or not (
                 gn > RESTART_RATIO * self.reference):
             return [], False
-        if self._first_rms is not None and self.rms0 > SEEN_RATIO * self._first_rms:
+        if (self._first_misfit is not None and self._misfit0 is not None
+                and self._misfit0 > SEEN_RATIO**2 * self._first_misfit):
             # the reference cloud showed the deformation: it is the sequence's measure,
             # and a larger pull since is a harder frame, not a better measure (re-based
             # on it, every later frame would stop earlier)
@@ -460,7 +468,7 @@ class Tracker:
         # what else the first cloud set is this one's too: Newton's tolerance (from this
         # frame's fit, as after a first frame) and, in `_first_cloud`, the objective's
         # scale and the RMS distance at zero
-        self._first_rms = None
+        self._first_rms = self._first_misfit = None
         if self.model_settings.pop("load_rtol", None) is not None:
             self.model.load_rtol = self._own_settings["load_rtol"]
         return [w], True
@@ -472,14 +480,18 @@ class Tracker:
         stands for a prior near the last answer, which early stopping keeps; one
         farther from the cloud than no load at all is no prior to keep. The step's
         warning if so (logged)."""
-        if k == 0 or not np.any(c) or not np.isfinite(phi):
+        zero = np.zeros_like(c)
+        lo, hi = self.bounds
+        if k == 0 or not np.any(c) or not np.isfinite(phi) or np.any(
+                np.clip(zero, lo, hi) != 0):  # (bounds that exclude rest: no such start)
             return []
-        r0, _ = self.control.regularisation(self.regularisation, np.zeros_like(c))
+        r0, _ = self.control.regularisation(self.regularisation, zero)
         j0 = self.rf.misfit.rest_value(below=phi - r0)
         if not j0 + r0 < phi:
             return []
-        w = (f"step {k}: the organ at rest fits this cloud better than the last frame's "
-             f"estimate (Phi {j0 + r0:.3g} against {phi:.3g}): registered from zero")
+        w = (f"step {k}: the organ at rest fits this cloud better than the last estimate "
+             f"it would start from (Phi {j0 + r0:.3g} against {phi:.3g}): registered from "
+             "zero")
         log.warning(w)
         return [w]
 
@@ -488,6 +500,7 @@ class Tracker:
         a first cloud is (rf: Phi or its linearisation at 0, exact there)."""
         phi0, _ = rf.evaluate(c)
         self.objective_scale = 1.0 / phi0 if phi0 > 0 else 1.0
+        self._misfit0 = phi0 - self.control.regularisation(self.regularisation, c)[0]
         rf.projections(c)  # (the misfit's distances at zero)
         self.rms0 = float(self.rf.misfit.rms())
 
@@ -518,6 +531,7 @@ class Tracker:
                 "objective_scale": self.objective_scale, "rms0": self.rms0,
                 "current": self.current.tolist(),
                 "first_rms": self._first_rms, "steps": self.frames,
+                "misfit0": self._misfit0, "first_misfit": self._first_misfit,
                 "radius": None if not np.isfinite(self._radius) else self._radius}
 
     def restore(self, state: dict, first_cloud, weights=None) -> None:
@@ -552,9 +566,18 @@ class Tracker:
         rms0 = state.get("rms0")
         if rms0 is not None and not (np.isfinite(rms0) and rms0 >= 0):
             raise ValueError(f"state's rms0 must be a distance >= 0, got {rms0}")
+        for key in ("misfit0", "first_misfit"):
+            v = state.get(key)
+            if v is not None and not (np.isfinite(v) and v >= 0):
+                raise ValueError(f"state's {key} must be a misfit >= 0, got {v}")
         self._setup(on_root(self.model.body.comm, load_points, first_cloud), weights)
         if state.get("rms0") is not None:  # (a frame registered from zero set it since)
             self.rms0 = float(state["rms0"])
+        if state.get("misfit0") is not None:  # (likewise; else the first cloud's)
+            self._misfit0 = float(state["misfit0"])
+        # (not in the states of earlier releases: no re-base is then ruled out)
+        self._first_misfit = (None if state.get("first_misfit") is None
+                              else float(state["first_misfit"]))
         self.tolerance = None if state["tolerance"] is None else float(state["tolerance"])
         # (not in the states of earlier releases: the first cloud's, as the threshold says)
         self.reference = (float(reference) if reference is not None else

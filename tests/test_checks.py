@@ -95,6 +95,13 @@ def test_outliers_after_a_fit_are_said(scene):
     assert not any("outliers" in x for x in clean.warnings), clean.warnings
 
 
+def test_lengths_in_messages():
+    from liverreg.checks import format_length
+
+    assert [format_length(x) for x in (0.05, 6.91e-3, 0.9996, 1.6, 1e-7)] == [
+        "50 mm", "6.91 mm", "1 m", "1.6 m", "0.0001 mm"]
+
+
 def test_an_iteration_limit_is_said_in_words(scene):
     body, model, control, cloud = scene
     res = lr.minimize(lr.ReducedFunctional(model, control, lr.Misfit(body, cloud)), maxiter=2,

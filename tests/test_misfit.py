@@ -66,6 +66,23 @@ def test_rest_value_is_the_undeformed_surfaces(cap, loss, kw):
     assert mf.last is kept
 
 
+def test_rest_value_bound_with_a_weighted_trim(cap):
+    """With unequal weights a trimmed J is no monotone function of the distances (the
+    points it keeps change): the bound must still be below J (a draw where the sum of
+    the bounds the trim would keep was 2.3 times J)."""
+    X, tris = cap.input_points, cap.zones["matching"].triangles
+    rng = np.random.default_rng(84)
+    pick = tris[rng.choice(len(tris), 60)]
+    p = np.einsum("ij,ijk->ik", rng.dirichlet(np.ones(3), 60), X[pick])
+    off = rng.uniform(0, 4e-2, 60)
+    y = p + off[:, None] * p / np.linalg.norm(p, axis=1)[:, None]  # out along the radius
+    weights = np.where(off > 2.5e-2, 100.0, 1.0)  # the far ones heavy: trimmed
+    mf = lr.Misfit(cap, y, weights=weights, loss="trimmed", trim=0.3)
+    exact = mf.rest_value()
+    assert mf.rest_value(below=0.0) <= exact
+    assert mf.rest_value(below=exact * (1 + 1e-9)) == pytest.approx(exact, rel=1e-12)
+
+
 def test_each_rank_queries_its_share_of_the_points(cap):
     # on several ranks the closest-point queries are divided among them and gathered:
     # every rank has the whole, exact answer, and queried about m / size points

@@ -110,6 +110,30 @@ def test_a_jump_in_the_force_is_tracked_and_forgotten(box_mesh, material):
         assert np.linalg.norm(s.force - p.force) < 0.1 * np.linalg.norm(f), (s.step, s.force)
 
 
+def test_a_jump_with_outliers_and_a_robust_loss_keeps_the_threshold(box_mesh):
+    """What the first cloud showed is read from what the loss fits: with a trimmed loss
+    and 5 % of every cloud 2 cm off, the RMS over all points hardly fell in the first
+    fit (5.4 to 4.3 mm), which read as a cloud at rest and re-based on the jerk."""
+    model, control, truths, clouds = _sequence(box_mesh)
+    big = true_traction(control, (0.0, 0.0, 200.0 * 12))
+    jerk = observed_cloud(model.body, model, control, big, n_per_triangle=2, seed=50)
+    model.solve(None)
+
+    def spoil(c, seed):
+        c = c.copy()
+        c[np.random.default_rng(seed).choice(len(c), len(c) // 20, replace=False), 2] += 0.02
+        return c
+
+    seq = [spoil(c, k) for k, c in enumerate(clouds[:2] + [jerk] + clouds[2:])]
+    tracker = lr.Tracker(model, control, loss="trimmed", trim=0.1)
+    steps = tracker.run(seq, progress=False)
+    assert not any("stopping threshold" in w for s in steps for w in s.warnings)
+    plain = lr.Tracker(lr.ForwardModel(model.body, MATERIALS["linear"]), control,
+                       loss="trimmed", trim=0.1)
+    plain.run(seq[:1], progress=False)
+    assert tracker.tolerance == pytest.approx(plain.tolerance, rel=1e-9)
+
+
 def test_clouds_are_taken_as_they_come(box_mesh):
     """run() takes a generator one cloud at a time, as from a camera that refills one
     buffer: each step registers its own frame (not the last one, eight times), and
