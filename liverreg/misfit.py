@@ -613,7 +613,7 @@ class Misfit:
                     # one weighs at least its bound: the smallest `keep` of those
                     w = self.weights
                     pos = w > 0
-                    keep = int(np.ceil((1 - self.trim) * np.count_nonzero(pos)))
+                    keep = _kept(np.count_nonzero(pos), self.trim)
                     bound = float(np.sort(w[pos] * r[pos] ** 2 / 2)[:keep].sum()) / keep
                 else:
                     w, rho, _, _ = self.loss_terms(r, self.weights[part])
@@ -659,9 +659,14 @@ def _trimmed(r: np.ndarray, w: np.ndarray, trim: float) -> tuple[np.ndarray, int
     and trimming it would spare an outlier."""
     w = np.array(w, dtype=float)
     pos = np.flatnonzero(w > 0)
-    keep = int(np.ceil((1 - trim) * len(pos)))
+    keep = _kept(len(pos), trim)
     w[pos[np.argsort(r[pos], kind="stable")[keep:]]] = 0.0
     return w, keep
+
+
+def _kept(weighed: int, trim: float) -> int:
+    """How many of ``weighed`` points (of positive weight) a trim of ``trim`` keeps."""
+    return int(np.ceil((1 - trim) * weighed))
 
 
 def _fitted_rms(r: np.ndarray, w: np.ndarray, loss: str, delta: float | None) -> float:

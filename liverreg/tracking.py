@@ -495,6 +495,17 @@ class Tracker:
         log.warning(w)
         return [w]
 
+    def _linearised_at_rest(self, used: list) -> tuple[np.ndarray, LinearisedFunctional]:
+        """A frame's start from zero control in linearised mode: the linearisation there,
+        solved from rest (appended to ``used``), the trust region open again."""
+        lo, hi = self.bounds
+        c = np.clip(np.zeros(self.control.size), lo, hi)
+        with self.model.from_rest():
+            lin = self._lin = LinearisedFunctional(self.rf, c)
+        used.append(lin)
+        self._radius = np.inf
+        return c, lin
+
     def _first_cloud(self, rf, c: np.ndarray) -> None:
         """Phi's scale and the RMS distance at c = 0 of a frame registered from zero as
         a first cloud is (rf: Phi or its linearisation at 0, exact there)."""
@@ -600,21 +611,20 @@ class Tracker:
         lo, hi = self.bounds
         c0 = np.clip(self.current, lo, hi)
         first = self._first_step(c0) if self.first_step == "gauss-newton" else None
+        zero = np.clip(np.zeros_like(c0), lo, hi)
         # (the first step evaluated c0: from the cache)
         rebased = self._rest_start(k, c0, rf(ctl.to_optimizer(c0))[0])
-        if rebased:
-            c0 = np.clip(np.zeros_like(c0), lo, hi)
-            first = self._first_step(c0) if self.first_step == "gauss-newton" else None
         if self.rule == "sequence":
-            z0 = ctl.to_optimizer(c0)
+            z0 = ctl.to_optimizer(zero if rebased else c0)
             zlo, zhi = (ctl.to_optimizer(b) for b in (lo, hi))
             more, restart = self._rebase(
                 float(np.max(np.abs(_projected(z0, rf(z0)[1], zlo, zhi)))), k)
             rebased = more or rebased  # (a re-based frame is registered from zero, said)
             if restart:  # this cloud is the sequence's first measure: from zero, as one
-                c0 = np.clip(np.zeros_like(c0), lo, hi)
-                self._first_cloud(rf, c0)
-                first = self._first_step(c0) if self.first_step == "gauss-newton" else None
+                self._first_cloud(rf, zero)
+        if rebased:  # from zero (either rule)
+            c0 = zero
+            first = self._first_step(c0) if self.first_step == "gauss-newton" else None
         # (the inf-norm in both rules, as the linearised frames measure it)
         options = {"gtol": self.gtol, "norm": "inf"} if self.rule == "relative" else {
             "gtol_abs": self.tolerance, "norm": "inf"}
@@ -671,22 +681,16 @@ class Tracker:
         phi, g = lin.evaluate(c)  # Phi and its gradient at c (exact to first order)
         at_rest = self._rest_start(k, c, phi)
         if at_rest:  # from zero, with the threshold as it is
-            c = np.clip(np.zeros_like(c), lo, hi)
-            with self.model.from_rest():
-                lin = self._lin = verified = LinearisedFunctional(rf, c)
-            used.append(lin)
-            radius = self._radius = np.inf
+            c, lin = self._linearised_at_rest(used)
+            verified = lin
             phi, g = lin.evaluate(c)
         gn = gradient_norm(c, g)
         rebased, restart = self._rebase(gn, k)
         rebased = rebased or at_rest  # (a re-based frame is registered from zero, said)
         if restart:  # this cloud is the sequence's first measure: from zero, as one
             if not at_rest:  # (else at zero already)
-                c = np.clip(np.zeros_like(c), lo, hi)
-                with self.model.from_rest():
-                    lin = self._lin = verified = LinearisedFunctional(rf, c)
-                used.append(lin)
-                radius = self._radius = np.inf
+                c, lin = self._linearised_at_rest(used)
+                verified = lin
             self._first_cloud(lin, c)
             phi, g = lin.evaluate(c)
             gn = gradient_norm(c, g)
