@@ -106,7 +106,8 @@ def _scene_options(p: argparse.ArgumentParser, track: bool) -> None:
                    "group 'matching')")
     if track:
         g.add_argument("--clouds", metavar="FILE", nargs="+",
-                       help="point clouds in order (.txt .xyz .csv .npy .ply .vtk .vtp .vtu)")
+                       help="point clouds in order (.txt .xyz .csv .pts .asc .npy .ply .vtk .vtp "
+                       ".vtu)")
         g.add_argument("--resume", action="store_true", default=None,
                        help="continue an interrupted run of the same command from its last "
                        "completed step (kept in the hidden .OUT.partial-* folder)")
@@ -115,13 +116,13 @@ def _scene_options(p: argparse.ArgumentParser, track: bool) -> None:
                             "forces written are) drawn with --png")
     else:
         g.add_argument("--cloud", metavar="FILE",
-                       help="point cloud (.txt .xyz .csv .npy .ply .vtk .vtp .vtu)")
+                       help="point cloud (.txt .xyz .csv .pts .asc .npy .ply .vtk .vtp .vtu)")
         g.add_argument("--noise", metavar="auto|cv|SIGMA",
                        help="a partial, noisy cloud (sparse data): stop the elastic stage at "
                        "the noise level (discrepancy principle), SIGMA per coordinate in "
                        "--units or auto (estimated from the cloud); or cv: no noise level, "
                        "the iteration count cross-validated on 5 patches of the cloud (6 runs "
-                       "of the elastic stage, the folds on every core); with --rigid icp the "
+                       "of the elastic stage, one after another); with --rigid icp the "
                        "pose is refined with the load (see liverreg.sparse)")
     if not track:
         t = p.add_argument_group("targets and baselines")
@@ -165,9 +166,10 @@ def _scene_options(p: argparse.ArgumentParser, track: bool) -> None:
                    "first cloud, already deformed, which the pose may partly take up: give "
                    "the transform when it is known)")
     m.add_argument("--max-iter", type=int, metavar="N", help="L-BFGS-B iterations at most "
-                   "(default 200 for register, 1000 per step for track)")
+                   "(default 200 for register, 60 with --noise, 1000 per step for track)")
     m.add_argument("--gtol-rel", type=float, metavar="TOL", help="stop when the projected "
-                   "gradient falls below TOL times its start (default 5e-4)")
+                   "gradient falls below TOL times its start (register), or times the "
+                   "first cloud's at zero load for every frame (track; default 5e-4)")
     m.add_argument("--petsc-options", metavar='"-key value ..."', help="PETSc options of the "
                    "solver, e.g. \"-pc_factor_mat_solver_type superlu_dist\"")
 

@@ -273,9 +273,9 @@ def generate_sparse_case(body: Body, material: Material, seed: int,
         body: the generating body, with zones fixed, loaded (posterior, where the
             contacts act) and matching (anterior, what the camera sees).
         material: the generating material.
-        seed: seed of the random generator (the case is a function of it and of the
-            number of MPI ranks, whose partition orders the cells it draws from:
-            generate serially for a set others can draw again).
+        seed: seed of the random generator (the case is a function of it and of
+            dolfinx's serial cell order, the same on any number of MPI ranks; another
+            dolfinx release may order the cells, and so draw the case, otherwise).
         coverage: band (low, high) of the fraction of the matching area seen.
         noise: Gaussian noise per coordinate (m).
         misalign: apply a random rigid misalignment to the cloud and targets.

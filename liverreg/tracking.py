@@ -15,7 +15,8 @@ smaller gradients and run it to the iteration limit. Stopping early is also what
 this ill-posed problem from fitting each frame's noise. The first cloud's gradient at
 zero stands for the problem's scale only if that cloud shows the deformation: one of
 the organ at rest (the camera on before the tool touches) has a gradient of noise and
-round-off, and a threshold a thousand or a billion times too small. So a later cloud
+round-off, and a threshold thousands of times too small (4.6e-11 against 3.2e-7 on a
+12 mm pull of the phantom, `benchmarks/README.md`). So a later cloud
 whose start (the last control) has a projected gradient more than `RESTART_RATIO` (10)
 times that reference becomes the reference (`Tracker.reference`) and is registered
 from zero, as a first cloud is, with a warning in its step: the first cloud showed an

@@ -641,7 +641,7 @@ def test_readme_command_line(data_dir, tmp_path):
 
     text = (ROOT / "README.md").read_text()
     block = next(b for b in re.findall(r"```sh\n(.*?)```", text, flags=re.S)
-                 if "liverreg register" in b)
+                 if "liverreg register" in b and "D=../shared" in b)
     script = block.replace("D=../shared/data/mestdagh2022/liver", f"D={data_dir / 'liver'}")
     env = dict(os.environ)
     env["PATH"] = str(Path(sys.executable).parent) + os.pathsep + env.get("PATH", "")
