@@ -1315,7 +1315,7 @@ def cmd_track(args) -> int:
                 # what the next frame starts from besides the control (the trust radius,
                 # a re-based threshold): a resumed run goes on as this one would
                 "tracker": {k: v for k, v in tracker.state().items()
-                            if k not in ("current", "steps")}})
+                            if k not in ("current", "steps", "setup")}})
             arrays = {"control": step.control, "displacement": step.displacement,
                       "nodal_forces": step.nodal_forces, "current": tracker.current}
             checkpoint.save_step(k, arrays, entry)  # the step is on disk, whole

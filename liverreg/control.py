@@ -156,7 +156,12 @@ class Control:
     # -- maps ---------------------------------------------------------------------
     def check(self, c: np.ndarray) -> np.ndarray:
         """The control as a float vector of the right size, or a clear error."""
-        c = np.asarray(c, dtype=float).ravel()
+        c = np.asarray(c, dtype=float)
+        if c.ndim > 1 and c.shape != (len(self.nodes), 3):
+            # a (3, n) array has the right count but would be read component-major
+            raise ValueError(f"control has shape {c.shape}; give ({self.size},) values or "
+                             f"({len(self.nodes)}, 3), a row per control node")
+        c = c.ravel()
         if c.shape != (self.size,):
             raise ValueError(f"control has {c.size} values, expected {self.size} "
                              f"(3 per control node, {len(self.nodes)} nodes)")
@@ -178,7 +183,10 @@ class Control:
 
     def uniform(self, value) -> np.ndarray:
         """A control with the same 3-vector on every control node."""
-        return np.tile(np.asarray(value, dtype=float).reshape(3), len(self.nodes))
+        v = np.asarray(value, dtype=float)
+        if v.size != 3 or not np.all(np.isfinite(v)):
+            raise ValueError(f"a uniform control takes one finite 3-vector, got {value!r}")
+        return np.tile(v.reshape(3), len(self.nodes))
 
     # -- what a user reads ----------------------------------------------------------
     def nodal_forces(self, c: np.ndarray) -> np.ndarray:
@@ -191,8 +199,12 @@ class Control:
 
     def moment(self, c: np.ndarray, point=(0.0, 0.0, 0.0)) -> np.ndarray:
         """Resultant moment (N m) of a control about a point, in the reference configuration."""
+        point = np.asarray(point, dtype=float)
+        if point.shape != (3,) or not np.all(np.isfinite(point)):
+            raise ValueError(f"a moment is about a point of 3 finite coordinates, got shape "
+                             f"{point.shape}")
         f = self.load(c).reshape(-1, 3)
-        arm = self._owned_nodes_x - np.asarray(point, dtype=float)
+        arm = self._owned_nodes_x - point
         return self.body.sum_over_ranks(np.cross(arm, f).sum(axis=0))
 
     # -- regularisation -----------------------------------------------------------

@@ -403,6 +403,10 @@ class ForwardModel:
             raise ValueError(f"warm_starts must be >= 0, got {warm_starts}")
         self.warm_starts = int(warm_starts)
         self.solves = 0
+        if not hasattr(material, "psi"):
+            raise TypeError(f"material must be a liverreg material (lr.LinearElastic, "
+                            f"lr.NeoHookean, ...; lr.material(name, E, nu) by name), got "
+                            f"{material!r}")
         V = body.V
         self.u = fem.Function(V, name="displacement")
         v, du = ufl.TestFunction(V), ufl.TrialFunction(V)

@@ -105,12 +105,14 @@ class NeoHookean(Material):
 
 
 MATERIALS = {"linear": LinearElastic, "svk": SaintVenantKirchhoff, "neohookean": NeoHookean}
+ALIASES = {"neo-hookean": "neohookean", "neo_hookean": "neohookean",
+           "saint-venant-kirchhoff": "svk", "st-venant-kirchhoff": "svk"}
 
 
 def material(name: str, E: float, nu: float) -> Material:
     """A material by name: ``linear``, ``svk`` or ``neohookean``."""
-    try:
-        cls = MATERIALS[name.lower()]
+    try:  # (the command line's spellings too: neo-hookean, saint-venant-kirchhoff)
+        cls = MATERIALS[ALIASES.get(name.lower(), name.lower())]
     except (KeyError, AttributeError):
         raise ValueError(f"unknown material {name!r}; choose one of {sorted(MATERIALS)}") from None
     return cls(E, nu)

@@ -85,7 +85,8 @@ def control_bounds(control, bounds, zone_weights=None) -> tuple[np.ndarray, np.n
     Args:
         bounds: None (unbounded), a number M (every component in [-M, M]), a pair
             (lower, upper) of numbers, of 3-vectors (per component) or of arrays
-            of the control's size or shape (n_nodes, 3).
+            of the control's size or shape (n_nodes, 3); None for one side of the
+            pair leaves that side unbounded.
         zone_weights: optional weights >= 0 per control node (n_nodes,), or per
             input node (n_input,), multiplying both bounds: a node of weight 0
             carries no load, one of weight 0.5 half the maximal intensity.
@@ -120,17 +121,20 @@ def _bounds(control, bounds) -> tuple[np.ndarray, np.ndarray]:
     if len(bounds) != 2:
         raise ValueError("bounds must be a number or a pair (lower, upper)")
 
-    def expand(b):
+    def expand(b, none):
+        if b is None:  # no bound on that side
+            return np.full(n, none)
         b = np.asarray(b, dtype=float)
         if b.size == 1:
-            return np.full(n, float(b))
-        if b.size == 3:
+            return np.full(n, float(b.ravel()[0]))
+        if b.size == 3 and b.shape in ((3,), (1, 3)):
             return np.tile(b.ravel(), n // 3)
-        if b.size == n:
+        if b.size == n and b.shape in ((n,), (n // 3, 3)):
             return b.ravel().copy()
-        raise ValueError(f"a bound has {b.size} values; give 1, 3 or {n}")
+        raise ValueError(f"a bound has shape {b.shape}; give a number, 3 values (x, y, z), "
+                         f"{n} values or ({n // 3}, 3), a row per control node")
 
-    lo, hi = expand(bounds[0]), expand(bounds[1])
+    lo, hi = expand(bounds[0], -np.inf), expand(bounds[1], np.inf)
     if np.any(lo > hi) or np.any(np.isnan(lo)) or np.any(np.isnan(hi)):
         raise ValueError("lower bounds must not exceed upper bounds")
     return lo, hi
@@ -206,6 +210,11 @@ def minimize(rf: ReducedFunctional, c0: np.ndarray | None = None, bounds=None,
     order = 2 if norm == "l2" else np.inf
     if int(maxiter) < 1:
         raise ValueError(f"maxiter must be >= 1, got {maxiter}")
+    if maxfun is not None and int(maxfun) < 1:
+        raise ValueError(f"maxfun must be >= 1 (or None), got {maxfun}")
+    if not (hasattr(rf, "control") and hasattr(rf, "evaluate")):
+        raise TypeError(f"minimize takes a ReducedFunctional (or a functional like it), got "
+                        f"{type(rf).__name__}")
     if not (np.isfinite(objective_scale) and objective_scale > 0):
         raise ValueError(f"objective_scale must be finite and > 0, got {objective_scale}")
     if first_step is not None and not (np.isfinite(first_step) and first_step > 0):
@@ -238,6 +247,12 @@ def minimize(rf: ReducedFunctional, c0: np.ndarray | None = None, bounds=None,
             log.info("it %3d  Phi %.6e  |g| %.3e  evals %d", it.iteration, value, gn,
                      it.evaluations)
         stop = callback(it) if callback is not None else None
+        if stop is not None and not isinstance(stop, str):
+            if stop is False:
+                stop = None
+            else:  # a True would stop the run with the reason "True"
+                raise TypeError("a minimize callback returns None or a string (the reason it "
+                                f"stops the run), got {stop!r}")
         return gn, stop
 
     g0, stop0 = record(z0)

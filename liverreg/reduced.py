@@ -51,7 +51,9 @@ class ReducedFunctional:
     Args:
         model: the direct model.
         control: the control parametrisation.
-        misfit: the data term.
+        misfit: the data term, this functional's own: its cloud is the functional's
+            (``set_points`` on one functional would change the cloud of another
+            built on the same misfit).
         regularisation: optional Tikhonov / surface-gradient penalty.
         reduced_operator: ``"auto"``, True or False: whether to precompute the
             exact linear response of the matching surface to each control dof;

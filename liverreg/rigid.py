@@ -186,6 +186,27 @@ def _point_to_plane_step(y, p, n, scale: float = 1.0, w=None) -> np.ndarray | No
 STEP_HALVINGS = 4
 
 
+def _checked_surface(vertices, triangles) -> tuple[np.ndarray, np.ndarray]:
+    """The model surface as libigl takes it, or a ValueError saying what is wrong (libigl
+    itself reads out of bounds on a transposed or out-of-range triangle array)."""
+    V = np.ascontiguousarray(vertices, dtype=float)
+    if V.ndim != 2 or V.shape[1] != 3 or len(V) < 3 or not np.all(np.isfinite(V)):
+        raise ValueError(f"ICP vertices must be (n >= 3, 3) finite coordinates, got shape "
+                         f"{V.shape}" + ("" if V.ndim != 2 or V.shape[1] != 3 else
+                                         " with NaN or inf values"))
+    T = np.asarray(triangles)
+    if T.ndim != 2 or T.shape[1] != 3 or len(T) < 1:
+        raise ValueError(f"ICP triangles must be (k >= 1, 3) vertex indices, got shape {T.shape}")
+    if not np.issubdtype(T.dtype, np.integer):
+        if not (np.all(np.isfinite(T)) and np.array_equal(T, np.round(T))):
+            raise ValueError("ICP triangles must be integer vertex indices")
+    F = np.ascontiguousarray(T, dtype=np.int64)
+    if F.min() < 0 or F.max() >= len(V):
+        raise ValueError(f"ICP triangles index vertices {F.min()}..{F.max()}, but there are "
+                         f"{len(V)} vertices (0-based)")
+    return V, F
+
+
 def icp(cloud: np.ndarray, vertices: np.ndarray, triangles: np.ndarray, init=None,
         trim="auto", max_iterations: int = 100, tol: float = 1e-10, rtol: float = 1e-6,
         method: str = "point_to_plane", weights=None) -> RigidResult:
@@ -214,6 +235,10 @@ def icp(cloud: np.ndarray, vertices: np.ndarray, triangles: np.ndarray, init=Non
     cloud = np.asarray(cloud, dtype=float)
     if cloud.ndim != 2 or cloud.shape[1] != 3 or len(cloud) < 3:
         raise ValueError(f"ICP needs an (m >= 3, 3) cloud, got shape {cloud.shape}")
+    if not np.all(np.isfinite(cloud)):
+        raise ValueError(f"ICP cloud has {np.count_nonzero(~np.isfinite(cloud).all(axis=1))} "
+                         "points with NaN or inf coordinates")
+    V, F = _checked_surface(vertices, triangles)
     if method not in ("point_to_plane", "point_to_point"):
         raise ValueError(f"method must be 'point_to_plane' or 'point_to_point', got {method!r}")
     if trim != "auto" and not (0 <= float(trim) < 1):
@@ -226,8 +251,6 @@ def icp(cloud: np.ndarray, vertices: np.ndarray, triangles: np.ndarray, init=Non
         raise ValueError(f"ICP weights must be {len(cloud)} finite values >= 0, at least 3 of "
                          "them positive")
     active = np.ones(len(cloud), bool) if w is None else w > 0
-    V = np.ascontiguousarray(vertices, dtype=float)
-    F = np.ascontiguousarray(triangles, dtype=np.int64)
     normals = _surface_normals(V, F)
     tree = igl.AABB()
     tree.init(V, F)

@@ -81,6 +81,7 @@ from scipy.spatial import cKDTree
 from scipy.stats import chi2, norm
 
 from ._mpi import on_root
+from .checks import format_length, spread
 from .control import Control, SobolevControl
 from .forward import LINEAR_SOLVER, ForwardModel, _set_options
 from .materials import LinearElastic, Material
@@ -502,6 +503,10 @@ def view_zones(points: np.ndarray, tets: np.ndarray, fixed_nodes: np.ndarray,
     return bnd[seen], bnd[~seen & free], view
 
 
+#: what `SparseRegistration.register` passes on to its `Misfit`
+MISFIT_OPTIONS = {"weights", "loss", "delta", "trim"}
+
+
 @dataclass
 class SparseResult:
     """What a sparse-data registration found.
@@ -521,13 +526,19 @@ class SparseResult:
             iteration count (m; see `SparseRegistration.cross_validate`).
         rms_history: RMS distance of the cloud to the surface per iteration (m).
         reason: why the elastic stage stopped.
-        control, traction, nodal_forces, force: the load found (optimal control:
-            traction on the control nodes, nodal forces in input order, resultant;
-            springs: the spring forces), in the model frame, as ``displacement``
+        control, nodal_forces, force: the load found (optimal control: the control
+            vector, a traction in Pa on the control nodes for the ``l2`` control;
+            nodal forces in input order, N; resultant, N; springs: the spring
+            forces), in the model frame, as ``displacement``
             (`liverreg.results.to_cloud_frame` turns them into the cloud's, as the
             command line writes them).
+        iterations: L-BFGS-B iterations of the elastic stage (0 when it stopped at
+            its start); ``rms``: the last RMS distance (m).
         time, timings: wall-clock seconds, in total and per stage.
         registration: the `RegistrationResult` of the elastic stage, if any.
+
+    A result pickles without its body (a mesh does not): `map` then takes a
+    `TargetInterpolator` of the body, not points.
     """
 
     method: str
@@ -555,8 +566,14 @@ class SparseResult:
     def rms(self) -> float:
         return self.rms_history[-1] if self.rms_history else float("nan")
 
+    def __getstate__(self) -> dict:
+        return {**self.__dict__, "_body": None}  # (dolfinx's mesh does not pickle)
+
     def map(self, points: np.ndarray | TargetInterpolator) -> np.ndarray:
         """Registered positions (cloud frame) of reference points inside the volume."""
+        if not isinstance(points, TargetInterpolator) and self._body is None:
+            raise ValueError("this result has no body (unpickled, or made by hand): give "
+                             "map a TargetInterpolator(body, points) of the registered body")
         interp = points if isinstance(points, TargetInterpolator) else \
             TargetInterpolator(self._body, points)
         return apply_transform(self.transform, interp.positions(self.displacement))
@@ -582,6 +599,9 @@ class SparseRegistration:
             arrays would exceed `liverreg.reduced.DENSE_BYTES` (a finer mesh: a
             forward and an adjoint solve per evaluation instead); True forces it,
             False never.
+        control_length: the h1 control's length scale (m; the organ's thickness
+            under its seen face, `seen_thickness`, by default); only with
+            ``inner_product="h1"``.
     """
 
     def __init__(self, body: Body, material: Material | None = None,
@@ -667,6 +687,9 @@ class SparseRegistration:
             return r.matrix, r
         if rigid is False or rigid is None:
             return np.eye(4), None
+        if isinstance(rigid, (str, bool, numbers.Number)) or np.shape(rigid) != (4, 4):
+            raise ValueError(f"rigid must be True (an ICP), False (aligned already) or a 4x4 "
+                             f"model-to-cloud transform, got {rigid!r}")
         return as_transform(rigid), None
 
     def _result(self, method, T, rigid, u, **kw) -> SparseResult:
@@ -755,8 +778,17 @@ class SparseRegistration:
                              "the discrepancy stop's")
         # what can be refused is, before the rigid stage's work
         self.model._check_open()
+        unknown = set(misfit_options) - MISFIT_OPTIONS
+        if unknown:
+            raise TypeError(f"register got unexpected arguments {sorted(unknown)} (its "
+                            f"Misfit takes {sorted(MISFIT_OPTIONS)})")
         if noise is not None and not (np.isfinite(noise) and noise >= 0):
             raise ValueError(f"noise must be finite and >= 0, got {noise}")
+        if noise is not None and noise > spread(cloud):
+            # a noise level beyond the cloud's own extent makes any fit "at the noise"
+            raise ValueError(f"noise {format_length(noise)} is larger than the cloud itself "
+                             f"(its points {format_length(spread(cloud))} from their centroid, "
+                             "RMS): the noise level is in the cloud's length unit (m)")
         check_loss(misfit_options.get("loss", "l2"), misfit_options.get("delta"),
                    misfit_options.get("trim", 0.1))
         if rigid is True if refine_pose is None else refine_pose:

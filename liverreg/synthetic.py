@@ -33,9 +33,11 @@ equilibrium and seen as a fresh cloud on a patch around the tool.
 from __future__ import annotations
 
 import json
+import numbers
 import os
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import igl
 import numpy as np
@@ -43,7 +45,7 @@ import scipy.sparse as sp
 from scipy.sparse.csgraph import dijkstra
 from scipy.spatial.transform import Rotation
 
-from .checks import format_length
+from .checks import body_size, format_length
 from .control import Control
 from .forward import ForwardModel
 from .materials import Material
@@ -87,6 +89,10 @@ class SparseCase:
     @classmethod
     def load(cls, path: str | os.PathLike) -> SparseCase:
         """Read a case written by `save`."""
+        path = Path(path)
+        if not path.exists() and path.suffix != ".npz" and path.with_name(
+                path.name + ".npz").exists():
+            path = path.with_name(path.name + ".npz")  # as numpy's savez named it
         with np.load(path, allow_pickle=False) as f:
             return cls(cloud=f["cloud"], targets=f["targets"], targets_true=f["targets_true"],
                        misalignment=f["misalignment"], noise=float(f["noise"]),
@@ -299,8 +305,21 @@ def generate_sparse_case(body: Body, material: Material, seed: int,
     lo, hi = coverage
     if not 0 < lo <= hi <= 1:
         raise ValueError(f"coverage must be a band 0 < low <= high <= 1, got {coverage}")
-    if not (np.isfinite(noise) and noise >= 0) or not 0 < peak[0] <= peak[1]:
-        raise ValueError("noise must be finite and >= 0, and peak a positive band")
+    if not (np.isfinite(noise) and noise >= 0):
+        raise ValueError(f"noise must be finite and >= 0 (m), got {noise}")
+    if np.shape(peak) != (2,) or not 0 < peak[0] <= peak[1] < np.inf:
+        raise ValueError(f"peak must be a band (low, high), 0 < low <= high (m), got {peak!r}")
+    if not (isinstance(seed, numbers.Integral) and seed >= 0):
+        raise ValueError(f"seed must be an integer >= 0 (a case is a function of it), got "
+                         f"{seed!r}")
+    if int(n_targets) < 1 or not density > 0:
+        raise ValueError(f"n_targets must be >= 1 and density > 0, got {n_targets}, {density}")
+    # lengths in metres: a band or noise of the body's own size is another unit's
+    size = body_size(body.input_points)
+    if peak[1] > size or noise > 0.1 * size:
+        raise ValueError(f"peak {peak!r} and noise {noise!r} are in metres; the body is "
+                         f"{format_length(size)} across: a peak beyond it or a noise over "
+                         "a tenth of it is no deformation or noise of this organ")
     if peak_of not in ("deformation", "displacement"):
         raise ValueError(f"peak_of must be 'deformation' or 'displacement', got {peak_of!r}")
     for z in ("fixed", "loaded", "matching"):

@@ -235,6 +235,11 @@ class TrackingStep:
 class Tracker:
     """Registration of a sequence of clouds, each warm-started from the last good one.
 
+    A model serves one tracker at a time: a nonlinear model remembers equilibria and
+    keeps a lagged factorisation, so two trackers updating one model in turn start
+    their solves from each other's states, and their paths (and early-stopped answers)
+    depend on each other. Build a `ForwardModel` per tracker.
+
     Args:
         model: the direct model (built once: its factorisation is reused).
         control: the control on the loaded zone.
@@ -290,6 +295,13 @@ class Tracker:
             raise ValueError(f"gtol must be > 0, got {gtol}")
         if int(maxiter) < 1:
             raise ValueError(f"maxiter must be >= 1, got {maxiter}")
+        if memory is not None and int(memory) < 1:
+            raise ValueError(f"memory must be >= 1 (or None: the control's size), got {memory}")
+        if not (np.isfinite(factr) and factr > 0):
+            raise ValueError(f"factr must be finite and > 0, got {factr}")
+        point = np.asarray(moment_point, dtype=float)
+        if point.shape != (3,) or not np.all(np.isfinite(point)):
+            raise ValueError(f"moment_point must be 3 finite coordinates, got shape {point.shape}")
         if solve_accuracy is not None and not 0 < solve_accuracy < 1:
             raise ValueError(f"solve_accuracy must be in (0, 1) or None, got {solve_accuracy}")
         if trial_load_steps is not None and int(trial_load_steps) < 1:
@@ -544,7 +556,14 @@ class Tracker:
                 "current": self.current.tolist(),
                 "first_rms": self._first_rms, "steps": self.frames,
                 "misfit0": self._misfit0, "first_misfit": self._first_misfit,
-                "radius": None if not np.isfinite(self._radius) else self._radius}
+                "radius": None if not np.isfinite(self._radius) else self._radius,
+                "setup": self._setup_key()}
+
+    def _setup_key(self) -> dict:
+        # what a state's threshold and control mean: restored into another tracker they
+        # would be read as its own (a nodal threshold 100 times an l2 one's)
+        return {"inner_product": self.control.inner_product, "control_size": self.control.size,
+                "rule": self.rule, "gtol": self.gtol}
 
     def restore(self, state: dict, first_cloud, weights=None) -> None:
         """Put the tracker back as it was after some frames, e.g. to resume a run.
@@ -564,6 +583,17 @@ class Tracker:
         missing = {"tolerance", "objective_scale", "current"} - set(state)
         if missing:
             raise ValueError(f"state lacks {sorted(missing)}")
+        setup = state.get("setup")  # (not in the states of earlier releases)
+        if setup is not None and setup != self._setup_key():
+            differ = {k: (setup.get(k), v) for k, v in self._setup_key().items()
+                      if setup.get(k) != v}
+            raise ValueError("state is another tracker's: " + ", ".join(
+                f"{k} {a!r} there, {b!r} here" for k, (a, b) in differ.items()))
+        tolerance, scale = state["tolerance"], state["objective_scale"]
+        if tolerance is not None and not (np.isfinite(tolerance) and tolerance > 0):
+            raise ValueError(f"state's tolerance must be finite and > 0, got {tolerance}")
+        if not (scale is not None and np.isfinite(scale) and scale > 0):
+            raise ValueError(f"state's objective_scale must be finite and > 0, got {scale}")
         current = np.array(state["current"], dtype=float)  # (a copy)
         if current.shape != (self.control.size,) or not np.all(np.isfinite(current)):
             raise ValueError(f"state's control must be {self.control.size} finite values")

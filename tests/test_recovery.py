@@ -133,3 +133,45 @@ def test_an_iterate_on_a_bound_is_on_it_whatever_the_first_step(box_mesh):
         assert res.success and res.reason.startswith("projected gradient below"), res.reason
         assert res.iterations < 2 * plain.iterations + 10
         assert np.all(res.control[2::3] == 100.0)  # every normal component held at 100
+
+
+def test_a_control_or_bound_in_another_layout_is_refused(box_mesh):
+    """A (3, n) array has the control's count but would be read component-major: the
+    wrong components used, or capped. (size,) and (n, 3) are the layouts."""
+    rf, _ = registration(box_mesh, "linear", "l2")
+    ctl = rf.control
+    n = ctl.size // 3
+    c = np.tile([0.0, 0.0, 300.0], n)
+    assert np.allclose(ctl.resultant(c.reshape(n, 3)), ctl.resultant(c))
+    with pytest.raises(ValueError, match=rf"shape \(3, {n}\)"):
+        ctl.resultant(c.reshape(n, 3).T)
+    lo, hi = -np.full((n, 3), 1e3), np.full((n, 3), 1e3)
+    hi[:, 2] = 50.0
+    blo, bhi = lr.control_bounds(ctl, (lo, hi))
+    assert np.all(bhi[2::3] == 50.0) and np.all(bhi[0::3] == 1e3)
+    with pytest.raises(ValueError, match=rf"a bound has shape \(3, {n}\)"):
+        lr.control_bounds(ctl, (lo.T, hi.T))
+    # one side unbounded
+    blo, bhi = lr.control_bounds(ctl, (None, 5.0))
+    assert np.all(np.isinf(blo)) and np.all(bhi == 5.0)
+    for value in ([1.0, 2.0], [np.nan, 0, 0]):
+        with pytest.raises(ValueError, match="uniform control"):
+            ctl.uniform(value)
+    with pytest.raises(ValueError, match="moment is about a point"):
+        ctl.moment(c, point=(1.0, 2.0))
+
+
+def test_minimize_refuses_what_it_cannot_run(box_mesh):
+    rf, _ = registration(box_mesh, "linear", "l2")
+    with pytest.raises(ValueError, match="maxfun"):
+        lr.minimize(rf, maxfun=0)
+    with pytest.raises(TypeError, match="ReducedFunctional"):
+        lr.minimize(rf.model)
+    # a callback answers None or the reason it stops the run: True is no reason
+    with pytest.raises(TypeError, match="returns None or a string"):
+        lr.minimize(rf, callback=lambda it: True)
+    res = lr.minimize(rf, callback=lambda it: False, maxiter=3)
+    assert res.iterations == 3
+    with pytest.raises(TypeError, match="liverreg material"):
+        lr.ForwardModel(rf.model.body, "linear")
+    assert isinstance(lr.material("neo-hookean", 1e3, 0.3), lr.NeoHookean)

@@ -72,6 +72,16 @@ def test_saved_result_reads_back(registration, tmp_path):
         sorted(map(tuple, np.sort(file_tets, axis=1)))
 
 
+def test_a_result_is_saved_with_its_own_control(registration, tmp_path):
+    """Another control of the same size would write its own traction, moment and kind."""
+    _, body, control, cloud, result = registration
+    nodal = lr.Control(body, "nodal")
+    assert nodal.size == control.size
+    with pytest.raises(ValueError, match="control is not this result's"):
+        lr.save_result(tmp_path / "r", result, nodal, cloud=cloud)
+    assert not (tmp_path / "r").exists()
+
+
 def test_output_folder_is_atomic(registration, tmp_path):
     _, _, control, cloud, result = registration
     out = tmp_path / "r"

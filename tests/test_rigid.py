@@ -89,3 +89,17 @@ def test_bad_input_is_refused(surface):
         icp(points[:10], points, tris, trim=1.5)
     with pytest.raises(ValueError, match="method"):
         icp(points[:10], points, tris, method="nope")
+    # libigl reads out of bounds (a segmentation fault) on these: refused first
+    cloud = points[np.unique(tris)][::10]
+    with pytest.raises(ValueError, match=r"triangles must be \(k >= 1, 3\)"):
+        icp(cloud, points, tris.T.copy())
+    with pytest.raises(ValueError, match=r"triangles must be \(k >= 1, 3\)"):
+        icp(cloud, points, np.column_stack([tris, tris[:, 0]]))  # tetrahedra
+    with pytest.raises(ValueError, match="index vertices"):
+        icp(cloud, points[:100], tris)
+    with pytest.raises(ValueError, match="vertices must be"):
+        icp(cloud, points.T, tris)
+    bad = cloud.copy()
+    bad[0, 0] = np.nan
+    with pytest.raises(ValueError, match="1 points with NaN"):
+        icp(bad, points, tris)

@@ -483,6 +483,43 @@ def test_bad_input_is_refused(setting):
         generate_sparse_case(sr.body, lr.LinearElastic(1e3, 0.3), 0, model=sr.model)
     with pytest.raises(ValueError, match="10 points"):
         estimate_noise(np.random.default_rng(0).normal(size=(5, 3)))
+    # a noise in millimetres read as metres: larger than the cloud, any fit "at the noise"
+    with pytest.raises(ValueError, match="larger than the cloud itself"):
+        sr.register(pts, noise=0.5, rigid=False)
+    with pytest.raises(ValueError, match="rigid must be True"):
+        sr.register(pts, noise=1e-3, rigid="icp")
+    with pytest.raises(TypeError, match=r"unexpected arguments \['nosie'\]"):
+        sr.register(pts, nosie=1e-3, rigid=False)
+    # lengths in metres: a band in millimetres, or a metre of noise, is refused
+    with pytest.raises(ValueError, match="in metres"):
+        generate_sparse_case(sr.body, MATERIAL, 0, peak=(5, 15), model=sr.model)
+    with pytest.raises(ValueError, match="in metres"):
+        generate_sparse_case(sr.body, MATERIAL, 0, noise=1.0, model=sr.model)
+    for kw, message in [({"peak": 0.01}, "peak must be a band"), ({"n_targets": -5}, "n_targets"),
+                        ({"density": 0}, "density")]:
+        with pytest.raises(ValueError, match=message):
+            generate_sparse_case(sr.body, MATERIAL, 0, model=sr.model, **kw)
+    with pytest.raises(ValueError, match="seed must be an integer"):
+        generate_sparse_case(sr.body, MATERIAL, None, model=sr.model)
+
+
+def test_a_result_and_a_case_round_trip(setting, tmp_path):
+    """A SparseResult pickles (without its mesh: map then takes an interpolator); a case
+    saved under a name without .npz is loaded by the same name."""
+    import pickle
+
+    gen, gm, sr = setting
+    case = generate_sparse_case(gen, MATERIAL, seed=4, coverage=(0.36, 0.44), model=gm)
+    case.save(tmp_path / "case1")  # numpy writes case1.npz
+    again = lr.SparseCase.load(tmp_path / "case1")
+    assert np.array_equal(again.cloud, case.cloud)
+    res = sr.register(case.cloud, rigid=False, maxiter=3)
+    back = pickle.loads(pickle.dumps(res))
+    assert np.array_equal(back.positions, res.positions) and back.reason == res.reason
+    with pytest.raises(ValueError, match="TargetInterpolator"):
+        back.map(case.targets)
+    interp = TargetInterpolator(sr.body, case.targets)
+    assert np.array_equal(back.map(interp), res.map(case.targets))
 
 
 def test_residual_whiteness_tells_noise_from_a_smooth_misfit():

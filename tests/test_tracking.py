@@ -745,9 +745,32 @@ def test_a_restored_tracker_goes_on_as_the_first_would(box_mesh):
     for bad, message in [({"tolerance": 1.0}, "lacks"),
                          ({**saved, "current": saved["current"][:-1]}, "finite values"),
                          ({**saved, "first_rms": -1.0}, "first_rms"),
-                         ({**saved, "steps": -1}, "steps")]:
+                         ({**saved, "steps": -1}, "steps"),
+                         ({**saved, "objective_scale": -1.0}, "objective_scale"),
+                         ({**saved, "tolerance": float("nan")}, "tolerance")]:
         with pytest.raises(ValueError, match=message):
             lr.Tracker(model, control).restore(bad, clouds[0])
+    # another tracker's state: its threshold and control mean something else here (a
+    # nodal threshold read as an l2 one stopped a frame after 2 iterations, 17 % off)
+    nodal = lr.Control(model.body, "nodal")
+    with pytest.raises(ValueError, match="inner_product 'l2' there, 'nodal' here"):
+        lr.Tracker(model, nodal).restore(saved, clouds[0])
+    with pytest.raises(ValueError, match="gtol 0.0005 there, 1e-05 here"):
+        lr.Tracker(model, control, gtol=1e-5).restore(saved, clouds[0])
+    with pytest.raises(ValueError, match="rule 'sequence' there, 'relative' here"):
+        lr.Tracker(model, control, rule="relative").restore(saved, clouds[0])
+    old = {k: v for k, v in saved.items() if k != "setup"}  # an earlier release's state
+    lr.Tracker(model, control).restore(old, clouds[0])
+
+
+def test_tracker_arguments_are_checked_when_it_is_built(box_mesh):
+    model, control, _, _ = _sequence(box_mesh)
+    for kw, message in [({"moment_point": (1.0, 2.0)}, "moment_point"),
+                        ({"memory": 0}, "memory"), ({"factr": -1.0}, "factr")]:
+        with pytest.raises(ValueError, match=message):
+            lr.Tracker(model, control, **kw)
+        with pytest.raises(ValueError, match=message):  # not blamed on a cloud
+            lr.track(model, control, [], **kw)
 
 
 def test_a_restored_nonlinear_tracker_solves_as_accurately_and_numbers_on(box_mesh):
