@@ -1501,7 +1501,7 @@ def _resume(st: Settings, checkpoint, inputs: dict, tracker, first_cloud) -> lis
     # the tracker as after those steps (its functional built on the first cloud): the
     # first step's state, updated by the last step's (steps of earlier releases lack it)
     keys = ("tolerance", "reference", "objective_scale", "first_rms", "radius", "rms0",
-            "misfit0", "first_misfit")
+            "misfit0", "first_misfit", "setup")
     last = done[-1][1].get("tracker")
     restored = {k: v for k, v in {**state, **(last or {})}.items() if k in keys}
     if last is None:  # (step 0's radius would be stale at step N: afresh, as it was)
