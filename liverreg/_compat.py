@@ -48,8 +48,6 @@ def petsc_vec(u: fem.Function):
 
 def form(a, jit_options: dict | None = None, form_compiler_options: dict | None = None):
     """Compile a UFL form, whatever the options' keyword is called here."""
-    import inspect
-
     params = inspect.signature(fem.form).parameters
     kwargs = {}
     if "jit_options" in params:
@@ -101,12 +99,6 @@ def create_mesh(comm, cells: np.ndarray, points: np.ndarray) -> mesh.Mesh:
     if name is None or "cells" not in params or "x" not in params:
         return mesh.create_mesh(comm, cells, points, domain)
     return mesh.create_mesh(comm, cells=cells, x=points, **{name: domain})
-
-
-def interpolation_points(V: fem.FunctionSpace) -> np.ndarray:
-    """Reference interpolation points of a space's element (a method in 0.5, a property later)."""
-    p = V.element.interpolation_points
-    return p() if callable(p) else p
 
 
 def write_meshtags(xdmf, tags, msh: mesh.Mesh) -> None:

@@ -75,10 +75,6 @@ class _Parser(argparse.ArgumentParser):
         raise CLIError(f"{message} (see {self.prog} --help)")
 
 
-class _Formatter(argparse.RawDescriptionHelpFormatter):
-    pass
-
-
 def _common(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("output and logging")
     g.add_argument("--out", metavar="DIR", help="result folder (required)")
@@ -189,7 +185,7 @@ DEFAULTS = {"material": "linear", "poisson": 0.45, "control": "l2", "rigid": "no
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="liverreg", description="Elastic registration of an organ model "
                      "onto intra-operative point clouds, and force estimation.",
-                     formatter_class=_Formatter)
+                     formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--version", action="store_true", help="print the version")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     helps = {"register": "register the model onto one point cloud",
@@ -201,7 +197,8 @@ def build_parser() -> argparse.ArgumentParser:
     ps = {}
     for name, text in helps.items():
         ps[name] = sub.add_parser(name, help=text, description=text[0].upper() + text[1:] + ".",
-                                  epilog=EXAMPLES[name], formatter_class=_Formatter)
+                                  epilog=EXAMPLES[name],
+                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     _scene_options(ps["register"], track=False)
     _common(ps["register"])
     _scene_options(ps["track"], track=True)
@@ -710,10 +707,7 @@ def resolve_rigid(st: Settings, body, first_cloud_path: str) -> np.ndarray | Non
     if spec.lower() == "none":
         return None
     if spec.lower() == "icp":
-        try:
-            from . import rigid as rigid_mod
-        except ImportError:
-            raise CLIError("--rigid icp: liverreg.rigid is not in this version") from None
+        from . import rigid as rigid_mod
         cloud = read_cloud_model_frame(first_cloud_path, st, None)  # cloud frame, metres
         tris = body.zones["matching"].triangles
         with _context(f"--rigid icp on {first_cloud_path}"):
@@ -1005,7 +999,7 @@ def cmd_register(args) -> int:
         if targets is not None:
             targets.locate(body)
         if st.noise_m is not None:
-            return _register_sparse(st, body, tets, model, control, tmp, targets)
+            return _register_sparse(st, body, tets, model, tmp, targets)
         rigid = resolve_rigid(st, body, st.cloud)
         cloud = read_cloud_model_frame(st.cloud, st, rigid)
         with _context(f"--cloud {st.cloud}", st):
@@ -1058,8 +1052,9 @@ def cmd_register(args) -> int:
     return 0
 
 
-def _register_sparse(st, body, tets, model, control, tmp, targets=None) -> int:
-    """`register --noise`: rigid, then elastic stopped at the noise (liverreg.sparse)."""
+def _register_sparse(st, body, tets, model, tmp, targets=None) -> int:
+    """`register --noise`: rigid, then elastic stopped at the noise (liverreg.sparse), on
+    the run's model (its factorisation and PETSc options) with its own control."""
     from mpi4py import MPI
 
     from liverreg import results
@@ -1073,8 +1068,8 @@ def _register_sparse(st, body, tets, model, control, tmp, targets=None) -> int:
         st.rigid, st.length_scale)
     with _context(f"--cloud {st.cloud}", st):
         # one cloud: direct solves (a precomputed response pays off over many clouds)
-        sr = SparseRegistration(body, model.material, inner_product=st.control,
-                                petsc_options=st.petsc, reduced_operator=False)
+        sr = SparseRegistration(body, inner_product=st.control, model=model,
+                                reduced_operator=False)
         stop = ({"stop": "cv"} if st.noise_m == "cv" else
                 {"noise": None if st.noise_m == "auto" else st.noise_m})
         sp = sr.register(raw, rigid=rigid, bounds=st.max_traction, **stop,
@@ -1595,10 +1590,6 @@ def _zone_flags(args, zones=("fixed", "loaded", "matching")) -> str:
 
 def cmd_synth(args) -> int:
     """A synthetic case: a sparse cloud with targets, or a force sequence."""
-    try:
-        from liverreg import synthetic  # noqa: F401
-    except ImportError:
-        raise CLIError("synth needs liverreg.synthetic, not in this version") from None
     return _synth_sequence(args) if args.kind == "sequence" else _synth_sparse(args)
 
 

@@ -42,20 +42,20 @@ MUMPS_WORKSPACE_ERRORS = (-8, -9, -11, -12, -14, -15)
 #: Direct solver defaults: MUMPS Cholesky, overridable through ``petsc_options``.
 LINEAR_SOLVER = {"ksp_type": "preonly", "pc_type": "cholesky",
                  "pc_factor_mat_solver_type": "mumps"}
-#: PETSc SNES defaults of ``nonlinear_solver="newton"``: Newton with a
-#: backtracking line search (on the potential energy, set as SNES's objective),
+#: PETSc SNES defaults of ``nonlinear_solver="newton"``: Newton (the line search is
+#: ``line_search``'s, the full step by default, with load stepping as the safeguard),
 #: GMRES on the matrix-free tangent preconditioned by a lagged factorisation.
 #: MUMPS's symmetric factorisation (LDL^T with pivoting: the tangent may be
 #: indefinite away from equilibrium) costs about 0.75 of its LU on the liver.
 #: (CHOLMOD's Cholesky back-substitutes faster, 2.5 against 4.5 ms on the liver,
 #: but needs a positive definite tangent, and the update time measured no shorter.)
-NEWTON = {"snes_type": "newtonls", "snes_linesearch_type": "bt", "snes_rtol": 1e-10,
+NEWTON = {"snes_type": "newtonls", "snes_rtol": 1e-10,
           "snes_atol": 0.0, "snes_stol": 0.0, "snes_max_it": 30,
           "snes_divergence_tolerance": -1.0,
           "ksp_type": "gmres", "ksp_gmres_restart": 100, "pc_type": "cholesky",
           "pc_factor_mat_solver_type": "mumps"}
-#: PETSc SNES defaults of ``nonlinear_solver="snes-direct"`` (the solver of
-#: liverreg <= 0.1): line search on the residual norm, a fresh LU every step.
+#: PETSc SNES defaults of ``nonlinear_solver="snes-direct"`` (plain SNES): line search
+#: on the residual norm, a fresh LU every step.
 DIRECT_NEWTON = {"snes_type": "newtonls", "snes_linesearch_type": "bt", "snes_rtol": 1e-10,
                  "snes_atol": 0.0, "snes_stol": 0.0, "snes_max_it": 30,
                  "ksp_type": "preonly", "pc_type": "lu", "pc_factor_mat_solver_type": "mumps"}
@@ -217,7 +217,7 @@ class ForwardModel:
       the energy's slope): the energy is what Newton's step decreases for a
       hyperelastic body, while the residual norm, a poor merit function for a
       nearly incompressible one, makes a norm-based line search cut good steps
-      to a tenth (19 iterations instead of 5 from zero on the phantom liver, by
+      to a tenth (19 iterations instead of 5 from zero on the phantom liver,
       measured with exact Newton steps).
       Among SNES's line searches, measured from zero on the phantom: bt on the
       energy 7 iterations, ``cp`` 8, ``l2`` 8, ``basic`` 6;
@@ -261,8 +261,8 @@ class ForwardModel:
       first full step often overshoots and the next ones converge (6 iterations
       on the phantom liver; 117 with the test applied).
 
-    ``nonlinear_solver="snes-direct"`` is liverreg 0.1's SNES: ``bt`` on the
-    residual norm, every step's tangent factorised afresh (`DIRECT_NEWTON`).
+    ``nonlinear_solver="snes-direct"`` is plain SNES: ``bt`` on the residual norm,
+    every step's tangent factorised afresh (`DIRECT_NEWTON`).
     Both stop on ``snes_rtol`` or on an absolute residual: the largest of
     ``snes_atol``, ``load_rtol`` times the load, and a round-off floor.
 
@@ -319,18 +319,18 @@ class ForwardModel:
             so the extra iterations are what the lagged one costs; renewing it once
             they have cost a factorisation never spends more than twice what the
             best choice made in hindsight would, whatever the sequence of states.
-            (The rule of liverreg <= 0.1, a refactorisation after any solve of more
-            than 5 iterations, refactorised at nearly every evaluation: the
-            adjoint, solved to 1e-10, needs 6 to 10 on a lagged factorisation.)
+            (A refactorisation after any solve of more than 5 iterations would
+            refactorise at nearly every evaluation: the adjoint, solved to 1e-10,
+            needs 6 to 10 on a lagged factorisation.)
             Default None: the cost of an assembly and factorisation over that of a
             GMRES iteration, counted from MUMPS's analysis of the tangent (flops
             per factor entry, see `REFACTOR_ITERATIONS`; 20 on the 3829-node liver,
             and 20 for another factorisation package), so that the same inputs
             give the same answer run after run, whatever the machine's load.
-            ``"timed"``: that ratio timed as the solver runs (the earlier default;
-            it follows the machine, but a run's path and answer then depend on the
-            machine's load: two runs of the published neo-Hookean s4 converged at
-            40 and 50 of its 50 steps).
+            ``"timed"``: that ratio timed as the solver runs: it follows the
+            machine, so a run's path and answer depend on the machine's load (two
+            runs of the published neo-Hookean s4 converged at 40 and 50 of its 50
+            steps).
         warm_starts: of ``"newton"``: how many recent equilibria (load and state)
             are remembered; each solve starts from the one whose load is nearest
             to the load sought (the current state included). An optimiser's
@@ -1011,7 +1011,7 @@ class ForwardModel:
         finally:
             self._equilibria = (self._equilibria + kept)[: self.warm_starts]
 
-    def solve_forces(self, forces: np.ndarray | None) -> fem.Function:
+    def solve_forces(self, forces: np.ndarray) -> fem.Function:
         """Solve under nodal forces (n_input, 3) given in the node order of the input file."""
         forces = np.asarray(forces, dtype=float)
         if forces.shape != (self.body.n_input, 3):

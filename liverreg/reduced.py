@@ -246,7 +246,8 @@ class ReducedFunctional:
         return value, grad
 
     def __call__(self, z: np.ndarray) -> tuple[float, np.ndarray]:
-        """Phi and its gradient in the variable z = sqrt(w) c that L-BFGS-B sees."""
+        """Phi and its gradient in the variable z that L-BFGS-B sees,
+        ``control.to_optimizer(c)`` (sqrt(w) c for the l2 control)."""
         value, grad = self.evaluate(self.control.from_optimizer(np.asarray(z, dtype=float)))
         return value, self.control.optimizer_gradient(grad)
 

@@ -599,7 +599,7 @@ class Checkpoint:
     """The completed steps of a sequence in a partial result folder, to resume from.
 
     ``CHECKPOINT/state.json`` holds what a restart needs besides the steps (the
-    inputs, the tracker's sequence threshold and objective scale);
+    inputs and `Tracker.state`: the sequence threshold, objective scale and the rest);
     ``CHECKPOINT/step-NNNNN.npz`` one step each: its arrays and its report entry
     (JSON). Each file is written to a temporary name, flushed to disk and renamed:
     a step is on disk whole or not at all. Rank 0 writes; loading is collective.

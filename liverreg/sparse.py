@@ -345,12 +345,6 @@ class SparseFunctional(ReducedFunctional):
         return [self._closest_on(surface.u0 + U[:, j].reshape(-1, 3), y)[0]
                 for j, y in enumerate(points)]
 
-    def squared_distances(self, c: np.ndarray, points: np.ndarray) -> np.ndarray:
-        """Squared distances of other points (cloud frame) to the surface at control c,
-        in its pose there: how well the registration at c predicts points it was not
-        fitted to."""
-        return self._closest(c, apply_transform(invert(self.pose_of(c)), points))[0]
-
 
 class PoseProjectedFunctional(SparseFunctional):
     """Phi(c) = min over rigid poses T of J(u(c); T^-1 cloud): the pose projected out.
@@ -381,7 +375,6 @@ class PoseProjectedFunctional(SparseFunctional):
         super().__init__(model, control, misfit, **kw)
         self.cloud = np.asarray(cloud, dtype=float)
         self.pose = as_transform(pose)
-        self.initial_pose = self.pose.copy()
         #: where every ICP starts: the initial pose, then the pose of the last iterate
         #: `accept` was given (a continuation along the optimiser's path)
         self.start_pose = self.pose.copy()
@@ -602,18 +595,32 @@ class SparseRegistration:
         control_length: the h1 control's length scale (m; the organ's thickness
             under its seen face, `seen_thickness`, by default); only with
             ``inner_product="h1"``.
+        model: an existing `ForwardModel` of ``body`` (and ``material``) to use
+            instead of building one (its factorisation and PETSc options); `close`
+            then leaves it open, for its owner to close.
     """
 
     def __init__(self, body: Body, material: Material | None = None,
                  inner_product: str = "l2", petsc_options: dict | None = None,
-                 reduced_operator="auto", control_length: float | None = None):
+                 reduced_operator="auto", control_length: float | None = None,
+                 model: ForwardModel | None = None):
         for z in ("fixed", "loaded", "matching"):
             if z not in body.zones:
                 raise ValueError(f"sparse registration needs a {z} zone on the body")
         t = time.perf_counter()
         self.body = body
+        self._own_model = model is None
+        if model is not None:
+            if model.body is not body or (material is not None and model.material != material):
+                raise ValueError(f"model is of {model.material} on its body: give the model of "
+                                 "this body (and material)")
+            if petsc_options:
+                raise ValueError("petsc_options are the given model's: give one or the other")
+            model._check_open()
+            material = model.material
         self.material = material if material is not None else LinearElastic(20e3, 0.45)
-        self.model = ForwardModel(body, self.material, petsc_options=petsc_options)
+        self.model = model if model is not None else ForwardModel(
+            body, self.material, petsc_options=petsc_options)
         if inner_product == "h1":
             self.control_length = (float(control_length) if control_length is not None
                                    else seen_thickness(body))
@@ -648,7 +655,8 @@ class SparseRegistration:
         see `ForwardModel.close`). Also ``with SparseRegistration(...) as sr:``."""
         _destroy(self._held)
         self._spring_ksp = self._K = None
-        self.model.close()
+        if self._own_model:
+            self.model.close()
 
     def __enter__(self) -> SparseRegistration:
         return self
@@ -1038,8 +1046,9 @@ class SparseRegistration:
         return int(np.argmin(rms)), rms
 
     # -- the fictive-spring baseline -----------------------------------------------
-    def spring_baseline(self, cloud, stiffness: float, rigid=True, max_iterations: int = 30,
-                        tol: float = 1e-3, icp_options: dict | None = None) -> SparseResult:
+    def spring_baseline(self, cloud, stiffness: float, rigid=True,
+                        max_iterations: int = SPRING_UPDATES, tol: float = SPRING_TOL,
+                        icp_options: dict | None = None) -> SparseResult:
         """Non-rigid ICP with fictive springs on the same model and fixed zone.
 
         Args:
@@ -1151,7 +1160,7 @@ class SparseRegistration:
                      ) -> tuple[float, dict[float, float]]:
         """The spring stiffness with the least mean target error over cases of known truth.
 
-        The baseline's one parameter, chosen as the issue's benchmark does: once, on
+        The baseline's one parameter, chosen as the benchmark does: once, on
         cases other than those it is compared on (`liverreg.synthetic` makes them).
 
         Args:

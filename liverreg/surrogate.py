@@ -64,7 +64,7 @@ class LinearisedFunctional:
         self.stable = rf.model.tangent_stable()
         #: whether S is the derivative at c0 itself (False once rebased)
         self.exact = True
-        self.h = np.zeros(self.control.size)  # the first-order correction of `rebase`
+        self.h = np.zeros(self.control.size)  # the first-order correction of `rebased`
         self.evaluations = 0
         self._u: fem.Function | None = None
         self._last = None  # the last evaluation (see `evaluate`)

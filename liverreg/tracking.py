@@ -546,9 +546,11 @@ class Tracker:
 
     # -- checkpoints ------------------------------------------------------------------
     def state(self) -> dict:
-        """What a restart needs (JSON-friendly): the sequence rule's threshold, the
-        objective's scale, the last good control and the trust radius of linearised
-        steps."""
+        """Everything `restore` needs (JSON-friendly): the sequence rule's threshold and
+        its reference, the objective's scale, the last good control, the frames so far,
+        the first frames' RMS distances and misfits (the re-base and Newton-accuracy
+        rules read them), the trust radius of linearised steps, and the tracker's
+        ``setup`` (inner product, control size, rule, gtol), which `restore` checks."""
         if self.rf is None:
             raise RuntimeError("no cloud registered yet: nothing to save")
         return {"tolerance": self.tolerance, "reference": self.reference,
@@ -583,7 +585,7 @@ class Tracker:
         missing = {"tolerance", "objective_scale", "current"} - set(state)
         if missing:
             raise ValueError(f"state lacks {sorted(missing)}")
-        setup = state.get("setup")  # (not in the states of earlier releases)
+        setup = state.get("setup")  # (optional: a state without it is not checked)
         if setup is not None and setup != self._setup_key():
             differ = {k: (setup.get(k), v) for k, v in self._setup_key().items()
                       if setup.get(k) != v}
@@ -617,11 +619,11 @@ class Tracker:
             self.rms0 = float(state["rms0"])
         if state.get("misfit0") is not None:  # (likewise; else the first cloud's)
             self._misfit0 = float(state["misfit0"])
-        # (not in the states of earlier releases: no re-base is then ruled out)
+        # (optional: without it no re-base is ruled out)
         self._first_misfit = (None if state.get("first_misfit") is None
                               else float(state["first_misfit"]))
         self.tolerance = None if state["tolerance"] is None else float(state["tolerance"])
-        # (not in the states of earlier releases: the first cloud's, as the threshold says)
+        # (optional: without it the first cloud's, as the threshold says)
         self.reference = (float(reference) if reference is not None else
                           None if self.tolerance is None else self.tolerance / self.gtol)
         # the first frame's fit sets Newton's tolerance, as in the uninterrupted run

@@ -375,6 +375,7 @@ def test_track_with_the_h1_control(case):
 def test_the_cli_offers_the_controls_the_library_builds(box_mesh):
     # the parser spells them out (it imports no dolfinx); the library builds them
     assert cli.CONTROLS == lr.control.CONTROLS
+    assert tuple(cli.LOSSES) == tuple(lr.misfit.LOSSES)  # (spelt out likewise)
     body = make_body(box_mesh(*BOX, 0.0125))
     built = {name: lr.control.make_control(body, name) for name in cli.CONTROLS}
     assert isinstance(built["h1"], lr.control.SobolevControl)
