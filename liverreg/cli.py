@@ -118,7 +118,7 @@ def _scene_options(p: argparse.ArgumentParser, track: bool) -> None:
                        "the noise level (discrepancy principle), SIGMA per coordinate in "
                        "--units or auto (estimated from the cloud); or cv: no noise level, "
                        "the iteration count cross-validated on 5 patches of the cloud (6 runs "
-                       "of the elastic stage, one after another); with --rigid icp the "
+                       "of the elastic stage, on every core); with --rigid icp the "
                        "pose is refined with the load (see liverreg.sparse)")
     if not track:
         t = p.add_argument_group("targets and baselines")
@@ -158,9 +158,9 @@ def _scene_options(p: argparse.ArgumentParser, track: bool) -> None:
     m.add_argument("--huber-delta", type=float, metavar="LENGTH", help="with --loss huber: "
                    "where the loss turns linear (in --units), e.g. 3 times the noise")
     m.add_argument("--rigid", metavar="icp|none|FILE", help="rigid pre-alignment: a 4x4 "
-                   "model-to-cloud transform file, or icp (default none; track: icp on the "
-                   "first cloud, already deformed, which the pose may partly take up: give "
-                   "the transform when it is known)")
+                   "model-to-cloud transform file, or icp (default none; with track, icp aligns "
+                   "to the first cloud, already deformed, which the pose may partly take up: "
+                   "give the transform when it is known)")
     m.add_argument("--max-iter", type=int, metavar="N", help="L-BFGS-B iterations at most "
                    "(default 200 for register, 60 with --noise, 1000 per step for track)")
     m.add_argument("--gtol-rel", type=float, metavar="TOL", help="stop when the projected "
@@ -962,6 +962,8 @@ def _spring_baseline(st: Settings, sr, raw: np.ndarray, rigid, noise: float | No
     with _context("--springs"):
         res = sr.spring_baseline(raw, k, rigid=rigid, max_iterations=sparse.SPRING_UPDATES,
                                  tol=sparse.SPRING_TOL)
+    if res.reason != sparse.SPRINGS_CONVERGED:  # (the benchmark's budget: said, kept)
+        log.warning("the fictive-spring baseline: %s", res.reason)
     info = {"stiffness": float(k), "tuned": scores is not None,
             "tuning_seeds": list(SPRING_TUNING_SEEDS) if scores is not None else None,
             "tuning_tre": ({f"{kk:.6g}": v / s for kk, v in scores.items()}
@@ -1067,9 +1069,10 @@ def _register_sparse(st, body, tets, model, tmp, targets=None) -> int:
     rigid = True if spec == "icp" else False if spec == "none" else read_matrix(
         st.rigid, st.length_scale)
     with _context(f"--cloud {st.cloud}", st):
-        # one cloud: direct solves (a precomputed response pays off over many clouds)
+        # one cloud: direct solves (a precomputed response pays off over many runs, as
+        # the cross-validation's six are: 130 times slower on direct solves at 17k nodes)
         sr = SparseRegistration(body, inner_product=st.control, model=model,
-                                reduced_operator=False)
+                                reduced_operator="auto" if st.noise_m == "cv" else False)
         stop = ({"stop": "cv"} if st.noise_m == "cv" else
                 {"noise": None if st.noise_m == "auto" else st.noise_m})
         sp = sr.register(raw, rigid=rigid, bounds=st.max_traction, **stop,
@@ -1708,6 +1711,28 @@ def _synth_sequence(args) -> int:
             hint=f"the recipe moves the tool {1e3 * lo:g}-{1e3 * hi:g} mm, a liver's "
             "(liverreg.synthetic.SEQUENCE_RECIPE; generate_force_sequence takes another "
             "recipe)")]
+        # a cloud track would refuse (pulled beyond its check of a cloud of this body at
+        # rest) is no sequence to write: said here, as track would say it
+        from scipy.spatial import cKDTree
+
+        from liverreg.checks import check_cloud, triangle_reach
+        from liverreg.pointcloud import CloudError
+
+        nodes = np.unique(matching)
+        ref, local = points[nodes], np.searchsorted(nodes, matching)
+        near = (cKDTree(ref), triangle_reach(ref, local), body_size(points))
+        for k, c in enumerate(sq.clouds):
+            try:
+                check_cloud(c, ref, local, points, name=f"frame {k}'s cloud", tree=near[0],
+                            reach=near[1], size=near[2], log_warnings=False)
+            except CloudError as e:
+                lo, hi = synthetic.SEQUENCE_RECIPE["tool_displacement"]
+                raise CLIError(
+                    f"--mesh {mesh}: the recipe's pull is too much for this body "
+                    f"({1e3 * body_size(points):.3g} mm across): track would refuse it: "
+                    f"{e}. The recipe (liverreg.synthetic.SEQUENCE_RECIPE) moves the tool "
+                    f"{1e3 * lo:g}-{1e3 * hi:g} mm, a liver's; generate_force_sequence "
+                    "takes another recipe") from None
         R = sq.metadata["recipe"]
         adm_radius = R["admissible"] * sq.tool_radius
         admissible = synthetic.admissible_nodes(points, matching, sq.tool_centre, adm_radius)

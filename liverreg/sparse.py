@@ -121,6 +121,8 @@ STOPS = ("discrepancy", "cv")
 #: `SPRING_REFERENCE` (20 kPa, 5 mm: the benchmark's liver); `spring_grid` scales it.
 SPRING_GRID = (0.3, 1.0, 3.0, 10.0, 30.0, 100.0)
 SPRING_REFERENCE = (20e3, 0.005)
+#: the spring baseline's reason when it converged
+SPRINGS_CONVERGED = "the surface stopped moving"
 #: The spring baseline's closest-point updates at most, and its stop (the surface moves
 #: by less than this fraction of its largest displacement), as the benchmark runs it.
 SPRING_UPDATES, SPRING_TOL = 15, 1e-2
@@ -1082,7 +1084,9 @@ class SparseRegistration:
         b, x = A.createVecRight(), A.createVecRight()
         x.set(0.0)
         width = int(g_of_input.max()) + 1
-        hist, reason, it = [], f"{max_iterations} closest-point updates", 0
+        hist, it = [], 0
+        reason = (f"the update limit ({max_iterations} closest-point updates) was reached "
+                  "before the surface stopped moving: not converged")
         for it in range(1, max_iterations + 1):  # noqa: B007 - the count is returned
             Xs = np.ascontiguousarray(X0 + u[nodes])
             d2, tri, proj = igl.point_mesh_squared_distance(y, Xs, tris)
@@ -1133,7 +1137,7 @@ class SparseRegistration:
             move = np.abs(u_new[nodes] - u[nodes]).max()
             u = u_new
             if move <= tol * max(np.abs(u[nodes]).max(), 1e-300):
-                reason = "the surface stopped moving"
+                reason = SPRINGS_CONVERGED
                 break
         Xs = np.ascontiguousarray(X0 + u[nodes])
         d2, tri, proj = igl.point_mesh_squared_distance(y, Xs, tris)

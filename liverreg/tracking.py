@@ -128,7 +128,7 @@ from .control import Control, Regularisation, loaded_edge_length
 from .forward import ConvergenceError, ForwardModel, LinearSolveError
 from .misfit import Misfit, check_loss, load_points
 from .optimize import MAX_FAILED_TRIALS, Iteration, _projected, control_bounds, minimize
-from .reduced import DENSE_LIMIT, ReducedFunctional
+from .reduced import DENSE_LIMIT, ReducedFunctional, dense_fits
 from .surrogate import LinearisedFunctional
 
 log = logging.getLogger("liverreg")
@@ -253,7 +253,10 @@ class Tracker:
             the paper's).
         first_step: ``"gauss-newton"`` or ``"unit"`` (L-BFGS-B's own), see the module.
         regularisation: optional `Regularisation`.
-        reduced_operator: passed to `ReducedFunctional`.
+        reduced_operator: passed to `ReducedFunctional`; ``"auto"`` (default): the
+            precomputed response for a linear model whenever it fits
+            `liverreg.reduced.DENSE_BYTES`, whatever the control's size (a sequence
+            of clouds pays for it many times over).
         loss, delta, trim: the misfit's loss (see `Misfit`).
         moment_point: point the moments are taken about (default: the origin).
         plausibility: check each step's displacement and strain (`liverreg.checks`,
@@ -446,8 +449,12 @@ class Tracker:
         control); Phi and its gradient at zero."""
         misfit = Misfit(self.model.body, points, weights=weights, name=name,
                         **self.misfit_options)
+        ro = self.reduced_operator
+        if ro == "auto":  # a sequence amortises the precomputation: whatever the control's
+            # size, within the memory budget (one registration's "auto" stops at DENSE_LIMIT)
+            ro = self.model.material.is_linear and dense_fits(self.model, self.control.size)
         rf = ReducedFunctional(self.model, self.control, misfit, self.regularisation,
-                               reduced_operator=self.reduced_operator)
+                               reduced_operator=ro)
         phi0, g = rf(np.zeros(self.control.size))
         # kept only once evaluated: a failure here leaves the tracker as it was, so that
         # the next cloud sets the sequence up again rather than run without a threshold

@@ -563,6 +563,20 @@ def test_synth_sequence_warns_of_a_pull_too_large_for_the_body(tmp_path, box_mes
     assert "the recipe moves the tool" in err
 
 
+def test_synth_sequence_refuses_a_pull_whose_clouds_track_would_refuse(tmp_path, box_mesh,
+                                                                        capsys):
+    """On a 4 cm box the recipe's 25-60 mm pull puts the clouds farther from the surface
+    at rest than track takes a cloud: synth says so instead of writing a sequence its own
+    track command refuses."""
+    mesh = box_mesh(0.04, 0.02, 0.02, 0.004)
+    code, err = _main(capsys, "synth", "sequence", "--mesh", mesh, "--fixed",
+                      "box:-1,-1,-1,0.0001,1,1", "--matching", "box:-1,-1,0.0199,1,1,1",
+                      "--steps", "3", "--young", "4500", "--out", tmp_path / "seq")
+    assert code == 1 and "the recipe's pull is too much for this body" in err, err
+    assert "track would refuse it: frame 0's cloud is far from the matching surface" in err
+    assert not (tmp_path / "seq").exists()
+
+
 def test_synth_reads_selectors_in_units():
     """synth's zone selectors are read in --units, as register and track read them (the
     command synth prints repeats them): not in --mesh-units."""

@@ -126,6 +126,8 @@ def test_springs_and_misaligned_case_round_trip(setting, tmp_path):
     springs = sr.spring_baseline(case.cloud, stiffness=3.0, max_iterations=4)
     assert springs.rms < rigid.rms
     assert np.array_equal(springs.transform, rigid.transform)
+    # stopped by its budget, it says so (it was "4 closest-point updates")
+    assert springs.iterations == 4 and springs.reason.endswith("not converged"), springs.reason
 
 
 def test_spring_tuning_scores_each_stiffness_by_its_target_error(setting):

@@ -794,3 +794,23 @@ def test_a_restored_nonlinear_tracker_solves_as_accurately_and_numbers_on(box_me
     # the resumed frame's own fit changes nothing
     assert again.model_settings["load_rtol"] == pytest.approx(wanted, rel=1e-9)
     assert again.state()["steps"] == 4 and again.state()["first_rms"] == saved["first_rms"]
+
+
+def test_a_sequence_precomputes_the_response_whatever_the_controls_size(box_mesh,
+                                                                        monkeypatch):
+    """One registration's "auto" stops at DENSE_LIMIT control values; a sequence of
+    clouds amortises the precomputation, so the tracker's takes it within the memory
+    budget (a 726-value control on a finer phantom: updates 12 times slower without)."""
+    from liverreg import reduced
+
+    model, control, _, clouds = _sequence(box_mesh)
+    monkeypatch.setattr(reduced, "DENSE_LIMIT", control.size - 1)
+    single = lr.ReducedFunctional(model, control, lr.Misfit(model.body, clouds[0]))
+    assert not single.dense
+    tracker = lr.Tracker(model, control)
+    tracker.update(clouds[0])
+    assert tracker.rf.dense
+    monkeypatch.setattr(reduced, "DENSE_BYTES", 0)  # beyond the budget: solves
+    again = lr.Tracker(model, control)
+    again.update(clouds[0])
+    assert not again.rf.dense
