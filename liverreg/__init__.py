@@ -17,7 +17,7 @@ __version__ = "0.1.0"
 # would make a user's later logging.basicConfig(level=...) a silent no-op
 _root_handlers_before = list(_logging.getLogger().handlers)
 
-from .control import Control, Regularisation  # noqa: E402
+from .control import Control, Regularisation, SobolevControl  # noqa: E402
 from .forward import ConvergenceError, ForwardModel, LinearSolveError  # noqa: E402
 from .materials import (  # noqa: E402
     LinearElastic,
@@ -35,7 +35,12 @@ from .results import read_result, save_result  # noqa: E402
 from .rigid import RigidResult, icp  # noqa: E402 - the sparse-data layer, above the core
 from .sparse import SparseRegistration, SparseResult, estimate_noise, view_zones  # noqa: E402
 from .surrogate import LinearisedFunctional  # noqa: E402 - the tracker's linearisations
-from .synthetic import SparseCase, generate_sparse_case  # noqa: E402
+from .synthetic import (  # noqa: E402
+    ForceSequence,
+    SparseCase,
+    generate_force_sequence,
+    generate_sparse_case,
+)
 from .targets import TargetInterpolator, TREStats, tre  # noqa: E402
 from .tracking import Tracker, TrackingError, TrackingStep, track  # noqa: E402
 from .zones import Ball, Box, NormalCone, ZoneError  # noqa: E402
@@ -96,7 +101,8 @@ __all__ = [
     "Material", "MeshError",
     "Misfit",
     "NeoHookean", "NormalCone", "ReducedFunctional", "RegistrationResult", "Regularisation",
-    "SaintVenantKirchhoff", "Tracker", "TrackingError", "TrackingStep", "ZoneError",
+    "SaintVenantKirchhoff", "SobolevControl", "ForceSequence", "generate_force_sequence",
+    "Tracker", "TrackingError", "TrackingStep", "ZoneError",
     "control_bounds",
     "create_body", "load_mesh", "load_points", "material", "minimize", "read_cloud",
     "read_mesh_file", "read_result", "save_result", "show_jit_log", "track",

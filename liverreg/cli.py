@@ -1049,8 +1049,10 @@ def cmd_register(args) -> int:
             if targets is not None:
                 targets.print()
         if not result.success:
-            print(f"liverreg register: warning: not converged ({result.reason}); the last "
-                  f"iterate is in {st.out}", file=sys.stderr)
+            said = (result.reason if "not converged" in result.reason
+                    else f"not converged ({result.reason})")  # (said once, not nested)
+            print(f"liverreg register: warning: {said}; the last iterate is in {st.out}",
+                  file=sys.stderr)
     return 0
 
 

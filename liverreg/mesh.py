@@ -320,7 +320,22 @@ def load_mesh(
     matching=None,
     comm: MPI.Comm = MPI.COMM_WORLD,
 ) -> Body:
-    """Read a tetrahedral mesh file and its zones (see `liverreg.zones`)."""
+    """Read a tetrahedral mesh file and its zones (see `liverreg.zones`).
+
+    Args:
+        path: a mesh file in metres (gmsh 2.2/4.x, XDMF, anything meshio reads); for
+            a mesh in other units, `read_mesh_file`, scale the points, then
+            `create_body`.
+        fixed, loaded, matching: each zone as a physical group's name, node
+            indices (fixed) or triangles (loaded, matching) in the file's node order,
+            a ``.npy``/``.txt`` file of them, or a selector (`liverreg.zones.Box`,
+            `Ball`, `NormalCone`, joined by ``&``; in metres); None: the group of
+            that name, if the mesh has one.
+        comm: the MPI communicator the body is distributed over.
+
+    Returns:
+        The distributed `Body`, its zones resolved. Collective; rank 0 reads.
+    """
     # rank 0 reads, its error raised on every rank; create_body sends the arrays
     read: dict = {}
     on_root(comm, lambda: read.update(data=read_mesh_file(path)))

@@ -1072,3 +1072,14 @@ def test_stderr_says_each_kind_of_warning_once():
     assert said == [True, False, True, True, True, True, False]
     info = logging.LogRecord("liverreg", logging.INFO, "", 0, "step 1", None, None)
     assert once.filter(info) and once.filter(info)
+
+
+def test_an_unconverged_register_says_so_once(case, tmp_path, capsys):
+    """An iteration limit's reason already says "not converged": the warning says it
+    once, not nested in another "not converged (...)"."""
+    code, err = _main(capsys, "register", "--mesh", case["mesh"], "--fixed", "left", "--loaded",
+                      LOADED, "--matching", "top", "--cloud", case["dir"] / "seq0.npy",
+                      "--young", 5000, "--max-iter", 1, "--out", tmp_path / "r")
+    assert code == 0
+    assert "warning: the iteration limit (1) was reached before the stopping rule" in err, err
+    assert err.count("not converged") == 1, err
