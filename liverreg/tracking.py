@@ -685,9 +685,18 @@ class Tracker:
             control=res.control.copy(), evaluations=res.evaluations,
             iterations=res.iterations,
             newton_iterations=0, time=time.perf_counter() - t0, misfit=res.misfit,
-            rms=rms, reason=res.reason,
+            rms=rms, reason=self._said(res.reason),
             converged=res.success and not failed_trial, history=res.history,
             warnings=rebased + list(rf.misfit.warnings) + res.warnings)
+
+    def _said(self, reason: str) -> str:
+        """A stop on the sequence's threshold, with what the threshold is (a bare number
+        in L-BFGS-B's scaled variable says nothing to a reader)."""
+        said = f"projected gradient below {self.tolerance:.3g}" if self.tolerance else None
+        if self.rule != "sequence" or said is None or not reason.startswith(said):
+            return reason
+        return (said + f" ({self.gtol:g} x the reference: the first cloud's projected "
+                "gradient at zero load, or a re-based frame's)" + reason[len(said):])
 
     def _register_linearised(self, k: int, t0: float) -> TrackingStep:
         """A frame by trust-region steps on linearisations of Phi (see the module)."""
@@ -914,8 +923,9 @@ class Tracker:
             step=k, force=ctl.resultant(c), moment=ctl.moment(c, self.moment_point),
             nodal_forces=ctl.nodal_forces(c), displacement=displacement, control=c.copy(),
             evaluations=0, iterations=iterations, newton_iterations=0,
-            time=time.perf_counter() - t0, misfit=value - r, rms=rms, reason=reason,
-            converged=converged, history=history, warnings=warnings,
+            time=time.perf_counter() - t0, misfit=value - r, rms=rms,
+            reason=self._said(reason), converged=converged, history=history,
+            warnings=warnings,
             linearisations=sum(f.exact for f in used), linearised_evaluations=lin_evals,
             restart=restarted)
 

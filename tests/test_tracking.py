@@ -417,6 +417,7 @@ def test_a_first_cloud_that_cannot_be_evaluated_leaves_the_tracker_unset(box_mes
     step = tracker.update(clouds[0])
     assert tracker.tolerance is not None and tracker.tolerance > 0
     assert step.converged and step.reason.startswith("projected gradient below"), step.reason
+    assert "(0.0005 x the reference: the first cloud's projected gradient" in step.reason
     assert step.step == 0
 
 
