@@ -48,12 +48,13 @@ import threading
 import igl
 import numpy as np
 from mpi4py import MPI
+from numpy.typing import ArrayLike
 from scipy.spatial import cKDTree
 
 from ._mpi import on_root
 from .checks import body_size, check_cloud, mean_edge, triangle_reach
 from .mesh import Body
-from .pointcloud import read_cloud
+from .pointcloud import Cloud, read_cloud
 
 LOSSES = ("l2", "huber", "trimmed")
 #: the near subset's tree has its boxes grown by this fraction of the mean triangle
@@ -301,7 +302,8 @@ class Misfit:
         name: the cloud's name in messages (a file's path by default).
     """
 
-    def __init__(self, body: Body, points, weights=None, loss: str = "l2",
+    def __init__(self, body: Body, points: Cloud, weights: ArrayLike | None = None,
+                 loss: str = "l2",
                  delta: float | None = None, trim: float = 0.1, name: str | None = None):
         if "matching" not in body.zones or len(body.zones["matching"].triangles) == 0:
             raise ValueError("the body has no matching zone with triangles")
@@ -335,7 +337,7 @@ class Misfit:
         self.edge = mean_edge(self.reference, self.triangles)
         self.set_points(points, weights, name=name)
 
-    def set_points(self, points, weights=None, check: bool = True,
+    def set_points(self, points: Cloud, weights: ArrayLike | None = None, check: bool = True,
                    name: str | None = None) -> None:
         """Observe another cloud (e.g. the next camera frame), keeping the surface set-up.
 

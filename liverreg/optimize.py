@@ -4,12 +4,15 @@ from __future__ import annotations
 
 import logging
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.optimize
+from numpy.typing import ArrayLike
 
 from .checks import body_size, bound_warnings, deformation_warnings, format_length, outlier_warnings
+from .control import Control
 from .forward import ConvergenceError
 from .reduced import ReducedFunctional
 
@@ -79,7 +82,13 @@ class _Failed(Exception):
     pass
 
 
-def control_bounds(control, bounds, zone_weights=None) -> tuple[np.ndarray, np.ndarray]:
+#: what ``bounds=`` takes: None, a maximal intensity, or a pair (lower, upper), see
+#: `control_bounds`
+Bounds = float | tuple | None
+
+
+def control_bounds(control: Control, bounds: Bounds,
+                   zone_weights: ArrayLike | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Lower and upper bounds on the control from a user's specification.
 
     Args:
@@ -147,9 +156,11 @@ def _projected(z, g, lo, hi):
     return pg
 
 
-def minimize(rf: ReducedFunctional, c0: np.ndarray | None = None, bounds=None,
-             zone_weights=None, gtol: float = 5e-4, maxiter: int = 200, maxfun: int | None = None,
-             callback=None, verbose: bool = False, gtol_abs: float | None = None,
+def minimize(rf: ReducedFunctional, c0: np.ndarray | None = None, bounds: Bounds = None,
+             zone_weights: ArrayLike | None = None, gtol: float = 5e-4, maxiter: int = 200,
+             maxfun: int | None = None,
+             callback: Callable[[Iteration], str | None] | None = None, verbose: bool = False,
+             gtol_abs: float | None = None,
              memory: int = 10, factr: float = 1e-15 / np.finfo(float).eps,
              norm: str = "l2", first_step: float | None = None,
              objective_scale: float = 1.0, plausibility: bool = True,

@@ -31,6 +31,7 @@ import xml.etree.ElementTree as ET
 import zlib
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 TEXT_SUFFIXES = (".txt", ".xyz", ".csv", ".pts", ".asc")
 SUFFIXES = TEXT_SUFFIXES + (".npy", ".ply", ".vtk", ".vtu", ".vtp")
@@ -48,7 +49,12 @@ class CloudNotFoundError(CloudError, FileNotFoundError):
 LENGTH_UNITS = {"m": 1.0, "cm": 1e-2, "mm": 1e-3, "um": 1e-6, "µm": 1e-6, "μm": 1e-6}
 
 
-def read_cloud(source, scale: float = 1.0, units: str | None = None) -> np.ndarray:
+#: a cloud as the library takes it: an (m, 3) array or the path of a cloud file
+Cloud = ArrayLike | str | os.PathLike
+
+
+def read_cloud(source: Cloud, scale: float = 1.0,
+               units: str | None = None) -> np.ndarray:
     """An (m, 3) float array from an array or a point-cloud file (see the module doc).
 
     Args:

@@ -14,10 +14,12 @@ import time
 from collections import OrderedDict
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from .control import Control, Regularisation
 from .forward import BLOCK_ENTRIES, ForwardModel
 from .misfit import LinearSurface, Misfit
+from .pointcloud import Cloud
 
 #: "auto" uses the reduced operator for linear models up to this many control dofs
 DENSE_LIMIT = 600
@@ -155,7 +157,7 @@ class ReducedFunctional:
         X = self.model.tangent_response(self.control.B)
         return s, self._surface_rows(X).reshape(-1, self.control.size), X
 
-    def set_points(self, points, weights=None, check: bool = True,
+    def set_points(self, points: Cloud, weights: ArrayLike | None = None, check: bool = True,
                    name: str | None = None) -> None:
         """Observe another cloud: the misfit's points change, everything else is kept
         (factorisation, reduced operator, the model's state as a warm start).

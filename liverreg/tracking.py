@@ -121,6 +121,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.sparse.linalg
+from numpy.typing import ArrayLike
 
 from ._mpi import on_root
 from .checks import bound_warnings, deformation_warnings, outlier_warnings
@@ -128,6 +129,7 @@ from .control import Control, Regularisation, loaded_edge_length
 from .forward import ConvergenceError, ForwardModel, LinearSolveError
 from .misfit import Misfit, check_loss, load_points
 from .optimize import MAX_FAILED_TRIALS, Iteration, _projected, control_bounds, minimize
+from .pointcloud import Cloud
 from .reduced import DENSE_LIMIT, ReducedFunctional, dense_fits
 from .surrogate import LinearisedFunctional
 
@@ -360,7 +362,7 @@ class Tracker:
         self.model_settings: dict = {}
 
     # -- one frame ------------------------------------------------------------------
-    def update(self, cloud, weights=None) -> TrackingStep:
+    def update(self, cloud: Cloud, weights: ArrayLike | None = None) -> TrackingStep:
         """Register the next cloud, warm-started from the last control (of the last
         frame that did not fail; from zero when the organ at rest fits the cloud better).
 
@@ -574,7 +576,8 @@ class Tracker:
         return {"inner_product": self.control.inner_product, "control_size": self.control.size,
                 "rule": self.rule, "gtol": self.gtol}
 
-    def restore(self, state: dict, first_cloud, weights=None) -> None:
+    def restore(self, state: dict, first_cloud: Cloud, weights: ArrayLike | None = None
+                ) -> None:
         """Put the tracker back as it was after some frames, e.g. to resume a run.
 
         With linearised steps the next frame linearises anew at the restored control,
