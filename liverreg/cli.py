@@ -1729,12 +1729,14 @@ def _synth_sequence(args) -> int:
                             reach=near[1], size=near[2], log_warnings=False)
             except CloudError as e:
                 lo, hi = synthetic.SEQUENCE_RECIPE["tool_displacement"]
+                why = str(e).split("; align it first")[0]  # (synth's clouds are aligned)
                 raise CLIError(
-                    f"--mesh {mesh}: the recipe's pull is too much for this body "
-                    f"({1e3 * body_size(points):.3g} mm across): track would refuse it: "
-                    f"{e}. The recipe (liverreg.synthetic.SEQUENCE_RECIPE) moves the tool "
-                    f"{1e3 * lo:g}-{1e3 * hi:g} mm, a liver's; generate_force_sequence "
-                    "takes another recipe") from None
+                    f"--mesh {mesh}: track would refuse this sequence: {why}. The recipe "
+                    f"(liverreg.synthetic.SEQUENCE_RECIPE) moves the tool {1e3 * lo:g}-"
+                    f"{1e3 * hi:g} mm, a liver's, which may be too much for this body "
+                    f"({1e3 * body_size(points):.3g} mm across), or --noise "
+                    f"{args.noise:g} {args.units} too much for it; "
+                    "generate_force_sequence takes another recipe") from None
         R = sq.metadata["recipe"]
         adm_radius = R["admissible"] * sq.tool_radius
         admissible = synthetic.admissible_nodes(points, matching, sq.tool_centre, adm_radius)

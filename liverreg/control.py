@@ -157,7 +157,8 @@ class Control:
     def check(self, c: np.ndarray) -> np.ndarray:
         """The control as a float vector of the right size, or a clear error."""
         c = np.asarray(c, dtype=float)
-        if c.ndim > 1 and c.shape != (len(self.nodes), 3):
+        if c.ndim > 2 or (c.ndim == 2 and 1 not in c.shape
+                          and c.shape != (len(self.nodes), 3)):
             # a (3, n) array has the right count but would be read component-major
             raise ValueError(f"control has shape {c.shape}; give ({self.size},) values or "
                              f"({len(self.nodes)}, 3), a row per control node")
@@ -200,6 +201,7 @@ class Control:
     def moment(self, c: np.ndarray, point=(0.0, 0.0, 0.0)) -> np.ndarray:
         """Resultant moment (N m) of a control about a point, in the reference configuration."""
         point = np.asarray(point, dtype=float)
+        point = point.reshape(3) if point.size == 3 else point  # (a row or column)
         if point.shape != (3,) or not np.all(np.isfinite(point)):
             raise ValueError(f"a moment is about a point of 3 finite coordinates, got shape "
                              f"{point.shape}")

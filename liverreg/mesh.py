@@ -327,8 +327,8 @@ def load_mesh(
             a mesh in other units, `read_mesh_file`, scale the points, then
             `create_body`.
         fixed, loaded, matching: each zone as a physical group's name, node
-            indices (fixed) or triangles (loaded, matching) in the file's node order,
-            a ``.npy``/``.txt`` file of them, or a selector (`liverreg.zones.Box`,
+            indices or boundary triangles (k, 3) in the file's node order, a
+            ``.npy``/``.txt`` file of them, or a selector (`liverreg.zones.Box`,
             `Ball`, `NormalCone`, joined by ``&``; in metres); None: the group of
             that name, if the mesh has one.
         comm: the MPI communicator the body is distributed over.

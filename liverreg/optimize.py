@@ -122,7 +122,9 @@ def _bounds(control, bounds) -> tuple[np.ndarray, np.ndarray]:
     n = control.size
     if bounds is None:
         return np.full(n, -np.inf), np.full(n, np.inf)
-    if np.ndim(bounds) == 0:
+    if not isinstance(bounds, (tuple, list)):  # (np.ndim of a ragged pair would raise)
+        if np.ndim(bounds) != 0:
+            raise ValueError("bounds must be a number or a pair (lower, upper)")
         M = float(bounds)
         if not M >= 0:
             raise ValueError(f"a maximal intensity must be >= 0, got {bounds}")
@@ -136,9 +138,11 @@ def _bounds(control, bounds) -> tuple[np.ndarray, np.ndarray]:
         b = np.asarray(b, dtype=float)
         if b.size == 1:
             return np.full(n, float(b.ravel()[0]))
-        if b.size == 3 and b.shape in ((3,), (1, 3)):
+        # a row or column is read as it is; (3, k) would be read component-major
+        flat = b.ndim <= 1 or (b.ndim == 2 and 1 in b.shape)
+        if b.size == 3 and flat:
             return np.tile(b.ravel(), n // 3)
-        if b.size == n and b.shape in ((n,), (n // 3, 3)):
+        if b.size == n and (flat or b.shape == (n // 3, 3)):
             return b.ravel().copy()
         raise ValueError(f"a bound has shape {b.shape}; give a number, 3 values (x, y, z), "
                          f"{n} values or ({n // 3}, 3), a row per control node")
@@ -258,12 +262,11 @@ def minimize(rf: ReducedFunctional, c0: np.ndarray | None = None, bounds: Bounds
             log.info("it %3d  Phi %.6e  |g| %.3e  evals %d", it.iteration, value, gn,
                      it.evaluations)
         stop = callback(it) if callback is not None else None
-        if stop is not None and not isinstance(stop, str):
-            if stop is False:
-                stop = None
-            else:  # a True would stop the run with the reason "True"
-                raise TypeError("a minimize callback returns None or a string (the reason it "
-                                f"stops the run), got {stop!r}")
+        if not stop:  # None, False, 0, np.False_: go on
+            stop = None
+        elif not isinstance(stop, str):  # a True would stop the run with the reason "True"
+            raise TypeError("a minimize callback returns None (go on) or a string (the reason "
+                            f"it stops the run), got {stop!r}")
         return gn, stop
 
     g0, stop0 = record(z0)

@@ -191,9 +191,9 @@ def _checked_surface(vertices, triangles) -> tuple[np.ndarray, np.ndarray]:
     itself reads out of bounds on a transposed or out-of-range triangle array)."""
     V = np.ascontiguousarray(vertices, dtype=float)
     if V.ndim != 2 or V.shape[1] != 3 or len(V) < 3 or not np.all(np.isfinite(V)):
-        raise ValueError(f"ICP vertices must be (n >= 3, 3) finite coordinates, got shape "
-                         f"{V.shape}" + ("" if V.ndim != 2 or V.shape[1] != 3 else
-                                         " with NaN or inf values"))
+        bad = V.ndim != 2 or V.shape[1] != 3 or len(V) < 3
+        raise ValueError("ICP vertices must be (n >= 3, 3) finite coordinates, got "
+                         + (f"shape {V.shape}" if bad else "NaN or inf values"))
     T = np.asarray(triangles)
     if T.ndim != 2 or T.shape[1] != 3 or len(T) < 1:
         raise ValueError(f"ICP triangles must be (k >= 1, 3) vertex indices, got shape {T.shape}")

@@ -65,6 +65,7 @@ closest points are taken again, and so on until the surface stops moving.
 
 from __future__ import annotations
 
+import copy
 import logging
 import numbers
 import os
@@ -564,6 +565,13 @@ class SparseResult:
     def __getstate__(self) -> dict:
         return {**self.__dict__, "_body": None}  # (dolfinx's mesh does not pickle)
 
+    def __copy__(self) -> SparseResult:
+        return replace(self)  # (a copy keeps the body; only a pickle drops it)
+
+    def __deepcopy__(self, memo: dict) -> SparseResult:
+        kept = {k: copy.deepcopy(v, memo) for k, v in self.__dict__.items() if k != "_body"}
+        return replace(self, **{k: v for k, v in kept.items()})
+
     def map(self, points: np.ndarray | TargetInterpolator) -> np.ndarray:
         """Registered positions (cloud frame) of reference points inside the volume."""
         if not isinstance(points, TargetInterpolator) and self._body is None:
@@ -798,7 +806,8 @@ class SparseRegistration:
             # a noise level beyond the cloud's own extent makes any fit "at the noise"
             raise ValueError(f"noise {format_length(noise)} is larger than the cloud itself "
                              f"(its points {format_length(spread(cloud))} from their centroid, "
-                             "RMS): the noise level is in the cloud's length unit (m)")
+                             "RMS): the noise level is in the cloud's length unit (metres here; "
+                             "the command line's --noise in --units)")
         check_loss(misfit_options.get("loss", "l2"), misfit_options.get("delta"),
                    misfit_options.get("trim", 0.1))
         if rigid is True if refine_pose is None else refine_pose:

@@ -112,6 +112,7 @@ sections of force_sequences.py, and "Why the tracker is built as it is").
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import logging
 import os
 import sys
@@ -305,7 +306,7 @@ class Tracker:
         if not (np.isfinite(factr) and factr > 0):
             raise ValueError(f"factr must be finite and > 0, got {factr}")
         point = np.asarray(moment_point, dtype=float)
-        if point.shape != (3,) or not np.all(np.isfinite(point)):
+        if point.size != 3 or not np.all(np.isfinite(point)):
             raise ValueError(f"moment_point must be 3 finite coordinates, got shape {point.shape}")
         if solve_accuracy is not None and not 0 < solve_accuracy < 1:
             raise ValueError(f"solve_accuracy must be in (0, 1) or None, got {solve_accuracy}")
@@ -333,7 +334,7 @@ class Tracker:
         self.regularisation, self.reduced_operator = regularisation, reduced_operator
         check_loss(loss, delta, trim)  # (now, not at the first cloud)
         self.misfit_options = {"loss": loss, "delta": delta, "trim": trim}
-        self.moment_point = np.array(moment_point, dtype=float)  # (a copy)
+        self.moment_point = np.array(moment_point, dtype=float).reshape(3)  # (a copy)
         self.plausibility = bool(plausibility)
         self.bounds = control_bounds(control, bounds, zone_weights)
         self.rf: ReducedFunctional | None = None
@@ -573,7 +574,11 @@ class Tracker:
     def _setup_key(self) -> dict:
         # what a state's threshold and control mean: restored into another tracker they
         # would be read as its own (a nodal threshold 100 times an l2 one's)
+        nodes = np.ascontiguousarray(self.control.nodes, dtype=np.int64)  # (input numbers)
+        length = getattr(self.control, "length", None)  # (the h1 control's variable)
         return {"inner_product": self.control.inner_product, "control_size": self.control.size,
+                "control_nodes": hashlib.sha256(nodes.tobytes()).hexdigest()[:16],
+                "length": None if length is None else float(length),
                 "rule": self.rule, "gtol": self.gtol}
 
     def restore(self, state: dict, first_cloud: Cloud, weights: ArrayLike | None = None

@@ -572,8 +572,9 @@ def test_synth_sequence_refuses_a_pull_whose_clouds_track_would_refuse(tmp_path,
     code, err = _main(capsys, "synth", "sequence", "--mesh", mesh, "--fixed",
                       "box:-1,-1,-1,0.0001,1,1", "--matching", "box:-1,-1,0.0199,1,1,1",
                       "--steps", "3", "--young", "4500", "--out", tmp_path / "seq")
-    assert code == 1 and "the recipe's pull is too much for this body" in err, err
-    assert "track would refuse it: frame 0's cloud is far from the matching surface" in err
+    assert code == 1 and "track would refuse this sequence: frame 0's cloud is far from the " \
+        "matching surface" in err, err
+    assert "may be too much for this body" in err and "align it first" not in err
     assert not (tmp_path / "seq").exists()
 
 

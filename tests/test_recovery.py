@@ -168,10 +168,32 @@ def test_minimize_refuses_what_it_cannot_run(box_mesh):
     with pytest.raises(TypeError, match="ReducedFunctional"):
         lr.minimize(rf.model)
     # a callback answers None or the reason it stops the run: True is no reason
-    with pytest.raises(TypeError, match="returns None or a string"):
+    with pytest.raises(TypeError, match=r"returns None \(go on\) or a string"):
         lr.minimize(rf, callback=lambda it: True)
     res = lr.minimize(rf, callback=lambda it: False, maxiter=3)
     assert res.iterations == 3
     with pytest.raises(TypeError, match="liverreg material"):
         lr.ForwardModel(rf.model.body, "linear")
     assert isinstance(lr.material("neo-hookean", 1e3, 0.3), lr.NeoHookean)
+
+
+def test_layouts_that_cannot_be_misread_are_taken(box_mesh):
+    """Rows and columns are read as they are (only a (3, k) block can be read the wrong
+    way); a pair of bounds may mix None, numbers and arrays; a falsy callback goes on."""
+    rf, _ = registration(box_mesh, "linear", "l2")
+    ctl = rf.control
+    n = ctl.size // 3
+    c = np.tile([0.0, 0.0, 300.0], n)
+    for shape in ((ctl.size, 1), (1, ctl.size)):
+        assert np.array_equal(ctl.check(c.reshape(shape)), c)
+    assert np.allclose(ctl.moment(c, np.zeros((1, 3))), ctl.moment(c))
+    top = np.tile([np.inf, np.inf, 100.0], n)
+    for hi in ([np.inf, np.inf, 100.0], np.array([[np.inf], [np.inf], [100.0]]), top,
+               top.reshape(n, 3), top.reshape(-1, 1)):
+        lo, up = lr.control_bounds(ctl, (None, hi))
+        assert np.all(np.isinf(lo)) and np.array_equal(up, top)
+    lo, up = lr.control_bounds(ctl, (-5.0, top))
+    assert np.all(lo == -5.0) and np.array_equal(up, top)
+    for falsy in (False, 0, np.False_):
+        res = lr.minimize(rf, maxiter=2, callback=lambda it, v=falsy: v)
+        assert res.iterations == 2

@@ -522,6 +522,21 @@ def test_a_result_and_a_case_round_trip(setting, tmp_path):
         back.map(case.targets)
     interp = TargetInterpolator(sr.body, case.targets)
     assert np.array_equal(back.map(interp), res.map(case.targets))
+    import copy  # a copy keeps the body: only a pickle drops it
+
+    for again in (copy.copy(res), copy.deepcopy(res)):
+        assert np.array_equal(again.map(case.targets), res.map(case.targets))
+    # a registration on a model given: its body and material, and no options of its own
+    with pytest.raises(ValueError, match="give the model of this body"):
+        SparseRegistration(gen, MATERIAL, model=sr.model)
+    with pytest.raises(ValueError, match="give the model of this body"):
+        SparseRegistration(sr.body, lr.LinearElastic(1e3, 0.3), model=sr.model)
+    with pytest.raises(ValueError, match="petsc_options are the given model's"):
+        SparseRegistration(sr.body, model=sr.model, petsc_options={"ksp_type": "cg"})
+    on = SparseRegistration(sr.body, model=sr.model, reduced_operator=False)
+    assert on.model is sr.model and on.material == sr.material
+    on.close()  # leaves the model it was given open
+    assert np.isfinite(sr.rigid_only(case.cloud, rigid=False).rms)
 
 
 def test_residual_whiteness_tells_noise_from_a_smooth_misfit():

@@ -762,6 +762,13 @@ def test_a_restored_tracker_goes_on_as_the_first_would(box_mesh):
         lr.Tracker(model, control, rule="relative").restore(saved, clouds[0])
     old = {k: v for k, v in saved.items() if k != "setup"}  # an earlier release's state
     lr.Tracker(model, control).restore(old, clouds[0])
+    # an h1 control's threshold is in its variable: another length is another tracker
+    h1 = lr.Tracker(model, SobolevControl(model.body, 0.01))
+    h1.run(clouds[:2], progress=False)
+    state = json.loads(json.dumps(h1.state()))
+    lr.Tracker(model, SobolevControl(model.body, 0.01)).restore(state, clouds[0])
+    with pytest.raises(ValueError, match="length 0.01 there, 0.02 here"):
+        lr.Tracker(model, SobolevControl(model.body, 0.02)).restore(state, clouds[0])
 
 
 def test_tracker_arguments_are_checked_when_it_is_built(box_mesh):
@@ -801,7 +808,7 @@ def test_a_sequence_precomputes_the_response_whatever_the_controls_size(box_mesh
                                                                         monkeypatch):
     """One registration's "auto" stops at DENSE_LIMIT control values; a sequence of
     clouds amortises the precomputation, so the tracker's takes it within the memory
-    budget (a 726-value control on a finer phantom: updates 12 times slower without)."""
+    budget (a 726-value control on a 3 mm phantom: updates 6.5-7.2 s without, 1.0 s with)."""
     from liverreg import reduced
 
     model, control, _, clouds = _sequence(box_mesh)
