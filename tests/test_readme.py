@@ -47,3 +47,24 @@ def test_forward_demo_runs(tmp_path):
     assert "resultant force" in proc.stdout
 
 
+
+
+@pytest.mark.skipif(MPI.COMM_WORLD.size > 1, reason="synth writes the case in its own process")
+def test_readme_sparse_python_example(tmp_path, monkeypatch):
+    """The README's sparse-data Python example runs as written on the case its quick start
+    draws (`liverreg synth --seed 3 ...`), and its target errors beat no registration."""
+    from liverreg import cli
+
+    text = (ROOT / "README.md").read_text()
+    code = next(b for b in re.findall(r"```python\n(.*?)```", text, flags=re.S)
+                if "SparseRegistration" in b)
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "meshes").symlink_to(ROOT / "meshes")
+    assert cli.main(["synth", "--seed", "3", "--noise", "1", "--misalign", "--units", "mm",
+                     "--out", "case", "--quiet"]) == 0
+    ns: dict = {}
+    exec(compile("import liverreg as lr\n" + code, "README.md", "exec"), ns)
+    res, tre = ns["res"], ns["tre"]
+    none = ns["lr"].tre(ns["case"].targets, ns["case"].targets_true)
+    assert res.positions.shape == (res.displacement.shape[0], 3)
+    assert np.isfinite(tre.mean) and tre.mean < 0.5 * none.mean, (tre.mean, none.mean)
