@@ -122,6 +122,8 @@ def _bounds(control, bounds) -> tuple[np.ndarray, np.ndarray]:
     n = control.size
     if bounds is None:
         return np.full(n, -np.inf), np.full(n, np.inf)
+    if isinstance(bounds, np.ndarray) and bounds.ndim >= 1:
+        bounds = list(bounds)  # an array of two rows is a pair too
     if not isinstance(bounds, (tuple, list)):  # (np.ndim of a ragged pair would raise)
         if np.ndim(bounds) != 0:
             raise ValueError("bounds must be a number or a pair (lower, upper)")

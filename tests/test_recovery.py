@@ -194,6 +194,10 @@ def test_layouts_that_cannot_be_misread_are_taken(box_mesh):
         assert np.all(np.isinf(lo)) and np.array_equal(up, top)
     lo, up = lr.control_bounds(ctl, (-5.0, top))
     assert np.all(lo == -5.0) and np.array_equal(up, top)
+    lo, up = lr.control_bounds(ctl, np.array([-5.0, 5.0]))  # an array pair
+    assert np.all(lo == -5.0) and np.all(up == 5.0)
+    lo, up = lr.control_bounds(ctl, np.vstack([-top, top]))
+    assert np.array_equal(up, top) and np.array_equal(lo, -top)
     for falsy in (False, 0, np.False_):
         res = lr.minimize(rf, maxiter=2, callback=lambda it, v=falsy: v)
         assert res.iterations == 2
