@@ -1446,20 +1446,28 @@ def _check_clouds(st: Settings, body, clouds: list) -> None:
     """Every cloud of a sequence checked against the matching surface at rest before the
     first frame is solved (as each frame's misfit checks its own), so that a bad file
     is said at once, not after the frames before it."""
+    check = _rest_cloud_check(body.input_points, body.zones["matching"].triangles)
+    for path, cloud in zip(st.clouds, clouds, strict=True):
+        with _context(f"--clouds {path}", st):
+            check(cloud, path, st.misfit_options["loss"])
+
+
+def _rest_cloud_check(points: np.ndarray, triangles: np.ndarray):
+    """The check each frame's misfit makes of its cloud against the matching surface at
+    rest, as a function (cloud, name, loss) raising `CloudError`: its errors only (the
+    warnings are each frame's misfit's, said once), the surface's structures built once."""
     from scipy.spatial import cKDTree
 
     from .checks import body_size, check_cloud, triangle_reach
 
-    tris = body.zones["matching"].triangles
-    nodes = np.unique(tris)
-    ref, local = body.input_points[nodes], np.searchsorted(nodes, tris)
-    tree, reach, size = cKDTree(ref), triangle_reach(ref, local), body_size(body.input_points)
-    for path, cloud in zip(st.clouds, clouds, strict=True):
-        with _context(f"--clouds {path}", st):
-            # (errors only: the warnings are each frame's misfit's, said once)
-            check_cloud(cloud, ref, local, body.input_points, name=path, tree=tree,
-                        reach=reach, size=size, loss=st.misfit_options["loss"],
-                        log_warnings=False)
+    nodes = np.unique(triangles)
+    ref, local = points[nodes], np.searchsorted(nodes, triangles)
+    tree, reach, size = cKDTree(ref), triangle_reach(ref, local), body_size(points)
+
+    def check(cloud: np.ndarray, name: str, loss: str = "l2") -> None:
+        check_cloud(cloud, ref, local, points, name=name, tree=tree, reach=reach, size=size,
+                    loss=loss, log_warnings=False)
+    return check
 
 
 def _same_inputs(old: dict, new: dict, where, what: str = "") -> None:
@@ -1715,18 +1723,12 @@ def _synth_sequence(args) -> int:
             "recipe)")]
         # a cloud track would refuse (pulled beyond its check of a cloud of this body at
         # rest) is no sequence to write: said here, as track would say it
-        from scipy.spatial import cKDTree
-
-        from liverreg.checks import check_cloud, triangle_reach
         from liverreg.pointcloud import CloudError
 
-        nodes = np.unique(matching)
-        ref, local = points[nodes], np.searchsorted(nodes, matching)
-        near = (cKDTree(ref), triangle_reach(ref, local), body_size(points))
+        check = _rest_cloud_check(points, matching)
         for k, c in enumerate(sq.clouds):
             try:
-                check_cloud(c, ref, local, points, name=f"frame {k}'s cloud", tree=near[0],
-                            reach=near[1], size=near[2], log_warnings=False)
+                check(c, f"frame {k}'s cloud")
             except CloudError as e:
                 lo, hi = synthetic.SEQUENCE_RECIPE["tool_displacement"]
                 why = str(e).split("; align it first")[0]  # (synth's clouds are aligned)

@@ -60,6 +60,24 @@ class Regularisation:
                 raise ValueError(f"regularisation weight {k} must be finite and >= 0, got {v}")
 
 
+
+def node_vector(a: np.ndarray, n_nodes: int) -> np.ndarray | None:
+    """A per-node array flattened, when its layout cannot be misread: 1-D, a row, a
+    column, or (n_nodes, 3), a row per node; None for a (3, k) block (it has the count
+    but would be read component-major) or more dimensions."""
+    if a.ndim <= 1 or (a.ndim == 2 and (1 in a.shape or a.shape == (n_nodes, 3))):
+        return a.ravel()
+    return None
+
+
+def as_point(point, refusal: str = "a point must be 3 finite coordinates") -> np.ndarray:
+    """A point as 3 coordinates (a copy; a row or column taken), or a ValueError:
+    ``refusal`` and the shape given."""
+    p = np.array(point, dtype=float)
+    if p.size != 3 or not np.all(np.isfinite(p)):
+        raise ValueError(f"{refusal}, got shape {p.shape}")
+    return p.reshape(3)
+
 class Control:
     """The admissible load on the loaded zone of a body.
 
@@ -156,13 +174,11 @@ class Control:
     # -- maps ---------------------------------------------------------------------
     def check(self, c: np.ndarray) -> np.ndarray:
         """The control as a float vector of the right size, or a clear error."""
-        c = np.asarray(c, dtype=float)
-        if c.ndim > 2 or (c.ndim == 2 and 1 not in c.shape
-                          and c.shape != (len(self.nodes), 3)):
-            # a (3, n) array has the right count but would be read component-major
-            raise ValueError(f"control has shape {c.shape}; give ({self.size},) values or "
+        flat = node_vector(np.asarray(c, dtype=float), len(self.nodes))
+        if flat is None:
+            raise ValueError(f"control has shape {np.shape(c)}; give ({self.size},) values or "
                              f"({len(self.nodes)}, 3), a row per control node")
-        c = c.ravel()
+        c = flat
         if c.shape != (self.size,):
             raise ValueError(f"control has {c.size} values, expected {self.size} "
                              f"(3 per control node, {len(self.nodes)} nodes)")
@@ -200,11 +216,7 @@ class Control:
 
     def moment(self, c: np.ndarray, point=(0.0, 0.0, 0.0)) -> np.ndarray:
         """Resultant moment (N m) of a control about a point, in the reference configuration."""
-        point = np.asarray(point, dtype=float)
-        point = point.reshape(3) if point.size == 3 else point  # (a row or column)
-        if point.shape != (3,) or not np.all(np.isfinite(point)):
-            raise ValueError(f"a moment is about a point of 3 finite coordinates, got shape "
-                             f"{point.shape}")
+        point = as_point(point, "a moment is about a point of 3 finite coordinates")
         f = self.load(c).reshape(-1, 3)
         arm = self._owned_nodes_x - point
         return self.body.sum_over_ranks(np.cross(arm, f).sum(axis=0))

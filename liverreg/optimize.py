@@ -12,7 +12,7 @@ import scipy.optimize
 from numpy.typing import ArrayLike
 
 from .checks import body_size, bound_warnings, deformation_warnings, format_length, outlier_warnings
-from .control import Control
+from .control import Control, node_vector
 from .forward import ConvergenceError
 from .reduced import ReducedFunctional
 
@@ -140,12 +140,11 @@ def _bounds(control, bounds) -> tuple[np.ndarray, np.ndarray]:
         b = np.asarray(b, dtype=float)
         if b.size == 1:
             return np.full(n, float(b.ravel()[0]))
-        # a row or column is read as it is; (3, k) would be read component-major
-        flat = b.ndim <= 1 or (b.ndim == 2 and 1 in b.shape)
-        if b.size == 3 and flat:
-            return np.tile(b.ravel(), n // 3)
-        if b.size == n and (flat or b.shape == (n // 3, 3)):
-            return b.ravel().copy()
+        flat = node_vector(b, n // 3)  # (None for a (3, k) block: read component-major)
+        if flat is not None and flat.size == 3:
+            return np.tile(flat, n // 3)
+        if flat is not None and flat.size == n:
+            return flat.copy()
         raise ValueError(f"a bound has shape {b.shape}; give a number, 3 values (x, y, z), "
                          f"{n} values or ({n // 3}, 3), a row per control node")
 
@@ -166,7 +165,7 @@ def minimize(rf: ReducedFunctional, c0: np.ndarray | None = None, bounds: Bounds
              zone_weights: ArrayLike | None = None, gtol: float = 5e-4, maxiter: int = 200,
              maxfun: int | None = None,
              callback: Callable[[Iteration], str | None] | None = None, verbose: bool = False,
-             gtol_abs: float | None = None,
+             gtol_abs: float | None = None, gtol_abs_meaning: str | None = None,
              memory: int = 10, factr: float = 1e-15 / np.finfo(float).eps,
              norm: str = "l2", first_step: float | None = None,
              objective_scale: float = 1.0, plausibility: bool = True,
@@ -188,6 +187,8 @@ def minimize(rf: ReducedFunctional, c0: np.ndarray | None = None, bounds: Bounds
         verbose: log each iteration at INFO level on the ``liverreg`` logger.
         gtol_abs: when given, stop instead when the projected gradient's norm is
             below this absolute value (the rule of a sequence, see `Tracker`).
+        gtol_abs_meaning: what ``gtol_abs`` is, said after it in the stop's reason (a
+            bare number in L-BFGS-B's scaled variable says nothing to a reader).
         memory: L-BFGS-B's number of stored corrections (``maxcor``).
         factr: L-BFGS-B's relative decrease tolerance in units of machine epsilon
             (the paper uses 10); the default all but disables it.
@@ -274,7 +275,8 @@ def minimize(rf: ReducedFunctional, c0: np.ndarray | None = None, bounds: Bounds
     g0, stop0 = record(z0)
     tol = gtol * g0 if gtol_abs is None else gtol_abs
     rule = (f"relative projected gradient below {gtol:g}" if gtol_abs is None
-            else f"projected gradient below {gtol_abs:.3g}")
+            else f"projected gradient below {gtol_abs:.3g}"
+            + (f" ({gtol_abs_meaning})" if gtol_abs_meaning else ""))
     reason, success = "", False
     trial_warnings: list[str] = []
     if g0 == 0.0:

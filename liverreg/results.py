@@ -537,8 +537,7 @@ def save_result(out: str | os.PathLike, result, control, *, cloud=None, rigid=No
                         f"{', '.join(missing)} (a tracked sequence is written by liverreg track)")
     body = control.body
     f = np.asarray(result.force, dtype=float)
-    with np.errstate(all="ignore"):
-        mine = control.resultant(control.check(result.control))
+    mine = control.resultant(result.control)  # (checked there)
     if not np.allclose(mine, f, rtol=1e-6, atol=1e-9 * max(float(np.abs(f).max()), 1e-30)):
         # another control of the same size would write its traction and moment
         raise ValueError(f"control is not this result's: the {control.inner_product} "

@@ -190,10 +190,12 @@ def _checked_surface(vertices, triangles) -> tuple[np.ndarray, np.ndarray]:
     """The model surface as libigl takes it, or a ValueError saying what is wrong (libigl
     itself reads out of bounds on a transposed or out-of-range triangle array)."""
     V = np.ascontiguousarray(vertices, dtype=float)
-    if V.ndim != 2 or V.shape[1] != 3 or len(V) < 3 or not np.all(np.isfinite(V)):
-        bad = V.ndim != 2 or V.shape[1] != 3 or len(V) < 3
-        raise ValueError("ICP vertices must be (n >= 3, 3) finite coordinates, got "
-                         + (f"shape {V.shape}" if bad else "NaN or inf values"))
+    if V.ndim != 2 or V.shape[1] != 3 or len(V) < 3:
+        raise ValueError(f"ICP vertices must be (n >= 3, 3) finite coordinates, got shape "
+                         f"{V.shape}")
+    if not np.all(np.isfinite(V)):
+        raise ValueError("ICP vertices must be (n >= 3, 3) finite coordinates, got NaN or inf "
+                         "values")
     T = np.asarray(triangles)
     if T.ndim != 2 or T.shape[1] != 3 or len(T) < 1:
         raise ValueError(f"ICP triangles must be (k >= 1, 3) vertex indices, got shape {T.shape}")

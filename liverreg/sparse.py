@@ -570,7 +570,7 @@ class SparseResult:
 
     def __deepcopy__(self, memo: dict) -> SparseResult:
         kept = {k: copy.deepcopy(v, memo) for k, v in self.__dict__.items() if k != "_body"}
-        return replace(self, **{k: v for k, v in kept.items()})
+        return replace(self, **kept)
 
     def map(self, points: np.ndarray | TargetInterpolator) -> np.ndarray:
         """Registered positions (cloud frame) of reference points inside the volume."""
@@ -705,7 +705,7 @@ class SparseRegistration:
             return r.matrix, r
         if rigid is False or rigid is None:
             return np.eye(4), None
-        if isinstance(rigid, (str, bool, numbers.Number)) or np.shape(rigid) != (4, 4):
+        if np.shape(rigid) != (4, 4):  # (a string, a number: shape ())
             raise ValueError(f"rigid must be True (an ICP), False (aligned already) or a 4x4 "
                              f"model-to-cloud transform, got {rigid!r}")
         return as_transform(rigid), None
@@ -802,10 +802,11 @@ class SparseRegistration:
                             f"Misfit takes {sorted(MISFIT_OPTIONS)})")
         if noise is not None and not (np.isfinite(noise) and noise >= 0):
             raise ValueError(f"noise must be finite and >= 0, got {noise}")
-        if noise is not None and noise > spread(cloud):
+        extent = spread(cloud)
+        if noise is not None and noise > extent:
             # a noise level beyond the cloud's own extent makes any fit "at the noise"
             raise ValueError(f"noise {format_length(noise)} is larger than the cloud itself "
-                             f"(its points {format_length(spread(cloud))} from their centroid, "
+                             f"(its points {format_length(extent)} from their centroid, "
                              "RMS): the noise level is in the cloud's length unit (metres here; "
                              "the command line's --noise in --units)")
         check_loss(misfit_options.get("loss", "l2"), misfit_options.get("delta"),

@@ -126,7 +126,7 @@ from numpy.typing import ArrayLike
 
 from ._mpi import on_root
 from .checks import bound_warnings, deformation_warnings, outlier_warnings
-from .control import Control, Regularisation, loaded_edge_length
+from .control import Control, Regularisation, as_point, loaded_edge_length
 from .forward import ConvergenceError, ForwardModel, LinearSolveError
 from .misfit import Misfit, check_loss, load_points
 from .optimize import MAX_FAILED_TRIALS, Iteration, _projected, control_bounds, minimize
@@ -305,9 +305,6 @@ class Tracker:
             raise ValueError(f"memory must be >= 1 (or None: the control's size), got {memory}")
         if not (np.isfinite(factr) and factr > 0):
             raise ValueError(f"factr must be finite and > 0, got {factr}")
-        point = np.asarray(moment_point, dtype=float)
-        if point.size != 3 or not np.all(np.isfinite(point)):
-            raise ValueError(f"moment_point must be 3 finite coordinates, got shape {point.shape}")
         if solve_accuracy is not None and not 0 < solve_accuracy < 1:
             raise ValueError(f"solve_accuracy must be in (0, 1) or None, got {solve_accuracy}")
         if trial_load_steps is not None and int(trial_load_steps) < 1:
@@ -334,7 +331,7 @@ class Tracker:
         self.regularisation, self.reduced_operator = regularisation, reduced_operator
         check_loss(loss, delta, trim)  # (now, not at the first cloud)
         self.misfit_options = {"loss": loss, "delta": delta, "trim": trim}
-        self.moment_point = np.array(moment_point, dtype=float).reshape(3)  # (a copy)
+        self.moment_point = as_point(moment_point, "moment_point must be 3 finite coordinates")
         self.plausibility = bool(plausibility)
         self.bounds = control_bounds(control, bounds, zone_weights)
         self.rf: ReducedFunctional | None = None
@@ -600,10 +597,9 @@ class Tracker:
         missing = {"tolerance", "objective_scale", "current"} - set(state)
         if missing:
             raise ValueError(f"state lacks {sorted(missing)}")
-        setup = state.get("setup")  # (optional: a state without it is not checked)
-        if setup is not None and setup != self._setup_key():
-            differ = {k: (setup.get(k), v) for k, v in self._setup_key().items()
-                      if setup.get(k) != v}
+        setup, mine = state.get("setup"), self._setup_key()  # (optional: else not checked)
+        if setup is not None and setup != mine:
+            differ = {k: (setup.get(k), v) for k, v in mine.items() if setup.get(k) != v}
             raise ValueError("state is another tracker's: " + ", ".join(
                 f"{k} {a!r} there, {b!r} here" for k, (a, b) in differ.items()))
         tolerance, scale = state["tolerance"], state["objective_scale"]
@@ -675,7 +671,8 @@ class Tracker:
             first = self._first_step(c0) if self.first_step == "gauss-newton" else None
         # (the inf-norm in both rules, as the linearised frames measure it)
         options = {"gtol": self.gtol, "norm": "inf"} if self.rule == "relative" else {
-            "gtol_abs": self.tolerance, "norm": "inf"}
+            "gtol_abs": self.tolerance, "gtol_abs_meaning": self._threshold_meaning(),
+            "norm": "inf"}
         res = minimize(rf, c0=c0, bounds=(lo, hi), maxiter=self.maxiter, memory=self.memory,
                        factr=self.factr, first_step=first,
                        objective_scale=self.objective_scale,
@@ -693,18 +690,14 @@ class Tracker:
             control=res.control.copy(), evaluations=res.evaluations,
             iterations=res.iterations,
             newton_iterations=0, time=time.perf_counter() - t0, misfit=res.misfit,
-            rms=rms, reason=self._said(res.reason),
+            rms=rms, reason=res.reason,
             converged=res.success and not failed_trial, history=res.history,
             warnings=rebased + list(rf.misfit.warnings) + res.warnings)
 
-    def _said(self, reason: str) -> str:
-        """A stop on the sequence's threshold, with what the threshold is (a bare number
-        in L-BFGS-B's scaled variable says nothing to a reader)."""
-        said = f"projected gradient below {self.tolerance:.3g}" if self.tolerance else None
-        if self.rule != "sequence" or said is None or not reason.startswith(said):
-            return reason
-        return (said + f" ({self.gtol:g} x the reference: the first cloud's projected "
-                "gradient at zero load, or a re-based frame's)" + reason[len(said):])
+    def _threshold_meaning(self) -> str:
+        """What the sequence's threshold is, said in a stop's reason."""
+        return (f"{self.gtol:g} x the reference: the first cloud's projected gradient at "
+                "zero load, or a re-based frame's")
 
     def _register_linearised(self, k: int, t0: float) -> TrackingStep:
         """A frame by trust-region steps on linearisations of Phi (see the module)."""
@@ -752,7 +745,8 @@ class Tracker:
             phi, g = lin.evaluate(c)
             gn = gradient_norm(c, g)
         tol = self.tolerance if self.rule == "sequence" else self.gtol * gn
-        rule = f"projected gradient below {tol:.3g}"
+        rule = f"projected gradient below {tol:.3g}" + (
+            f" ({self._threshold_meaning()})" if self.rule == "sequence" else "")
         history = [Iteration(0, phi, gn, 0, time.perf_counter() - t0)]
         radius = self._radius  # the trust radius, carried from frame to frame
         reason, converged, iterations, trials = "", False, 0, 0
@@ -931,9 +925,8 @@ class Tracker:
             step=k, force=ctl.resultant(c), moment=ctl.moment(c, self.moment_point),
             nodal_forces=ctl.nodal_forces(c), displacement=displacement, control=c.copy(),
             evaluations=0, iterations=iterations, newton_iterations=0,
-            time=time.perf_counter() - t0, misfit=value - r, rms=rms,
-            reason=self._said(reason), converged=converged, history=history,
-            warnings=warnings,
+            time=time.perf_counter() - t0, misfit=value - r, rms=rms, reason=reason,
+            converged=converged, history=history, warnings=warnings,
             linearisations=sum(f.exact for f in used), linearised_evaluations=lin_evals,
             restart=restarted)
 
@@ -970,7 +963,9 @@ class Tracker:
         res = minimize(self.rf, c0=c, bounds=(lo, hi), maxiter=self.maxiter,
                        memory=self.memory, factr=self.factr,
                        objective_scale=self.objective_scale, plausibility=False,
-                       bound_checks=False, gtol_abs=tol, norm="inf")
+                       bound_checks=False, gtol_abs=tol, norm="inf",
+                       gtol_abs_meaning=self._threshold_meaning()
+                       if self.rule == "sequence" else None)
         failed_trial = res.reason.startswith("stopped at the last iterate")
         return (res.control, res.reason, res.success and not failed_trial, res.iterations,
                 list(res.warnings))
