@@ -37,6 +37,25 @@ force, which a hyperelastic model pays for with hundreds of Newton iterations). 
 tracker sets it to the minimiser, along the steepest descent direction, of the
 Gauss-Newton point-to-plane model of the misfit (exact for a linear model).
 
+Scaled start (``scale_start=True``; off by default): a frame starts from the last
+control c scaled by the factor a >= 0 that best fits its cloud, the Gauss-Newton
+(point-to-plane) minimiser of Phi along c (capped by the bounds); a = 0 is rest, a = 1
+the last estimate. A warm start is a prior of the last estimate's shape, and early
+stopping keeps what of it the frame's cloud does not contradict: when a pull grows or
+lets go, the unscaled start keeps the components the closest-point misfit sees least
+at the old magnitude (on the published neo-Hookean s5, a tool letting go, the last 15
+frames 38-114 % off, 17-30 % with the scaled start). With linearised steps a c is a
+trial point as the trust region's are (a Newton and an adjoint solve, and a
+factorisation unless S is carried to it; taken when Phi fell by `ACCEPT_RATIO` of the
+linearisation's prediction and its state is stable, else the frame starts from c); for
+L-BFGS-B on Phi, one evaluation. Under the sequence rule it is skipped when Phi's slope
+along c is one a projected gradient within the threshold could give (|g . z| <= tol
+|z|_1). Measured (benchmarks/README.md): with the neo-Hookean model it lowered the error
+on 4 of the 5 published sequences (s5 29.4 -> 16.1 %) and on the held-out ones by half a
+point on average (from 1.3 points lower to 0.4 higher), but took up to 74 % more Newton
+iterations per frame (15 % fewer on s5) and brought no sequence under the 10 % it was
+over; with the linear model, no gain on 20 sequences. Hence off by default.
+
 Linearised steps (``linearised``; by default for a nonlinear material with at most
 `DENSE_LIMIT` control values). An evaluation of Phi for a hyperelastic model is a
 Newton and an adjoint solve (0.3 s on the liver), and L-BFGS-B asks for 5 to 45 per
@@ -196,6 +215,8 @@ class TrackingStep:
             Phi (a nonlinear solve and an adjoint each) either way.
         restart: True when this frame ran out of trial points and went on from its
             control smoothed (``smooth_restart``, see `liverreg.tracking`).
+        start_scale: the factor the last control was scaled by to start this frame
+            (``scale_start``, see `liverreg.tracking`); None when it was not.
     """
 
     step: int
@@ -220,6 +241,7 @@ class TrackingStep:
     linearisations: int = 0
     linearised_evaluations: int = 0
     restart: bool = False
+    start_scale: float | None = None
 
     def summary(self) -> dict:
         """The scalars of the step, JSON-friendly."""
@@ -232,7 +254,7 @@ class TrackingStep:
                 "forward_reason": self.forward_reason,
                 "linearisations": self.linearisations,
                 "linearised_evaluations": self.linearised_evaluations,
-                "restart": self.restart}
+                "restart": self.restart, "start_scale": self.start_scale}
 
 
 class Tracker:
@@ -281,6 +303,9 @@ class Tracker:
             ``h1``), a frame out of trial points goes on, once, from its control
             smoothed at the mesh's scale, the resultant kept, solved from rest (see
             the module); False: it is finished by L-BFGS-B on Phi at once.
+        scale_start: start each frame from the last control scaled to fit its cloud
+            (see the module): lower errors for a hyperelastic model whose pull grows or
+            lets go, at about one Newton solve more per frame; off by default.
     """
 
     def __init__(self, model: ForwardModel, control: Control, *, bounds=None,
@@ -290,7 +315,8 @@ class Tracker:
                  reduced_operator="auto", loss: str = "l2", delta: float | None = None,
                  trim: float = 0.1, moment_point=(0.0, 0.0, 0.0), plausibility: bool = False,
                  solve_accuracy: float | None = SOLVE_ACCURACY, linearised="auto",
-                 trial_load_steps: int | None = 1, smooth_restart: bool = True):
+                 trial_load_steps: int | None = 1, smooth_restart: bool = True,
+                 scale_start: bool = False):
         if model.body is not control.body:
             raise ValueError("model and control must be built on the same body")
         if rule not in RULES:
@@ -315,6 +341,9 @@ class Tracker:
         self.solve_accuracy = solve_accuracy
         self.linearised = (not model.material.is_linear and control.size <= DENSE_LIMIT
                            if linearised == "auto" else bool(linearised))
+        if scale_start not in (True, False):
+            raise ValueError(f"scale_start must be True or False, got {scale_start!r}")
+        self.scale_start = bool(scale_start)
         self._lin: LinearisedFunctional | None = None  # at the last good control
         # the trust radius of linearised steps (in c, or in z for the h1 control)
         self._radius = np.inf
@@ -657,7 +686,8 @@ class Tracker:
         first = self._first_step(c0) if self.first_step == "gauss-newton" else None
         zero = np.clip(np.zeros_like(c0), lo, hi)
         # (the first step evaluated c0: from the cache)
-        rebased = self._rest_start(k, c0, rf(ctl.to_optimizer(c0))[0])
+        phi = rf(ctl.to_optimizer(c0))[0]
+        rebased = self._rest_start(k, c0, phi)
         if self.rule == "sequence":
             z0 = ctl.to_optimizer(zero if rebased else c0)
             zlo, zhi = (ctl.to_optimizer(b) for b in (lo, hi))
@@ -669,6 +699,19 @@ class Tracker:
         if rebased:  # from zero (either rule)
             c0 = zero
             first = self._first_step(c0) if self.first_step == "gauss-newton" else None
+        scaled = None
+        a = None if rebased else self._scale(
+            k, c0, rf, self.tolerance if self.rule == "sequence" else None)
+        if a is not None:
+            try:  # taken if Phi is lower there (a nonlinear solve may fail: not taken)
+                taken = rf(ctl.to_optimizer(a * c0))[0] < phi
+            except ConvergenceError as e:
+                taken = False
+                log.info("step %d: the scaled start's solve failed (%s)", k, e)
+            if taken:
+                c0, scaled = a * c0, a
+                first = self._first_step(c0) if self.first_step == "gauss-newton" else None
+            log.debug("step %d: the start scaled by %.4g%s", k, a, "" if taken else ": not taken")
         # (the inf-norm in both rules, as the linearised frames measure it)
         options = {"gtol": self.gtol, "norm": "inf"} if self.rule == "relative" else {
             "gtol_abs": self.tolerance, "gtol_abs_meaning": self._threshold_meaning(),
@@ -692,7 +735,7 @@ class Tracker:
             newton_iterations=0, time=time.perf_counter() - t0, misfit=res.misfit,
             rms=rms, reason=res.reason,
             converged=res.success and not failed_trial, history=res.history,
-            warnings=rebased + list(rf.misfit.warnings) + res.warnings)
+            warnings=rebased + list(rf.misfit.warnings) + res.warnings, start_scale=scaled)
 
     def _threshold_meaning(self) -> str:
         """What the sequence's threshold is, said in a stop's reason."""
@@ -747,6 +790,29 @@ class Tracker:
         tol = self.tolerance if self.rule == "sequence" else self.gtol * gn
         rule = f"projected gradient below {tol:.3g}" + (
             f" ({self._threshold_meaning()})" if self.rule == "sequence" else "")
+        scaled = None
+        a = None if rebased else self._scale(k, c, lin, tol)
+        predicted = phi - lin.evaluate(a * c)[0] if a is not None else 0.0
+        if predicted > 0:  # a trial point like the trust region's (see the module)
+            ca = a * c
+            try:
+                new, value, g_new, why = self._judge(lin, c, ca, phi, predicted, tol,
+                                                     gradient_norm)
+            except ConvergenceError as e:
+                new, why = None, f" (the solve failed: {e})"
+            log.debug("step %d: the start scaled by %.4g%s%s", k, a,
+                      "" if new is not None else ": not taken", why)
+            if new is None:
+                self.model.start_from(lin.state, ctl.load(c))
+            else:
+                new = lin.rebased(ca, g_new) if new is lin else new
+                used.append(new)
+                lin = self._lin = new
+                if lin.exact:
+                    verified = lin
+                c, scaled = ca, a
+                phi, g = lin.evaluate(c)
+                gn = gradient_norm(c, g)
         history = [Iteration(0, phi, gn, 0, time.perf_counter() - t0)]
         radius = self._radius  # the trust radius, carried from frame to frame
         reason, converged, iterations, trials = "", False, 0, 0
@@ -759,7 +825,8 @@ class Tracker:
         while True:
             if gn <= tol:
                 at_start = trials == 0 and not restarted
-                reason, converged = rule + (" at the start" if at_start else ""), True
+                reason, converged = rule + ((" at the scaled start" if scaled else " at the start")
+                                            if at_start else ""), True
                 break
             if trials >= MAX_TRIALS:
                 new = None if restarted or not can_restart else self._smoothed(k, c, lin.state)
@@ -798,24 +865,11 @@ class Tracker:
             trials += 1
             step = self._trust_norm(trial - c)
             attempts = self.model.newton_attempts
-            _, g_lin = lin.evaluate(trial)
             new, why = None, ""
             try:
-                # from c's own state: the model's memory may hold states nearer by
-                # load but not by path
-                self.model.start_from(lin.state, ctl.load(c))
-                value, g_new = rf.evaluate(trial)  # a nonlinear solve and an adjoint
+                new, value, g_new, why = self._judge(lin, c, trial, phi, predicted, tol,
+                                                     gradient_norm)
                 failed.clear()
-                if not phi - value >= ACCEPT_RATIO * predicted:
-                    pass
-                elif self._carry and gradient_norm(trial, g_new - g_lin) <= tol:
-                    # S still gives the gradient to within what the stopping rule
-                    # resolves: it is carried to the trial (no factorisation)
-                    new, why = lin, " (S carried)"
-                else:  # the derivative at the trial, and whether its state is stable
-                    new = LinearisedFunctional(rf, trial)
-                    if new.stable is False:
-                        new, why = None, " (an unstable equilibrium: rejected)"
             except ConvergenceError as e:
                 log.info("step %d: the solve failed at a trial point (%s)", k, e)
                 value, why = np.inf, " (the solve failed)"
@@ -928,7 +982,31 @@ class Tracker:
             time=time.perf_counter() - t0, misfit=value - r, rms=rms, reason=reason,
             converged=converged, history=history, warnings=warnings,
             linearisations=sum(f.exact for f in used), linearised_evaluations=lin_evals,
-            restart=restarted)
+            restart=restarted, start_scale=scaled)
+
+    def _judge(self, lin: LinearisedFunctional, c: np.ndarray, trial: np.ndarray,
+               phi: float, predicted: float, tol: float, gradient_norm
+               ) -> tuple[LinearisedFunctional | None, float, np.ndarray, str]:
+        """Phi at a trial point of the linearisation ``lin`` at c (Phi(c) = ``phi``), and
+        whether it is taken (a trust-region test on the ``predicted`` decrease): the
+        linearisation to go on with (``lin`` itself when S is carried to the trial, to be
+        rebased there), or None; Phi and its gradient at the trial; why, for the log.
+        Raises ConvergenceError when the trial's solve fails."""
+        # from c's own state: the model's memory may hold states nearer by load but not
+        # by path
+        _, g_lin = lin.evaluate(trial)
+        self.model.start_from(lin.state, self.control.load(c))
+        value, g_new = self.rf.evaluate(trial)  # a nonlinear solve and an adjoint
+        if not phi - value >= ACCEPT_RATIO * predicted:
+            return None, value, g_new, ""
+        if self._carry and gradient_norm(trial, g_new - g_lin) <= tol:
+            # S still gives the gradient to within what the stopping rule resolves: it
+            # is carried to the trial (no factorisation)
+            return lin, value, g_new, " (S carried)"
+        new = LinearisedFunctional(self.rf, trial)  # the derivative there, and stability
+        if new.stable is False:
+            return None, value, g_new, " (an unstable equilibrium: rejected)"
+        return new, value, g_new, ""
 
     def _smoothed(self, k: int, c: np.ndarray, state: np.ndarray
                   ) -> LinearisedFunctional | None:
@@ -995,9 +1073,6 @@ class Tracker:
         ctl = self.control
         z0 = ctl.to_optimizer(c0)
         _, g = rf(z0)
-        # the control evaluated, which may differ from c0 by round-off: its projections
-        # and state are the evaluation's
-        c0 = ctl.from_optimizer(z0)
         if box is None or "bounds" in box:
             lo, hi = (ctl.to_optimizer(b) for b in (self.bounds if box is None else box["bounds"]))
         else:
@@ -1007,6 +1082,20 @@ class Tracker:
         if gn == 0:
             return None
         dz = -pg / gn
+        slope, curvature = self._gauss_newton(rf, z0, g, dz)
+        if not (curvature > 0 and slope < 0 and np.isfinite(curvature)):
+            return None
+        return -slope / curvature
+
+    def _gauss_newton(self, rf, z0: np.ndarray, g: np.ndarray, dz: np.ndarray
+                      ) -> tuple[float, float]:
+        """Phi's slope along dz at z0 (g its gradient there) and the curvature of the
+        Gauss-Newton (point-to-plane) model of the misfit along dz, plus the
+        regularisation's."""
+        ctl = self.control
+        # the control evaluated, which may differ from c0 by round-off: its projections
+        # and state are the evaluation's
+        c0 = ctl.from_optimizer(z0)
         dc = ctl.from_optimizer(dz)
         mf = rf.misfit
         last = rf.projections(c0)  # formed again only if the evaluation's are gone
@@ -1024,9 +1113,34 @@ class Tracker:
         curvature = float(w @ np.einsum("jd,jd->j", normal, du_p) ** 2)
         if rf.regularisation is not None:
             curvature += 2 * ctl.regularisation(rf.regularisation, dc)[0]
-        if not (curvature > 0 and slope < 0 and np.isfinite(curvature)):
+        return slope, curvature
+
+    def _scale(self, k: int, c: np.ndarray, rf, tol: float | None = None) -> float | None:
+        """The factor a >= 0 by which the last control c best fits frame k's cloud: the
+        Gauss-Newton (point-to-plane) minimiser of Phi along c (rf: Phi or its
+        linearisation at c), capped where a c would leave the bounds (which hold c and
+        rest, so every a in [0, 1] is admissible). None when ``scale_start`` is off,
+        at the first frame, for c = 0 or bounds that exclude rest, and when Phi's slope
+        along c is one a projected gradient within ``tol``, the stopping threshold,
+        could give (the rule would not see the change; None: always scaled)."""
+        if k == 0 or not np.any(c) or not self.scale_start:
             return None
-        return -slope / curvature
+        ctl = self.control
+        lo, hi = self.bounds
+        if np.any(np.clip(np.zeros_like(c), lo, hi) != 0):
+            return None
+        z0 = ctl.to_optimizer(c)
+        _, g = rf(z0)
+        slope, curvature = self._gauss_newton(rf, z0, g, z0)
+        if not (curvature > 0 and np.isfinite(curvature) and np.isfinite(slope)):
+            return None
+        if tol is not None and abs(slope) <= tol * np.sum(np.abs(z0)):
+            return None  # |g . z| <= |g|_inf |z|_1: within the rule's resolution
+        with np.errstate(all="ignore"):  # (inf where c is 0 or the bound infinite)
+            top = np.where(c > 0, hi / c, np.where(c < 0, lo / c, np.inf))
+        a = float(np.clip(1.0 - slope / curvature, 0.0, np.min(top)))
+        # (a = 0 is rest, which fits no better than c: else the rest start had been taken)
+        return None if a in (0.0, 1.0) else a
 
     # -- a sequence -----------------------------------------------------------------
     def run(self, clouds: Iterable, progress: bool | None = None) -> list[TrackingStep]:

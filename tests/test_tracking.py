@@ -822,3 +822,121 @@ def test_a_sequence_precomputes_the_response_whatever_the_controls_size(box_mesh
     again = lr.Tracker(model, control)
     again.update(clouds[0])
     assert not again.rf.dense
+
+
+def _letting_go(box_mesh, material, ratio):
+    """Two frames of one pull, the second ``ratio`` times the first (a tool letting go,
+    or pulling harder): the model, control, true resultants and clouds."""
+    body = make_body(box_mesh(*BOX, 0.0125), matching=lr.Box((-1, -1, BOX[2] - 1e-9),
+                                                             (1, 1, BOX[2] + 1e-9)))
+    model = lr.ForwardModel(body, MATERIALS[material])
+    control = lr.Control(body, "l2")
+    truths, clouds = [], []
+    for k, s in enumerate((1.0, ratio)):
+        c = true_traction(control, (50.0 * s, 30.0 * s, 200.0 * s))
+        clouds.append(observed_cloud(body, model, control, c, n_per_triangle=2, seed=k))
+        truths.append(control.resultant(c))
+    model.solve(None)
+    return model, control, truths, clouds
+
+
+@pytest.mark.parametrize("material", ["linear", "neohookean"])
+def test_a_warm_start_is_scaled_to_fit_its_cloud(box_mesh, material):
+    """A pull let go to 60 %: the frame starts from the last estimate scaled by the
+    factor that fits its cloud, about 0.6 (the closest points' changes and, for a
+    hyperelastic body, the linearisation aside), and so keeps the last estimate's
+    accuracy, where from the last estimate as it is the frame stops with what the
+    misfit sees least of the last pull."""
+    model, control, truths, clouds = _letting_go(box_mesh, material, 0.6)
+    tracker = lr.Tracker(model, control, scale_start=True)
+    steps = tracker.run(clouds, progress=False)
+    assert steps[0].start_scale is None
+    assert steps[1].start_scale == pytest.approx(0.6, abs=0.05), steps[1].start_scale
+    assert steps[1].summary()["start_scale"] == steps[1].start_scale
+    err = [np.linalg.norm(s.force - f) / np.linalg.norm(f)
+           for s, f in zip(steps, truths, strict=True)]
+    assert all(s.converged for s in steps)
+    # the first frame's error, scaled (the paper's rule stops early on these clouds)
+    assert err[1] < err[0] + 0.02, err
+    plain = lr.Tracker(lr.ForwardModel(model.body, MATERIALS[material]), control,
+                       scale_start=False)
+    unscaled = plain.run(clouds, progress=False)
+    assert unscaled[1].start_scale is None
+    assert unscaled[1].iterations > steps[1].iterations, (unscaled[1].reason, steps[1].reason)
+
+
+def test_the_start_is_scaled_only_when_asked(box_mesh):
+    model, control, truths, clouds = _letting_go(box_mesh, "linear", 0.6)
+    assert lr.Tracker(model, control).run(clouds, progress=False)[1].start_scale is None
+    nonlinear = lr.ForwardModel(model.body, MATERIALS["neohookean"])
+    assert not lr.Tracker(nonlinear, control).scale_start
+    with pytest.raises(ValueError, match="scale_start"):
+        lr.Tracker(model, control, scale_start="yes")
+
+
+def test_the_scale_minimises_phi_along_the_warm_start_within_the_bounds(box_mesh):
+    """For a linear model the factor is the minimiser of Phi along the last control, to
+    the closest points' changes; a bound it would cross caps it there."""
+    model, control, truths, clouds = _letting_go(box_mesh, "linear", 1.6)
+    tracker = lr.Tracker(model, control, scale_start=True)
+    tracker.update(clouds[0])
+    c = tracker.current.copy()
+    tracker.rf.set_points(clouds[1])
+    a = tracker._scale(1, c, tracker.rf)
+    assert a == pytest.approx(1.6, rel=0.05)
+
+    def phi(s):
+        return tracker.rf(control.to_optimizer(s * a * c))[0]
+
+    values = [phi(s) for s in (0.9, 1.0, 1.1)]
+    assert values[1] < values[0] and values[1] < values[2], values
+    hi = 1.2 * np.max(c)
+    capped = lr.Tracker(model, control, bounds=(None, hi), scale_start=True)
+    capped.update(clouds[0])
+    capped.rf.set_points(clouds[1])
+    c = capped.current.copy()
+    b = capped._scale(1, c, capped.rf)
+    assert b == pytest.approx(hi / np.max(c), rel=1e-12) and b < a
+
+
+@pytest.mark.parametrize("how", ["failed", "unstable"])
+def test_a_scaled_start_that_cannot_be_taken_leaves_the_frame_at_the_last_control(
+        box_mesh, monkeypatch, how):
+    """The scaled start of a hyperelastic frame is solved and linearised as a trial
+    point: when its solve fails or its state is unstable it is not taken, and the
+    frame goes on from the last control, to the answer without scaling (to the solves'
+    accuracy)."""
+    model, control, truths, clouds = _letting_go(box_mesh, "neohookean", 0.6)
+    tracker = lr.Tracker(model, control, gtol=1e-6, scale_start=True)
+    tracker.update(clouds[0])
+    start, evaluate, stable = tracker.current.copy(), tracker.rf.evaluate, model.tangent_stable
+    refused = []
+
+    def failing(c):  # the scaled start: the first solve away from the last control
+        if not refused and not np.array_equal(c, start):
+            refused.append(c.copy())
+            raise lr.ConvergenceError("Newton did not converge (injected)")
+        return evaluate(c)
+
+    def judged():
+        if not refused:
+            refused.append(model.u.x.array.copy())
+            return False
+        return stable()
+
+    if how == "failed":
+        monkeypatch.setattr(tracker.rf, "evaluate", failing)
+    else:
+        monkeypatch.setattr(model, "tangent_stable", judged)
+    step = tracker.update(clouds[1])
+    assert refused and step.start_scale is None and step.converged, step.reason
+    if how == "failed":  # the solve refused was the scaled start's
+        assert np.allclose(refused[0] / start, refused[0][0] / start[0])
+    plain = lr.Tracker(lr.ForwardModel(model.body, model.material), control, gtol=1e-6)
+    same = plain.run(clouds, progress=False)[1]
+    print("refused", how, step.force, same.force)
+    assert np.allclose(step.force, same.force, rtol=1e-3), (step.force, same.force)
+    monkeypatch.undo()  # the same frames untouched: that frame's start is scaled
+    again = lr.Tracker(lr.ForwardModel(model.body, model.material), control, gtol=1e-6,
+                       scale_start=True)
+    assert again.run(clouds, progress=False)[1].start_scale is not None
