@@ -110,6 +110,10 @@ def _scene_options(p: argparse.ArgumentParser, track: bool) -> None:
         g.add_argument("--truth", metavar="FILE",
                        help="true forces (k x 3, .npy or text; in the clouds' frame, as the "
                             "forces written are) drawn with --png")
+        g.add_argument("--scale-start", action="store_true", default=None,
+                       help="start each frame from the last estimate scaled to fit its cloud "
+                       "(a hyperelastic pull that grows or lets go: lower errors, up to 74 %% "
+                       "more Newton iterations; see README)")
     else:
         g.add_argument("--cloud", metavar="FILE",
                        help="point cloud (.txt .xyz .csv .pts .asc .npy .ply .vtk .vtp .vtu)")
@@ -394,13 +398,16 @@ class Settings:
         values = {k: v for k, v in vars(args).items()}
         if args.scene:
             allowed = set(KEYS) - ({"cloud", "noise", "targets", "targets_true", "springs"}
-                                   if track else {"clouds", "truth"})
+                                   if track else {"clouds", "truth", "scale_start"})
             for k, v in load_scene(args.scene, allowed).items():
                 if values.get(k) is None:
                     values[k] = v
         for k, v in DEFAULTS.items():
             if values.get(k) is None:
                 values[k] = v
+        # recorded in a run's inputs only when on: a run of a release without the option
+        # (or one whose scene says false) resumes as the same run
+        values["scale_start"] = True if values.get("scale_start") else None
         self.__dict__.update(values)
         if self.verbose and not args.verbose:  # verbose = true in the scene file
             _setup_logging(True)
@@ -523,7 +530,7 @@ class Settings:
         keys = ["scene", "mesh", "fixed", "loaded", "matching", "cloud", "clouds", "truth",
                 "material", "young", "poisson", "control", "max_traction", "rigid", "max_iter",
                 "gtol_rel", "loss", "trim", "huber_delta", "noise", "petsc_options", "units",
-                "mesh_units", "targets", "targets_true", "springs"]
+                "mesh_units", "targets", "targets_true", "springs", "scale_start"]
         out = {k: self.__dict__.get(k) for k in keys if self.__dict__.get(k) is not None}
         if out.get("mesh_units") == out.get("units"):  # said or not, the same run
             out.pop("mesh_units", None)
@@ -1267,6 +1274,8 @@ def cmd_track(args) -> int:
         _check_clouds(st, body, clouds)
         with _context("--clouds"):
             extra = {"maxiter": st.max_iter} if st.max_iter else {}
+            if st.scale_start:
+                extra["scale_start"] = True
             tracker = lr.Tracker(model, control, bounds=st.max_traction, gtol=st.gtol_rel,
                                  plausibility=True, **st.misfit_options, **extra)
         inputs = _jsonified(results.describe_inputs(st.inputs()))
@@ -1308,6 +1317,7 @@ def cmd_track(args) -> int:
                 "evaluations": step.evaluations, "iterations": step.iterations,
                 "newton_iterations": step.newton_iterations,
                 "linearisations": step.linearisations, "restart": bool(step.restart),
+                "start_scale": step.start_scale,
                 "time_s": step.time, "reason": step.reason, "converged": bool(step.converged),
                 "failed": bool(step.failed), "error": step.error,
                 "warnings": list(dict.fromkeys(step.warnings)),

@@ -39,7 +39,7 @@ KEYS: dict[str, tuple[type, ...]] = {
     "huber_delta": (int, float), "petsc_options": (str,), "units": (str,), "mesh_units": (str,),
     "out": (str,), "force": (bool,), "png": (bool,), "quiet": (bool,), "verbose": (bool,),
     "noise": (str, int, float), "targets": (str,), "targets_true": (str,),
-    "springs": (str, int, float),
+    "springs": (str, int, float), "scale_start": (bool,),
 }
 #: keys whose values are paths (resolved from the scene's folder)
 PATH_KEYS = {"mesh", "cloud", "clouds", "truth", "out", "targets", "targets_true"}

@@ -351,7 +351,7 @@ def test_a_failed_step_is_written_as_nan(case, tmp_path, capsys, monkeypatch):
     steps = res["report"]["steps"]
     assert steps[1]["failed"] and not steps[2]["failed"]
     assert steps[2]["cloud"] == str((d / "seq2.vtu").absolute())
-    assert {"newton_iterations", "linearisations", "restart"} <= set(steps[2])
+    assert {"newton_iterations", "linearisations", "restart", "start_scale"} <= set(steps[2])
 
 
 def test_track_with_the_h1_control(case):
@@ -370,6 +370,34 @@ def test_track_with_the_h1_control(case):
     assert np.all(np.linalg.norm(forces - truth, axis=1) < 0.1 * np.linalg.norm(truth, axis=1))
     rep = json.loads((d / "t-h1" / "report.json").read_text())
     assert "h1" in json.dumps(rep), "the report names the control"
+
+
+def test_track_with_a_scaled_start(case, tmp_path):
+    # --scale-start: the Tracker's scale_start, in the report's inputs (which a resumed
+    # run must match) only when on, and each step's factor in its entry
+    d = case["dir"]
+    proc = liverreg("track", "--mesh", case["mesh"], "--fixed", "left", "--loaded", LOADED,
+                    "--matching", "top", "--clouds", d / "seq0.npy", d / "seq1.vtk",
+                    d / "seq2.vtu", "--young", 5000, "--scale-start", "--out", d / "t-scaled")
+    assert proc.returncode == 0, proc.stderr
+    rep = json.loads((d / "t-scaled" / "report.json").read_text())
+    assert rep["inputs"]["scale_start"] is True
+    steps = rep["steps"]
+    assert steps[0]["start_scale"] is None
+    assert any(s["start_scale"] is not None for s in steps[1:]), steps
+    csv = results.read_forces_csv(d / "t-scaled" / "forces.csv")
+    forces = np.column_stack([csv["fx"], csv["fy"], csv["fz"]])
+    truth = np.array(case["truth"][:3])
+    assert np.all(np.linalg.norm(forces - truth, axis=1) < 0.15 * np.linalg.norm(truth, axis=1))
+    # off, from a scene: not in the inputs, as in a run of a release without the option
+    (tmp_path / "scene.toml").write_text("scale_start = false\n")
+    proc = liverreg("track", "--scene", tmp_path / "scene.toml", "--mesh", case["mesh"],
+                    "--fixed", "left", "--loaded", LOADED, "--matching", "top", "--clouds",
+                    d / "seq0.npy", d / "seq1.vtk", "--young", 5000, "--out", tmp_path / "off")
+    assert proc.returncode == 0, proc.stderr
+    rep = json.loads((tmp_path / "off" / "report.json").read_text())
+    assert "scale_start" not in rep["inputs"]
+    assert all(s["start_scale"] is None for s in rep["steps"])
 
 
 def test_the_cli_offers_the_controls_the_library_builds(box_mesh):
