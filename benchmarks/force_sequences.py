@@ -79,7 +79,8 @@ RECIPES = {"neohookean": {},
 
 def run_sequence(data: Path, model_name: str, seq: str, steps: int | None, first_step: str,
                  linearised: str = "auto", sdir: Path | None = None, control: str = "nodal",
-                 trial_load_steps: int | None = None, gtol: float | None = None):
+                 trial_load_steps: int | None = None, gtol: float | None = None,
+                 scale_start: bool = False):
     mesh = data / "liver" / "mesh-remeshed"
     sdir = sdir or data / "liver" / "sequences" / model_name / seq
     t0 = time.perf_counter()
@@ -93,6 +94,8 @@ def run_sequence(data: Path, model_name: str, seq: str, steps: int | None, first
     extra = {} if trial_load_steps is None else {"trial_load_steps": trial_load_steps}
     if gtol is not None:
         extra["gtol"] = gtol
+    if scale_start:
+        extra["scale_start"] = True
     tracker = lr.Tracker(model, control, first_step=first_step,
                          linearised=LINEARISED[linearised], **extra)
     t_model = time.perf_counter() - t0
@@ -115,6 +118,7 @@ def run_sequence(data: Path, model_name: str, seq: str, steps: int | None, first
     return {
         "model": model_name, "sequence": seq, "steps": len(out),
         "control": control.inner_product, "gtol": tracker.gtol,
+        "scale_start": tracker.scale_start,
         "ms_per_update": 1e3 * float(np.mean([s.time for s in upd])),
         "ms_max_update": 1e3 * float(np.max([s.time for s in upd])),
         "cpu_ms_per_update": 1e3 * cpu if len(out) > 1 else None,
@@ -200,6 +204,9 @@ def main(argv=None):
                    help="the Tracker's trial_load_steps (default: the Tracker's, 1)")
     p.add_argument("--gtol", type=float, default=None, metavar="G",
                    help="the sequence rule's factor (default: the Tracker's, the paper's 5e-4)")
+    p.add_argument("--scale-start", action="store_true",
+                   help="the Tracker's scale_start (each frame from the last control scaled "
+                   "to fit its cloud; default off, the Tracker's)")
     p.add_argument("--held-out", type=int, default=0, metavar="N",
                    help="N sequences made like the published ones instead of them")
     p.add_argument("--seed", type=int, default=1, help="first seed of --held-out")
@@ -240,7 +247,7 @@ def main(argv=None):
             r = run_sequence(data, model_name, seq, args.steps, args.first_step,
                              args.linearised, sdir,
                              AUTO_CONTROL[model_name] if args.control == "auto" else args.control,
-                             args.trial_load_steps, args.gtol)
+                             args.trial_load_steps, args.gtol, args.scale_start)
             rows.append(r)
             a = AUTHORS.get(model_name)
             i = int(seq[1:]) - 1 if sdir is None else -1
