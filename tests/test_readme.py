@@ -33,6 +33,25 @@ def test_readme_example(data_dir, monkeypatch):
     assert np.allclose(ns["result"].force, np.array(printed.split(), float), atol=0.01)
 
 
+def test_readme_tracking_example(data_dir, monkeypatch):
+    """The README's tracking block runs as written after its first block, over the 50
+    published clouds of linear s1, to the paper's accuracy; ``lr.track`` gives the same
+    forces as the loop."""
+    blocks = re.findall(r"```python\n(.*?)```", (ROOT / "README.md").read_text(), flags=re.S)
+    code = next(b for b in blocks if "lr.Tracker(" in b)
+    first = _readme_example().replace('"../shared/data/mestdagh2022/', f'"{data_dir}/')
+    ns: dict = {}
+    monkeypatch.chdir(ROOT)
+    exec(compile(first + code, "README.md", "exec"), ns)
+    truth = np.load(data_dir / "liver/sequences/linear/s1/true-forces.npy")
+    steps, tracked = ns["steps"], ns["tracker"].steps
+    assert len(steps) == len(tracked) == len(truth) == 50
+    err = [np.linalg.norm(s.force - f) / np.linalg.norm(f)
+           for s, f in zip(steps, truth, strict=True)]
+    assert np.mean(err) < 0.1 and all(s.converged for s in steps), np.mean(err)
+    assert np.allclose([s.force for s in steps], [s.force for s in tracked], rtol=1e-8)
+
+
 @pytest.mark.skipif(MPI.COMM_WORLD.size > 1, reason="runs the demo in its own process")
 def test_forward_demo_runs(tmp_path):
     # a fresh process, as `liverreg demo forward` runs it
