@@ -51,7 +51,7 @@ linearisation's prediction and its state is stable, else the frame starts from c
 L-BFGS-B on Phi, one evaluation. Under the sequence rule it is skipped when Phi's slope
 along c is one a projected gradient within the threshold could give (|g . z| <= tol
 |z|_1). Measured (benchmarks/README.md): with the neo-Hookean model it lowered the error
-on 4 of the 5 published sequences (s5 29.4 -> 16.1 %) and on the held-out ones by half a
+on 4 of the 5 published sequences (s5 29.4 -> 16.1 %) and on 9 held-out ones by 0.4
 point on average (from 1.3 points lower to 0.4 higher), but took up to 74 % more Newton
 iterations per frame (15 % fewer on s5) and brought no sequence under the 10 % it was
 over; with the linear model, no gain on 20 sequences. Hence off by default.
