@@ -112,7 +112,7 @@ def _scene_options(p: argparse.ArgumentParser, track: bool) -> None:
                             "forces written are) drawn with --png")
         g.add_argument("--scale-start", action="store_true", default=None,
                        help="start each frame from the last estimate scaled to fit its cloud "
-                       "(a hyperelastic pull that grows or lets go: lower errors, up to 74 %% "
+                       "(a hyperelastic pull that grows or lets go: lower errors, up to 78 %% "
                        "more Newton iterations; see README)")
     else:
         g.add_argument("--cloud", metavar="FILE",
@@ -1274,10 +1274,9 @@ def cmd_track(args) -> int:
         _check_clouds(st, body, clouds)
         with _context("--clouds"):
             extra = {"maxiter": st.max_iter} if st.max_iter else {}
-            if st.scale_start:
-                extra["scale_start"] = True
             tracker = lr.Tracker(model, control, bounds=st.max_traction, gtol=st.gtol_rel,
-                                 plausibility=True, **st.misfit_options, **extra)
+                                 plausibility=True, scale_start=bool(st.scale_start),
+                                 **st.misfit_options, **extra)
         inputs = _jsonified(results.describe_inputs(st.inputs()))
         checkpoint = results.Checkpoint(tmp)
         done = _resume(st, checkpoint, inputs, tracker, clouds[0]) if st.resume else []

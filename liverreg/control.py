@@ -60,7 +60,6 @@ class Regularisation:
                 raise ValueError(f"regularisation weight {k} must be finite and >= 0, got {v}")
 
 
-
 def node_vector(a: np.ndarray, n_nodes: int) -> np.ndarray | None:
     """A per-node array flattened, when its layout cannot be misread: 1-D, a row, a
     column, or (n_nodes, 3), a row per node; None for a (3, k) block (it has the count
@@ -77,6 +76,7 @@ def as_point(point, refusal: str = "a point must be 3 finite coordinates") -> np
     if p.size != 3 or not np.all(np.isfinite(p)):
         raise ValueError(f"{refusal}, got shape {p.shape}")
     return p.reshape(3)
+
 
 class Control:
     """The admissible load on the loaded zone of a body.

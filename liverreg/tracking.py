@@ -51,8 +51,8 @@ linearisation's prediction and its state is stable, else the frame starts from c
 L-BFGS-B on Phi, one evaluation. Under the sequence rule it is skipped when Phi's slope
 along c is one a projected gradient within the threshold could give (|g . z| <= tol
 |z|_1). Measured (benchmarks/README.md): with the neo-Hookean model it lowered the error
-on 4 of the 5 published sequences (s5 29.4 -> 16.1 %) and on 9 held-out ones by 0.4
-point on average (from 1.3 points lower to 0.4 higher), but took up to 74 % more Newton
+on 4 of the 5 published sequences (s5 29.4 -> 16.1 %) and on 11 held-out ones by 0.4
+point on average (from 1.3 points lower to 0.6 higher), but took up to 78 % more Newton
 iterations per frame (15 % fewer on s5) and brought no sequence under the 10 % it was
 over; with the linear model, no gain on 20 sequences. Hence off by default.
 
@@ -530,9 +530,7 @@ class Tracker:
         farther from the cloud than no load at all is no prior to keep. The step's
         warning if so (logged)."""
         zero = np.zeros_like(c)
-        lo, hi = self.bounds
-        if k == 0 or not np.any(c) or not np.isfinite(phi) or np.any(
-                np.clip(zero, lo, hi) != 0):  # (bounds that exclude rest: no such start)
+        if not self._toward_rest(k, c) or not np.isfinite(phi):
             return []
         r0, _ = self.control.regularisation(self.regularisation, zero)
         j0 = self.rf.misfit.rest_value(below=phi - r0)
@@ -792,9 +790,9 @@ class Tracker:
             f" ({self._threshold_meaning()})" if self.rule == "sequence" else "")
         scaled = None
         a = None if rebased else self._scale(k, c, lin, tol)
-        predicted = phi - lin.evaluate(a * c)[0] if a is not None else 0.0
+        ca = None if a is None else a * c
+        predicted = phi - lin.evaluate(ca)[0] if ca is not None else 0.0
         if predicted > 0:  # a trial point like the trust region's (see the module)
-            ca = a * c
             try:
                 new, value, g_new, why = self._judge(lin, c, ca, phi, predicted, tol,
                                                      gradient_norm)
@@ -1115,6 +1113,13 @@ class Tracker:
             curvature += 2 * ctl.regularisation(rf.regularisation, dc)[0]
         return slope, curvature
 
+    def _toward_rest(self, k: int, c: np.ndarray) -> bool:
+        """Whether frame k's warm start c can be moved toward rest, as the rest start and
+        the scaled start do: a frame after the first, c not zero, and bounds that hold
+        rest (they hold c, so then the whole segment)."""
+        lo, hi = self.bounds
+        return k > 0 and bool(np.any(c)) and not np.any(np.clip(np.zeros_like(c), lo, hi) != 0)
+
     def _scale(self, k: int, c: np.ndarray, rf, tol: float | None = None) -> float | None:
         """The factor a >= 0 by which the last control c best fits frame k's cloud: the
         Gauss-Newton (point-to-plane) minimiser of Phi along c (rf: Phi or its
@@ -1123,12 +1128,10 @@ class Tracker:
         at the first frame, for c = 0 or bounds that exclude rest, and when Phi's slope
         along c is one a projected gradient within ``tol``, the stopping threshold,
         could give (the rule would not see the change; None: always scaled)."""
-        if k == 0 or not np.any(c) or not self.scale_start:
+        if not self.scale_start or not self._toward_rest(k, c):
             return None
         ctl = self.control
         lo, hi = self.bounds
-        if np.any(np.clip(np.zeros_like(c), lo, hi) != 0):
-            return None
         z0 = ctl.to_optimizer(c)
         _, g = rf(z0)
         slope, curvature = self._gauss_newton(rf, z0, g, z0)
